@@ -76,6 +76,14 @@ class Barrier(ABC):
         A, b = rows
         return np.array(A, float).reshape(len(b), self.n_u), np.array(b, float)
 
+    def rows_py(self, x: np.ndarray, t: float) -> tuple[list, list]:
+        """:meth:`rows_at` as Python lists ``(A rows, b)``, bit for bit the same numbers."""
+        rows = self._rows_py(np.asarray(x, float).tolist(), float(t))
+        if rows is None:
+            A, b = self.rows(x, t)
+            return A.tolist(), b.tolist()
+        return rows
+
     def _rows_py(self, x: list, t: float):
         """``(A, b)`` as nested lists at one state, or ``None`` (no fast path)."""
         return None

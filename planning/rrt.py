@@ -207,24 +207,39 @@ class SteeringCBFRRT:
         status = QPStatus.SKIPPED
         n_rows = barrier.n_rows
         u_min, u_max = qp.u_min, qp.u_max
+        lo_l, hi_l, goal_l = u_min.tolist(), u_max.tolist(), goal_g.tolist()
+        py_sums = model.n_u <= 2
         stepwise, free = False, 0
         while k < opt.n_sub:
             if stepwise:
-                # One sub-step with the single-state fast paths.
+                # One sub-step with the single-state fast paths, in Python floats: the
+                # rows as lists (Barrier.rows_py), the goal test summed in index order as
+                # np.sum does, and for one or two inputs the row check too (einsum sums
+                # three or more terms in another order; bit for bit either way,
+                # tests/test_speed_exactness.py).
                 u = model.reference(x, steer)
-                in_box = bool(np.all((u >= u_min) & (u <= u_max)))
+                ul = u.tolist()
+                ok = all(lo <= v <= hi for lo, v, hi in zip(lo_l, ul, hi_l, strict=True))
                 if n_rows:
-                    A, b = barrier.rows_at(x, t0 + dt * k)
-                    ok = in_box and bool(np.all(np.einsum("mi,i->m", A, u) >= b - 1e-10))
+                    A_l, b_l = barrier.rows_py(x, t0 + dt * k)
+                    if ok and not py_sums:
+                        A = np.array(A_l, float).reshape(len(b_l), model.n_u)
+                        ok = bool(np.all(np.einsum("mi,i->m", A, u) >= np.array(b_l) - 1e-10))
+                    elif ok and len(ul) == 2:
+                        u0, u1 = ul
+                        ok = all(a[0] * u0 + a[1] * u1 >= bj - 1e-10
+                                 for a, bj in zip(A_l, b_l, strict=True))
+                    elif ok:  # one input
+                        u0 = ul[0]
+                        ok = all(a[0] * u0 >= bj - 1e-10 for a, bj in zip(A_l, b_l, strict=True))
                 else:
-                    ok = in_box
+                    A_l, b_l = [], []
                 if ok:
                     qp.stats.calls += 1
                     qp.stats.skipped += 1
                     free += 1
                 else:
-                    res = qp.solve(u, A, b) if n_rows else qp.solve(
-                        u, np.zeros((0, model.n_u)), np.zeros(0))
+                    res = qp.solve_lists(ul, A_l, b_l)
                     if not res.status.ok:
                         status = res.status
                         break
@@ -232,7 +247,10 @@ class SteeringCBFRRT:
                 x = model.step(x, u, dt)
                 xs.append(x[None])
                 k += 1
-                if np.sum((x[:gd] - goal_g) ** 2) <= r_goal2:
+                dg = 0.0
+                for xi, gi in zip(x[:gd].tolist(), goal_l, strict=True):
+                    dg += (xi - gi) * (xi - gi)
+                if dg <= r_goal2:
                     return self._finish(xs, t0, dt, k, stats, True, status)
                 if free >= self.RESUME:
                     stepwise, window = False, self.RESUME

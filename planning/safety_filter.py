@@ -33,6 +33,8 @@ import numpy as np
 
 FEAS_TOL = 1e-10  # slack allowed when testing whether u_ref already satisfies a row
 PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its row
+KKT_TOL = 1e-12  # relative round-off allowed in the two-input active-set closed form
+KKT_2D_MAX_ROWS = 12  # more rows than this: the reduction and the solver instead
 POINT_TOL = 1e-12  # a 1-D feasible interval [lo, hi] with lo > hi by rounding only is a point
 
 
@@ -174,6 +176,7 @@ class SafetyFilter:
         self.stats = FilterStats()
         self._last_u: np.ndarray | None = None
         self.closed_form = closed_form
+        self._lo_list, self._hi_list = self.u_min.tolist(), self.u_max.tolist()
 
     def feasible(self, u: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float = FEAS_TOL) -> bool:
         """Whether ``u`` satisfies every row and the bounds."""
@@ -292,37 +295,179 @@ class SafetyFilter:
 
     def solve(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
         """Filter ``u_ref`` through the rows ``A u >= b`` (``A (m, n_u)``, ``b (m,)``)."""
-        st = self.stats
-        st.calls += 1
+        self.stats.calls += 1
         u_ref = np.asarray(u_ref, float).reshape(-1)
-        A = np.asarray(A, float)
+        A = np.asarray(A, float).reshape(len(b), self.n)
         b = np.asarray(b, float)
         if self.n == 1 and self.closed_form:
-            return self._solve_interval(u_ref, A.reshape(len(b), 1), b)
-        in_box = bool((u_ref >= self.u_min).all() and (u_ref <= self.u_max).all())
-        viol = b - A @ u_ref
-        if in_box and (len(b) == 0 or viol.max() <= FEAS_TOL):
+            return self._solve_interval(u_ref, A, b)
+        return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, A, b)
+
+    def solve_lists(self, u_ref: list, A: list, b: list) -> FilterResult:
+        """:meth:`solve` for rows given as Python lists (``A`` a list of ``m`` rows).
+
+        The same code path as :meth:`solve` (which converts its arrays to lists), so both
+        give identical answers; the planner's single-state steps call this with the lists
+        of :meth:`planning.barriers.Barrier.rows_py` and skip two conversions.
+        """
+        self.stats.calls += 1
+        if self.n == 1 and self.closed_form:
+            return self._solve_interval(np.array(u_ref, float),
+                                        np.array(A, float).reshape(len(b), 1), np.array(b, float))
+        return self._solve(u_ref, A, b, None, None, None)
+
+    def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:
+        """The skip test and the one-row projection with Python floats, then the solver.
+
+        At a few rows and inputs a numpy call costs more than the arithmetic, so the two
+        exact shortcuts that answer most calls (``u_ref`` feasible; the projection onto
+        the most violated row feasible) run on lists; the rest (reduction, solver) on
+        arrays.  Sums run in index order.
+        """
+        st = self.stats
+        lo, hi = self._lo_list, self._hi_list
+        in_box = all(l <= x <= h for l, x, h in zip(lo, u, hi, strict=True))
+        # A zero row with b <= 0 holds for every u and is never active: left out (the
+        # array path below drops it too), e.g. the exactly inactive arm-barrier rows.
+        if self.n == 2:
+            u0, u1 = u
+            rows = [(a, bj) for a, bj in zip(A, b, strict=True)
+                    if bj > 0.0 or a[0] != 0.0 or a[1] != 0.0]
+            viol = [bj - (a[0] * u0 + a[1] * u1) for a, bj in rows]
+        else:
+            rows = [(a, bj) for a, bj in zip(A, b, strict=True) if bj > 0.0 or any(a)]
+            viol = []
+            for a, bj in rows:
+                s = 0.0
+                for ai, ui in zip(a, u, strict=True):
+                    s += ai * ui
+                viol.append(bj - s)
+        if len(rows) < len(b):
+            A, b = [r[0] for r in rows], [r[1] for r in rows]
+            u_arr = A_arr = b_arr = None
+        if in_box and (not viol or max(viol) <= FEAS_TOL):
             st.skipped += 1
-            return FilterResult(u_ref, QPStatus.SKIPPED, 0)
+            return FilterResult(u_arr if u_arr is not None else np.array(u, float),
+                                QPStatus.SKIPPED, 0)
+        p = None
+        if in_box:
+            # One violated row whose projection is feasible (the usual case).
+            best, j, sq_j = -math.inf, -1, 0.0
+            for i, (a, v) in enumerate(zip(A, viol, strict=True)):
+                if v <= 0.0:  # a satisfied row is never the most violated one here
+                    continue
+                sq = 0.0
+                for ai in a:
+                    sq += ai * ai
+                score = v / math.sqrt(sq if sq > 1e-300 else 1e-300)
+                if score > best:
+                    best, j, sq_j = score, i, sq
+            if j >= 0 and sq_j > 1e-24:
+                c, a_j = viol[j] / sq_j, A[j]
+                p = [ui + c * ai for ui, ai in zip(u, a_j, strict=True)]
+                tol = PROJ_TOL * (1.0 + abs(b[j]))
+                ok = all(l <= x <= h for l, x, h in zip(lo, p, hi, strict=True))
+                if ok and self.n == 2:
+                    p0, p1 = p
+                    ok = all(a[0] * p0 + a[1] * p1 >= bj - tol for a, bj in rows)
+                elif ok:
+                    for a, bj in zip(A, b, strict=True):
+                        s = 0.0
+                        for ai, pi in zip(a, p, strict=True):
+                            s += ai * pi
+                        if not s >= bj - tol:
+                            ok = False
+                            break
+                if not ok:
+                    p = None
+                elif self.closed_form:
+                    st.closed_form += 1
+                    self._last_u = np.array(p, float)
+                    return FilterResult(self._last_u, QPStatus.SOLVED, 1)
+        if self.closed_form and self.n == 2 and p is None and len(b) <= KKT_2D_MAX_ROWS:
+            q = self._kkt_2d(u, A, b)
+            if q is not None:
+                st.closed_form += 1
+                self._last_u = np.array(q, float)
+                return FilterResult(self._last_u, QPStatus.SOLVED, len(b))
+        if u_arr is None:
+            u_arr = np.array(u, float)
+            A_arr = np.array(A, float).reshape(len(b), self.n)
+            b_arr = np.array(b, float)
+        return self._solve_arrays(u_arr, A_arr, b_arr, in_box, p)
+
+    def _kkt_2d(self, u, A, b):
+        r"""Two inputs: the exact minimiser by enumerating active sets, or ``None``.
+
+        With the four box faces written as rows too, the minimiser of
+        :math:`\|u - u_{ref}\|^2` over the polygon :math:`\{c_i^\top u \ge d_i\}` has at
+        most two active constraints (two inputs; degenerate vertices aside).  Candidates:
+        the projection onto one violated constraint (multiplier
+        :math:`\lambda = 2 (d_i - c_i^\top u_{ref}) / |c_i|^2 > 0`), then the vertex of two
+        non-parallel constraints with both multipliers of
+        :math:`2 (u - u_{ref}) = \lambda_i c_i + \lambda_j c_j` non-negative.  A candidate
+        that also satisfies every constraint is a KKT point of a strictly convex QP,
+        hence the minimiser; the first one found is returned.  Feasibility allows the
+        round-off of a 2x2 solve (``KKT_TOL`` relative to the row's terms).  ``None``
+        (no candidate passes, e.g. an infeasible problem or a degenerate vertex): the
+        caller goes on to the reduction and the QP solver.
+        """
+        u0, u1 = u
+        (lo0, lo1), (hi0, hi1) = self._lo_list, self._hi_list
+        cons = [(a[0], a[1], bj) for a, bj in zip(A, b, strict=True)]
+        cons += [(1.0, 0.0, lo0), (-1.0, 0.0, -hi0), (0.0, 1.0, lo1), (0.0, -1.0, -hi1)]
+
+        def feasible(p0, p1):
+            for c0, c1, d in cons:
+                t0, t1 = c0 * p0, c1 * p1
+                if t0 + t1 < d - KKT_TOL * (1.0 + abs(d) + abs(t0) + abs(t1)):
+                    return False
+            return True
+
+        for c0, c1, d in cons:
+            v = d - (c0 * u0 + c1 * u1)
+            sq = c0 * c0 + c1 * c1
+            if v > 0.0 and sq > 1e-24:
+                t = v / sq
+                p0, p1 = u0 + t * c0, u1 + t * c1
+                if feasible(p0, p1):
+                    return [p0, p1]
+        n = len(cons)
+        for i in range(n):
+            ci0, ci1, di = cons[i]
+            ni = math.hypot(ci0, ci1)
+            for j in range(i + 1, n):
+                cj0, cj1, dj = cons[j]
+                det = ci0 * cj1 - ci1 * cj0
+                if abs(det) <= 1e-9 * ni * math.hypot(cj0, cj1):
+                    continue  # parallel: no vertex
+                p0 = (di * cj1 - ci1 * dj) / det
+                p1 = (ci0 * dj - di * cj0) / det
+                g0, g1 = 2.0 * (p0 - u0), 2.0 * (p1 - u1)
+                lam_i = (g0 * cj1 - cj0 * g1) / det
+                lam_j = (ci0 * g1 - g0 * ci1) / det
+                scale = KKT_TOL * (1.0 + abs(g0) + abs(g1))
+                if lam_i >= -scale and lam_j >= -scale and feasible(p0, p1):
+                    return [p0, p1]
+        return None
+
+    def _solve_arrays(self, u_ref, A, b, in_box: bool, p) -> FilterResult:
+        """The rest of :meth:`_solve`: row reduction, closed forms, then the QP solver.
+
+        ``p``: the feasible projection onto the most violated row (``closed_form=False``
+        only), whose distance bounds the ball that contains the minimiser.
+        """
+        st = self.stats
         Ar = br = None
-        if in_box and len(b):
-            # Fast path: one violated row whose projection is feasible (the usual case).
+        if p is not None:
+            # The minimiser lies within |p - u_ref| of u_ref: only rows that this ball
+            # touches can be active.
             sq = np.einsum("mi,mi->m", A, A)
-            j = int(np.argmax(viol / np.sqrt(np.maximum(sq, 1e-300))))
-            if sq[j] > 1e-24:
-                p = u_ref + (viol[j] / sq[j]) * A[j]
-                if self.feasible(p, A, b, tol=PROJ_TOL * (1.0 + abs(b[j]))):
-                    if self.closed_form:
-                        st.closed_form += 1
-                        self._last_u = p
-                        return FilterResult(p, QPStatus.SOLVED, 1)
-                    # The minimiser lies within |p - u_ref| of u_ref: only rows that
-                    # this ball touches can be active.
-                    radius = float(np.linalg.norm(p - u_ref))
-                    norm = np.sqrt(sq)
-                    keep = (A @ u_ref - b) <= (radius + 1e-12) * norm
-                    keep &= norm > 1e-12
-                    Ar, br = A[keep] / norm[keep, None], b[keep] / norm[keep]
+            radius = float(np.linalg.norm(np.asarray(p) - u_ref))
+            norm = np.sqrt(sq)
+            keep = (A @ u_ref - b) <= (radius + 1e-12) * norm
+            keep &= norm > 1e-12
+            Ar, br = A[keep] / norm[keep, None], b[keep] / norm[keep]
         if Ar is None:
             Ar, br, impossible = self.reduce(A, b, u_ref)
             if not impossible and self.n == 1 and len(br):

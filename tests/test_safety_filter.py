@@ -258,6 +258,40 @@ def test_closed_form_matches_full_solve_to_1e9(instances):
     assert triggered >= 150
 
 
+def test_two_input_active_set_closed_form_is_exact():
+    """Two inputs: the active-set enumeration (``_kkt_2d``) returns DAQP's minimiser to 1e-9,
+    including vertex solutions (two active rows, or a row and a bound) and references
+    outside the box; infeasible problems get ``None`` from it and INFEASIBLE from the filter."""
+    rng = np.random.default_rng(11)
+    n_vertex = n_single = n_none = 0
+    for i in range(600):
+        if i % 2:
+            u_ref, A, b, lb, ub = random_instance(rng, 2, int(rng.integers(1, 9)))
+        else:  # two rows through a vertex near u_ref's side, the usual planner geometry
+            lb, ub = np.full(2, -4.0), np.full(2, 4.0)
+            v = rng.uniform(-3, 3, 2)
+            A = rng.standard_normal((int(rng.integers(2, 7)), 2)) * rng.uniform(0.1, 30, (1, 1))
+            b = A @ v - np.r_[0.0, 0.0, rng.exponential(1.0, len(A) - 2)]
+            u_ref = v - 2.0 * (A[0] / np.linalg.norm(A[0]) + A[1] / np.linalg.norm(A[1]))
+        f = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
+        q = f._kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
+        ud, sd = _DAQPBackend(2, 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
+        assert sd is QPStatus.SOLVED
+        if q is None:
+            n_none += 1
+            continue
+        assert np.max(np.abs(np.array(q) - ud)) <= 1e-9 * (1 + np.max(np.abs(ud))), i
+        assert kkt_residual(np.array(q), u_ref, A, b, lb, ub)["primal"] <= 1e-9
+        tight = np.sum(np.abs(A @ ud - b) <= 1e-9 * (1 + np.abs(b)))
+        tight += np.sum(np.isclose(ud, lb) | np.isclose(ud, ub))
+        n_vertex += tight >= 2
+        n_single += tight == 1
+    assert n_vertex >= 300 and n_single >= 50, (n_vertex, n_single, n_none)
+    for u_ref, A, b in INFEASIBLE.values():
+        f = SafetyFilter([-5, -5], [5, 5], closed_form=True)
+        assert f._kkt_2d(list(u_ref), [list(r) for r in A], list(b)) is None
+
+
 # --------------------------------------------------------------------------- shortcuts, statuses
 
 
@@ -375,17 +409,20 @@ def test_bad_filter_arguments():
 def record_planner_qps() -> dict[str, list]:
     """Every (u_min, u_max, u_ref, A, b, result) the planner asked for, on two scenarios."""
     calls: dict[str, list] = {}
-    orig = SafetyFilter.solve
     sink: list = []
 
-    def wrapped(self, u_ref, A, b):
-        res = orig(self, u_ref, A, b)
-        sink.append((self.u_min.copy(), self.u_max.copy(), np.array(u_ref, float),
-                     np.array(A, float), np.array(b, float), res))
-        return res
+    def recorder(orig):
+        def wrapped(self, u_ref, A, b):
+            res = orig(self, u_ref, A, b)
+            sink.append((self.u_min.copy(), self.u_max.copy(), np.array(u_ref, float),
+                         np.array(A, float).reshape(len(b), self.n), np.array(b, float), res))
+            return res
+        return wrapped
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(SafetyFilter, "solve", wrapped)
+        # solve_lists (the planner's stepwise calls) is the same code path as solve
+        mp.setattr(SafetyFilter, "solve", recorder(SafetyFilter.solve))
+        mp.setattr(SafetyFilter, "solve_lists", recorder(SafetyFilter.solve_lists))
         for seed in (0, 1):
             plan_all(scenario.load("single-robot"), seed)
         calls["single-robot"], sink = sink, []

@@ -116,7 +116,7 @@ def test_omega_ref_matches_wrap_angle():
         assert model._omega_ref(th, s) == ref
 
 
-@pytest.mark.parametrize("n_u", [1, 2, 4])
+@pytest.mark.parametrize("n_u", [1, 2, 3, 4, 7])
 def test_single_state_check_is_bitwise_batch_check(n_u):
     """The planner's stepwise feasibility test (``mi,i->m``) equals the batch one (``kmi,ki->km``)."""
     rng = np.random.default_rng(4)
@@ -125,6 +125,30 @@ def test_single_state_check_is_bitwise_batch_check(n_u):
     batch = np.einsum("kmi,ki->km", A, U)
     for k in range(500):
         np.testing.assert_array_equal(np.einsum("mi,i->m", A[k], U[k]), batch[k])
+        if n_u > 2:  # einsum sums three or more terms in another order
+            continue
+        # the stepwise planner's Python-float sum, in index order (one or two inputs)
+        py = []
+        for row in A[k].tolist():
+            s = 0.0
+            for a, u in zip(row, U[k].tolist(), strict=True):
+                s += a * u
+            py.append(s)
+        np.testing.assert_array_equal(np.array(py), batch[k])
+
+
+@pytest.mark.parametrize("n", [2, 3, 7])
+def test_python_goal_distance_is_bitwise_numpy(n):
+    """The stepwise goal test (Python sum of squares) equals the batch ``np.sum(..., axis=1)``."""
+    rng = np.random.default_rng(6)
+    X = rng.normal(size=(500, n)) * rng.choice([1e-3, 1.0, 1e3], size=(500, 1))
+    g = rng.normal(size=n)
+    batch = np.sum((X - g) ** 2, axis=1)
+    for k in range(500):
+        s = 0.0
+        for xi, gi in zip(X[k].tolist(), g.tolist(), strict=True):
+            s += (xi - gi) * (xi - gi)
+        assert s == batch[k]
 
 
 # --------------------------------------------------------------------------- trees
