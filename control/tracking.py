@@ -27,9 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.lookahead import lookahead_point, unicycle_from_point_velocity
 from planning.barriers import Barrier
-from planning.dynamics import wrap_angle
 from planning.safety_filter import FilterResult, QPStatus, SafetyFilter
 
 
@@ -44,6 +42,7 @@ class PathReference:
             self.x = np.repeat(self.x[:1], 2, axis=0)
         self._dx = np.diff(self.x, axis=0) / np.diff(self.t)[:, None]
         self._tl = self.t.tolist()
+        self._xl, self._dxl = self.x.tolist(), self._dx.tolist()
 
     @property
     def t_end(self) -> float:
@@ -62,6 +61,19 @@ class PathReference:
         if t < self._tl[0] or t >= self._tl[-1]:
             return np.zeros(self.x.shape[1])
         return self._dx[self.segment(t)]
+
+    def state_list(self, t: float) -> list[float]:
+        """:meth:`state` as Python floats (the same arithmetic, per component)."""
+        k = self.segment(t)
+        tc = min(max(t, self._tl[0]), self._tl[-1])
+        h = tc - self._tl[k]
+        return [xi + h * di for xi, di in zip(self._xl[k], self._dxl[k], strict=True)]
+
+    def rate_list(self, t: float) -> list[float]:
+        """:meth:`rate` as Python floats."""
+        if t < self._tl[0] or t >= self._tl[-1]:
+            return [0.0] * self.x.shape[1]
+        return self._dxl[self.segment(t)]
 
 
 class TimeGovernor:
@@ -95,13 +107,19 @@ class PointTracker:
         self.clock = TimeGovernor(self.dt, self.e_max)
 
     def command(self, t: float, pose) -> tuple[float, float]:
-        p_l = lookahead_point(pose, self.lookahead)
+        # Python floats throughout: this runs every control period.
+        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+        c, s, l = math.cos(yaw), math.sin(yaw), self.lookahead
         tau = self.clock.tau
-        err = self.ref.state(tau)[:2] - p_l
-        scale = min(1.0, max(0.0, 1.0 - float(np.hypot(*err)) / self.e_max))
-        u = scale * self.ref.rate(tau)[:2] + self.kp * err
-        self.clock.advance(float(np.hypot(*err)))
-        return unicycle_from_point_velocity(pose[2], u, self.lookahead)
+        rx, ry = self.ref.state_list(tau)[:2]
+        dx, dy = self.ref.rate_list(tau)[:2]
+        ex, ey = rx - (x + l * c), ry - (y + l * s)
+        err = math.hypot(ex, ey)
+        scale = min(1.0, max(0.0, 1.0 - err / self.e_max))
+        u1, u2 = scale * dx + self.kp * ex, scale * dy + self.kp * ey
+        self.clock.advance(err)
+        # unicycle_from_point_velocity, inlined
+        return c * u1 + s * u2, (-s * u1 + c * u2) / l
 
 
 @dataclass
@@ -120,15 +138,16 @@ class UnicycleTracker:
 
     def command(self, t: float, pose) -> tuple[float, float]:
         tau = self.clock.tau
-        xr = self.ref.state(tau)
-        self.clock.advance(float(np.hypot(xr[0] - pose[0], xr[1] - pose[1])))
-        dr = self.ref.rate(tau)
+        xr = self.ref.state_list(tau)
+        pose = [float(pose[0]), float(pose[1]), float(pose[2])]
+        self.clock.advance(math.hypot(xr[0] - pose[0], xr[1] - pose[1]))
+        dr = self.ref.rate_list(tau)
         v_r = math.hypot(dr[0], dr[1])
         w_r = dr[2]
         c, s = math.cos(pose[2]), math.sin(pose[2])
         ex = c * (xr[0] - pose[0]) + s * (xr[1] - pose[1])
         ey = -s * (xr[0] - pose[0]) + c * (xr[1] - pose[1])
-        epsi = float(wrap_angle(xr[2] - pose[2]))
+        epsi = (xr[2] - pose[2] + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
         v = v_r * math.cos(epsi) + self.kx * ex
         w = w_r + v_r * (self.ky * ey + self.kpsi * math.sin(epsi))
         return v, w
@@ -144,22 +163,32 @@ class UnicycleSafetyFilter:
     (``v = 0``) satisfies every row of a static obstacle whenever ``h >= 0``, so the
     filter stays feasible among static circles; only an approaching obstacle can make
     it infeasible.  The look-ahead point is used for tracking only and adds no margin.
+
+    As no row involves ``omega``, the QP
+    ``min (v - v_ref)^2 + (omega - omega_ref)^2`` over the rows and the box separates:
+    ``omega = clip(omega_ref)``, and ``v`` is the projection of ``v_ref`` onto the
+    interval the rows leave in ``[-v_max, v_max]``, which
+    :class:`~planning.safety_filter.SafetyFilter` solves exactly for one input
+    (``closed_form=True``: no solver call, the same statuses).
     """
 
     def __init__(self, barrier: Barrier, v_max: float, omega_max: float,
                  backend: str = "proxsuite"):
         self.barrier = barrier
-        self.qp = SafetyFilter([-v_max, -omega_max], [v_max, omega_max], backend=backend)
+        self.v_max, self.omega_max = float(v_max), float(omega_max)
+        self.qp = SafetyFilter([-self.v_max], [self.v_max], backend=backend, closed_form=True)
         self.last: FilterResult | None = None
 
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
-        A_pt, b = self.barrier.rows_at(np.asarray(pose[:2], float), t)
-        e = np.array([math.cos(pose[2]), math.sin(pose[2])])
-        A = np.zeros((len(b), 2))
-        A[:, 0] = A_pt[:, :2] @ e
-        u_ref = np.clip([v, omega], self.qp.u_min, self.qp.u_max)
-        res = self.qp.solve(u_ref, A, b)
+        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+        rows = self.barrier._rows_py([x, y], t)  # lists; rows_py converts when None
+        A_pt, b = rows if rows is not None else self.barrier.rows_py([x, y], t)
+        c, s = math.cos(yaw), math.sin(yaw)
+        A = [[a[0] * c + a[1] * s] for a in A_pt]
+        v_ref = min(max(float(v), -self.v_max), self.v_max)
+        w = min(max(float(omega), -self.omega_max), self.omega_max)
+        res = self.qp.solve_lists([v_ref], A, b)
         self.last = res
         if not res.status.ok:  # no admissible command keeps the CBF condition: brake
-            return 0.0, float(u_ref[1]), res.status
-        return float(res.u[0]), float(res.u[1]), res.status
+            return 0.0, w, res.status
+        return float(res.u[0]), w, res.status

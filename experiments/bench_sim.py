@@ -2,8 +2,10 @@
 
 ``python -m experiments.bench_sim [SCENARIO] [--seeds N]`` plans each seed, executes
 the plan in MuJoCo without rendering (real-time factor = simulated / wall time of the
-control loop), then renders 320x240 frames of the same scene with the plan overlays
-(frames per second of wall time, encoding excluded).
+control loop), replays the executed commands through a fresh scene with nothing but
+``MobileScene.step`` (the physics alone: the ceiling of the closed loop on this machine,
+measured in the same run), then renders 320x240 frames of the same scene with the plan
+overlays (frames per second of wall time, encoding excluded).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=5)
     args = ap.parse_args(argv)
     scn = scenario.load(args.scenario)
-    rtf, fps = [], []
+    rtf, fps, phys = [], [], []
     opts = RunOptions(video=False, recording=False, quiet=True)
     for seed in range(args.seeds):
         plans = plan_all(scn, seed)
@@ -41,6 +43,15 @@ def main(argv=None) -> int:
             res = execute_mobile(scn, plans, OutputDir(Path(tmp)), opts, lambda *a: None)
         rtf.append(res["summary"]["realtime_factor"])
         scene = build_scene(scn)
+        scene.reset()
+        cmd, sim_t = res["trajectory"]["command"], res["summary"]["sim_time_s"]
+        n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
+        t0 = time.perf_counter()
+        for row in cmd[:-1].tolist():
+            for i, (v, w) in enumerate(row):
+                scene.set_unicycle_command(i, v, w)
+            scene.step(n_phys)
+        phys.append(sim_t / (time.perf_counter() - t0))
         scene.reset()
         overlays = _static_overlays(plans)
         with FrameRenderer(scene.model, 320, 240) as r:
@@ -54,6 +65,9 @@ def main(argv=None) -> int:
     print(f"scenario {scn.name}, {len(rtf)} executed seeds, {os.cpu_count()} CPUs")
     print(f"closed loop without rendering: real-time factor median {np.median(rtf):.0f}x "
           f"(min {np.min(rtf):.0f}x, max {np.max(rtf):.0f}x)")
+    ratio = np.array(rtf) / np.array(phys)
+    print(f"physics alone (same commands, MobileScene.step only): real-time factor median "
+          f"{np.median(phys):.0f}x; closed loop / physics alone: median {np.median(ratio):.2f}")
     print(f"320x240 rendering with plan overlays: median {np.median(fps):.0f} frames/s "
           f"(step + render, no encoding)")
     return 0

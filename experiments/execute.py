@@ -58,6 +58,7 @@ from control.tracking import (
 from experiments.errors import RendererUnavailable, RunFailed
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from planning.safety_filter import QPStatus
 
 ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1.0),
               (0.5, 0.35, 0.2, 1.0), (0.85, 0.35, 0.6, 1.0), (0.1, 0.65, 0.7, 1.0)]
@@ -235,13 +236,9 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     n_steps = int(np.ceil(t_max / dt_ctrl))
     R, M = scene.n_robots, scene.n_obstacles
     T = n_steps + 1
-    t_log = np.zeros(T)
-    xy = np.zeros((T, R, 2))
-    yaw = np.zeros((T, R))
-    obs = np.zeros((T, M, 2))
-    cmd = np.zeros((T, R, 2))
-    clr_o = np.full((T, R), np.inf)
-    clr_r = np.full((T, R), np.inf)
+    # Per-step logs as Python lists (cheaper than array writes), arrays after the loop.
+    t_list, pose_list, clr_list, cmd_list = [], [], [], []
+    xy = np.zeros((T, R, 2))  # filled during the loop only for the video trail
     contacts_o = contacts_r = 0
     filter_active = np.zeros(R, int)
     filter_braked = np.zeros(R, int)
@@ -273,29 +270,37 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         video = _open_video(od, scene, scn, plans)
         static = _static_overlays(plans)
 
+    screen = scene.contact_screen_m
+    goal_list = [(float(g[0]), float(g[1]), float(r_)) for g, r_ in zip(goals, goal_r, strict=True)]
+
     def record(k):
+        """Log the state after step k (Python floats: this runs every control period)."""
         nonlocal contacts_o, contacts_r
-        poses = scene.robot_poses()
-        t_log[k] = scene.time
-        xy[k], yaw[k] = poses[:, :2], poses[:, 2]
-        obs[k] = scene.obstacle_xy()
-        scene.sync()
-        ro, rr_ = scene.clearances(sync=False)
-        clr_o[k] = ro.min(axis=1) if M else np.inf
-        clr_r[k] = rr_.min(axis=1)
-        co, cr = scene.count_robot_contacts(sync=False)
-        contacts_o += co > 0
-        contacts_r += cr > 0
-        return poses
+        pl = scene.robot_pose_list()
+        t_list.append(scene.data.time)
+        pose_list.append(pl)
+        if video is not None:  # the trail drawn into the frames
+            xy[k] = [p[:2] for p in pl]
+        # The scene rests with positions and contacts of the current state (MobileScene.step).
+        to_obst, to_robot = scene.min_clearances()
+        clr_list.append(to_obst + to_robot)
+        # Contacts need a chassis within the screen distance of something (see
+        # MobileScene.contact_screen_m); otherwise there is none to count.
+        if min(to_obst + to_robot) <= screen:
+            co, cr = scene.count_robot_contacts()
+            contacts_o += co > 0
+            contacts_r += cr > 0
+        return pl
 
     wall0 = time.perf_counter()
     unstable = None
-    poses = record(0)
+    pl = record(0)
     last = 0
     try:
         for k in range(1, T):
             t = scene.time
             if use_mpc:
+                poses = np.array(pl).reshape(R, 3)
                 vel = np.array([scene.robot_velocity(i) for i in range(R)]).reshape(R, 2)
                 c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
                 lp = poses[:, :2] + l * np.column_stack([c, s_])
@@ -303,15 +308,17 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                                 for i in range(R)]).reshape(R, 2)
                 cvel = vel[:, :1] * np.column_stack([c, s_])
                 fresh: dict[int, np.ndarray | None] = {}
+            cmd_row = [(0.0, 0.0)] * R
+            cmd_list.append(cmd_row)
             for i in order:
                 tracker, filt = ctrls[i]
                 if tracker is None:  # no plan: stays at its start
-                    cmd[k - 1, i] = scene.set_unicycle_command(i, 0.0, 0.0)
+                    cmd_row[i] = scene.set_unicycle_command(i, 0.0, 0.0)
                     continue
                 if use_mpc:
                     discs = DiscUnion([*mpc_discs[i].parts,
                                        rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
-                    v, w, res = tracker.command(t, poses[i], discs)
+                    v, w, res = tracker.command(t, pl[i], discs)
                     solve_s[k - 1, i] = res.solve_time_s
                     horizon[k - 1, i] = res.X_pred
                     fresh[i] = res.X_pred
@@ -327,25 +334,25 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                         DiscUnion([filt_circles[i], rdiscs.filter(i, t, poses[:, :2], cvel)]),
                         k_filt[i])
                 else:
-                    v, w = tracker.command(t, poses[i])
-                v, w, status = filt.filter(t, poses[i], v, w)
-                if filt.last is not None and filt.last.status.name == "SOLVED":
+                    v, w = tracker.command(t, pl[i])
+                v, w, status = filt.filter(t, pl[i], v, w)
+                if status is QPStatus.SOLVED:
                     filter_active[i] += 1
-                if not status.ok:
+                elif not status.ok:
                     filter_braked[i] += 1
-                cmd[k - 1, i] = scene.set_unicycle_command(i, v, w)
+                cmd_row[i] = scene.set_unicycle_command(i, v, w)
             if use_mpc:
                 stale = fresh
             scene.step(n_phys)
             unstable = scene.check_unstable()
-            poses = record(k)
+            pl = record(k)
             last = k
             if unstable:
                 break
-            d = np.linalg.norm(poses[:, :2] - goals, axis=1)
-            new = (d <= goal_r) & ~reached
-            t_reached[new] = scene.time
-            reached |= d <= goal_r
+            for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, goal_list, strict=True)):
+                if not reached[i] and math.hypot(x - gx, y - gy) <= gr:
+                    reached[i] = True
+                    t_reached[i] = scene.time
             if video is not None:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
@@ -363,6 +370,15 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         video.__exit__(None, None, None)
         render_s += time.perf_counter() - r0
     n = last + 1
+    t_log = np.array(t_list[:n])
+    poses_log = np.array(pose_list[:n], float).reshape(n, R, 3)
+    xy, yaw = poses_log[:, :, :2], poses_log[:, :, 2]
+    clr = np.array(clr_list[:n], float).reshape(n, 2 * R)
+    clr_o, clr_r = clr[:, :R], clr[:, R:]
+    cmd = np.zeros((n, R, 2))
+    if n > 1:
+        cmd[: n - 1] = np.array(cmd_list[: n - 1], float).reshape(n - 1, R, 2)
+    obs = scene.obstacle_xy_at(t_log)
     traj = {
         "t": t_log[:n], "robot_xy": xy[:n], "robot_yaw": yaw[:n],
         "robot_radius": np.array([r.radius for r in scn.robots]),

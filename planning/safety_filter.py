@@ -268,14 +268,16 @@ class SafetyFilter:
         that already satisfies every row within ``FEAS_TOL`` is returned unchanged
         (SKIPPED), as in the general path.
         """
+        return self._interval_lists(u_ref, float(u_ref[0]), A[:, 0].tolist(), b.tolist())
+
+    def _interval_lists(self, u_ref, w: float, a_list: list, b_list: list) -> FilterResult:
+        """:meth:`_solve_interval` on Python floats (``u_ref``: the array to return, or None)."""
         st = self.stats
-        w = float(u_ref[0])
-        w_min, w_max = float(self.u_min[0]), float(self.u_max[0])
-        a_list, b_list = A[:, 0].tolist(), b.tolist()
+        w_min, w_max = self._lo_list[0], self._hi_list[0]
         in_box = w_min <= w <= w_max
         if in_box and all(bj - aj * w <= FEAS_TOL for aj, bj in zip(a_list, b_list, strict=False)):
             st.skipped += 1
-            return FilterResult(u_ref, QPStatus.SKIPPED, 0)
+            return FilterResult(u_ref if u_ref is not None else np.array([w]), QPStatus.SKIPPED, 0)
         lo, hi = w_min, w_max
         for aj, bj in zip(a_list, b_list, strict=False):
             if aj >= 1e-12:
@@ -287,7 +289,7 @@ class SafetyFilter:
         if lo > hi + POINT_TOL * (1.0 + abs(hi)):
             st.infeasible += 1
             self._last_u = None
-            return FilterResult(np.clip(u_ref, self.u_min, self.u_max), QPStatus.INFEASIBLE, 0)
+            return FilterResult(np.array([min(max(w, w_min), w_max)]), QPStatus.INFEASIBLE, 0)
         u = np.array([min(max(w, lo), hi)]) if lo <= hi else np.array([0.5 * (lo + hi)])
         st.closed_form += 1
         self._last_u = u
@@ -312,8 +314,7 @@ class SafetyFilter:
         """
         self.stats.calls += 1
         if self.n == 1 and self.closed_form:
-            return self._solve_interval(np.array(u_ref, float),
-                                        np.array(A, float).reshape(len(b), 1), np.array(b, float))
+            return self._interval_lists(None, float(u_ref[0]), [a[0] for a in A], list(b))
         return self._solve(u_ref, A, b, None, None, None)
 
     def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:

@@ -404,6 +404,36 @@ class MobileScene:
         self._moving = bool(np.any(self._vel != 0.0))
         self._tmp = np.empty_like(self._c0)
 
+        # Geom pairs of the clearance queries, and contact pair kinds (1 robot-obstacle,
+        # 2 robot-robot, 0 anything else) for the contact count.
+        R = self.n_robots
+        self._ro_pairs = [(int(gi), int(gj)) for gi in self.chassis_geom_ids
+                          for gj in self.obstacle_geom_ids]
+        iu = np.triu_indices(R, 1)
+        self._rr_index = iu
+        self._rr_ik = list(zip(iu[0].tolist(), iu[1].tolist(), strict=True))
+        self._rr_pairs = [(int(self.chassis_geom_ids[i]), int(self.chassis_geom_ids[k]))
+                          for i, k in zip(*iu, strict=True)]
+        rob, obst = self._geom_robot, self._geom_obstacle
+        kind = np.zeros((m.ngeom, m.ngeom), np.int8)
+        kind[(rob[:, None] >= 0) & obst[None, :]] = 1
+        kind[obst[:, None] & (rob[None, :] >= 0)] = 1
+        kind[(rob[:, None] >= 0) & (rob[None, :] >= 0) & (rob[:, None] != rob[None, :])] = 2
+        self._pair_kind = kind
+        self._qadr_list = self._qadr.tolist()
+        self._geom_xpos = self.data.geom_xpos
+        self._chassis_geoms = self.chassis_geom_ids.tolist()
+        self._obst_geoms = self.obstacle_geom_ids.tolist()
+        self._rbound_robot = m.geom_rbound[self.chassis_geom_ids].tolist()
+        self._rbound_obst = m.geom_rbound[self.obstacle_geom_ids].tolist()
+        self._contact_screen = float(np.max(m.geom_margin, initial=0.0)) + 1e-3
+        self._act_list = [tuple(a) for a in self._act.tolist()]
+        self._wheel_max = [float(r.max_wheel_speed) for r in self.robots]
+        self._ctrl = self.data.ctrl
+        # Live views into data (valid for its lifetime): the per-step stability check.
+        self._warnings = self.data.warning.number
+        self._qpos, self._qvel, self._qacc = self.data.qpos, self.data.qvel, self.data.qacc
+
         xmin, xmax, ymin, ymax = self.bounds
         self._distmax = 10.0 * (math.hypot(xmax - xmin, ymax - ymin) + 1.0)
         self.reset()
@@ -433,12 +463,17 @@ class MobileScene:
         self._place_obstacles(0.0)
         for i, spec in enumerate(self.robots):
             self._write_pose(i, spec.start_xy[0], spec.start_xy[1], spec.start_yaw)
-        mujoco.mj_forward(self.model, self.data)
+        self._forward()
 
     def set_robot_pose(self, i: int, x: float, y: float, yaw: float) -> None:
         """Teleport robot ``i`` to ``(x, y, yaw)`` on the floor, at rest, and recompute."""
         self._write_pose(i, x, y, yaw)
+        self._forward()
+
+    def _forward(self) -> None:
+        """Everything at the current state, then the first half of the next step (see step)."""
         mujoco.mj_forward(self.model, self.data)
+        mujoco.mj_step1(self.model, self.data)
 
     def _write_pose(self, i: int, x: float, y: float, yaw: float) -> None:
         q, v = self._qadr[i], self._vadr[i]
@@ -459,43 +494,53 @@ class MobileScene:
         ``omega / v``.  Returns the ``(v, omega)`` actually sent.
         """
         spec = self.robots[i]
-        left, right = wheel_speeds(v, omega, spec.wheel_radius, spec.track)
-        left, right = saturate_wheel_speeds(left, right, spec.max_wheel_speed)
-        self.data.ctrl[self._act[i]] = (left, right)
-        return unicycle_from_wheels(left, right, spec.wheel_radius, spec.track)
+        r, b, w_max = spec.wheel_radius, spec.track, self._wheel_max[i]
+        left, right = wheel_speeds(v, omega, r, b)
+        left, right = saturate_wheel_speeds(left, right, w_max)
+        a_left, a_right = self._act_list[i]
+        ctrl = self._ctrl
+        ctrl[a_left], ctrl[a_right] = left, right
+        return unicycle_from_wheels(left, right, r, b)
 
     def step(self, n_steps: int = 1) -> None:
         """Advance ``n_steps`` physics steps, moving the obstacles exactly before each one.
 
-        Before every ``mj_step`` the obstacle mocap positions are set to
-        ``center_at(data.time)`` (computed from the time, so no drift accumulates); with only
-        static obstacles the whole batch runs in one ``mj_step(model, data, n_steps)`` call.
-        On return the obstacles sit at ``center_at(data.time)`` of the new time.
+        Before every physics step the obstacle mocap positions are set to
+        ``center_at(data.time)`` (computed from the time, so no drift accumulates).  The
+        steps are split as MuJoCo allows (``mj_step1``: positions, velocities, contacts;
+        ``mj_step2``: actuation, constraint forces, integration; together bit for bit one
+        ``mj_step``, ``tests/test_sim_scene.py``): the scene always rests after an
+        ``mj_step1``, so positions and contacts are those of the current state (the
+        clearance and contact queries need no recomputation) and the command set in
+        between enters the pending step's actuation.  On return the obstacles sit at
+        ``center_at(data.time)`` of the new time.
         """
         m, d = self.model, self.data
         if n_steps <= 0:
             return
-        if not self._moving:
-            mujoco.mj_step(m, d, n_steps)
-            return
-        # Centres for the whole batch in one vectorised expression; the loop only copies.
-        # times[k] equals data.time before step k to rounding (MuJoCo adds dt each step).
-        times = d.time + m.opt.timestep * np.arange(n_steps + 1)
-        centres = self._c0 + self._vel * times[:, None, None]
-        xy, mj_step = self._mocap_xy, mujoco.mj_step
-        for k in range(n_steps):
-            xy[...] = centres[k]
-            mj_step(m, d)
-        self._place_obstacles(d.time)
+        mujoco.mj_step2(m, d)  # the step whose first half ran at the end of the last call
+        if n_steps > 1:
+            if not self._moving:
+                mujoco.mj_step(m, d, n_steps - 1)
+            else:
+                # Centres for the batch in one vectorised expression; the loop only copies.
+                # times[k] equals data.time before step k to rounding (MuJoCo adds dt).
+                times = d.time + m.opt.timestep * np.arange(n_steps - 1)
+                centres = self._c0 + self._vel * times[:, None, None]
+                xy, mj_step = self._mocap_xy, mujoco.mj_step
+                for k in range(n_steps - 1):
+                    xy[...] = centres[k]
+                    mj_step(m, d)
+        if self._moving:
+            self._place_obstacles(d.time)
+        mujoco.mj_step1(m, d)
 
     # ------------------------------------------------------------------ queries
     def robot_pose(self, i: int) -> tuple[float, float, float]:
         """``(x, y, yaw)`` of robot ``i``'s chassis centre (the wheel-axle midpoint)."""
-        q = self._qadr[i]
-        x, y = self.data.qpos[q], self.data.qpos[q + 1]
-        w, qx, qy, qz = self.data.qpos[q + 3 : q + 7]
-        yaw = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        return float(x), float(y), yaw
+        a = self._qadr_list[i]
+        x, y, _, w, qx, qy, qz = self._qpos[a : a + 7].tolist()
+        return x, y, math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
     def robot_velocity(self, i: int) -> tuple[float, float]:
         """Measured ``(v [m/s], omega [rad/s])``: speed along the heading and world yaw rate."""
@@ -509,61 +554,147 @@ class MobileScene:
 
     def robot_poses(self) -> np.ndarray:
         """``(R, 3)`` array of :meth:`robot_pose`."""
-        return np.array([self.robot_pose(i) for i in range(self.n_robots)]).reshape(-1, 3)
+        return np.array(self.robot_pose_list()).reshape(-1, 3)
+
+    def robot_pose_list(self) -> list[tuple[float, float, float]]:
+        """:meth:`robot_pose` of every robot, as Python floats (one read of ``qpos``)."""
+        q = self._qpos.tolist()
+        out = []
+        for a in self._qadr_list:
+            w, qx, qy, qz = q[a + 3 : a + 7]
+            out.append((q[a], q[a + 1],
+                        math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))))
+        return out
 
     def obstacle_xy(self) -> np.ndarray:
         """``(M, 2)`` obstacle centres at ``data.time`` [m] (a copy)."""
         return self._c0 + self._vel * self.data.time
 
+    def obstacle_xy_at(self, times) -> np.ndarray:
+        """``(T, M, 2)`` obstacle centres at the given times, by :meth:`obstacle_xy`'s formula."""
+        return self._c0 + self._vel * np.asarray(times, float)[:, None, None]
+
+    @property
+    def contact_screen_m(self) -> float:
+        """A chassis whose clearance to everything exceeds this has no contact [m].
+
+        Only chassis geoms can touch obstacles or other robots (collision bits, module
+        docstring), and MuJoCo makes a contact only below the pair's margin (the larger
+        geom ``margin``); 1 mm more covers the round-off between ``mj_geomDistance`` and
+        the contact pipeline.  ``tests/test_sim_scene.py`` checks it on random poses.
+        """
+        return self._contact_screen
+
     def sync(self) -> None:
-        """Bring positions and contacts up to the current state (once per measurement)."""
+        """Bring positions and contacts up to the current state.
+
+        :meth:`step`, :meth:`reset` and :meth:`set_robot_pose` leave them current already;
+        this is for callers that changed ``data`` themselves.
+        """
         self._sync()
 
     def _sync(self) -> None:
-        """Positions and contacts at the current state (``mj_step`` leaves them one step old)."""
         self._place_obstacles(self.data.time)
         mujoco.mj_fwdPosition(self.model, self.data)
 
-    def clearances(self, sync: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def clearances(self, sync: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances [m] between chassis collision geoms, from ``mj_geomDistance``.
 
         Returns ``(robot_obstacle (R, M), robot_robot (R, R))``; negative is penetration and
-        the diagonal of ``robot_robot`` is ``inf``.  ``sync=False`` skips the position
-        update when the caller has just done it (:meth:`sync`).
+        the diagonal of ``robot_robot`` is ``inf``.  The scene keeps positions current
+        (:meth:`step`); ``sync=True`` recomputes them first, for callers that changed
+        ``data`` themselves.
         """
         if sync:
             self._sync()
-        m, d, dmax = self.model, self.data, self._distmax
-        ro = np.empty((self.n_robots, self.n_obstacles))
-        rr = np.full((self.n_robots, self.n_robots), np.inf)
-        for i, gi in enumerate(self.chassis_geom_ids):
-            for j, gj in enumerate(self.obstacle_geom_ids):
-                ro[i, j] = mujoco.mj_geomDistance(m, d, gi, gj, dmax, None)
-            for k in range(i + 1, self.n_robots):
-                gk = self.chassis_geom_ids[k]
-                rr[i, k] = rr[k, i] = mujoco.mj_geomDistance(m, d, gi, gk, dmax, None)
-        return ro, rr
+        m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
+        R, M = self.n_robots, self.n_obstacles
+        ro = np.array([dist(m, d, gi, gj, dmax, None) for gi, gj in self._ro_pairs])
+        rr = np.full((R, R), np.inf)
+        if self._rr_pairs:
+            rr[self._rr_index] = [dist(m, d, gi, gj, dmax, None) for gi, gj in self._rr_pairs]
+            rr.T[self._rr_index] = rr[self._rr_index]
+        return ro.reshape(R, M), rr
 
-    def count_robot_contacts(self, sync: bool = True) -> tuple[int, int]:
-        """``(robot-obstacle, robot-robot)`` numbers of active contacts; floor contacts excluded."""
+    def min_clearances(self) -> tuple[list[float], list[float]]:
+        """Per robot, the smallest :meth:`clearances` to any obstacle and to any other robot.
+
+        Exactly the minima of :meth:`clearances` (``inf`` where there is nothing to measure
+        against), with fewer ``mj_geomDistance`` calls: a pair's signed distance is at least
+        ``|c_1 - c_2|_xy - rbound_1 - rbound_2`` (each geom lies in its bounding sphere about
+        its centre), so after the pair of smallest bound only pairs whose bound is below the
+        smallest distance measured so far are measured.  What the closed loop logs every
+        control period.
+        """
+        m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
+        hypot = math.hypot
+        xp = self._geom_xpos
+        P = xp[self.chassis_geom_ids, :2].tolist()
+        rb_r = self._rbound_robot
+        to_obst = []
+        if self.n_obstacles:
+            O = xp[self.obstacle_geom_ids, :2].tolist()
+            rb_o, g_o = self._rbound_obst, self._obst_geoms
+            for (px, py), ri, gi in zip(P, rb_r, self._chassis_geoms, strict=True):
+                lb = [hypot(px - ox, py - oy) - ri - ro for (ox, oy), ro in zip(O, rb_o, strict=True)]
+                j0 = lb.index(min(lb))
+                best = dist(m, d, gi, g_o[j0], dmax, None)
+                for j, bound in enumerate(lb):
+                    if bound < best and j != j0:  # this pair may be closer: measure it
+                        c = dist(m, d, gi, g_o[j], dmax, None)
+                        if c < best:
+                            best = c
+                to_obst.append(best)
+        else:
+            to_obst = [math.inf] * self.n_robots
+        to_robot = [math.inf] * self.n_robots
+        if self._rr_ik:
+            lbs = sorted(
+                (hypot(P[i][0] - P[k][0], P[i][1] - P[k][1]) - rb_r[i] - rb_r[k], i, k)
+                for i, k in self._rr_ik
+            )
+            cg = self._chassis_geoms
+            for lb, i, k in lbs:
+                if lb >= to_robot[i] and lb >= to_robot[k]:
+                    continue
+                c = dist(m, d, cg[i], cg[k], dmax, None)
+                if c < to_robot[i]:
+                    to_robot[i] = c
+                if c < to_robot[k]:
+                    to_robot[k] = c
+        return to_obst, to_robot
+
+    def count_robot_contacts(self, sync: bool = False) -> tuple[int, int]:
+        """``(robot-obstacle, robot-robot)`` numbers of active contacts; floor contacts excluded.
+
+        Positions and contacts are current after :meth:`step`; ``sync`` as in
+        :meth:`clearances`.
+        """
         if sync:
             self._sync()
-        con = self.data.contact
-        if self.data.ncon == 0:
+        d = self.data
+        if d.ncon == 0:
             return 0, 0
-        r1, r2 = self._geom_robot[con.geom1], self._geom_robot[con.geom2]
-        o1, o2 = self._geom_obstacle[con.geom1], self._geom_obstacle[con.geom2]
-        obstacle = ((r1 >= 0) & o2) | ((r2 >= 0) & o1)
-        robot = (r1 >= 0) & (r2 >= 0) & (r1 != r2)
-        return int(np.count_nonzero(obstacle)), int(np.count_nonzero(robot))
+        g = d.contact.geom
+        kind = self._pair_kind[g[:, 0], g[:, 1]]
+        return int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == 2))
 
     def check_unstable(self, raise_error: bool = False) -> str | None:
         """Why the simulation is unstable, or ``None`` when it looks fine.
 
         Checks for non-finite ``qpos``/``qvel``/``qacc`` and for nonzero ``data.warning``
         counters (MuJoCo resets a diverged state itself and only counts a warning).  With
-        ``raise_error`` a problem raises :class:`SimulationUnstable` instead.
+        ``raise_error`` a problem raises :class:`SimulationUnstable` instead.  The usual
+        case costs two array reductions: no warning counted and a finite sum of
+        ``qpos`` and ``qvel`` (a sum is finite only if every term is; an overflowing sum
+        goes on to the element-wise test).  ``qacc`` needs no test there: MuJoCo checks
+        it in every step and counts ``BADQACC`` (and resets) when it is not finite.
         """
+        if not self._warnings.any() and math.isfinite(self._qpos.sum() + self._qvel.sum()):
+            return None
+        return self._unstable_reason(raise_error)
+
+    def _unstable_reason(self, raise_error: bool) -> str | None:
         d = self.data
         reasons = []
         for field in ("qpos", "qvel", "qacc"):

@@ -62,11 +62,10 @@ def test_obstacles_follow_center_at_exactly():
         expected = np.array([c.center_at(scene.time) for c in obstacles])
         np.testing.assert_allclose(scene.data.mocap_pos[:, :2], expected, rtol=0, atol=1e-12)
         np.testing.assert_allclose(scene.obstacle_xy(), expected, rtol=0, atol=1e-12)
-        # geom_xpos is what the last physics step collided with: the centres at its start.
-        last = scene.time - scene.physics_dt
-        assert last >= t_before - 1e-12
-        at_last = np.array([c.center_at(last) for c in obstacles])
-        np.testing.assert_allclose(scene.data.geom_xpos[geoms, :2], at_last, atol=1e-12)
+        # The scene rests after mj_step1: geom positions (what the clearance queries and
+        # the next physics step's collision use) are those of the current time.
+        assert scene.time > t_before
+        np.testing.assert_allclose(scene.data.geom_xpos[geoms, :2], expected, atol=1e-12)
     # Long horizon: positions come from the time, not from accumulated increments.
     scene.step(5000)
     expected = np.array([c.center_at(scene.time) for c in obstacles])
@@ -198,3 +197,69 @@ def test_instability_detection():
     assert reason is not None and mujoco.mjtWarning.mjWARN_BADQPOS.name in reason
     scene.reset()
     assert scene.check_unstable() is None
+
+
+def test_split_steps_are_bitwise_plain_mj_step():
+    """MobileScene.step (mj_step2, mj_step, ..., mj_step1) is bit for bit plain mj_step calls
+    with the obstacles placed before each, commands changing between control periods."""
+    obstacles = paper_obstacles(velocity=(0.1, -0.05))
+    scene, ref = one_robot(obstacles), one_robot(obstacles)
+    m, d = ref.model, ref.data
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        ctrl = rng.uniform(-40, 40, m.nu)
+        scene.data.ctrl[:] = ctrl
+        d.ctrl[:] = ctrl
+        n = int(rng.integers(1, 12))
+        scene.step(n)
+        for _ in range(n):
+            ref._place_obstacles(d.time)
+            mujoco.mj_step(m, d)
+        np.testing.assert_array_equal(scene.data.qpos, d.qpos)
+        np.testing.assert_array_equal(scene.data.qvel, d.qvel)
+    ref.sync()  # positions and contacts at the current state
+    np.testing.assert_array_equal(scene.data.geom_xpos, d.geom_xpos)
+    assert scene.data.ncon == d.ncon
+
+
+def _random_poses(scene, rng, obstacles):
+    """Teleport every robot next to (sometimes into) a random obstacle or another robot."""
+    for i in range(scene.n_robots):
+        c = obstacles[rng.integers(len(obstacles))]
+        ang = rng.uniform(-np.pi, np.pi)
+        rad = c.radius + scene.robots[i].radius + rng.uniform(-0.08, 0.6)
+        x, y = np.asarray(c.center) + rad * np.array([np.cos(ang), np.sin(ang)])
+        if i and rng.random() < 0.3:  # next to the previous robot
+            x, y = scene.robot_pose(i - 1)[:2] + rng.uniform(-0.25, 0.25, 2)
+        scene.set_robot_pose(i, x, y, rng.uniform(-np.pi, np.pi))
+
+
+def test_min_clearances_are_the_minima_of_clearances():
+    """The bounded search of min_clearances returns exactly the minima of every pair."""
+    obstacles = paper_obstacles()
+    robots = [DiffDriveSpec(f"r{i}", 0.1 + 0.05 * i, (-1.5 + i, -1.5), 0.0) for i in range(4)]
+    scene = build_mobile_scene(robots, obstacles, BOUNDS)
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        _random_poses(scene, rng, obstacles)
+        ro, rr = scene.clearances()
+        to_obst, to_robot = scene.min_clearances()
+        np.testing.assert_array_equal(to_obst, ro.min(axis=1))
+        np.testing.assert_array_equal(to_robot, rr.min(axis=1))
+
+
+def test_contact_screen_never_hides_a_contact():
+    """Whenever a chassis has a contact, its measured clearance is within contact_screen_m."""
+    obstacles = paper_obstacles()
+    robots = [DiffDriveSpec(f"r{i}", 0.1, (-1.5 + i, -1.5), 0.0) for i in range(3)]
+    scene = build_mobile_scene(robots, obstacles, BOUNDS)
+    rng = np.random.default_rng(4)
+    touching = 0
+    for _ in range(400):
+        _random_poses(scene, rng, obstacles)
+        co, cr = scene.count_robot_contacts()
+        to_obst, to_robot = scene.min_clearances()
+        if co or cr:
+            touching += 1
+            assert min(to_obst + to_robot) <= scene.contact_screen_m
+    assert touching >= 50
