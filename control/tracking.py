@@ -184,10 +184,9 @@ class UnicycleSafetyFilter:
         rows = self.barrier._rows_py([x, y], t)  # lists; rows_py converts when None
         A_pt, b = rows if rows is not None else self.barrier.rows_py([x, y], t)
         c, s = math.cos(yaw), math.sin(yaw)
-        A = [[a[0] * c + a[1] * s] for a in A_pt]
         v_ref = min(max(float(v), -self.v_max), self.v_max)
         w = min(max(float(omega), -self.omega_max), self.omega_max)
-        res = self.qp.solve_lists([v_ref], A, b)
+        res = self.qp.solve_1d(v_ref, [a[0] * c + a[1] * s for a in A_pt], b)
         self.last = res
         if not res.status.ok:  # no admissible command keeps the CBF condition: brake
             return 0.0, w, res.status

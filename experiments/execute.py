@@ -240,10 +240,12 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     t_list, pose_list, clr_list, cmd_list = [], [], [], []
     xy = np.zeros((T, R, 2))  # filled during the loop only for the video trail
     contacts_o = contacts_r = 0
-    filter_active = np.zeros(R, int)
-    filter_braked = np.zeros(R, int)
-    reached = np.zeros(R, bool)
-    t_reached = np.full(R, np.nan)
+    # Python lists, not arrays: updated every control period (arrays after the loop).
+    filter_active = [0] * R
+    filter_braked = [0] * R
+    reached_list = [False] * R
+    t_reached_list = [math.nan] * R
+    waiting = [i for i in range(R) if planned[i]]  # planned robots not yet at their goal
     goals = np.array([r.goal for r in scn.robots])
     goal_r = np.array([r.goal_radius for r in scn.robots])
     l = scn.sim.lookahead
@@ -298,7 +300,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     last = 0
     try:
         for k in range(1, T):
-            t = scene.time
+            t = scene.data.time
             if use_mpc:
                 poses = np.array(pl).reshape(R, 3)
                 vel = np.array([scene.robot_velocity(i) for i in range(R)]).reshape(R, 2)
@@ -350,15 +352,17 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             if unstable:
                 break
             for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, goal_list, strict=True)):
-                if not reached[i] and math.hypot(x - gx, y - gy) <= gr:
-                    reached[i] = True
-                    t_reached[i] = scene.time
+                if not reached_list[i] and math.hypot(x - gx, y - gy) <= gr:
+                    reached_list[i] = True
+                    t_reached_list[i] = scene.data.time
+                    if i in waiting:
+                        waiting.remove(i)
             if video is not None:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
                 video.capture(scene.data, static + _trails(xy[: k + 1]) + extra)
                 render_s += time.perf_counter() - r0
-            if reached[planned].all():
+            if not waiting:
                 break
     except BaseException:
         if video is not None:
@@ -370,6 +374,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         video.__exit__(None, None, None)
         render_s += time.perf_counter() - r0
     n = last + 1
+    reached, t_reached = np.array(reached_list, bool), np.array(t_reached_list, float)
     t_log = np.array(t_list[:n])
     poses_log = np.array(pose_list[:n], float).reshape(n, R, 3)
     xy, yaw = poses_log[:, :, :2], poses_log[:, :, 2]

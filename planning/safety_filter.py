@@ -317,6 +317,13 @@ class SafetyFilter:
             return self._interval_lists(None, float(u_ref[0]), [a[0] for a in A], list(b))
         return self._solve(u_ref, A, b, None, None, None)
 
+    def solve_1d(self, w_ref: float, a: list, b: list) -> FilterResult:
+        """One input, ``closed_form=True``: :meth:`solve` for the rows ``a_j w >= b_j``."""
+        if not (self.n == 1 and self.closed_form):
+            raise ValueError("solve_1d needs one input and closed_form=True")
+        self.stats.calls += 1
+        return self._interval_lists(None, w_ref, a, b)
+
     def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:
         """The skip test and the one-row projection with Python floats, then the solver.
 

@@ -5,8 +5,9 @@ The scene is assembled with ``dm_control.mjcf`` from parts and compiled once:
 * one differential-drive robot per :class:`DiffDriveSpec`, loaded from
   ``assets/diffdrive/diffdrive.xml``, scaled to the spec's radius and attached with the name
   prefix ``robot{i}/`` on a free joint;
-* one mocap body per :class:`planning.geometry.Circle`, carrying a cylinder collision geom of
-  the circle's radius, moved to ``circle.center_at(data.time)`` before every physics step;
+* one mocap body per :class:`planning.geometry.Circle`, carrying one cylinder geom (it
+  collides and is drawn) of the circle's radius, moved to ``circle.center_at(data.time)``
+  before every physics step;
 * non-colliding translucent goal discs, a floor plane, a light and an orthographic top-down
   camera ``top`` framing the workspace bounds.
 
@@ -331,10 +332,10 @@ def build_mobile_scene(
         )
         size = [circle.radius, obstacle_height / 2.0]
         pos = [0.0, 0.0, obstacle_height / 2.0]
+        # One geom collides and is drawn: a plain cylinder has no simpler collision shape,
+        # and every extra geom costs kinematics in every physics step.
         body.add("geom", name=f"obstacle{j}", dclass="collision", type="cylinder", size=size,
-                 pos=pos)  # fmt: skip
-        body.add("geom", name=f"obstacle{j}_visual", dclass="visual", type="cylinder",
-                 size=size, pos=pos, rgba=list(_OBSTACLE_RGBA))  # fmt: skip
+                 pos=pos, group=_GROUP_VISUAL, rgba=list(_OBSTACLE_RGBA))  # fmt: skip
 
     for i, spec in enumerate(robots):
         frame = root.worldbody.attach(_robot_mjcf(spec, i))
@@ -428,7 +429,8 @@ class MobileScene:
         self._rbound_obst = m.geom_rbound[self.obstacle_geom_ids].tolist()
         self._contact_screen = float(np.max(m.geom_margin, initial=0.0)) + 1e-3
         self._act_list = [tuple(a) for a in self._act.tolist()]
-        self._wheel_max = [float(r.max_wheel_speed) for r in self.robots]
+        self._wheel_geom = [(float(r.wheel_radius), float(r.track), float(r.max_wheel_speed))
+                            for r in self.robots]
         self._ctrl = self.data.ctrl
         # Live views into data (valid for its lifetime): the per-step stability check.
         self._warnings = self.data.warning.number
@@ -464,6 +466,8 @@ class MobileScene:
         for i, spec in enumerate(self.robots):
             self._write_pose(i, spec.start_xy[0], spec.start_xy[1], spec.start_yaw)
         self._forward()
+        self._obst_xy_static = (None if self._moving or not self.n_obstacles else
+                                self.data.geom_xpos[self.obstacle_geom_ids, :2].tolist())
 
     def set_robot_pose(self, i: int, x: float, y: float, yaw: float) -> None:
         """Teleport robot ``i`` to ``(x, y, yaw)`` on the floor, at rest, and recompute."""
@@ -493,8 +497,7 @@ class MobileScene:
         would exceed its limit both are scaled by one factor, which keeps the curvature
         ``omega / v``.  Returns the ``(v, omega)`` actually sent.
         """
-        spec = self.robots[i]
-        r, b, w_max = spec.wheel_radius, spec.track, self._wheel_max[i]
+        r, b, w_max = self._wheel_geom[i]
         left, right = wheel_speeds(v, omega, r, b)
         left, right = saturate_wheel_speeds(left, right, w_max)
         a_left, a_right = self._act_list[i]
@@ -629,13 +632,15 @@ class MobileScene:
         m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
         hypot = math.hypot
         xp = self._geom_xpos
-        P = xp[self.chassis_geom_ids, :2].tolist()
+        P = [(xp[g, 0], xp[g, 1]) for g in self._chassis_geoms]
         rb_r = self._rbound_robot
         to_obst = []
         if self.n_obstacles:
-            O = xp[self.obstacle_geom_ids, :2].tolist()
+            # Static obstacles: their geom centres never change (read once, at reset).
+            O = self._obst_xy_static or xp[self.obstacle_geom_ids, :2].tolist()
             rb_o, g_o = self._rbound_obst, self._obst_geoms
             for (px, py), ri, gi in zip(P, rb_r, self._chassis_geoms, strict=True):
+                px, py = float(px), float(py)
                 lb = [hypot(px - ox, py - oy) - ri - ro for (ox, oy), ro in zip(O, rb_o, strict=True)]
                 j0 = lb.index(min(lb))
                 best = dist(m, d, gi, g_o[j0], dmax, None)
