@@ -30,12 +30,14 @@ baseline`` of the median plan times and tree sizes, where ``ours`` is CBF-RRT in
 reference configuration.  A baseline that does not apply to a scenario (moving obstacles,
 several robots, the wrong robot kind) is reported as skipped with the reason.
 
-QP instances (on unless ``--no-qp-instances``): every call of ``SafetyFilter.solve``
+QP instances (on unless ``--no-qp-instances``): every call of ``SafetyFilter.solve`` (or
+``solve_lists``)
 during one CBF-RRT plan per scenario (first seed, reference configuration) is recorded
 (``u_ref, A, b`` and the input box; the planner only calls it when ``u_ref`` violates a
 row or the box), and each instance is solved again by ProxSuite, DAQP (both on the full
 row set scaled to unit normals) and by the filter's exact closed forms where they apply
-(one active row, or one input): agreement with DAQP and time per solve.
+(one active row, one input, or the two-input active sets): agreement with DAQP and time
+per solve.
 
 Plots (``--plots``, the default, with ``--out``): box plots of plan time and tree size per
 scenario and planner (``plan_time.png``, ``tree_size.png``).
@@ -292,22 +294,29 @@ MAX_QP_INSTANCES = 3000  # per scenario; more are subsampled evenly (stated in t
 
 @contextlib.contextmanager
 def recording_qp():
-    """Record ``(u_ref, A, b, u_min, u_max)`` of every ``SafetyFilter.solve`` call inside."""
+    """Record ``(u_ref, A, b, u_min, u_max)`` of every filter call inside (``SafetyFilter.solve``
+    and ``solve_lists``, the planner's single-state entry: the same code path)."""
     from planning import safety_filter as sf
 
-    original = sf.SafetyFilter.solve
+    originals = {name: getattr(sf.SafetyFilter, name) for name in ("solve", "solve_lists")}
     recorded: list[tuple] = []
 
-    def solve(self, u_ref, A, b):
-        recorded.append((np.array(u_ref, float).reshape(-1), np.array(A, float),
-                         np.array(b, float).reshape(-1), self.u_min.copy(), self.u_max.copy()))
-        return original(self, u_ref, A, b)
+    def recorder(original):
+        def solve(self, u_ref, A, b):
+            recorded.append((np.array(u_ref, float).reshape(-1),
+                             np.array(A, float).reshape(len(b), self.n),
+                             np.array(b, float).reshape(-1), self.u_min.copy(),
+                             self.u_max.copy()))
+            return original(self, u_ref, A, b)
+        return solve
 
-    sf.SafetyFilter.solve = solve
+    for name, original in originals.items():
+        setattr(sf.SafetyFilter, name, recorder(original))
     try:
         yield recorded
     finally:
-        sf.SafetyFilter.solve = original
+        for name, original in originals.items():
+            setattr(sf.SafetyFilter, name, original)
 
 
 def record_qp_instances(scn, seed: int) -> list[tuple]:
@@ -331,7 +340,7 @@ def compare_qp_instances(instances: list[tuple], max_instances: int = MAX_QP_INS
     the filter's settings (``eps = 1e-9``, ProxQP ``max_iter = 50``).  The closed form is
     :class:`~planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
     hint; it *applies* when it answers without a solver call (the one-active-row
-    projection, or the exact interval for one input).  Disagreement: ``max |u - u_daqp|``
+    projection, the exact interval for one input, the active-set enumeration for two).  Disagreement: ``max |u - u_daqp|``
     (infinity norm) over the instances both solvers report solved.
     """
     from planning.safety_filter import BACKENDS, QPStatus, SafetyFilter

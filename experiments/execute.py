@@ -346,7 +346,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             if use_mpc:
                 stale = fresh
             scene.step(n_phys)
-            unstable = scene.check_unstable()
+            unstable = scene.check_unstable(after_step=True)
             pl = record(k)
             last = k
             if unstable:

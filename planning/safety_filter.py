@@ -3,7 +3,7 @@ r"""The CBF-QP safety filter.
 .. math::
     \min_u \|u - u_{ref}\|^2 \quad \text{s.t.}\quad A u \ge b,\quad u_{min} \le u \le u_{max}
 
-Two exact shortcuts keep the answer identical to a full solve:
+Exact shortcuts keep the answer identical to a full solve (up to the solver's tolerance):
 
 * if ``u_ref`` already satisfies every row and the bounds, it is the minimiser;
 * (optional, ``closed_form=True``) when the projection onto the most violated row
@@ -11,11 +11,17 @@ Two exact shortcuts keep the answer identical to a full solve:
 * (optional, ``closed_form=True``, one input only) the problem is a projection onto
   an interval, solved exactly in closed form without a solver (see
   :meth:`SafetyFilter._solve_interval`);
+* (optional, ``closed_form=True``, two inputs) an enumeration of the active sets of at
+  most two constraints (rows or bounds) returns the first KKT point, the minimiser (see
+  :meth:`SafetyFilter._kkt_2d`); when none passes, the solver decides;
 * a row with :math:`\min_{u \in [u_{min}, u_{max}]} a^\top u \ge b` holds for every
   admissible ``u`` and can never be active, so it is left out.  Conversely a row with
   :math:`\max_{u \in box} a^\top u < b` proves infeasibility without a solve.
 
-The QP objects are built once per row count and reused (``update`` + ``solve``).
+The skip test and the one-row projection run on Python floats (at a dozen rows a numpy
+call costs more than the arithmetic); :meth:`SafetyFilter.solve_lists` takes the rows
+as lists directly.  The QP objects are built once per row count and reused (``update`` +
+``solve``).
 Backends: ``proxsuite`` (default, dense ProxQP) and ``daqp`` (dual active set, used
 for cross-checks and to classify ProxQP runs that stop without converging:
 ProxQP 0.8 does not detect primal infeasibility of these small box-constrained
@@ -63,7 +69,7 @@ class FilterStats:
     skipped: int = 0
     infeasible: int = 0
     not_converged: int = 0
-    closed_form: int = 0  # exact one-active-row solutions returned without the solver
+    closed_form: int = 0  # exact closed-form solutions returned without the solver
     solve_time_s: float = 0.0
 
     def as_dict(self) -> dict:

@@ -684,18 +684,23 @@ class MobileScene:
         kind = self._pair_kind[g[:, 0], g[:, 1]]
         return int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == 2))
 
-    def check_unstable(self, raise_error: bool = False) -> str | None:
+    def check_unstable(self, raise_error: bool = False, after_step: bool = False) -> str | None:
         """Why the simulation is unstable, or ``None`` when it looks fine.
 
         Checks for non-finite ``qpos``/``qvel``/``qacc`` and for nonzero ``data.warning``
         counters (MuJoCo resets a diverged state itself and only counts a warning).  With
-        ``raise_error`` a problem raises :class:`SimulationUnstable` instead.  The usual
-        case costs two array reductions: no warning counted and a finite sum of
+        ``raise_error`` a problem raises :class:`SimulationUnstable` instead.
+
+        ``after_step=True`` (the closed loop, straight after :meth:`step`) reads only the
+        warning counters in the usual case: MuJoCo tests ``qacc`` in every physics step
+        and :meth:`step` ends with ``mj_step1``, which tests the new ``qpos`` and ``qvel``;
+        each finds non-finite (or huge) values, counts a ``BAD*`` warning and resets.
+        Without it (state written from outside) the arrays are tested too: a finite sum of
         ``qpos`` and ``qvel`` (a sum is finite only if every term is; an overflowing sum
-        goes on to the element-wise test).  ``qacc`` needs no test there: MuJoCo checks
-        it in every step and counts ``BADQACC`` (and resets) when it is not finite.
+        goes on to the element-wise test).
         """
-        if not self._warnings.any() and math.isfinite(self._qpos.sum() + self._qvel.sum()):
+        if not self._warnings.any() and (
+                after_step or math.isfinite(self._qpos.sum() + self._qvel.sum())):
             return None
         return self._unstable_reason(raise_error)
 

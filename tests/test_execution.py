@@ -117,9 +117,11 @@ def test_unstable_simulation_fails_with_exit_1_and_keeps_files(tmp_path, monkeyp
     calls = {"n": 0}
     real = MobileScene.check_unstable
 
-    def unstable_after_50_steps(self, raise_error=False):
+    def unstable_after_50_steps(self, raise_error=False, after_step=False):
         calls["n"] += 1
-        return "qpos is not finite (injected by the test)" if calls["n"] > 50 else real(self)
+        if calls["n"] > 50:
+            return "qpos is not finite (injected by the test)"
+        return real(self, raise_error, after_step)
 
     monkeypatch.setattr(MobileScene, "check_unstable", unstable_after_50_steps)
     out = tmp_path / "run"

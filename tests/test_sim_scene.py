@@ -197,6 +197,14 @@ def test_instability_detection():
     assert reason is not None and mujoco.mjtWarning.mjWARN_BADQPOS.name in reason
     scene.reset()
     assert scene.check_unstable() is None
+    # The closed loop's test right after a step reads MuJoCo's warning counters only:
+    # a bad velocity written before the step is caught by the step's own checks.
+    scene.step(3)
+    assert scene.check_unstable(after_step=True) is None
+    scene.data.qvel[0] = np.inf
+    scene.step(1)
+    reason = scene.check_unstable(after_step=True)
+    assert reason is not None and "mjWARN_BAD" in reason
 
 
 def test_split_steps_are_bitwise_plain_mj_step():
