@@ -340,8 +340,9 @@ def compare_qp_instances(instances: list[tuple], max_instances: int = MAX_QP_INS
     the filter's settings (``eps = 1e-9``, ProxQP ``max_iter = 50``).  The closed form is
     :class:`~planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
     hint; it *applies* when it answers without a solver call (the one-active-row
-    projection, the exact interval for one input, the active-set enumeration for two).  Disagreement: ``max |u - u_daqp|``
-    (infinity norm) over the instances both solvers report solved.
+    projection, the exact interval for one input, the active-set enumeration for two).
+    Disagreement: ``max |u - u_daqp|`` (infinity norm) over the instances both solvers
+    report solved.
     """
     from planning.safety_filter import BACKENDS, QPStatus, SafetyFilter
 
