@@ -71,6 +71,20 @@ def test_plain_tracking_reports_smallest_robot_clearance(tmp_path):
     assert "robot_collisions" in s and "robot_collision_steps" in s["robots_exec"][0]
 
 
+def test_mpc_keeps_apart_the_robots_that_plain_tracking_lets_touch(tmp_path):
+    """Why the MPC layer is needed (paper Figs. 4-9): on seed 4 the same prioritised plans,
+    tracked without robot-robot barriers, bring two robots into contact; CBF-MPC with
+    robot-robot barriers keeps every pair apart (clearances from mj_geomDistance)."""
+    _, plans_plain, plain = _execute("four-robots", 4, tmp_path)
+    _, plans_mpc, mpc = _execute("four-robots-mpc", 4, tmp_path)
+    for a, b in zip(plans_plain, plans_mpc, strict=True):  # the same plans
+        np.testing.assert_array_equal(a.result.path_x, b.result.path_x)
+    assert plain["summary"]["min_robot_clearance_m"] <= 0.0
+    assert plain["summary"]["robot_collisions"] > 0
+    assert mpc["summary"]["min_robot_clearance_m"] > 0.05
+    assert mpc["summary"]["robot_collisions"] == 0 and mpc["summary"]["collisions"] == 0
+
+
 @pytest.mark.parametrize(("name", "seed"), [("four-robots-mpc", 0), ("four-robots-mpc", 3),
                                             ("four-robots-moving", 0), ("four-robots-moving", 2)])
 def test_mpc_tracking_is_collision_free(name, seed, tmp_path):
