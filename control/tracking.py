@@ -69,11 +69,23 @@ class PathReference:
         h = tc - self._tl[k]
         return [xi + h * di for xi, di in zip(self._xl[k], self._dxl[k], strict=True)]
 
+    def state_rate_list(self, t: float) -> tuple[list[float], list[float]]:
+        """``(state_list(t), rate_list(t))`` with one segment search."""
+        k = self.segment(t)
+        tl = self._tl
+        tc = min(max(t, tl[0]), tl[-1])
+        h = tc - tl[k]
+        dx = self._dxl[k]
+        x = [xi + h * di for xi, di in zip(self._xl[k], dx, strict=True)]
+        if t < tl[0] or t >= tl[-1]:
+            return x, [0.0] * len(dx)
+        return x, dx[:]
+
     def rate_list(self, t: float) -> list[float]:
         """:meth:`rate` as Python floats."""
         if t < self._tl[0] or t >= self._tl[-1]:
             return [0.0] * self.x.shape[1]
-        return self._dxl[self.segment(t)]
+        return self._dxl[self.segment(t)][:]
 
 
 class TimeGovernor:
@@ -111,8 +123,8 @@ class PointTracker:
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         c, s, l = math.cos(yaw), math.sin(yaw), self.lookahead
         tau = self.clock.tau
-        rx, ry = self.ref.state_list(tau)[:2]
-        dx, dy = self.ref.rate_list(tau)[:2]
+        xr, dr = self.ref.state_rate_list(tau)
+        rx, ry, dx, dy = xr[0], xr[1], dr[0], dr[1]
         ex, ey = rx - (x + l * c), ry - (y + l * s)
         err = math.hypot(ex, ey)
         scale = min(1.0, max(0.0, 1.0 - err / self.e_max))
@@ -181,8 +193,8 @@ class UnicycleSafetyFilter:
 
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        rows = self.barrier._rows_py([x, y], t)  # lists; rows_py converts when None
-        A_pt, b = rows if rows is not None else self.barrier.rows_py([x, y], t)
+        rows = self.barrier._rows_py([x, y], t)  # the lists of rows_py, without a layer
+        A_pt, b = rows if rows is not None else self.barrier.rows_py((x, y), t)
         c, s = math.cos(yaw), math.sin(yaw)
         v_ref = min(max(float(v), -self.v_max), self.v_max)
         w = min(max(float(omega), -self.omega_max), self.omega_max)

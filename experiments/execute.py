@@ -347,10 +347,10 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                 stale = fresh
             scene.step(n_phys)
             unstable = scene.check_unstable(after_step=True)
+            if unstable:  # MuJoCo has reset the state: not logged
+                break
             pl = record(k)
             last = k
-            if unstable:
-                break
             for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, goal_list, strict=True)):
                 if not reached_list[i] and math.hypot(x - gx, y - gy) <= gr:
                     reached_list[i] = True

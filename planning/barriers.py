@@ -76,9 +76,13 @@ class Barrier(ABC):
         A, b = rows
         return np.array(A, float).reshape(len(b), self.n_u), np.array(b, float)
 
-    def rows_py(self, x: np.ndarray, t: float) -> tuple[list, list]:
-        """:meth:`rows_at` as Python lists ``(A rows, b)``, bit for bit the same numbers."""
-        rows = self._rows_py(np.asarray(x, float).tolist(), float(t))
+    def rows_py(self, x, t: float) -> tuple[list, list]:
+        """:meth:`rows_at` as Python lists ``(A rows, b)``, bit for bit the same numbers.
+
+        ``x``: an array, or a tuple of Python floats (used as is, no conversion).
+        """
+        xl = list(x) if isinstance(x, tuple) else np.asarray(x, float).tolist()
+        rows = self._rows_py(xl, float(t))
         if rows is None:
             A, b = self.rows(x, t)
             return A.tolist(), b.tolist()

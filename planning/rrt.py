@@ -209,6 +209,7 @@ class SteeringCBFRRT:
         u_min, u_max = qp.u_min, qp.u_max
         lo_l, hi_l, goal_l = u_min.tolist(), u_max.tolist(), goal_g.tolist()
         py_sums = model.n_u <= 2
+        py_goal = gd < 8  # np.sum adds fewer than 8 terms in index order
         stepwise, free = False, 0
         while k < opt.n_sub:
             if stepwise:
@@ -247,9 +248,12 @@ class SteeringCBFRRT:
                 x = model.step(x, u, dt)
                 xs.append(x[None])
                 k += 1
-                dg = 0.0
-                for xi, gi in zip(x[:gd].tolist(), goal_l, strict=True):
-                    dg += (xi - gi) * (xi - gi)
+                if py_goal:
+                    dg = 0.0
+                    for xi, gi in zip(x[:gd].tolist(), goal_l, strict=True):
+                        dg += (xi - gi) * (xi - gi)
+                else:  # np.sum adds 8 or more terms pairwise: use it, as the batch path
+                    dg = np.sum((x[:gd] - goal_g) ** 2)
                 if dg <= r_goal2:
                     return self._finish(xs, t0, dt, k, stats, True, status)
                 if free >= self.RESUME:

@@ -281,11 +281,11 @@ class SafetyFilter:
         st = self.stats
         w_min, w_max = self._lo_list[0], self._hi_list[0]
         in_box = w_min <= w <= w_max
-        if in_box and all(bj - aj * w <= FEAS_TOL for aj, bj in zip(a_list, b_list, strict=False)):
+        if in_box and all(bj - aj * w <= FEAS_TOL for aj, bj in zip(a_list, b_list, strict=True)):
             st.skipped += 1
             return FilterResult(u_ref if u_ref is not None else np.array([w]), QPStatus.SKIPPED, 0)
         lo, hi = w_min, w_max
-        for aj, bj in zip(a_list, b_list, strict=False):
+        for aj, bj in zip(a_list, b_list, strict=True):
             if aj >= 1e-12:
                 lo = max(lo, bj / aj)
             elif aj <= -1e-12:
@@ -305,8 +305,12 @@ class SafetyFilter:
         """Filter ``u_ref`` through the rows ``A u >= b`` (``A (m, n_u)``, ``b (m,)``)."""
         self.stats.calls += 1
         u_ref = np.asarray(u_ref, float).reshape(-1)
-        A = np.asarray(A, float).reshape(len(b), self.n)
-        b = np.asarray(b, float)
+        b = np.asarray(b, float).reshape(-1)
+        A = np.asarray(A, float)
+        if A.shape != (len(b), self.n):
+            if A.size:
+                raise ValueError(f"A must have shape ({len(b)}, {self.n}), got {A.shape}")
+            A = A.reshape(len(b), self.n)
         if self.n == 1 and self.closed_form:
             return self._solve_interval(u_ref, A, b)
         return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, A, b)
@@ -359,6 +363,8 @@ class SafetyFilter:
         if len(rows) < len(b):
             A, b = [r[0] for r in rows], [r[1] for r in rows]
             u_arr = A_arr = b_arr = None
+        if any(v != v for v in viol):  # NaN rows: the array path decides, as before
+            return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, None)
         if in_box and (not viol or max(viol) <= FEAS_TOL):
             st.skipped += 1
             return FilterResult(u_arr if u_arr is not None else np.array(u, float),
@@ -398,17 +404,21 @@ class SafetyFilter:
                     st.closed_form += 1
                     self._last_u = np.array(p, float)
                     return FilterResult(self._last_u, QPStatus.SOLVED, 1)
-        if self.closed_form and self.n == 2 and p is None and len(b) <= KKT_2D_MAX_ROWS:
-            q = self._kkt_2d(u, A, b)
-            if q is not None:
+        if (self.closed_form and self.n == 2 and in_box and p is None
+                and len(b) <= KKT_2D_MAX_ROWS):
+            found = self._kkt_2d(u, A, b)
+            if found is not None:
+                q, n_active = found
                 st.closed_form += 1
                 self._last_u = np.array(q, float)
-                return FilterResult(self._last_u, QPStatus.SOLVED, len(b))
+                return FilterResult(self._last_u, QPStatus.SOLVED, n_active)
+        return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, p)
+
+    def _as_arrays(self, u, A, b, u_arr, A_arr, b_arr):
         if u_arr is None:
-            u_arr = np.array(u, float)
-            A_arr = np.array(A, float).reshape(len(b), self.n)
-            b_arr = np.array(b, float)
-        return self._solve_arrays(u_arr, A_arr, b_arr, in_box, p)
+            return (np.array(u, float), np.array(A, float).reshape(len(b), self.n),
+                    np.array(b, float))
+        return u_arr, A_arr, b_arr
 
     def _kkt_2d(self, u, A, b):
         r"""Two inputs: the exact minimiser by enumerating active sets, or ``None``.
@@ -421,40 +431,50 @@ class SafetyFilter:
         non-parallel constraints with both multipliers of
         :math:`2 (u - u_{ref}) = \lambda_i c_i + \lambda_j c_j` non-negative.  A candidate
         that also satisfies every constraint is a KKT point of a strictly convex QP,
-        hence the minimiser; the first one found is returned.  Feasibility allows the
+        hence the minimiser; the first one found is returned with its number of active
+        constraints.  Rows are scaled to unit normals first; feasibility allows the
         round-off of a 2x2 solve (``KKT_TOL`` relative to the row's terms).  ``None``
-        (no candidate passes, e.g. an infeasible problem or a degenerate vertex): the
-        caller goes on to the reduction and the QP solver.
+        (no candidate passes, e.g. an infeasible problem or a degenerate vertex, or a
+        non-finite input): the caller goes on to the reduction and the QP solver.  Used
+        for references inside the box (the planner's case), so that references outside
+        it keep the statuses of the general path.
         """
         u0, u1 = u
+        if not (math.isfinite(u0) and math.isfinite(u1)):
+            return None
         (lo0, lo1), (hi0, hi1) = self._lo_list, self._hi_list
-        cons = [(a[0], a[1], bj) for a, bj in zip(A, b, strict=True)]
+        # Unit normals: the tolerances and the multiplier test do not depend on row scale.
+        cons = []
+        for a, bj in zip(A, b, strict=True):
+            norm = math.hypot(a[0], a[1])
+            if not (norm > 1e-12 and math.isfinite(bj / norm)):
+                return None  # zero, huge or non-finite rows: the general path decides
+            cons.append((a[0] / norm, a[1] / norm, bj / norm))
         cons += [(1.0, 0.0, lo0), (-1.0, 0.0, -hi0), (0.0, 1.0, lo1), (0.0, -1.0, -hi1)]
 
         def feasible(p0, p1):
+            if not (math.isfinite(p0) and math.isfinite(p1)):
+                return False
             for c0, c1, d in cons:
                 t0, t1 = c0 * p0, c1 * p1
-                if t0 + t1 < d - KKT_TOL * (1.0 + abs(d) + abs(t0) + abs(t1)):
+                if not t0 + t1 >= d - KKT_TOL * (1.0 + abs(d) + abs(t0) + abs(t1)):
                     return False
             return True
 
         for c0, c1, d in cons:
             v = d - (c0 * u0 + c1 * u1)
-            sq = c0 * c0 + c1 * c1
-            if v > 0.0 and sq > 1e-24:
-                t = v / sq
-                p0, p1 = u0 + t * c0, u1 + t * c1
+            if v > 0.0:  # violated: multiplier 2 v > 0
+                p0, p1 = u0 + v * c0, u1 + v * c1
                 if feasible(p0, p1):
-                    return [p0, p1]
+                    return [p0, p1], 1
         n = len(cons)
         for i in range(n):
             ci0, ci1, di = cons[i]
-            ni = math.hypot(ci0, ci1)
             for j in range(i + 1, n):
                 cj0, cj1, dj = cons[j]
                 det = ci0 * cj1 - ci1 * cj0
-                if abs(det) <= 1e-9 * ni * math.hypot(cj0, cj1):
-                    continue  # parallel: no vertex
+                if abs(det) <= 1e-9:
+                    continue  # (nearly) parallel unit normals: no vertex
                 p0 = (di * cj1 - ci1 * dj) / det
                 p1 = (ci0 * dj - di * cj0) / det
                 g0, g1 = 2.0 * (p0 - u0), 2.0 * (p1 - u1)
@@ -462,7 +482,7 @@ class SafetyFilter:
                 lam_j = (ci0 * g1 - g0 * ci1) / det
                 scale = KKT_TOL * (1.0 + abs(g0) + abs(g1))
                 if lam_i >= -scale and lam_j >= -scale and feasible(p0, p1):
-                    return [p0, p1]
+                    return [p0, p1], 2
         return None
 
     def _solve_arrays(self, u_ref, A, b, in_box: bool, p) -> FilterResult:

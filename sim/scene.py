@@ -527,8 +527,9 @@ class MobileScene:
                 mujoco.mj_step(m, d, n_steps - 1)
             else:
                 # Centres for the batch in one vectorised expression; the loop only copies.
-                # times[k] equals data.time before step k to rounding (MuJoCo adds dt).
-                times = d.time + m.opt.timestep * np.arange(n_steps - 1)
+                # times[k] is data.time before step k bit for bit: MuJoCo adds the time
+                # step once per step, and cumsum adds in the same order.
+                times = np.cumsum(np.r_[d.time, np.full(n_steps - 2, m.opt.timestep)])
                 centres = self._c0 + self._vel * times[:, None, None]
                 xy, mj_step = self._mocap_xy, mujoco.mj_step
                 for k in range(n_steps - 1):
@@ -598,7 +599,7 @@ class MobileScene:
 
     def _sync(self) -> None:
         self._place_obstacles(self.data.time)
-        mujoco.mj_fwdPosition(self.model, self.data)
+        self._forward()  # also the velocity stage the pending mj_step2 relies on
 
     def clearances(self, sync: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances [m] between chassis collision geoms, from ``mj_geomDistance``.
@@ -696,11 +697,11 @@ class MobileScene:
         and :meth:`step` ends with ``mj_step1``, which tests the new ``qpos`` and ``qvel``;
         each finds non-finite (or huge) values, counts a ``BAD*`` warning and resets.
         Without it (state written from outside) the arrays are tested too: a finite sum of
-        ``qpos`` and ``qvel`` (a sum is finite only if every term is; an overflowing sum
-        goes on to the element-wise test).
+        ``qpos``, ``qvel`` and ``qacc`` (a sum is finite only if every term is; an
+        overflowing sum goes on to the element-wise test).
         """
-        if not self._warnings.any() and (
-                after_step or math.isfinite(self._qpos.sum() + self._qvel.sum())):
+        if not self._warnings.any() and (after_step or math.isfinite(
+                self._qpos.sum() + self._qvel.sum() + self._qacc.sum())):
             return None
         return self._unstable_reason(raise_error)
 

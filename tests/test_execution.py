@@ -132,4 +132,4 @@ def test_unstable_simulation_fails_with_exit_1_and_keeps_files(tmp_path, monkeyp
     assert summary["unstable"].startswith("qpos is not finite")
     assert not summary["success"] and not summary["reached_goal"]
     traj = np.load(out / "trajectory.npz")
-    assert len(traj["t"]) == 52  # the initial sample, 50 good steps and the bad one
+    assert len(traj["t"]) == 51  # the initial sample and 50 good steps (not the bad state)

@@ -19,6 +19,8 @@ bounds), (b) every QP the planner asked while planning the ``single-robot`` and
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.optimize import nnls
@@ -274,12 +276,14 @@ def test_two_input_active_set_closed_form_is_exact():
             b = A @ v - np.r_[0.0, 0.0, rng.exponential(1.0, len(A) - 2)]
             u_ref = v - 2.0 * (A[0] / np.linalg.norm(A[0]) + A[1] / np.linalg.norm(A[1]))
         f = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
-        q = f._kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
+        found = f._kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
         ud, sd = _DAQPBackend(2, 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
         assert sd is QPStatus.SOLVED
-        if q is None:
+        if found is None:
             n_none += 1
             continue
+        q, n_active = found
+        assert n_active in (1, 2)
         assert np.max(np.abs(np.array(q) - ud)) <= 1e-9 * (1 + np.max(np.abs(ud))), i
         assert kkt_residual(np.array(q), u_ref, A, b, lb, ub)["primal"] <= 1e-9
         tight = np.sum(np.abs(A @ ud - b) <= 1e-9 * (1 + np.abs(b)))
@@ -290,6 +294,33 @@ def test_two_input_active_set_closed_form_is_exact():
     for u_ref, A, b in INFEASIBLE.values():
         f = SafetyFilter([-5, -5], [5, 5], closed_form=True)
         assert f._kkt_2d(list(u_ref), [list(r) for r in A], list(b)) is None
+
+
+def test_two_input_closed_form_edge_cases():
+    """Non-finite data never becomes a SOLVED answer, and a row's scale does not matter
+    (regressions found in review: NaN / inf candidates passed the feasibility test, and
+    the multiplier test depended on the row norm)."""
+    f = SafetyFilter([-1.0, -1.0], [1.0, 1.0], closed_form=True)
+    assert f._kkt_2d([-math.inf, 0.0], [], []) is None
+    assert f._kkt_2d([0.5, 0.0], [[1.0, 1.0]], [math.inf]) is None
+    assert f._kkt_2d([0.5, 0.0], [[math.nan, 1.0]], [0.0]) is None
+    res = f.solve(np.array([0.5, 0.0]), np.array([[1.0, 1.0]]), np.array([math.inf]))
+    assert res.status is QPStatus.INFEASIBLE
+    for S in (1.0, 1e4, 1e8):
+        d = 1e-12 * S
+        A = np.array([[S, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+        b = np.array([-S * d, 0.5, d / 2])
+        g = SafetyFilter([-5.0, -5.0], [5.0, 5.0], closed_form=True)
+        r = g.solve(np.zeros(2), A, b)
+        # u0 in [-d, -d/2] and u1 >= 0.5: the minimiser is (-d/2, 0.5) exactly
+        assert r.status.ok
+        np.testing.assert_allclose(r.u, [-d / 2, 0.5], rtol=1e-9, atol=2e-12)  # KKT_TOL
+
+
+def test_wrong_row_shape_is_an_error():
+    f = SafetyFilter([-1.0, -1.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="shape"):
+        f.solve(np.zeros(2), np.zeros((2, 3)), np.zeros(3))
 
 
 # --------------------------------------------------------------------------- shortcuts, statuses

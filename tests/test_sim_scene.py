@@ -211,11 +211,14 @@ def test_split_steps_are_bitwise_plain_mj_step():
     """MobileScene.step (mj_step2, mj_step, ..., mj_step1) is bit for bit plain mj_step calls
     with the obstacles placed before each, commands changing between control periods."""
     obstacles = paper_obstacles(velocity=(0.1, -0.05))
-    scene, ref = one_robot(obstacles), one_robot(obstacles)
+    # The robot starts 5 cm below the circle at (1, 1), which moves down onto it: the run
+    # includes contact with a moving obstacle, where its exact placement matters.
+    scene, ref = one_robot(obstacles, start=(1.0, 0.55)), one_robot(obstacles, start=(1.0, 0.55))
     m, d = ref.model, ref.data
     rng = np.random.default_rng(0)
-    for _ in range(60):
-        ctrl = rng.uniform(-40, 40, m.nu)
+    touched = 0
+    for _ in range(400):
+        ctrl = rng.uniform(-5, 5, m.nu)
         scene.data.ctrl[:] = ctrl
         d.ctrl[:] = ctrl
         n = int(rng.integers(1, 12))
@@ -225,6 +228,11 @@ def test_split_steps_are_bitwise_plain_mj_step():
             mujoco.mj_step(m, d)
         np.testing.assert_array_equal(scene.data.qpos, d.qpos)
         np.testing.assert_array_equal(scene.data.qvel, d.qvel)
+        # after a step the obstacles wait at the new time's centres (for the next step)
+        np.testing.assert_array_equal(scene.data.mocap_pos[:, :2],
+                                      scene._c0 + scene._vel * scene.data.time)
+        touched += scene.count_robot_contacts()[0] > 0
+    assert touched > 0
     ref.sync()  # positions and contacts at the current state
     np.testing.assert_array_equal(scene.data.geom_xpos, d.geom_xpos)
     assert scene.data.ncon == d.ncon

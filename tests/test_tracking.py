@@ -20,6 +20,8 @@ def test_path_reference_lists_are_bitwise_the_arrays():
     for tau in np.concatenate([rng.uniform(t[0] - 1, t[-1] + 1, 500), t]):
         assert ref.state_list(tau) == ref.state(tau).tolist()
         assert list(ref.rate_list(tau)) == ref.rate(tau).tolist()
+        x, r = ref.state_rate_list(tau)
+        assert x == ref.state(tau).tolist() and r == ref.rate(tau).tolist()
 
 
 def _discs(rng, moving):
