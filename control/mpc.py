@@ -151,7 +151,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
+from planning.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion, PathDiscs
 from planning.safety_filter import SafetyFilter
 
 _INF_PROX = 1e20
@@ -388,6 +388,9 @@ class CBFMPC:
         self._kk = np.arange(N + 1, dtype=float)
         self._step = self.dt * float(np.linalg.norm(self.u_max))  # s: longest step [m]
         self._reach = self.dt * np.outer(np.arange(1, N + 1), self.u_max).reshape(-1)  # (2N,)
+        self._reach_max = self._reach[-2:].tolist()  # (x, y) reach after N steps
+        if self.state_lo is not None:
+            self._lo_list, self._hi_list = self.state_lo.tolist(), self.state_hi.tolist()
 
         self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
         self._checker = (
@@ -437,37 +440,48 @@ class CBFMPC:
         p0 = np.asarray(p0, float).reshape(-1)
         ref_points = np.asarray(ref_points, float)
         ref_inputs = np.asarray(ref_inputs, float)
-        if p0.shape != (2,) or not np.all(np.isfinite(p0)):
+        if p0.shape != (2,):
             raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
         if ref_points.shape != (N + 1, 2):
             raise ValueError(f"ref_points must have shape ({N + 1}, 2), got {ref_points.shape}")
         if ref_inputs.shape != (N, 2):
             raise ValueError(f"ref_inputs must have shape ({N}, 2), got {ref_inputs.shape}")
-        if not (np.all(np.isfinite(ref_points)) and np.all(np.isfinite(ref_inputs))):
-            raise ValueError("reference contains non-finite values")
+        # One sum is finite only if every term is (an overflowing sum: element-wise tests).
+        if not math.isfinite(p0.sum() + ref_points.sum() + ref_inputs.sum()):
+            if not np.all(np.isfinite(p0)):
+                raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
+            if not (np.all(np.isfinite(ref_points)) and np.all(np.isfinite(ref_inputs))):
+                raise ValueError("reference contains non-finite values")
         t0 = float(t0)
 
         # Linearisation trajectory (module docstring).
         warm = self._prev_U is not None and abs(t0 - (self._prev_t + dt)) <= 1e-9 * max(
             1.0, abs(t0)
         )
-        if warm:
-            Ubar = np.concatenate([self._prev_U[1:], self._prev_U[-1:]])
-        else:
-            Ubar = ref_inputs
-        Ubar = np.clip(Ubar, -self.u_max, self.u_max)
-        Xbar = self.rollout(p0, Ubar)
 
         g = self._Gx @ (np.tile(p0, N) - ref_points[1:].reshape(-1))
         g -= self._Gu @ ref_inputs.reshape(-1)
 
         n_discs = 0 if discs is None else len(discs.radii)
-        A, b, n_used, impossible = self._disc_rows(p0, t0, Xbar, discs)
+        if n_discs and self.exclude_far and self._all_far(p0, t0, discs):
+            # Every disc provably far (the sufficient test of _all_far): no rows, and the
+            # linearisation trajectory is not needed.
+            A, b, n_used, impossible = np.zeros((0, self.n_var)), np.zeros(0), 0, False
+        else:
+            if warm:
+                Ubar = np.concatenate([self._prev_U[1:], self._prev_U[-1:]])
+            else:
+                Ubar = ref_inputs
+            Ubar = np.clip(Ubar, -self.u_max, self.u_max)
+            Xbar = self.rollout(p0, Ubar)
+            A, b, n_used, impossible = self._disc_rows(p0, t0, Xbar, discs)
         st.discs_seen += n_discs
         st.discs_excluded += n_discs - n_used
 
         # State-bound rows (two-sided), reduced exactly.
-        if self.state_lo is not None and not impossible:
+        if self.state_lo is not None and not impossible and self._inside_reach(p0):
+            Cs, ls, us = self._S[:0], np.zeros(0), np.zeros(0)
+        elif self.state_lo is not None and not impossible:
             slo = np.tile(self.state_lo - p0, N)
             shi = np.tile(self.state_hi - p0, N)
             if np.any(self._reach < slo) or np.any(-self._reach > shi):
@@ -552,6 +566,47 @@ class CBFMPC:
         e = 2.0 * s * self._kk[1:]  # (N,)
         dstar = (w + np.sqrt((1 - g) * w * w + g * g * radii[:, None] ** 2 + g * e * e)) / g
         return np.all(dmin >= dstar, axis=1)
+
+    def _all_far(self, p0, t0: float, discs) -> bool:
+        """Whether every disc passes :meth:`far_mask`'s test, by a sufficient check in floats.
+
+        Only for constant-velocity discs (``ConstantVelocityDiscs`` or a ``DiscUnion`` of
+        them; anything else returns ``False`` and goes the general way).  With
+        ``c_k = c(t0) + k dt v``, ``|p0 - c_k| >= |p0 - c(t0)| - k dt |v|`` and the
+        margin ``D*_k`` grows with ``k`` (``w_k = s + dt |v|`` is constant), so
+        ``|p0 - c(t0)| - (N-1)(s + dt |v|) >= D*_{N-1}`` (plus ``1e-9`` relative slack for
+        round-off) implies ``|p0 - c_k| - k s >= D*_k`` for every ``k``: the disc is
+        excluded exactly as the array test would exclude it.
+        """
+        parts = discs.parts if isinstance(discs, DiscUnion) else [discs]
+        if not all(isinstance(q, ConstantVelocityDiscs) for q in parts):
+            return False
+        g, s, N, dt = self.gamma, self._step, self.N, self.dt
+        px, py = float(p0[0]), float(p0[1])
+        e2 = (2.0 * s * N) ** 2
+        for q in parts:
+            for (cx, cy), (vx, vy), r in zip(q.centers.tolist(), q.velocities.tolist(),
+                                             q.radii.tolist(), strict=True):
+                ws = dt * math.hypot(vx, vy)
+                w = s + ws
+                dstar = (w + math.sqrt((1.0 - g) * w * w + g * g * r * r + g * e2)) / g
+                dist0 = math.hypot(px - (cx + vx * t0), py - (cy + vy * t0))
+                if not dist0 - (N - 1) * w >= dstar * (1.0 + 1e-9) + 1e-9:
+                    return False
+        return True
+
+    def _inside_reach(self, p0) -> bool:
+        """No state-bound row can matter: every bound is farther than the horizon's reach.
+
+        The same comparisons as the state-bound reduction in :meth:`solve` at the largest
+        reach ``N dt u_max`` (rows of smaller reach are then dropped too).
+        """
+        for i in range(2):
+            lo, hi, r = self._lo_list[i], self._hi_list[i], self._reach_max[i]
+            x = float(p0[i])
+            if not (lo - x <= -r and r <= hi - x):
+                return False
+        return True
 
     def _disc_rows(self, p0, t0, Xbar, discs):
         """Unit-normalised CBF rows ``A U >= b`` of the discs that can matter.

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 
 N = 3
 
@@ -411,3 +411,43 @@ def test_bad_inputs_rejected():
         mpc.solve([0, 0], 0.0, np.zeros((N, 2)), np.zeros((N, 2)))
     with pytest.raises(ValueError):
         mpc.solve([0, np.nan], 0.0, np.zeros((N + 1, 2)), np.zeros((N, 2)))
+
+
+def test_all_far_check_implies_the_exclusion_test():
+    """The float pre-check (_all_far) only says "all far" when far_mask excludes every disc,
+    and then the solution equals the one without exclusion, shortcut or row dropping."""
+    rng = np.random.default_rng(21)
+    dt = 0.02
+    kw = dict(dt=dt, horizon=N, u_max=0.5, gamma=0.1,
+              state_lo=np.array([-2.0, -2.0]), state_hi=np.array([8.0, 8.0]))
+    n_far = n_not = 0
+    for _ in range(400):
+        m = int(rng.integers(1, 12))
+        discs = DiscUnion([
+            ConstantVelocityDiscs(rng.uniform(-2, 8, (m, 2)), rng.uniform(-0.6, 0.6, (m, 2)),
+                                  rng.uniform(0.2, 0.7, m)),
+            ConstantVelocityDiscs(rng.uniform(-2, 8, (2, 2)), rng.uniform(-0.6, 0.6, (2, 2)),
+                                  np.full(2, 0.45)),
+        ])
+        t0 = float(rng.uniform(0, 20))
+        p0 = rng.uniform(-2.5, 8.5, 2)
+        mpc = CBFMPC(**kw)
+        times = t0 + dt * np.arange(N + 1)
+        C = np.swapaxes(discs.state_batch(times)[0], 0, 1)
+        if mpc._all_far(p0, t0, discs):
+            n_far += 1
+            assert mpc.far_mask(p0, C, discs.radii).all()
+            if h_values(p0, discs, t0).min() > 0 and np.all((p0 > -2) & (p0 < 8)):
+                pts, us = line_reference(p0, rng.normal(0, 0.3, 2), t0, dt)
+                r1 = mpc.solve(p0, t0, pts, us, discs)
+                full = CBFMPC(**kw, exclude_far=False, drop_inactive=False, shortcut=False)
+                r2 = full.solve(p0, t0, pts, us, discs)
+                assert r1.status == r2.status
+                if r1.status is MPCStatus.SOLVED:
+                    np.testing.assert_allclose(r1.U, r2.U, atol=1e-8, rtol=0)
+        else:
+            n_not += 1
+    assert n_far >= 100 and n_not >= 20, (n_far, n_not)
+    # other disc kinds are never pre-excluded
+    path = PathDiscs([(np.array([0.0, 1.0]), np.array([[50.0, 50.0], [51.0, 50.0]]))], [0.3])
+    assert not CBFMPC(**kw)._all_far(np.zeros(2), 0.0, path)
