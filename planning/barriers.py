@@ -33,7 +33,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from planning.obstacles import ConstantVelocityDiscs, DiscSet
+from planning.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion
 
 
 class Barrier(ABC):
@@ -157,12 +157,15 @@ def _disc_states_at(discs: DiscSet, t: float) -> list[tuple[float, float, float,
     """``(cx, cy, vx, vy)`` of every disc at time ``t``, as Python floats.
 
     For :class:`ConstantVelocityDiscs` this is ``c + v t`` with the operations of
-    ``state_batch`` (one multiply, one add per coordinate, so bit for bit the same);
+    ``state_batch`` (one multiply, one add per coordinate, so bit for bit the same); a
+    :class:`DiscUnion` is its parts in order (as its ``state_batch`` concatenates them);
     other disc sets go through ``state_batch``.
     """
     if isinstance(discs, ConstantVelocityDiscs):
         return [(cx + vx * t, cy + vy * t, vx, vy) for (cx, cy), (vx, vy)
                 in zip(discs.centers.tolist(), discs.velocities.tolist(), strict=False)]
+    if isinstance(discs, DiscUnion):
+        return [state for part in discs.parts for state in _disc_states_at(part, t)]
     pos, vel = discs.state_batch(np.array([t]))
     return [(p[0], p[1], v[0], v[1]) for p, v in zip(pos[0].tolist(), vel[0].tolist(), strict=False)]
 
