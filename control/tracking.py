@@ -62,15 +62,9 @@ class PathReference:
             return np.zeros(self.x.shape[1])
         return self._dx[self.segment(t)]
 
-    def state_list(self, t: float) -> list[float]:
-        """:meth:`state` as Python floats (the same arithmetic, per component)."""
-        k = self.segment(t)
-        tc = min(max(t, self._tl[0]), self._tl[-1])
-        h = tc - self._tl[k]
-        return [xi + h * di for xi, di in zip(self._xl[k], self._dxl[k], strict=True)]
-
     def state_rate_list(self, t: float) -> tuple[list[float], list[float]]:
-        """``(state_list(t), rate_list(t))`` with one segment search."""
+        """:meth:`state` and :meth:`rate` as Python floats (the same arithmetic, per
+        component), with one segment search."""
         k = self.segment(t)
         tl = self._tl
         tc = min(max(t, tl[0]), tl[-1])
@@ -81,11 +75,11 @@ class PathReference:
             return x, [0.0] * len(dx)
         return x, dx[:]
 
+    def state_list(self, t: float) -> list[float]:
+        return self.state_rate_list(t)[0]
+
     def rate_list(self, t: float) -> list[float]:
-        """:meth:`rate` as Python floats."""
-        if t < self._tl[0] or t >= self._tl[-1]:
-            return [0.0] * self.x.shape[1]
-        return self._dxl[self.segment(t)][:]
+        return self.state_rate_list(t)[1]
 
 
 class TimeGovernor:
@@ -150,10 +144,9 @@ class UnicycleTracker:
 
     def command(self, t: float, pose) -> tuple[float, float]:
         tau = self.clock.tau
-        xr = self.ref.state_list(tau)
+        xr, dr = self.ref.state_rate_list(tau)
         pose = [float(pose[0]), float(pose[1]), float(pose[2])]
         self.clock.advance(math.hypot(xr[0] - pose[0], xr[1] - pose[1]))
-        dr = self.ref.rate_list(tau)
         v_r = math.hypot(dr[0], dr[1])
         w_r = dr[2]
         c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -193,8 +186,7 @@ class UnicycleSafetyFilter:
 
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        rows = self.barrier._rows_py([x, y], t)  # the lists of rows_py, without a layer
-        A_pt, b = rows if rows is not None else self.barrier.rows_py((x, y), t)
+        A_pt, b = self.barrier.rows_py([x, y], t)
         c, s = math.cos(yaw), math.sin(yaw)
         v_ref = min(max(float(v), -self.v_max), self.v_max)
         w = min(max(float(omega), -self.omega_max), self.omega_max)

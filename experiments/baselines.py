@@ -88,6 +88,15 @@ GUARANTEES = {
 }
 
 
+def _solve_timed(ss, planner, time_limit: float):
+    """Set ``planner`` on the OMPL SimpleSetup ``ss``, solve; ``(status, wall s, exact)``."""
+    ss.setPlanner(planner)
+    ss.setup()
+    t0 = time.perf_counter()
+    status = ss.solve(float(time_limit))
+    return status, time.perf_counter() - t0, bool(ss.haveExactSolutionPath())
+
+
 def ompl_available() -> bool:
     try:
         import ompl.base  # noqa: F401
@@ -250,12 +259,7 @@ def _geometric(space, n, valid, start, goal, goal_radius, step, planner, time_li
         s0[i], g0[i] = float(start[i]), float(goal[i])
     ss.setStartAndGoalStates(s0, g0, float(goal_radius))
     pl = og.RRT(si) if planner == "rrt" else og.RRTConnect(si)
-    ss.setPlanner(pl)
-    ss.setup()
-    t0 = time.perf_counter()
-    status = ss.solve(float(time_limit))
-    dt = time.perf_counter() - t0
-    exact = bool(ss.haveExactSolutionPath())
+    status, dt, exact = _solve_timed(ss, pl, time_limit)
     path = np.zeros((0, n))
     if exact:
         p = ss.getSolutionPath()
@@ -416,12 +420,7 @@ def _kinodynamic(scn, seed, time_limit):
     ss.setStartState(s0)
     ss.setGoal(goal)
     pl = oc.RRT(si)
-    ss.setPlanner(pl)
-    ss.setup()
-    t0 = time.perf_counter()
-    status = ss.solve(float(time_limit))
-    dt = time.perf_counter() - t0
-    exact = bool(ss.haveExactSolutionPath())
+    status, dt, exact = _solve_timed(ss, pl, time_limit)
     path = np.zeros((0, 3))
     info = {"propagation_step_s": dt_step, "goal_bias": pl.getGoalBias()}
     if exact:

@@ -650,10 +650,6 @@ def run_bench(args) -> int:
     from experiments import scenario
     from experiments.cli import _parse_set
 
-    if args.seeds < 1:
-        raise InputError(f"--seeds must be at least 1, got {args.seeds}")
-    if args.first_seed < 0:
-        raise InputError(f"--first-seed must be non-negative, got {args.first_seed}")
     configs = parse_configs(args.backends)
     planners = bl.parse_planners(getattr(args, "baselines", None))
     if planners and not bl.ompl_available():

@@ -238,7 +238,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     T = n_steps + 1
     # Per-step logs as Python lists (cheaper than array writes), arrays after the loop.
     t_list, pose_list, clr_list, cmd_list = [], [], [], []
-    xy = np.zeros((T, R, 2))  # filled during the loop only for the video trail
+    xy = np.zeros((T, R, 2)) if opts.video else None  # the video trail, during the loop
     contacts_o = contacts_r = 0
     # Python lists, not arrays: updated every control period (arrays after the loop).
     filter_active = [0] * R

@@ -481,12 +481,6 @@ def run_sweep(args) -> int:
     from experiments.bench import machine_info
     from experiments.outputs import versions
 
-    if args.seeds < 1:
-        raise InputError(f"--seeds must be at least 1, got {args.seeds}")
-    if args.first_seed < 0:
-        raise InputError(f"--first-seed must be non-negative, got {args.first_seed}")
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be at least 1, got {args.workers}")
     axes = parse_axes(args.set)
     fixed = {k: v[0] for k, v in axes if len(v) == 1}
     axes = [(k, v) for k, v in axes if len(v) > 1]

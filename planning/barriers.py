@@ -79,9 +79,9 @@ class Barrier(ABC):
     def rows_py(self, x, t: float) -> tuple[list, list]:
         """:meth:`rows_at` as Python lists ``(A rows, b)``, bit for bit the same numbers.
 
-        ``x``: an array, or a tuple of Python floats (used as is, no conversion).
+        ``x``: an array, or a list of Python floats (used as is, no conversion).
         """
-        xl = list(x) if isinstance(x, tuple) else np.asarray(x, float).tolist()
+        xl = x if isinstance(x, list) else np.asarray(x, float).tolist()
         rows = self._rows_py(xl, float(t))
         if rows is None:
             A, b = self.rows(x, t)

@@ -413,8 +413,8 @@ class MobileScene:
         iu = np.triu_indices(R, 1)
         self._rr_index = iu
         self._rr_ik = list(zip(iu[0].tolist(), iu[1].tolist(), strict=True))
-        self._rr_pairs = [(int(self.chassis_geom_ids[i]), int(self.chassis_geom_ids[k]))
-                          for i, k in zip(*iu, strict=True)]
+        cg = self.chassis_geom_ids.tolist()
+        self._rr_pairs = [(cg[i], cg[k]) for i, k in self._rr_ik]
         rob, obst = self._geom_robot, self._geom_obstacle
         kind = np.zeros((m.ngeom, m.ngeom), np.int8)
         kind[(rob[:, None] >= 0) & obst[None, :]] = 1
@@ -542,9 +542,7 @@ class MobileScene:
     # ------------------------------------------------------------------ queries
     def robot_pose(self, i: int) -> tuple[float, float, float]:
         """``(x, y, yaw)`` of robot ``i``'s chassis centre (the wheel-axle midpoint)."""
-        a = self._qadr_list[i]
-        x, y, _, w, qx, qy, qz = self._qpos[a : a + 7].tolist()
-        return x, y, math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        return self.robot_pose_list()[i]
 
     def robot_velocity(self, i: int) -> tuple[float, float]:
         """Measured ``(v [m/s], omega [rad/s])``: speed along the heading and world yaw rate."""
@@ -572,10 +570,10 @@ class MobileScene:
 
     def obstacle_xy(self) -> np.ndarray:
         """``(M, 2)`` obstacle centres at ``data.time`` [m] (a copy)."""
-        return self._c0 + self._vel * self.data.time
+        return self.obstacle_xy_at([self.data.time])[0]
 
     def obstacle_xy_at(self, times) -> np.ndarray:
-        """``(T, M, 2)`` obstacle centres at the given times, by :meth:`obstacle_xy`'s formula."""
+        """``(T, M, 2)`` obstacle centres ``c0 + v t`` at the given times [m]."""
         return self._c0 + self._vel * np.asarray(times, float)[:, None, None]
 
     @property
