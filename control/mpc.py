@@ -150,8 +150,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control import mpc_kernel as _k
 from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion, PathDiscs
+from planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
 from planning.safety_filter import SafetyFilter
 
 _INF_PROX = 1e20
@@ -388,9 +389,14 @@ class CBFMPC:
         self._kk = np.arange(N + 1, dtype=float)
         self._step = self.dt * float(np.linalg.norm(self.u_max))  # s: longest step [m]
         self._reach = self.dt * np.outer(np.arange(1, N + 1), self.u_max).reshape(-1)  # (2N,)
-        self._reach_max = self._reach[-2:].tolist()  # (x, y) reach after N steps
-        if self.state_lo is not None:
-            self._lo_list, self._hi_list = self.state_lo.tolist(), self.state_hi.tolist()
+        bounded = self.state_lo is not None
+        self._lo_arr = self.state_lo if bounded else np.zeros(2)
+        self._hi_arr = self.state_hi if bounded else np.zeros(2)
+        # Buffers of the compiled step (grown when a call brings more discs).
+        self._A_buf = np.empty((8 * N + n, n))
+        self._lo_buf, self._up_buf = np.empty(len(self._A_buf)), np.empty(len(self._A_buf))
+        self._Xbar = np.empty((N + 1, 2))
+        self._no_prev = np.zeros((N, 2))
 
         self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
         self._checker = (
@@ -409,12 +415,20 @@ class CBFMPC:
 
     def rollout(self, p0, U) -> np.ndarray:
         """Positions ``(N+1, 2)`` of ``p_{k+1} = p_k + dt u_k`` from ``p0``."""
-        U = np.asarray(U, float).reshape(-1, 2)
+        U = np.ascontiguousarray(U, dtype=float).reshape(-1, 2)
         X = np.empty((len(U) + 1, 2))
-        X[0] = p0
-        np.cumsum(U * self.dt, axis=0, out=X[1:])
-        X[1:] += p0
+        p0 = np.asarray(p0, float).reshape(2)
+        _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X)
         return X
+
+    def predicted_centres(self, discs: DiscSet | None, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """Disc centres ``(M, N+1, 2)`` at ``t0 + k dt`` and radii ``(M,)`` (what the MPC
+        sees of a disc set: its predicted positions at the horizon's sample times)."""
+        if discs is None or len(discs.radii) == 0:
+            return np.zeros((0, self.N + 1, 2)), np.zeros(0)
+        times = float(t0) + self.dt * self._kk
+        pos, _ = discs.state_batch(times)
+        return np.ascontiguousarray(np.swapaxes(pos, 0, 1)), np.asarray(discs.radii, float)
 
     def solve(
         self,
@@ -434,93 +448,73 @@ class CBFMPC:
             discs: moving discs (radii include the robot's radius), or ``None``.
         """
         t_call = time.perf_counter()
+        centres, radii = self.predicted_centres(discs, t0)
+        return self.solve_centres(p0, t0, ref_points, ref_inputs, centres, radii, t_call)
+
+    def solve_centres(self, p0, t0: float, ref_points, ref_inputs, centres, radii,
+                      t_call: float | None = None) -> MPCResult:
+        """:meth:`solve` with the discs given as :meth:`predicted_centres` ``(M, N+1, 2)``
+        and radii ``(M,)`` (the closed loop builds them without disc-set objects).
+
+        The fallback filter sees each disc at ``centres[:, 0]`` moving at its predicted
+        velocity over the first step, ``(centres[:, 1] - centres[:, 0]) / dt``.
+        """
+        if t_call is None:
+            t_call = time.perf_counter()
         st = self.stats
         st.calls += 1
         N, dt = self.N, self.dt
-        p0 = np.asarray(p0, float).reshape(-1)
-        ref_points = np.asarray(ref_points, float)
-        ref_inputs = np.asarray(ref_inputs, float)
-        if p0.shape != (2,):
-            raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
-        if ref_points.shape != (N + 1, 2):
-            raise ValueError(f"ref_points must have shape ({N + 1}, 2), got {ref_points.shape}")
-        if ref_inputs.shape != (N, 2):
-            raise ValueError(f"ref_inputs must have shape ({N}, 2), got {ref_inputs.shape}")
-        # One sum is finite only if every term is (an overflowing sum: element-wise tests).
-        if not math.isfinite(p0.sum() + ref_points.sum() + ref_inputs.sum()):
-            if not np.all(np.isfinite(p0)):
-                raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
-            if not (np.all(np.isfinite(ref_points)) and np.all(np.isfinite(ref_inputs))):
-                raise ValueError("reference contains non-finite values")
+        p0 = np.ascontiguousarray(p0, dtype=float).reshape(-1)
+        ref_points = np.ascontiguousarray(ref_points, dtype=float)
+        ref_inputs = np.ascontiguousarray(ref_inputs, dtype=float)
+        centres = np.ascontiguousarray(centres, dtype=float)
+        radii = np.ascontiguousarray(radii, dtype=float).reshape(-1)
+        M = len(radii)
+        if (p0.shape != (2,) or ref_points.shape != (N + 1, 2) or ref_inputs.shape != (N, 2)
+                or centres.shape != (M, N + 1, 2)):
+            self._shape_error(p0, ref_points, ref_inputs, centres, M)
         t0 = float(t0)
 
-        # Linearisation trajectory (module docstring).
+        # Linearisation trajectory (module docstring): built by the kernel.
         warm = self._prev_U is not None and abs(t0 - (self._prev_t + dt)) <= 1e-9 * max(
             1.0, abs(t0)
         )
-
-        g = self._Gx @ (np.tile(p0, N) - ref_points[1:].reshape(-1))
-        g -= self._Gu @ ref_inputs.reshape(-1)
-
-        n_discs = 0 if discs is None else len(discs.radii)
-        if n_discs and self.exclude_far and self._all_far(p0, t0, discs):
-            # Every disc provably far (the sufficient test of _all_far): no rows, and the
-            # linearisation trajectory is not needed.
-            A, b, n_used, impossible = np.zeros((0, self.n_var)), np.zeros(0), 0, False
-        else:
-            if warm:
-                Ubar = np.concatenate([self._prev_U[1:], self._prev_U[-1:]])
-            else:
-                Ubar = ref_inputs
-            Ubar = np.clip(Ubar, -self.u_max, self.u_max)
-            Xbar = self.rollout(p0, Ubar)
-            A, b, n_used, impossible = self._disc_rows(p0, t0, Xbar, discs)
-        st.discs_seen += n_discs
-        st.discs_excluded += n_discs - n_used
-
-        # State-bound rows (two-sided), reduced exactly.
-        if self.state_lo is not None and not impossible and self._inside_reach(p0):
-            Cs, ls, us = self._S[:0], np.zeros(0), np.zeros(0)
-        elif self.state_lo is not None and not impossible:
-            slo = np.tile(self.state_lo - p0, N)
-            shi = np.tile(self.state_hi - p0, N)
-            if np.any(self._reach < slo) or np.any(-self._reach > shi):
-                impossible = True
-            keep = (-self._reach < slo) | (self._reach > shi)
-            Cs, ls, us = self._S[keep], slo[keep], shi[keep]
-        else:
-            Cs, ls, us = self._S[:0], np.zeros(0), np.zeros(0)
-        up = np.full(len(b), _INF_PROX)
-        if len(Cs):
-            C, lo, up = np.concatenate([A, Cs]), np.concatenate([b, ls]), np.concatenate([up, us])
-        else:
-            C, lo = A, b
-        m = len(lo)
+        rows = M * N + self.n_var
+        if rows > len(self._A_buf):
+            self._A_buf = np.empty((rows, self.n_var))
+            self._lo_buf, self._up_buf = np.empty(rows), np.empty(rows)
+        A_buf, lo_buf, up_buf = self._A_buf, self._lo_buf, self._up_buf
+        g, Uu = np.empty(self.n_var), np.empty(self.n_var)
+        code, m, n_used = _k.mpc_prepare(
+            p0, ref_points, ref_inputs, centres, radii,
+            self._prev_U if warm else self._no_prev, warm, self._Gx, self._Gu, self._Hinv,
+            self._ub, self.gamma, dt, self._step, self.state_lo is not None, self._lo_arr,
+            self._hi_arr, self._reach, self._S, self.exclude_far, self.drop_inactive,
+            self.shortcut, SHORTCUT_TOL, A_buf, lo_buf, up_buf, g, Uu, self._Xbar)
+        if code == _k.NON_FINITE:
+            if not np.all(np.isfinite(p0)):
+                raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
+            raise ValueError("reference contains non-finite values")
+        st.discs_seen += M
+        st.discs_excluded += M - n_used
 
         U = None
         solver = ""
-        if impossible:
+        if code == _k.IMPOSSIBLE:
             status = MPCStatus.INFEASIBLE
+        elif code == _k.SHORTCUT:
+            U, status, solver = Uu, MPCStatus.SOLVED, "unconstrained"
+            st.shortcut += 1
         else:
-            if self.shortcut:
-                Uu = -self._Hinv @ g
-                ok = bool(np.all(np.abs(Uu) <= self._ub + SHORTCUT_TOL))
-                if ok and m:
-                    CU = C @ Uu
-                    ok = bool(np.all(CU >= lo - SHORTCUT_TOL) and np.all(CU <= up + SHORTCUT_TOL))
-                if ok:
-                    U, status = np.clip(Uu, self._lb, self._ub), MPCStatus.SOLVED
-                    solver = "unconstrained"
-                    st.shortcut += 1
-            if U is None:
-                st.qp_solves += 1
-                U, status = self._backend.solve(g, C, lo, up)
-                solver = self._backend.name
-                if status is not MPCStatus.SOLVED and self._checker is not None:
-                    U2, status2 = self._checker.solve(g, C, lo, up)
-                    st.daqp_rescues += 1
-                    if status2 is not MPCStatus.NOT_CONVERGED:
-                        U, status, solver = U2, status2, self._checker.name
+            C, lo, up = A_buf[:m].copy(), lo_buf[:m].copy(), up_buf[:m].copy()
+            st.qp_solves += 1
+            U, status = self._backend.solve(g, C, lo, up)
+            solver = self._backend.name
+            if status is not MPCStatus.SOLVED and self._checker is not None:
+                U2, status2 = self._checker.solve(g, C, lo, up)
+                st.daqp_rescues += 1
+                if status2 is not MPCStatus.NOT_CONVERGED:
+                    U, status, solver = U2, status2, self._checker.name
 
         fallback = "none"
         if status is MPCStatus.SOLVED:
@@ -532,10 +526,11 @@ class CBFMPC:
                 st.infeasible += 1
             else:
                 st.not_converged += 1
-            u0, fallback = self._fallback(p0, t0, ref_inputs[0], discs)
+            u0, fallback = self._fallback(p0, t0, ref_inputs[0], centres, radii)
             U = np.tile(u0, (N, 1))
             self.reset()
-        X_pred = self.rollout(p0, U)
+        X_pred = np.empty((N + 1, 2))
+        _k.rollout_into(float(p0[0]), float(p0[1]), U, dt, X_pred)
         return MPCResult(
             u0=U[0].copy(),
             U=U,
@@ -545,10 +540,20 @@ class CBFMPC:
             n_constraints=m,
             fallback_used=fallback,
             solver=solver,
-            n_discs=n_discs,
+            n_discs=M,
             n_discs_used=n_used,
             linearised_about="previous" if warm else "reference",
         )
+
+    def _shape_error(self, p0, ref_points, ref_inputs, centres, M):
+        N = self.N
+        if p0.shape != (2,):
+            raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
+        if ref_points.shape != (N + 1, 2):
+            raise ValueError(f"ref_points must have shape ({N + 1}, 2), got {ref_points.shape}")
+        if ref_inputs.shape != (N, 2):
+            raise ValueError(f"ref_inputs must have shape ({N}, 2), got {ref_inputs.shape}")
+        raise ValueError(f"centres must have shape ({M}, {N + 1}, 2), got {centres.shape}")
 
     # ------------------------------------------------------------------ pieces
 
@@ -567,61 +572,20 @@ class CBFMPC:
         dstar = (w + np.sqrt((1 - g) * w * w + g * g * radii[:, None] ** 2 + g * e * e)) / g
         return np.all(dmin >= dstar, axis=1)
 
-    def _all_far(self, p0, t0: float, discs) -> bool:
-        """Whether every disc passes :meth:`far_mask`'s test, by a sufficient check in floats.
+    def disc_rows(self, p0, Cc, radii, Xbar):
+        """Unit-normalised CBF rows ``A U >= b`` of the discs that can matter (numpy).
 
-        Only for constant-velocity discs (``ConstantVelocityDiscs`` or a ``DiscUnion`` of
-        them; anything else returns ``False`` and goes the general way).  With
-        ``c_k = c(t0) + k dt v``, ``|p0 - c_k| >= |p0 - c(t0)| - k dt |v|`` and the
-        margin ``D*_k`` grows with ``k`` (``w_k = s + dt |v|`` is constant), so
-        ``|p0 - c(t0)| - (N-1)(s + dt |v|) >= D*_{N-1}`` (plus ``1e-9`` relative slack for
-        round-off) implies ``|p0 - c_k| - k s >= D*_k`` for every ``k``: the disc is
-        excluded exactly as the array test would exclude it.
-        """
-        parts = discs.parts if isinstance(discs, DiscUnion) else [discs]
-        if not all(isinstance(q, ConstantVelocityDiscs) for q in parts):
-            return False
-        g, s, N, dt = self.gamma, self._step, self.N, self.dt
-        px, py = float(p0[0]), float(p0[1])
-        e2 = (2.0 * s * N) ** 2
-        for q in parts:
-            for (cx, cy), (vx, vy), r in zip(q.centers.tolist(), q.velocities.tolist(),
-                                             q.radii.tolist(), strict=True):
-                ws = dt * math.hypot(vx, vy)
-                w = s + ws
-                dstar = (w + math.sqrt((1.0 - g) * w * w + g * g * r * r + g * e2)) / g
-                dist0 = math.hypot(px - (cx + vx * t0), py - (cy + vy * t0))
-                if not dist0 - (N - 1) * w >= dstar * (1.0 + 1e-9) + 1e-9:
-                    return False
-        return True
-
-    def _inside_reach(self, p0) -> bool:
-        """No state-bound row can matter: every bound is farther than the horizon's reach.
-
-        The same comparisons as the state-bound reduction in :meth:`solve` at the largest
-        reach ``N dt u_max`` (rows of smaller reach are then dropped too).
-        """
-        for i in range(2):
-            lo, hi, r = self._lo_list[i], self._hi_list[i], self._reach_max[i]
-            x = float(p0[i])
-            if not (lo - x <= -r and r <= hi - x):
-                return False
-        return True
-
-    def _disc_rows(self, p0, t0, Xbar, discs):
-        """Unit-normalised CBF rows ``A U >= b`` of the discs that can matter.
-
+        ``Cc (M, N+1, 2)`` predicted centres, ``Xbar`` the linearisation trajectory.
         Returns ``A (m, 2N)``, ``b (m,)``, the number of discs kept and whether some row is
-        violated by every admissible input (exact infeasibility).
+        violated by every admissible input (exact infeasibility).  The reference for the
+        compiled :func:`control.mpc_kernel.mpc_prepare` (:meth:`solve` uses the kernel).
         """
         n = self.n_var
         empty = (np.zeros((0, n)), np.zeros(0), 0, False)
-        if discs is None or len(discs.radii) == 0:
+        Cc = np.asarray(Cc, float)
+        radii = np.asarray(radii, float)
+        if len(radii) == 0:
             return empty
-        times = t0 + self.dt * self._kk
-        pos, _ = discs.state_batch(times)
-        Cc = np.ascontiguousarray(np.swapaxes(pos, 0, 1))  # (M, N+1, 2)
-        radii = np.asarray(discs.radii, float)
         if self.exclude_far:
             keep = ~self.far_mask(p0, Cc, radii)
             if not keep.any():
@@ -681,10 +645,15 @@ class CBFMPC:
         b = (1.0 - g) * lp0[:, :-1] - lp0[:, 1:]
         return A.reshape(M * N, 2 * N), b.reshape(M * N)
 
-    def _fallback(self, p0, t0, uref0, discs):
-        """First-order CBF safety filter on ``uref0`` at ``(p0, t0)``; else brake."""
+    def _fallback(self, p0, t0, uref0, centres, radii):
+        """First-order CBF safety filter on ``uref0`` at ``(p0, t0)``; else brake.
+
+        Each disc at ``centres[:, 0]``, moving at its predicted first-step velocity.
+        """
         parts = []
-        if discs is not None and len(discs.radii):
+        if len(radii):
+            vel = (centres[:, 1] - centres[:, 0]) / self.dt
+            discs = ConstantVelocityDiscs(centres[:, 0] - vel * t0, vel, radii)
             parts.append(DiscBarrier(discs, k=self.fallback_k))
         if self.state_lo is not None:
             parts.append(BoxBarrier(self.state_lo, self.state_hi, k=self.fallback_k))

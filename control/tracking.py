@@ -27,8 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.barriers import Barrier
-from planning.safety_filter import FilterResult, QPStatus, SafetyFilter
+from planning import kernels as _fk
+from planning.barriers import Barrier, DiscBarrier
+from planning.obstacles import ConstantVelocityDiscs
+from planning.safety_filter import FEAS_TOL, POINT_TOL, FilterResult, QPStatus, SafetyFilter
 
 
 class PathReference:
@@ -184,13 +186,37 @@ class UnicycleSafetyFilter:
         self.qp = SafetyFilter([-self.v_max], [self.v_max], backend=backend, closed_form=True)
         self.last: FilterResult | None = None
 
-    def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
+    def filter(self, t: float, pose, v: float, omega: float,
+               barrier: Barrier | None = None) -> tuple[float, float, QPStatus]:
+        """Filtered ``(v, omega)`` and the status; ``barrier`` replaces :attr:`barrier` for
+        this call (the closed loop's barrier against the other robots' current states)."""
+        bar = self.barrier if barrier is None else barrier
+        discs = getattr(bar, "discs", None)
+        if type(bar) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
+            return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
+                                     bar._r2, bar.k)
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        A_pt, b = self.barrier.rows_py([x, y], t)
         c, s = math.cos(yaw), math.sin(yaw)
         v_ref = min(max(float(v), -self.v_max), self.v_max)
         w = min(max(float(omega), -self.omega_max), self.omega_max)
-        res = self.qp.solve_1d(v_ref, [a[0] * c + a[1] * s for a in A_pt], b)
+        A_pt, b = bar.rows_py([x, y], t)
+        return self._finish(self.qp.solve_1d(v_ref, [a[0] * c + a[1] * s for a in A_pt], b), w)
+
+    def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
+                     k: float) -> tuple[float, float, QPStatus]:
+        """:meth:`filter` for the :class:`~planning.barriers.DiscBarrier` of gain ``k`` over
+        :class:`~planning.obstacles.ConstantVelocityDiscs` given as arrays (``centers`` at
+        ``t = 0``, ``velocities``, squared radii ``r2``), compiled: the same rows and
+        interval bit for bit (:mod:`planning.kernels`)."""
+        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+        c, s = math.cos(yaw), math.sin(yaw)
+        v_ref = min(max(float(v), -self.v_max), self.v_max)
+        w = min(max(float(omega), -self.omega_max), self.omega_max)
+        code, u = _fk.disc_interval_1d(x, y, c, s, float(t), centers, velocities, r2, float(k),
+                                       v_ref, -self.v_max, self.v_max, FEAS_TOL, POINT_TOL)
+        return self._finish(self.qp.interval_result(code, u, len(r2)), w)
+
+    def _finish(self, res: FilterResult, w: float) -> tuple[float, float, QPStatus]:
         self.last = res
         if not res.status.ok:  # no admissible command keeps the CBF condition: brake
             return 0.0, w, res.status

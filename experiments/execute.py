@@ -42,12 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.lookahead import (
-    lookahead_point,
-    point_velocity_from_unicycle,
-    unicycle_from_point_velocity,
-)
+from control import mpc_kernel as _mk
 from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from control.mpc_kernel import constant_velocity_predictions, sample_reference
 from control.tracking import (
     PathReference,
     PointTracker,
@@ -56,9 +53,11 @@ from control.tracking import (
     UnicycleTracker,
 )
 from experiments.errors import RendererUnavailable, RunFailed
+from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 from planning.safety_filter import QPStatus
+from sim import clearance_kernel as _ck
 
 ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1.0),
               (0.5, 0.35, 0.2, 1.0), (0.85, 0.35, 0.6, 1.0), (0.1, 0.65, 0.7, 1.0)]
@@ -98,21 +97,29 @@ class MPCTracker:
     def __post_init__(self):
         self.dt = self.mpc.dt
         self.clock = TimeGovernor(self.dt, self.e_max)
-        self._k = self.dt * np.arange(self.mpc.N + 1)
+        self._path = (self.ref.t, np.ascontiguousarray(self.ref.x[:, :2]),
+                      np.ascontiguousarray(self.ref._dx[:, :2]))
 
     def reference(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference sub-nodes ``(N+1, 2)`` at ``tau + k dt`` and their inputs ``(N, 2)``."""
-        times = tau + self._k
-        pts = np.column_stack([np.interp(times, self.ref.t, self.ref.x[:, d]) for d in (0, 1)])
-        return pts, np.diff(pts, axis=0) / self.dt
+        N = self.mpc.N
+        pts, uref = np.empty((N + 1, 2)), np.empty((N, 2))
+        sample_reference(*self._path, float(tau), self.dt, pts, uref)
+        return pts, uref
 
-    def command(self, t: float, pose, discs):
-        p_l = lookahead_point(pose, self.lookahead)
+    def command(self, t: float, pose, centres, radii):
+        """``(v, omega, MPCResult)`` for the discs' predicted centres ``(M, N+1, 2)`` (of the
+        look-ahead point's disc set) and radii ``(M,)``."""
+        x, y, yaw = pose
+        l = self.lookahead
+        c, s = math.cos(yaw), math.sin(yaw)
+        px, py = x + l * c, y + l * s
         pts, uref = self.reference(self.clock.tau if self.governed else t)
-        self.clock.advance(float(np.hypot(*(pts[0] - p_l))))
-        res = self.mpc.solve(p_l, t, pts, uref, discs)
-        v, w = unicycle_from_point_velocity(pose[2], res.u0, self.lookahead)
-        return v, w, res
+        self.clock.advance(math.hypot(pts[0, 0] - px, pts[0, 1] - py))
+        res = self.mpc.solve_centres(np.array([px, py]), t, pts, uref, centres, radii)
+        u1, u2 = res.u0.tolist()
+        # unicycle_from_point_velocity, inlined
+        return c * u1 + s * u2, (-s * u1 + c * u2) / l, res
 
 
 def mpc_box(robot, spec, lookahead: float, u_max: float | None) -> float:
@@ -215,10 +222,6 @@ class _RobotDiscs:
             parts.append(predicted_discs(lp[cv], lpv[cv], self.mpc_r[i, cv], t0=t))
         return DiscUnion(parts)
 
-    def filter(self, i, t, xy, cvel):
-        o = self.others[i]
-        return predicted_discs(xy[o], cvel[o], self.filt_r[i, o], t0=t)
-
 
 def execute_mobile(scn, plans, od, opts, log) -> dict:
     """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs."""
@@ -260,10 +263,29 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         fb_filter = np.zeros(R, int)
         fb_brake = np.zeros(R, int)
         rdiscs = _RobotDiscs(scn, plans)
-        mpc_discs = [DiscUnion([ConstantVelocityDiscs.from_circles(
-            scn.circles(), inflate=p.spec.radius + l + scn.sim.mpc.margin)]) for p in plans]
-        filt_circles = [filt.barrier.discs for _, filt in ctrls]
+        # Predicted discs as arrays, filled for every robot by one compiled call per step
+        # (control.mpc_kernel.constant_velocity_predictions): the circles, then the other
+        # robots.  No disc-set objects per step.
+        circ = ConstantVelocityDiscs.from_circles(scn.circles())
+        Mc = len(circ.radii)
+        kdt = dt_ctrl * np.arange(N + 1)
+        others = np.array(rdiscs.others, dtype=np.int64).reshape(R, R - 1)
+        pred_C = np.empty((R, Mc + R - 1, N + 1, 2))
+        pred_fc0, pred_fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
+        lp, lpv = np.empty((R, 2)), np.empty((R, 2))
+        mpc_radii = [np.concatenate([circ.radii + p.spec.radius + l + scn.sim.mpc.margin,
+                                     rdiscs.mpc_r[i, rdiscs.others[i]]])
+                     for i, p in enumerate(plans)]
+        mpc_discs = [DiscUnion([ConstantVelocityDiscs(circ.centers, circ.velocities,
+                                                      mpc_radii[i][:Mc])]) for i in range(R)]
+        # The chassis filters: their circles (make_controllers) and the other robots.
+        filt_r2 = [np.concatenate([filt.barrier._r2, rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
+                   for i, (_, filt) in enumerate(ctrls)]
+        for _, filt in ctrls:  # the same circles as the predictions'
+            assert np.array_equal(filt.barrier.discs.centers, circ.centers)
+            assert np.array_equal(filt.barrier.discs.velocities, circ.velocities)
         k_filt = [filt.barrier.k for _, filt in ctrls]
+        cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
         stale: dict[int, np.ndarray | None] = {}
 
     video = None
@@ -294,6 +316,9 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             contacts_r += cr > 0
         return pl
 
+    _fk.warm_up()  # JIT compilation (or the cache load) stays out of the timed loop
+    _mk.warm_up()
+    _ck.warm_up()
     wall0 = time.perf_counter()
     unstable = None
     pl = record(0)
@@ -302,13 +327,10 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         for k in range(1, T):
             t = scene.data.time
             if use_mpc:
-                poses = np.array(pl).reshape(R, 3)
-                vel = np.array([scene.robot_velocity(i) for i in range(R)]).reshape(R, 2)
-                c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-                lp = poses[:, :2] + l * np.column_stack([c, s_])
-                lpv = np.array([point_velocity_from_unicycle(poses[i, 2], *vel[i], l)
-                                for i in range(R)]).reshape(R, 2)
-                cvel = vel[:, :1] * np.column_stack([c, s_])
+                constant_velocity_predictions(
+                    np.array(pl).reshape(R, 3), np.array(scene.robot_velocity_list()).reshape(R, 2),
+                    l, t, kdt, circ.centers, circ.velocities, others, pred_C, pred_fc0, pred_fv,
+                    lp, lpv)
                 fresh: dict[int, np.ndarray | None] = {}
             cmd_row = [(0.0, 0.0)] * R
             cmd_list.append(cmd_row)
@@ -318,9 +340,13 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     cmd_row[i] = scene.set_unicycle_command(i, 0.0, 0.0)
                     continue
                 if use_mpc:
-                    discs = DiscUnion([*mpc_discs[i].parts,
-                                       rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
-                    v, w, res = tracker.command(t, pl[i], discs)
+                    if cv_pred:
+                        centres, radii = pred_C[i], mpc_radii[i]
+                    else:
+                        discs = DiscUnion([*mpc_discs[i].parts,
+                                           rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
+                        centres, radii = tracker.mpc.predicted_centres(discs, t)
+                    v, w, res = tracker.command(t, pl[i], centres, radii)
                     solve_s[k - 1, i] = res.solve_time_s
                     horizon[k - 1, i] = res.X_pred
                     fresh[i] = res.X_pred
@@ -332,12 +358,11 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                         fb_filter[i] += 1
                     elif res.fallback_used == "brake":
                         fb_brake[i] += 1
-                    filt.barrier = DiscBarrier(
-                        DiscUnion([filt_circles[i], rdiscs.filter(i, t, poses[:, :2], cvel)]),
-                        k_filt[i])
+                    v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i], pred_fv[i],
+                                                     filt_r2[i], k_filt[i])
                 else:
                     v, w = tracker.command(t, pl[i])
-                v, w, status = filt.filter(t, pl[i], v, w)
+                    v, w, status = filt.filter(t, pl[i], v, w)
                 if status is QPStatus.SOLVED:
                     filter_active[i] += 1
                 elif not status.ok:

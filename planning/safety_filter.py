@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planning import kernels as _kernels
+
 FEAS_TOL = 1e-10  # slack allowed when testing whether u_ref already satisfies a row
 PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its row
 KKT_TOL = 1e-12  # relative round-off allowed in the two-input active-set closed form
@@ -333,6 +335,25 @@ class SafetyFilter:
             raise ValueError("solve_1d needs one input and closed_form=True")
         self.stats.calls += 1
         return self._interval_lists(None, w_ref, a, b)
+
+    def interval_result(self, code: int, w: float, n_rows: int) -> FilterResult:
+        """The result (and statistics) of a compiled :meth:`solve_1d`
+        (:func:`planning.kernels.disc_interval_1d`'s ``code`` and value)."""
+        if not (self.n == 1 and self.closed_form):
+            raise ValueError("interval_result needs one input and closed_form=True")
+        st = self.stats
+        st.calls += 1
+        if code == _kernels.SKIPPED:
+            st.skipped += 1
+            return FilterResult(np.array([w]), QPStatus.SKIPPED, 0)
+        if code == _kernels.INFEASIBLE:
+            st.infeasible += 1
+            self._last_u = None
+            return FilterResult(np.array([w]), QPStatus.INFEASIBLE, 0)
+        st.closed_form += 1
+        u = np.array([w])
+        self._last_u = u
+        return FilterResult(u, QPStatus.SOLVED, n_rows)
 
     def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:
         """The skip test and the one-row projection with Python floats, then the solver.

@@ -37,6 +37,7 @@ from control.lookahead import (  # noqa: E402
     wheel_speeds,
 )
 from planning.geometry import Circle  # noqa: E402
+from sim import clearance_kernel as _ck  # noqa: E402
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "assets"
 DIFFDRIVE_XML = ASSETS_DIR / "diffdrive" / "diffdrive.xml"
@@ -422,11 +423,17 @@ class MobileScene:
         kind[(rob[:, None] >= 0) & (rob[None, :] >= 0) & (rob[:, None] != rob[None, :])] = 2
         self._pair_kind = kind
         self._qadr_list = self._qadr.tolist()
+        self._vadr_list = self._vadr.tolist()
         self._geom_xpos = self.data.geom_xpos
         self._chassis_geoms = self.chassis_geom_ids.tolist()
         self._obst_geoms = self.obstacle_geom_ids.tolist()
-        self._rbound_robot = m.geom_rbound[self.chassis_geom_ids].tolist()
-        self._rbound_obst = m.geom_rbound[self.obstacle_geom_ids].tolist()
+        self._rbound_robot_arr = m.geom_rbound[self.chassis_geom_ids].copy()
+        self._rbound_obst_arr = m.geom_rbound[self.obstacle_geom_ids].copy()
+        self._rr_i_arr = np.array(iu[0], dtype=np.int64)
+        self._rr_k_arr = np.array(iu[1], dtype=np.int64)
+        M_ = self.n_obstacles
+        self._lb_bufs = (np.empty((R, M_)), np.empty((R, M_), np.int64),
+                         np.empty(len(self._rr_ik)), np.empty(len(self._rr_ik), np.int64))
         self._contact_screen = float(np.max(m.geom_margin, initial=0.0)) + 1e-3
         self._act_list = [tuple(a) for a in self._act.tolist()]
         self._wheel_geom = [(float(r.wheel_radius), float(r.track), float(r.max_wheel_speed))
@@ -466,8 +473,6 @@ class MobileScene:
         for i, spec in enumerate(self.robots):
             self._write_pose(i, spec.start_xy[0], spec.start_xy[1], spec.start_yaw)
         self._forward()
-        self._obst_xy_static = (None if self._moving or not self.n_obstacles else
-                                self.data.geom_xpos[self.obstacle_geom_ids, :2].tolist())
 
     def set_robot_pose(self, i: int, x: float, y: float, yaw: float) -> None:
         """Teleport robot ``i`` to ``(x, y, yaw)`` on the floor, at rest, and recompute."""
@@ -546,13 +551,24 @@ class MobileScene:
 
     def robot_velocity(self, i: int) -> tuple[float, float]:
         """Measured ``(v [m/s], omega [rad/s])``: speed along the heading and world yaw rate."""
-        q, v = self._qadr[i], self._vadr[i]
-        rot = np.empty(9)
-        mujoco.mju_quat2Mat(rot, self.data.qpos[q + 3 : q + 7])
-        rot = rot.reshape(3, 3)
-        lin = self.data.qvel[v : v + 3]  # world frame
-        ang = rot @ self.data.qvel[v + 3 : v + 6]  # body frame -> world frame
-        return float(lin @ rot[:, 0]), float(ang[2])
+        return self.robot_velocity_list()[i]
+
+    def robot_velocity_list(self) -> list[tuple[float, float]]:
+        """:meth:`robot_velocity` of every robot, as Python floats.
+
+        The free joint's linear velocity is in the world frame, its angular velocity in the
+        body frame; with ``R`` the body rotation (``mju_quat2Mat``'s formula),
+        ``v = lin . R e_x`` and ``omega = (R omega_body)_z``.
+        """
+        q, qv = self._qpos.tolist(), self._qvel.tolist()
+        out = []
+        for a, b in zip(self._qadr_list, self._vadr_list, strict=True):
+            w, x, y, z = q[a + 3 : a + 7]
+            vx, vy, vz, wx, wy, wz = qv[b : b + 6]
+            r00, r10, r20 = w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)
+            r21, r22 = 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z
+            out.append((vx * r00 + vy * r10 + vz * r20, r20 * wx + r21 * wy + r22 * wz))
+        return out
 
     def robot_poses(self) -> np.ndarray:
         """``(R, 3)`` array of :meth:`robot_pose`."""
@@ -629,37 +645,31 @@ class MobileScene:
         control period.
         """
         m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
-        hypot = math.hypot
-        xp = self._geom_xpos
-        P = [(xp[g, 0], xp[g, 1]) for g in self._chassis_geoms]
-        rb_r = self._rbound_robot
-        to_obst = []
+        R = self.n_robots
+        lb_o, order_o, lb_rr, order_rr = self._lb_bufs
+        _ck.pair_lower_bounds(self._geom_xpos, self.chassis_geom_ids, self._rbound_robot_arr,
+                              self.obstacle_geom_ids, self._rbound_obst_arr, self._rr_i_arr,
+                              self._rr_k_arr, lb_o, order_o, lb_rr, order_rr)
+        cg = self._chassis_geoms
+        to_obst = [math.inf] * R
         if self.n_obstacles:
-            # Static obstacles: their geom centres never change (read once, at reset).
-            O = self._obst_xy_static or xp[self.obstacle_geom_ids, :2].tolist()
-            rb_o, g_o = self._rbound_obst, self._obst_geoms
-            for (px, py), ri, gi in zip(P, rb_r, self._chassis_geoms, strict=True):
-                px, py = float(px), float(py)
-                lb = [hypot(px - ox, py - oy) - ri - ro for (ox, oy), ro in zip(O, rb_o, strict=True)]
-                j0 = lb.index(min(lb))
-                best = dist(m, d, gi, g_o[j0], dmax, None)
-                for j, bound in enumerate(lb):
-                    if bound < best and j != j0:  # this pair may be closer: measure it
-                        c = dist(m, d, gi, g_o[j], dmax, None)
-                        if c < best:
-                            best = c
-                to_obst.append(best)
-        else:
-            to_obst = [math.inf] * self.n_robots
-        to_robot = [math.inf] * self.n_robots
+            g_o = self._obst_geoms
+            for i, (row, lbs) in enumerate(zip(order_o.tolist(), lb_o.tolist(), strict=True)):
+                gi = cg[i]
+                best = dist(m, d, gi, g_o[row[0]], dmax, None)
+                for j in row[1:]:
+                    if lbs[j] >= best:  # sorted: no later pair can be closer
+                        break
+                    c = dist(m, d, gi, g_o[j], dmax, None)
+                    if c < best:
+                        best = c
+                to_obst[i] = best
+        to_robot = [math.inf] * R
         if self._rr_ik:
-            lbs = sorted(
-                (hypot(P[i][0] - P[k][0], P[i][1] - P[k][1]) - rb_r[i] - rb_r[k], i, k)
-                for i, k in self._rr_ik
-            )
-            cg = self._chassis_geoms
-            for lb, i, k in lbs:
-                if lb >= to_robot[i] and lb >= to_robot[k]:
+            lbs, ik = lb_rr.tolist(), self._rr_ik
+            for p in order_rr.tolist():
+                i, k = ik[p]
+                if lbs[p] >= to_robot[i] and lbs[p] >= to_robot[k]:
                     continue
                 c = dist(m, d, cg[i], cg[k], dmax, None)
                 if c < to_robot[i]:

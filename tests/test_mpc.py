@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 N = 3
 
@@ -413,9 +413,9 @@ def test_bad_inputs_rejected():
         mpc.solve([0, np.nan], 0.0, np.zeros((N + 1, 2)), np.zeros((N, 2)))
 
 
-def test_all_far_check_implies_the_exclusion_test():
-    """The float pre-check (_all_far) only says "all far" when far_mask excludes every disc,
-    and then the solution equals the one without exclusion, shortcut or row dropping."""
+def test_all_far_solution_equals_the_unreduced_one():
+    """When far_mask excludes every disc, the solution equals the one without exclusion,
+    shortcut or row dropping (moving discs, state bounds)."""
     rng = np.random.default_rng(21)
     dt = 0.02
     kw = dict(dt=dt, horizon=N, u_max=0.5, gamma=0.1,
@@ -434,7 +434,7 @@ def test_all_far_check_implies_the_exclusion_test():
         mpc = CBFMPC(**kw)
         times = t0 + dt * np.arange(N + 1)
         C = np.swapaxes(discs.state_batch(times)[0], 0, 1)
-        if mpc._all_far(p0, t0, discs):
+        if mpc.far_mask(p0, C, discs.radii).all():
             n_far += 1
             assert mpc.far_mask(p0, C, discs.radii).all()
             if h_values(p0, discs, t0).min() > 0 and np.all((p0 > -2) & (p0 < 8)):
@@ -448,6 +448,3 @@ def test_all_far_check_implies_the_exclusion_test():
         else:
             n_not += 1
     assert n_far >= 100 and n_not >= 20, (n_far, n_not)
-    # other disc kinds are never pre-excluded
-    path = PathDiscs([(np.array([0.0, 1.0]), np.array([[50.0, 50.0], [51.0, 50.0]]))], [0.3])
-    assert not CBFMPC(**kw)._all_far(np.zeros(2), 0.0, path)

@@ -1,0 +1,338 @@
+"""Compiled inner step of :class:`control.mpc.CBFMPC` (numba).
+
+One call does everything of an MPC step that comes before a solver: the linear cost
+term, the exact exclusion of far discs, the linearised DCBF rows of the others
+(unit-normalised, exactly inactive rows dropped, exact infeasibility), the state-bound
+rows, and the unconstrained minimiser with its feasibility test.  The mathematics and
+every test are those documented in :mod:`control.mpc`; the numpy methods there
+(:meth:`~control.mpc.CBFMPC.far_mask`, :meth:`~control.mpc.CBFMPC.linearised_rows`,
+:meth:`~control.mpc.CBFMPC.disc_rows`) are the reference this kernel is tested against
+(``tests/test_mpc_kernel.py``).
+
+Why compiled: per robot and control step these are ~40 small array operations on
+problems of 6 variables and a few rows; in numpy each costs ~1 us of call overhead,
+which made the four-robot closed loop spend ~0.1 ms per robot-step before any solver
+ran.  Plain loops (no ``fastmath``) keep IEEE semantics; sums run in index order.
+
+Pure computation, no I/O.  ``cache=True`` keeps the compiled code in ``__pycache__``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
+
+# codes returned by mpc_prepare
+SHORTCUT = 0  # the unconstrained minimiser is feasible: U_out is the solution
+NEEDS_QP = 1  # rows in A_out[:m], lo_out[:m], up_out[:m]; cost term in g_out
+IMPOSSIBLE = 2  # a row (or bound) no admissible input satisfies
+NON_FINITE = 3  # p0 or the reference is not finite
+
+
+@njit(cache=True)
+def far_flags(p0x, p0y, Cc, radii, gamma, s, N, far):
+    """``far[j]``: disc ``j`` passes the exclusion test (``CBFMPC.far_mask``)."""
+    g = gamma
+    for j in range(Cc.shape[0]):
+        r2 = radii[j] * radii[j]
+        ok = True
+        for k in range(N):
+            dx, dy = Cc[j, k, 0] - p0x, Cc[j, k, 1] - p0y
+            dmin = math.sqrt(dx * dx + dy * dy) - s * k
+            mx, my = Cc[j, k + 1, 0] - Cc[j, k, 0], Cc[j, k + 1, 1] - Cc[j, k, 1]
+            w = s + math.sqrt(mx * mx + my * my)
+            e = 2.0 * s * (k + 1)
+            dstar = (w + math.sqrt((1 - g) * w * w + g * g * r2 + g * e * e)) / g
+            if not dmin >= dstar:
+                ok = False
+                break
+        far[j] = ok
+
+
+@njit(cache=True)
+def rollout_into(p0x, p0y, U, dt, X):
+    """``X[0] = p0``, ``X[k+1] = p0 + sum_{i<=k} dt u_i`` (``CBFMPC.rollout``'s order)."""
+    X[0, 0], X[0, 1] = p0x, p0y
+    sx = sy = 0.0
+    for k in range(U.shape[0]):
+        sx += U[k, 0] * dt
+        sy += U[k, 1] * dt
+        X[k + 1, 0] = sx + p0x
+        X[k + 1, 1] = sy + p0y
+
+
+@njit(cache=True)
+def _disc_rows_into(p0x, p0y, Cc, radii, keep, Xbar, dt, gamma, N, ub, drop_inactive,
+                    A_out, b_out):
+    """Normalised rows of the kept discs into ``A_out``/``b_out``; returns (m, impossible)."""
+    n = 2 * N
+    g1 = 1.0 - gamma
+    D = np.empty((N + 1, 2))
+    Y = np.empty((N + 1, 2))
+    lp0 = np.empty(N + 1)
+    row = np.empty(n)
+    m = 0
+    for j in range(Cc.shape[0]):
+        if not keep[j]:
+            continue
+        rj = radii[j]
+        for k in range(N + 1):
+            yx, yy = (p0x, p0y) if k == 0 else (Xbar[k, 0], Xbar[k, 1])
+            dx, dy = yx - Cc[j, k, 0], yy - Cc[j, k, 1]
+            if k >= 1:
+                dist = math.sqrt(dx * dx + dy * dy)
+                if dist < rj:  # inside: linearise on the boundary, radially
+                    if dist < 1e-12:
+                        ax, ay = p0x - Cc[j, k, 0], p0y - Cc[j, k, 1]
+                        if math.sqrt(ax * ax + ay * ay) > 1e-12:
+                            dx, dy = ax, ay
+                        else:
+                            dx, dy = 1.0, 0.0
+                        dist = math.sqrt(dx * dx + dy * dy)
+                    f = rj / dist
+                    dx, dy = dx * f, dy * f
+                    yx, yy = Cc[j, k, 0] + dx, Cc[j, k, 1] + dy
+            D[k, 0], D[k, 1] = dx, dy
+            Y[k, 0], Y[k, 1] = yx, yy
+        for k in range(N + 1):
+            gx, gy = 2.0 * D[k, 0], 2.0 * D[k, 1]
+            lp0[k] = ((D[k, 0] * D[k, 0] + D[k, 1] * D[k, 1]) - rj * rj
+                      + (gx * (p0x - Y[k, 0]) + gy * (p0y - Y[k, 1])))
+        for k in range(N):
+            # row (j, k): l_{k+1}(x_{k+1}) - (1 - gamma) l_k(x_k) >= 0 in U
+            gnx, gny = 2.0 * D[k + 1, 0], 2.0 * D[k + 1, 1]
+            gkx, gky = g1 * (2.0 * D[k, 0]), g1 * (2.0 * D[k, 1])
+            for i in range(N):
+                if i < k:
+                    row[2 * i] = dt * (gnx - gkx)
+                    row[2 * i + 1] = dt * (gny - gky)
+                elif i == k:
+                    row[2 * i] = dt * gnx
+                    row[2 * i + 1] = dt * gny
+                else:
+                    row[2 * i] = 0.0
+                    row[2 * i + 1] = 0.0
+            bk = g1 * lp0[k] - lp0[k + 1]
+            sq = 0.0
+            for q in range(n):
+                sq += row[q] * row[q]
+            norm = math.sqrt(sq)
+            if norm < 1e-12:
+                if bk > 0:
+                    return m, True
+                continue
+            bk = bk / norm
+            spread = 0.0
+            for q in range(n):
+                row[q] = row[q] / norm
+                spread += abs(row[q]) * ub[q]
+            if drop_inactive:
+                if spread < bk:
+                    return m, True
+                if not -spread < bk:
+                    continue
+            for q in range(n):
+                A_out[m, q] = row[q]
+            b_out[m] = bk
+            m += 1
+    return m, False
+
+
+@njit(cache=True)
+def mpc_prepare(p0, ref_points, ref_inputs, Cc, radii, prev_U, warm, Gx, Gu, Hinv, ub, gamma,
+                dt, s, bounds, state_lo, state_hi, reach, S, exclude_far, drop_inactive,
+                shortcut, tol, A_out, lo_out, up_out, g_out, U_out, Xbar):
+    """One MPC step up to the solver (module docstring).
+
+    Returns ``(code, m, n_used)``: :data:`SHORTCUT`, :data:`NEEDS_QP`,
+    :data:`IMPOSSIBLE` or :data:`NON_FINITE` (``p0`` or the reference);  ``m`` rows
+    written; ``n_used`` discs whose rows were built.  The linearisation inputs are
+    ``prev_U`` shifted by one step (last repeated) when ``warm``, else the reference
+    inputs, clipped to the box; ``Xbar`` receives their roll-out when some disc is kept.
+    """
+    N = ref_inputs.shape[0]
+    n = 2 * N
+    p0x, p0y = p0[0], p0[1]
+    total = p0x + p0y
+    for k in range(N + 1):
+        total += ref_points[k, 0] + ref_points[k, 1]
+    for k in range(N):
+        total += ref_inputs[k, 0] + ref_inputs[k, 1]
+    if not math.isfinite(total):
+        ok = math.isfinite(p0x) and math.isfinite(p0y)
+        for k in range(N + 1):
+            ok = ok and math.isfinite(ref_points[k, 0]) and math.isfinite(ref_points[k, 1])
+        for k in range(N):
+            ok = ok and math.isfinite(ref_inputs[k, 0]) and math.isfinite(ref_inputs[k, 1])
+        if not ok:
+            return NON_FINITE, 0, 0
+    Ubar = np.empty((N, 2))
+    for k in range(N):
+        src = prev_U[min(k + 1, N - 1)] if warm else ref_inputs[k]
+        Ubar[k, 0], Ubar[k, 1] = src[0], src[1]
+    # g = Gx (1 p0 - Xref) - Gu Uref
+    dx = np.empty(n)
+    for k in range(N):
+        dx[2 * k] = p0x - ref_points[k + 1, 0]
+        dx[2 * k + 1] = p0y - ref_points[k + 1, 1]
+    for a in range(n):
+        acc = 0.0
+        for q in range(n):
+            acc += Gx[a, q] * dx[q]
+        acc2 = 0.0
+        for k in range(N):
+            acc2 += Gu[a, 2 * k] * ref_inputs[k, 0]
+            acc2 += Gu[a, 2 * k + 1] * ref_inputs[k, 1]
+        g_out[a] = acc - acc2
+
+    M = Cc.shape[0]
+    m = 0
+    n_used = 0
+    impossible = False
+    if M:
+        keep = np.ones(M, dtype=np.bool_)
+        if exclude_far:
+            far = np.empty(M, dtype=np.bool_)
+            far_flags(p0x, p0y, Cc, radii, gamma, s, N, far)
+            for j in range(M):
+                keep[j] = not far[j]
+        for j in range(M):
+            if keep[j]:
+                n_used += 1
+        if n_used:
+            for k in range(N):
+                for q in range(2):
+                    Ubar[k, q] = min(max(Ubar[k, q], -ub[q]), ub[q])
+            rollout_into(p0x, p0y, Ubar, dt, Xbar)
+            m, impossible = _disc_rows_into(p0x, p0y, Cc, radii, keep, Xbar, dt, gamma, N,
+                                            ub, drop_inactive, A_out, lo_out)
+            for r in range(m):
+                up_out[r] = INF_ROW
+    if bounds and not impossible:
+        inside = True
+        for i in range(2):
+            x, r = p0[i], reach[n - 2 + i]
+            if not (state_lo[i] - x <= -r and r <= state_hi[i] - x):
+                inside = False
+        if not inside:
+            for a in range(n):
+                slo, shi, r = state_lo[a % 2] - p0[a % 2], state_hi[a % 2] - p0[a % 2], reach[a]
+                if r < slo or -r > shi:
+                    impossible = True
+                if -r < slo or r > shi:
+                    for q in range(n):
+                        A_out[m, q] = S[a, q]
+                    lo_out[m], up_out[m] = slo, shi
+                    m += 1
+    if impossible:
+        return IMPOSSIBLE, 0, n_used
+    if shortcut:
+        ok = True
+        for a in range(n):
+            acc = 0.0
+            for q in range(n):
+                acc += Hinv[a, q] * g_out[q]
+            U_out[a] = -acc
+            if not abs(U_out[a]) <= ub[a] + tol:
+                ok = False
+        if ok:
+            for r in range(m):
+                cu = 0.0
+                for q in range(n):
+                    cu += A_out[r, q] * U_out[q]
+                if not (cu >= lo_out[r] - tol and cu <= up_out[r] + tol):
+                    ok = False
+                    break
+        if ok:
+            for a in range(n):
+                U_out[a] = min(max(U_out[a], -ub[a]), ub[a])
+            return SHORTCUT, m, n_used
+    return NEEDS_QP, m, n_used
+
+
+@njit(cache=True)
+def sample_reference(tk, xk, dxk, tau, dt, pts, uref):
+    """``pts[k] = path(tau + k dt)`` (first two components), ``uref[k] = (pts[k+1] -
+    pts[k]) / dt``: :meth:`control.tracking.PathReference.state`'s arithmetic (segment by
+    ``bisect_right``, time clamped to the path, ``x_k + (t - t_k) dx_k``)."""
+    n_seg = dxk.shape[0]
+    for k in range(pts.shape[0]):
+        t = tau + k * dt
+        j = np.searchsorted(tk, t, side="right") - 1
+        j = min(max(j, 0), n_seg - 1)
+        tc = min(max(t, tk[0]), tk[-1])
+        h = tc - tk[j]
+        pts[k, 0] = xk[j, 0] + h * dxk[j, 0]
+        pts[k, 1] = xk[j, 1] + h * dxk[j, 1]
+    for k in range(uref.shape[0]):
+        uref[k, 0] = (pts[k + 1, 0] - pts[k, 0]) / dt
+        uref[k, 1] = (pts[k + 1, 1] - pts[k, 1]) / dt
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, outside any timed loop."""
+    N, n = 1, 2
+    z2, e = np.zeros((N + 1, 2)), np.eye(n)
+    Cc, r = np.full((1, N + 1, 2), 1.0), np.array([0.5])
+    A, lo, up = np.empty((N + n, n)), np.empty(N + n), np.empty(N + n)
+    mpc_prepare(np.zeros(2), z2, np.zeros((N, 2)), Cc, r, np.zeros((N, 2)), False, e, e, e,
+                np.ones(n), 0.1, 0.02, 0.03, True, -np.ones(2), np.ones(2), np.ones(n), e,
+                True, True, True, 0.0, A, lo, up, np.empty(n), np.empty(n), np.empty((N + 1, 2)))
+    sample_reference(np.array([0.0, 1.0]), z2, np.zeros((1, 2)), 0.0, 0.02, z2.copy(),
+                     np.empty((N, 2)))
+    R, K = 2, N + 1
+    constant_velocity_predictions(
+        np.zeros((R, 3)), np.zeros((R, 2)), 0.05, 0.0, np.zeros(K), np.zeros((1, 2)),
+        np.zeros((1, 2)), np.array([[1], [0]]), np.empty((R, 2, K, 2)), np.empty((R, 2, 2)),
+        np.empty((R, 2, 2)), np.empty((R, 2)), np.empty((R, 2)))
+
+
+@njit(cache=True)
+def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others,
+                                  centres_out, fc0_out, fv_out, lp_out, lpv_out):
+    """Per robot ``i``, the disc predictions of the multi-robot closed loop, in one call.
+
+    ``poses (R, 3)`` chassis ``(x, y, yaw)``, ``vel (R, 2)`` measured ``(v, omega)``,
+    ``l`` the look-ahead distance, ``kdt (N+1,)`` the horizon offsets ``k dt``, circles
+    ``c(t) = circ_c0 + circ_v t``, ``others (R, R-1)`` the other robots of each robot.
+
+    * ``lp_out``/``lpv_out (R, 2)``: look-ahead points ``p + l e`` and their velocities
+      ``v e + l omega n`` (``control.lookahead.point_velocity_from_unicycle``).
+    * ``centres_out (R, Mc + R - 1, N+1, 2)``: for robot ``i``'s MPC, the circles at
+      ``t + k dt`` then the other robots' look-ahead points at constant velocity,
+      ``lp_j + lpv_j k dt``.
+    * ``fc0_out``/``fv_out (R, Mc + R - 1, 2)``: for robot ``i``'s chassis filter, the
+      same discs as :class:`~planning.obstacles.ConstantVelocityDiscs` (centre at
+      ``t = 0``, velocity): the circles, then the other robots' chassis at their
+      measured velocity ``v e`` (centre ``p - v e t``).
+    """
+    R = poses.shape[0]
+    Mc = circ_c0.shape[0]
+    K = kdt.shape[0]
+    cvx, cvy = np.empty(R), np.empty(R)
+    for i in range(R):
+        c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
+        v, w = vel[i, 0], vel[i, 1]
+        lp_out[i, 0], lp_out[i, 1] = poses[i, 0] + l * c, poses[i, 1] + l * s
+        lpv_out[i, 0], lpv_out[i, 1] = v * c - (l * w) * s, v * s + (l * w) * c
+        cvx[i], cvy[i] = v * c, v * s
+    for i in range(R):
+        for j in range(Mc):
+            for k in range(K):
+                tk = t + kdt[k]
+                centres_out[i, j, k, 0] = circ_c0[j, 0] + circ_v[j, 0] * tk
+                centres_out[i, j, k, 1] = circ_c0[j, 1] + circ_v[j, 1] * tk
+            fc0_out[i, j, 0], fc0_out[i, j, 1] = circ_c0[j, 0], circ_c0[j, 1]
+            fv_out[i, j, 0], fv_out[i, j, 1] = circ_v[j, 0], circ_v[j, 1]
+        for q in range(others.shape[1]):
+            o = others[i, q]
+            for k in range(K):
+                centres_out[i, Mc + q, k, 0] = lp_out[o, 0] + lpv_out[o, 0] * kdt[k]
+                centres_out[i, Mc + q, k, 1] = lp_out[o, 1] + lpv_out[o, 1] * kdt[k]
+            fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
+            fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
+            fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]

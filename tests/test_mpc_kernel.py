@@ -1,0 +1,145 @@
+"""The compiled MPC step (control/mpc_kernel.py) against the numpy reference in CBFMPC."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control import mpc_kernel as K
+from control.mpc import CBFMPC, MPCStatus
+from planning.obstacles import ConstantVelocityDiscs, PathDiscs
+
+N = 3
+DT = 0.02
+
+
+def random_instance(rng, mpc, t0):
+    m = int(rng.integers(1, 10))
+    discs = ConstantVelocityDiscs(rng.uniform(-2, 8, (m, 2)), rng.uniform(-0.2, 0.2, (m, 2)),
+                                  rng.uniform(0.2, 0.7, m))
+    # mostly just outside some disc (rows built), sometimes anywhere (inside points too)
+    # or near the workspace bounds (state-bound rows)
+    j = int(rng.integers(m))
+    c = discs.state_batch(np.array([t0]))[0][0, j]
+    u = rng.random()
+    if u < 0.6:
+        a = rng.uniform(0, 2 * np.pi)
+        p0 = c + (discs.radii[j] + rng.uniform(0.005, 0.4)) * np.array([np.cos(a), np.sin(a)])
+    elif u < 0.7:
+        p0 = rng.uniform(-2.5, 8.5, 2)
+    elif u < 0.8:  # inside, near the rim
+        p0 = c + rng.uniform(0.8, 1.0) * discs.radii[j] * np.array([1.0, 0.0])
+    else:
+        p0 = np.array([rng.choice([-2.0, 8.0]) + rng.uniform(-0.03, 0.03), rng.uniform(-2, 8)])
+        p0 = p0[::-1].copy() if rng.random() < 0.5 else p0
+    Cc, radii = mpc.predicted_centres(discs, t0)
+    U = rng.normal(0, 0.4, (N, 2))
+    return discs, p0, Cc, radii, U
+
+
+def test_far_flags_equal_far_mask_bit_for_bit():
+    rng = np.random.default_rng(5)
+    mpc = CBFMPC(dt=DT, u_max=0.5, gamma=0.1)
+    n_far = n_near = 0
+    for _ in range(500):
+        t0 = float(rng.uniform(0, 20))
+        _, p0, Cc, radii, _ = random_instance(rng, mpc, t0)
+        ref = mpc.far_mask(p0, Cc, radii)
+        got = np.empty(len(radii), dtype=bool)
+        K.far_flags(float(p0[0]), float(p0[1]), Cc, radii, mpc.gamma, mpc._step, N, got)
+        np.testing.assert_array_equal(got, ref)
+        n_far += int(ref.sum())
+        n_near += int((~ref).sum())
+    assert n_far > 200 and n_near > 200
+
+
+@pytest.mark.parametrize("drop_inactive", [True, False])
+def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
+    """Rows, disc counts and the exact infeasibility verdict of mpc_prepare are those of
+    CBFMPC.disc_rows (numpy) plus the state-bound reduction, up to round-off."""
+    rng = np.random.default_rng(7)
+    lo, hi = np.array([-2.0, -2.0]), np.array([8.0, 8.0])
+    mpc = CBFMPC(dt=DT, u_max=0.5, gamma=0.1, state_lo=lo, state_hi=hi,
+                 drop_inactive=drop_inactive, shortcut=False)
+    n = 2 * N
+    counts = {"rows": 0, "impossible": 0, "bounds": 0, "inside": 0}
+    for _ in range(600):
+        t0 = float(rng.uniform(0, 20))
+        _, p0, Cc, radii, U = random_instance(rng, mpc, t0)
+        Ubar = np.clip(U, -mpc.u_max, mpc.u_max)
+        Xbar = mpc.rollout(p0, Ubar)
+        A_ref, b_ref, n_ref, imp_ref = mpc.disc_rows(p0, Cc, radii, Xbar)
+        # state-bound reduction (module docstring of control.mpc)
+        slo, shi = np.tile(lo - p0, N), np.tile(hi - p0, N)
+        reach = mpc._reach
+        if not imp_ref:
+            imp_ref = bool(np.any(reach < slo) or np.any(-reach > shi))
+        keep = (-reach < slo) | (reach > shi)
+        pts = p0 + np.cumsum(np.tile([0.1, 0.0], (N + 1, 1)), axis=0)
+        A = np.empty((len(radii) * N + n, n))
+        lo_o, up_o = np.empty(len(A)), np.empty(len(A))
+        g, Uu, Xb = np.empty(n), np.empty(n), np.empty((N + 1, 2))
+        code, m, n_used = K.mpc_prepare(
+            p0, pts, U.copy(), Cc, radii, U.copy(), False, mpc._Gx, mpc._Gu, mpc._Hinv, mpc._ub,
+            mpc.gamma, DT, mpc._step, True, lo, hi, reach, mpc._S, True, drop_inactive,
+            False, 0.0, A, lo_o, up_o, g, Uu, Xb)
+        assert n_used == n_ref
+        if imp_ref:
+            assert code == K.IMPOSSIBLE and m == 0
+            counts["impossible"] += 1
+            continue
+        assert code == K.NEEDS_QP
+        nb = int(keep.sum())
+        assert m == len(b_ref) + nb
+        np.testing.assert_allclose(A[: len(b_ref)], A_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(lo_o[: len(b_ref)], b_ref, rtol=1e-12, atol=1e-12)
+        assert np.all(up_o[: len(b_ref)] == K.INF_ROW)
+        np.testing.assert_array_equal(A[len(b_ref): m], mpc._S[keep])
+        np.testing.assert_allclose(lo_o[len(b_ref): m], slo[keep], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(up_o[len(b_ref): m], shi[keep], rtol=0, atol=1e-15)
+        # the cost term
+        g_ref = mpc._Gx @ (np.tile(p0, N) - pts[1:].reshape(-1)) - mpc._Gu @ U.reshape(-1)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-13, atol=1e-13)
+        counts["rows"] += len(b_ref) > 0
+        counts["bounds"] += nb > 0
+        counts["inside"] += bool(np.any(np.linalg.norm(Xbar[None, 1:] - Cc[:, 1:], axis=2)
+                                        < radii[:, None]))
+    assert counts["rows"] > 150 and counts["impossible"] > 0 and counts["bounds"] > 20, counts
+    assert counts["inside"] > 10, counts
+
+
+def test_solve_equals_a_reference_qp_on_random_instances():
+    """CBFMPC.solve (kernel + solver) against the QP built from the numpy rows, solved by
+    DAQP without shortcut: same status, same inputs."""
+    rng = np.random.default_rng(11)
+    lo, hi = np.array([-2.0, -2.0]), np.array([8.0, 8.0])
+    kw = dict(dt=DT, u_max=0.5, gamma=0.1, state_lo=lo, state_hi=hi)
+    n_qp = n_short = 0
+    for _ in range(300):
+        t0 = float(rng.uniform(0, 20))
+        discs, p0, Cc, radii, _ = random_instance(rng, CBFMPC(**kw), t0)
+        pts = p0 + np.cumsum(np.tile(rng.normal(0, 0.01, 2), (N + 1, 1)), axis=0)
+        us = np.diff(pts, axis=0) / DT
+        fast = CBFMPC(**kw)
+        ref = CBFMPC(**kw, backend="daqp", shortcut=False, exclude_far=False,
+                     drop_inactive=False)
+        r1, r2 = fast.solve(p0, t0, pts, us, discs), ref.solve(p0, t0, pts, us, discs)
+        assert r1.status == r2.status
+        if r1.status is MPCStatus.SOLVED:
+            np.testing.assert_allclose(r1.U, r2.U, atol=2e-6, rtol=0)
+            n_qp += r1.solver != "unconstrained"
+            n_short += r1.solver == "unconstrained"
+        np.testing.assert_allclose(r1.X_pred, fast.rollout(p0, r1.U), rtol=0, atol=0)
+    assert n_qp > 30 and n_short > 30, (n_qp, n_short)
+
+
+def test_path_discs_go_through_the_same_kernel():
+    mpc = CBFMPC(dt=DT, u_max=0.5)
+    path = PathDiscs([(np.array([0.0, 1.0]), np.array([[0.6, 0.0], [0.6, 1.0]]))], [0.3])
+    Cc, radii = mpc.predicted_centres(path, 0.0)
+    np.testing.assert_allclose(Cc[0, :, 1], DT * np.arange(N + 1))
+    pts = np.column_stack([0.5 * DT * np.arange(N + 1), np.zeros(N + 1)])
+    res = mpc.solve([0.0, 0.0], 0.0, pts, np.tile([0.5, 0.0], (N, 1)), path)
+    assert res.n_discs == 1 and res.n_discs_used == 1 and res.status is MPCStatus.SOLVED
+    with pytest.raises(ValueError, match="centres"):
+        mpc.solve_centres([0.0, 0.0], 0.0, pts, np.zeros((N, 2)), np.zeros((2, N, 2)), [0.3, 0.3])
