@@ -54,13 +54,13 @@ def main(argv=None) -> int:
         phys.append(sim_t / (time.perf_counter() - t0))
         scene.reset()
         overlays = _static_overlays(plans)
-        with FrameRenderer(scene.model, 320, 240) as r:
-            r.render(scene.data, overlays)
+        with FrameRenderer(scene.render_model, 320, 240) as r:
+            r.render(scene.render_data(), overlays)
             n = 60
             t0 = time.perf_counter()
             for _ in range(n):
                 scene.step(10)
-                r.render(scene.data, overlays)
+                r.render(scene.render_data(), overlays)
             fps.append(n / (time.perf_counter() - t0))
     print(f"scenario {scn.name}, {len(rtf)} executed seeds, {os.cpu_count()} CPUs")
     print(f"closed loop without rendering: real-time factor median {np.median(rtf):.0f}x "

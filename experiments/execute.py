@@ -385,7 +385,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             if video is not None:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
-                video.capture(scene.data, static + _trails(xy[: k + 1]) + extra)
+                video.capture(scene.render_data(), static + _trails(xy[: k + 1]) + extra)
                 render_s += time.perf_counter() - r0
             if not waiting:
                 break
@@ -525,7 +525,7 @@ def _open_video(od, scene, scn, plans):
 
     try:
         ensure_gl()
-        video = VideoWriter(od.path("video.mp4"), scene.model, width=scn.sim.video_width,
+        video = VideoWriter(od.path("video.mp4"), scene.render_model, width=scn.sim.video_width,
                             height=scn.sim.video_height)
         video.__enter__()
     except RenderingUnavailable as err:

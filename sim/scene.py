@@ -344,8 +344,23 @@ def build_mobile_scene(
         frame.quat = _yaw_quat(spec.start_yaw)
         frame.add("freejoint")
 
-    model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
-    return MobileScene(model, robots, obstacles, (xmin, xmax, ymin, ymax), goals)
+    xml, assets = root.to_xml_string(), root.get_assets()
+    render_model = mujoco.MjModel.from_xml_string(xml, assets)
+    return MobileScene(physics_model(xml, assets), robots, obstacles, (xmin, xmax, ymin, ymax),
+                       goals, render_model=render_model)
+
+
+def physics_model(xml: str, assets: dict | None = None) -> mujoco.MjModel:
+    """The scene without its visual-only geoms (``contype = conaffinity = 0``): what is
+    stepped.  They have no mass (``density = 0``) and never collide, so the motion is the
+    same bit for bit (``tests/test_sim_scene.py``), while every physics step skips their
+    kinematics (~5 % of a step here); the full model is kept for rendering
+    (:meth:`MobileScene.render_data`)."""
+    spec = mujoco.MjSpec.from_string(xml, assets=assets or {})
+    for geom in list(spec.geoms):
+        if geom.contype == 0 and geom.conaffinity == 0:
+            spec.delete(geom)
+    return spec.compile()
 
 
 class MobileScene:
@@ -364,9 +379,13 @@ class MobileScene:
         obstacles: Sequence[Circle],
         bounds: tuple[float, float, float, float],
         goals: Sequence[tuple[np.ndarray, float]] = (),
+        render_model: mujoco.MjModel | None = None,
     ) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
+        # What videos draw: the full model (visual geoms too) posed like ``data``.
+        self.render_model = model if render_model is None else render_model
+        self._render_data = None
         self.robots = tuple(robots)
         self.obstacles = tuple(obstacles)
         self.bounds = tuple(bounds)
@@ -602,6 +621,26 @@ class MobileScene:
         the contact pipeline.  ``tests/test_sim_scene.py`` checks it on random poses.
         """
         return self._contact_screen
+
+    def render_data(self) -> mujoco.MjData:
+        """Data of :attr:`render_model` posed as the simulation now (for the renderer).
+
+        Both models have the same bodies and joints (the physics model only lacks the
+        visual geoms), so ``qpos``, the mocap poses and the time carry over.
+        """
+        if self.render_model is self.model:
+            return self.data
+        if self._render_data is None:
+            self._render_data = mujoco.MjData(self.render_model)
+        rd, d = self._render_data, self.data
+        rd.time = d.time
+        rd.qpos[:] = d.qpos
+        rd.qvel[:] = d.qvel
+        rd.mocap_pos[:] = d.mocap_pos
+        rd.mocap_quat[:] = d.mocap_quat
+        mujoco.mj_kinematics(self.render_model, rd)
+        mujoco.mj_camlight(self.render_model, rd)
+        return rd
 
     def sync(self) -> None:
         """Bring positions and contacts up to the current state.

@@ -279,3 +279,35 @@ def test_contact_screen_never_hides_a_contact():
             touching += 1
             assert min(to_obst + to_robot) <= scene.contact_screen_m
     assert touching >= 50
+
+
+def test_physics_model_without_visual_geoms_moves_bit_for_bit_like_the_full_model():
+    """The stepped model lacks only the visual geoms: same motion, contact included, and
+    the render data (full model) poses every body as the simulation does."""
+    obstacles = paper_obstacles(velocity=(0.1, -0.05))
+    scene = one_robot(obstacles, start=(1.0, 0.55), yaw=math.pi / 2)  # facing the circle
+    full, lean = scene.render_model, scene.model
+    assert lean.ngeom < full.ngeom and lean.nbody == full.nbody and lean.nq == full.nq
+    assert np.all((full.geom_contype | full.geom_conaffinity)[
+        [i for i in range(full.ngeom) if mujoco.mj_id2name(full, mujoco.mjtObj.mjOBJ_GEOM, i)
+         not in {mujoco.mj_id2name(lean, mujoco.mjtObj.mjOBJ_GEOM, j) for j in range(lean.ngeom)}]
+    ] == 0)
+    d_full = mujoco.MjData(full)
+    d_full.qpos[:], d_full.mocap_pos[:] = scene.data.qpos, scene.data.mocap_pos
+    d_lean = mujoco.MjData(lean)
+    d_lean.qpos[:], d_lean.mocap_pos[:] = scene.data.qpos, scene.data.mocap_pos
+    rng = np.random.default_rng(1)
+    touched = 0
+    for _ in range(1500):
+        d_full.ctrl[:] = d_lean.ctrl[:] = rng.uniform(-2, 8, lean.nu)  # forward, jittered
+        d_full.mocap_pos[:, :2] = d_lean.mocap_pos[:, :2] = scene._c0 + scene._vel * d_lean.time
+        mujoco.mj_step(full, d_full)
+        mujoco.mj_step(lean, d_lean)
+        np.testing.assert_array_equal(d_full.qpos, d_lean.qpos)
+        np.testing.assert_array_equal(d_full.qvel, d_lean.qvel)
+        touched += bool(np.isin(d_lean.contact.geom, scene.obstacle_geom_ids).any())
+    assert touched > 0
+    scene.step(50)
+    rd = scene.render_data()
+    np.testing.assert_array_equal(rd.xpos, scene.data.xpos)
+    np.testing.assert_array_equal(rd.qpos, scene.data.qpos)
