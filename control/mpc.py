@@ -97,8 +97,11 @@ state-bound rows.
 
 Solving
 -------
-If the unconstrained minimiser satisfies every kept row and the bounds it is the
-solution (exact: the QP is strictly convex), and no solver runs.  Otherwise one dense
+Everything before the solver (cost term, disc exclusion, rows, their reduction, the
+shortcut below) is one compiled call, :func:`control.mpc_kernel.mpc_prepare`, tested
+against the numpy methods :meth:`CBFMPC.far_mask`, :meth:`CBFMPC.linearised_rows` and
+:meth:`CBFMPC.disc_rows`.  If the unconstrained minimiser satisfies every kept row and
+the bounds it is the solution (exact: the QP is strictly convex), and no solver runs.  Otherwise one dense
 ProxQP object per row count is kept and reused (``update`` + ``solve``), warm-started
 from its previous result after its first solve (proxsuite 0.8.0 segfaults when the
 warm start is set before the first solve).  ProxQP does not detect infeasibility of
@@ -115,7 +118,8 @@ Statuses and fallback (always counted in :attr:`CBFMPC.stats`, never silent)
 ``status`` is ``solved``, ``infeasible`` (exact box test or DAQP) or ``not_converged``
 (neither solver converged).  On anything but ``solved`` the first-order CBF safety
 filter (:class:`planning.safety_filter.SafetyFilter` with
-:class:`planning.barriers.DiscBarrier` at ``(p0, t0)``, gain ``fallback_k``, plus a
+:class:`planning.barriers.DiscBarrier` at ``(p0, t0)``, each disc at its predicted
+position moving at its predicted first-step velocity, gain ``fallback_k``, plus a
 :class:`~planning.barriers.BoxBarrier` for the state bounds when given) filters
 ``uref_0``: ``fallback_used = "safety_filter"``.  If that is infeasible (or does not
 converge) too, the robot brakes, ``u = 0``: ``fallback_used = "brake"``.  The fallback's

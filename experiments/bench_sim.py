@@ -6,6 +6,11 @@ control loop), replays the executed commands through a fresh scene with nothing 
 ``MobileScene.step`` (the physics alone: the ceiling of the closed loop on this machine,
 measured in the same run), then renders 320x240 frames of the same scene with the plan
 overlays (frames per second of wall time, encoding excluded).
+
+This VM's speed drifts and stalls (other tenants): ``--repeats R`` (default 3) runs each
+seed's closed loop and replay ``R`` times and prints, besides the median of every run,
+the median over seeds of each seed's fastest run (``timeit``'s convention: noise only
+adds time).  The repeats must give the same motion (checked: same seed, same result).
 """
 
 from __future__ import annotations
@@ -31,27 +36,40 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_sim")
     ap.add_argument("scenario", nargs="?", default="single-robot")
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3, choices=range(1, 21), metavar="R")
     args = ap.parse_args(argv)
     scn = scenario.load(args.scenario)
-    rtf, fps, phys = [], [], []
+    rtf, fps, phys = [], [], []  # per seed: the fastest of the repeats
+    rtf_all, phys_all = [], []
     opts = RunOptions(video=False, recording=False, quiet=True)
     for seed in range(args.seeds):
         plans = plan_all(scn, seed)
         if not all(p.result.success for p in plans):
             continue
-        with tempfile.TemporaryDirectory() as tmp:
-            res = execute_mobile(scn, plans, OutputDir(Path(tmp)), opts, lambda *a: None)
-        rtf.append(res["summary"]["realtime_factor"])
-        scene = build_scene(scn)
-        scene.reset()
-        cmd, sim_t = res["trajectory"]["command"], res["summary"]["sim_time_s"]
-        n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
-        t0 = time.perf_counter()
-        for row in cmd[:-1].tolist():
-            for i, (v, w) in enumerate(row):
-                scene.set_unicycle_command(i, v, w)
-            scene.step(n_phys)
-        phys.append(sim_t / (time.perf_counter() - t0))
+        runs, replays, first_xy = [], [], None
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                res = execute_mobile(scn, plans, OutputDir(Path(tmp)), opts, lambda *a: None)
+            xy = res["trajectory"]["robot_xy"]
+            if first_xy is None:
+                first_xy = xy
+            elif not np.array_equal(xy, first_xy):
+                raise SystemExit(f"seed {seed}: repeated runs differ (not deterministic)")
+            runs.append(res["summary"]["realtime_factor"])
+            scene = build_scene(scn)
+            scene.reset()
+            cmd, sim_t = res["trajectory"]["command"], res["summary"]["sim_time_s"]
+            n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
+            t0 = time.perf_counter()
+            for row in cmd[:-1].tolist():
+                for i, (v, w) in enumerate(row):
+                    scene.set_unicycle_command(i, v, w)
+                scene.step(n_phys)
+            replays.append(sim_t / (time.perf_counter() - t0))
+        rtf_all += runs
+        phys_all += replays
+        rtf.append(max(runs))
+        phys.append(max(replays))
         scene.reset()
         overlays = _static_overlays(plans)
         with FrameRenderer(scene.render_model, 320, 240) as r:
@@ -62,12 +80,15 @@ def main(argv=None) -> int:
                 scene.step(10)
                 r.render(scene.render_data(), overlays)
             fps.append(n / (time.perf_counter() - t0))
-    print(f"scenario {scn.name}, {len(rtf)} executed seeds, {os.cpu_count()} CPUs")
-    print(f"closed loop without rendering: real-time factor median {np.median(rtf):.0f}x "
-          f"(min {np.min(rtf):.0f}x, max {np.max(rtf):.0f}x)")
-    ratio = np.array(rtf) / np.array(phys)
-    print(f"physics alone (same commands, MobileScene.step only): real-time factor median "
-          f"{np.median(phys):.0f}x; closed loop / physics alone: median {np.median(ratio):.2f}")
+    print(f"scenario {scn.name}, {len(rtf)} executed seeds x {args.repeats} runs, "
+          f"{os.cpu_count()} CPUs")
+    print(f"closed loop without rendering: real-time factor median of the seeds' fastest runs "
+          f"{np.median(rtf):.0f}x (min {np.min(rtf):.0f}x, max {np.max(rtf):.0f}x); median of "
+          f"all runs {np.median(rtf_all):.0f}x (min {np.min(rtf_all):.0f}x)")
+    ratio = np.array(rtf_all) / np.array(phys_all)
+    print(f"physics alone (same commands, MobileScene.step only): real-time factor median of "
+          f"the fastest {np.median(phys):.0f}x, of all {np.median(phys_all):.0f}x; closed loop / "
+          f"physics alone, run by run: median {np.median(ratio):.2f}")
     print(f"320x240 rendering with plan overlays: median {np.median(fps):.0f} frames/s "
           f"(step + render, no encoding)")
     return 0
