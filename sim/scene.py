@@ -424,6 +424,7 @@ class MobileScene:
         self._vel = np.array([c.velocity for c in self.obstacles], dtype=float).reshape(-1, 2)
         self._moving = bool(np.any(self._vel != 0.0))
         self._tmp = np.empty_like(self._c0)
+        self._dt = float(m.opt.timestep)
 
         # Geom pairs of the clearance queries, and contact pair kinds (1 robot-obstacle,
         # 2 robot-robot, 0 anything else) for the contact count.
@@ -546,21 +547,24 @@ class MobileScene:
         if n_steps <= 0:
             return
         mujoco.mj_step2(m, d)  # the step whose first half ran at the end of the last call
-        if n_steps > 1:
-            if not self._moving:
+        if not self._moving:
+            if n_steps > 1:
                 mujoco.mj_step(m, d, n_steps - 1)
-            else:
-                # Centres for the batch in one vectorised expression; the loop only copies.
-                # times[k] is data.time before step k bit for bit: MuJoCo adds the time
-                # step once per step, and cumsum adds in the same order.
-                times = np.cumsum(np.r_[d.time, np.full(n_steps - 2, m.opt.timestep)])
-                centres = self._c0 + self._vel * times[:, None, None]
-                xy, mj_step = self._mocap_xy, mujoco.mj_step
-                for k in range(n_steps - 1):
-                    xy[...] = centres[k]
-                    mj_step(m, d)
-        if self._moving:
-            self._place_obstacles(d.time)
+        else:
+            # Centres for the whole batch in one vectorised expression; the loop only
+            # copies.  times[k] is data.time before step k (the last: after the batch) bit
+            # for bit: MuJoCo adds the time step once per step, as the float sum here.
+            t, dt = d.time, self._dt
+            times = [t]
+            for _ in range(n_steps - 1):
+                t += dt
+                times.append(t)
+            centres = self._c0 + self._vel * np.array(times)[:, None, None]
+            xy, mj_step = self._mocap_xy, mujoco.mj_step
+            for k in range(n_steps - 1):
+                xy[...] = centres[k]
+                mj_step(m, d)
+            xy[...] = centres[-1]  # = center_at(data.time) of the new time
         mujoco.mj_step1(m, d)
 
     # ------------------------------------------------------------------ queries
@@ -747,7 +751,7 @@ class MobileScene:
         ``qpos``, ``qvel`` and ``qacc`` (a sum is finite only if every term is; an
         overflowing sum goes on to the element-wise test).
         """
-        if not self._warnings.any() and (after_step or math.isfinite(
+        if not np.count_nonzero(self._warnings) and (after_step or math.isfinite(
                 self._qpos.sum() + self._qvel.sum() + self._qacc.sum())):
             return None
         return self._unstable_reason(raise_error)
