@@ -480,9 +480,7 @@ class CBFMPC:
         t0 = float(t0)
 
         # Linearisation trajectory (module docstring): built by the kernel.
-        warm = self._prev_U is not None and abs(t0 - (self._prev_t + dt)) <= 1e-9 * max(
-            1.0, abs(t0)
-        )
+        warm = self.warm_start_ok(t0)
         rows = M * N + self.n_var
         if rows > len(self._A_buf):
             self._A_buf = np.empty((rows, self.n_var))
@@ -495,10 +493,25 @@ class CBFMPC:
             self._ub, self.gamma, dt, self._step, self.state_lo is not None, self._lo_arr,
             self._hi_arr, self._reach, self._S, self.exclude_far, self.drop_inactive,
             self.shortcut, SHORTCUT_TOL, A_buf, lo_buf, up_buf, g, Uu, self._Xbar)
+        return self.finish(code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g,
+                           Uu, A_buf, lo_buf, up_buf, t_call)
+
+    def warm_start_ok(self, t0: float) -> bool:
+        """Whether the previous solution is the step before ``t0`` (linearise about it)."""
+        return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
+            1.0, abs(t0))
+
+    def finish(self, code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g, Uu,
+               A_buf, lo_buf, up_buf, t_call) -> MPCResult:
+        """The rest of a step after :func:`control.mpc_kernel.mpc_prepare`: solver, status,
+        fallback, statistics and the result (shared by :meth:`solve_centres` and
+        :class:`MultiRobotMPC`)."""
+        N, dt, st = self.N, self.dt, self.stats
         if code == _k.NON_FINITE:
             if not np.all(np.isfinite(p0)):
                 raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
             raise ValueError("reference contains non-finite values")
+        M = len(radii)
         st.discs_seen += M
         st.discs_excluded += M - n_used
 

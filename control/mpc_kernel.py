@@ -24,6 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
+from planning.kernels import disc_interval_1d
+
 INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
 
 # codes returned by mpc_prepare
@@ -284,6 +286,18 @@ def warm_up() -> None:
                 True, True, True, 0.0, A, lo, up, np.empty(n), np.empty(n), np.empty((N + 1, 2)))
     sample_reference(np.array([0.0, 1.0]), z2, np.zeros((1, 2)), 0.0, 0.02, z2.copy(),
                      np.empty((N, 2)))
+    a1, e1 = np.ones(1, np.bool_), e[None]
+    mpc_prepare_batch(
+        a1, np.zeros((1, 3)), 0.05, np.zeros(1), 0.02, np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)),
+        np.zeros((1, 1, 2)), np.array([2]), Cc[None], r[None], np.zeros((1, N, 2)),
+        np.zeros(1, np.bool_), e1, e1, e1, np.ones((1, n)), 0.1, np.array([0.03]), True,
+        -np.ones(2), np.ones(2), np.ones((1, n)), e, True, True, True, 0.0, np.zeros((1, 2)),
+        np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1), np.zeros(1, np.int64),
+        np.zeros(1, np.int64), np.zeros(1, np.int64), A[None].copy(), lo[None].copy(),
+        up[None].copy(), np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2)))
+    command_batch(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, 0.0, np.zeros((1, 1, 2)),
+                  np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1), np.ones(1), np.ones(1),
+                  1e-10, 1e-12, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
     R, K = 2, N + 1
     constant_velocity_predictions(
         np.zeros((R, 3)), np.zeros((R, 2)), 0.05, 0.0, np.zeros(K), np.zeros((1, 2)),
@@ -336,3 +350,56 @@ def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others
             fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
             fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
             fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]
+
+
+@njit(cache=True)
+def mpc_prepare_batch(active, poses, l, taus, dt, path_t, path_x, path_dx, path_n, centres,
+                      radii, prev_U, warm, Gx, Gu, Hinv, ub, gamma, s, bounds, state_lo,
+                      state_hi, reach, S, exclude_far, drop_inactive, shortcut, tol, p0_out,
+                      pts_out, uref_out, err_out, codes, ms, n_used, A_out, lo_out, up_out,
+                      g_out, U_out, Xbar):
+    """For every active robot ``i``: its look-ahead point ``p0_out[i]`` (pose ``poses[i]``,
+    distance ``l``), its reference (:func:`sample_reference` of path ``i``, the first
+    ``path_n[i]`` knots, from ``taus[i]``) with the tracking error ``err_out[i]``, and
+    :func:`mpc_prepare` (arguments indexed by robot); the same arithmetic as one
+    ``MPCTracker.command`` per robot, in one call."""
+    for i in range(poses.shape[0]):
+        if not active[i]:
+            continue
+        x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
+        c, sn = math.cos(yaw), math.sin(yaw)
+        px, py = x + l * c, y + l * sn
+        p0_out[i, 0], p0_out[i, 1] = px, py
+        n = path_n[i]
+        sample_reference(path_t[i, :n], path_x[i, :n], path_dx[i, : n - 1], taus[i], dt,
+                         pts_out[i], uref_out[i])
+        err_out[i] = math.hypot(pts_out[i, 0, 0] - px, pts_out[i, 0, 1] - py)
+        code, m, nu = mpc_prepare(
+            p0_out[i], pts_out[i], uref_out[i], centres[i], radii[i], prev_U[i], warm[i],
+            Gx[i], Gu[i], Hinv[i], ub[i], gamma, dt, s[i], bounds, state_lo, state_hi,
+            reach[i], S, exclude_far, drop_inactive, shortcut, tol, A_out[i], lo_out[i],
+            up_out[i], g_out[i], U_out[i], Xbar[i])
+        codes[i], ms[i], n_used[i] = code, m, nu
+
+
+@njit(cache=True)
+def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_tol,
+                  point_tol, codes, v_out, w_out):
+    """For every active robot: the unicycle command of look-ahead velocity ``U0[i]``
+    (``MPCTracker``'s inverse near-identity map), clipped to ``v_max``/``w_max``, and the
+    chassis disc filter (:func:`planning.kernels.disc_interval_1d`, discs ``fc0[i]``,
+    ``fv[i]``, ``r2[i]``, gain ``k[i]``): ``codes[i]`` and the filtered ``v_out[i]``
+    (before braking on infeasibility), ``w_out[i]``."""
+    for i in range(poses.shape[0]):
+        if not active[i]:
+            continue
+        x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
+        c, sn = math.cos(yaw), math.sin(yaw)
+        u1, u2 = U0[i, 0], U0[i, 1]
+        v, w = c * u1 + sn * u2, (-sn * u1 + c * u2) / l
+        vm, wm = v_max[i], w_max[i]
+        v_ref = min(max(v, -vm), vm)
+        w_out[i] = min(max(w, -wm), wm)
+        code, u = disc_interval_1d(x, y, c, sn, t, fc0[i], fv[i], r2[i], k[i], v_ref, -vm,
+                                   vm, feas_tol, point_tol)
+        codes[i], v_out[i] = code, u

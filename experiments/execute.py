@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import mpc_kernel as _mk
-from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from control.mpc import CBFMPC, SHORTCUT_TOL, MPCStatus, horizon_discs, predicted_discs
 from control.mpc_kernel import constant_velocity_predictions, sample_reference
 from control.tracking import (
     PathReference,
@@ -56,7 +56,7 @@ from experiments.errors import RendererUnavailable, RunFailed
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
-from planning.safety_filter import QPStatus
+from planning.safety_filter import FEAS_TOL, POINT_TOL, QPStatus
 from sim import clearance_kernel as _ck
 
 ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1.0),
@@ -65,6 +65,9 @@ ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1
 TRAIL_RGBA = [(0.85, 0.1, 0.1, 1.0), (0.1, 0.6, 0.15, 1.0), (0.95, 0.8, 0.1, 1.0),
               (0.1, 0.8, 0.85, 1.0), (0.6, 0.0, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)]
 HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
+# CBF-MPC with constant-velocity prediction: all robots' steps through BatchedMPCStep
+# (False: one MPCTracker.command per robot, the reference it is tested against).
+BATCHED = True
 
 
 def build_scene(scn):
@@ -120,6 +123,121 @@ class MPCTracker:
         u1, u2 = res.u0.tolist()
         # unicycle_from_point_velocity, inlined
         return c * u1 + s * u2, (-s * u1 + c * u2) / l, res
+
+
+class BatchedMPCStep:
+    """Every robot's :meth:`MPCTracker.command` and chassis filter
+    (:meth:`~control.tracking.UnicycleSafetyFilter.filter_discs`) of one control step, in
+    two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`, then
+    :func:`~control.mpc_kernel.command_batch`) around each robot's
+    :meth:`~control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
+    the per-robot calls, bit for bit (``tests/test_multi_robot.py``), with one Python call
+    per step instead of a dozen per robot.  Only for constant-velocity robot prediction
+    (robots decide simultaneously); ``"horizon"`` prediction decides in priority order and
+    takes the per-robot path.
+
+    ``solve_time_s`` of each robot's result is its share of the first compiled call plus
+    its own :meth:`~control.mpc.CBFMPC.finish`.
+    """
+
+    def __init__(self, ctrls, M: int):
+        R = len(ctrls)
+        self.R, self.M = R, M
+        self.idx = [i for i, (tr, _) in enumerate(ctrls) if tr is not None]
+        self.active = np.array([tr is not None for tr, _ in ctrls])
+        self.ctrls = ctrls
+        m0 = ctrls[self.idx[0]][0].mpc
+        N, n = m0.N, m0.n_var
+        self.N, self.n = N, n
+        for i in self.idx:
+            m = ctrls[i][0].mpc
+            same = (m.N == N and m.dt == m0.dt and m.gamma == m0.gamma
+                    and (m.state_lo is None) == (m0.state_lo is None)
+                    and np.array_equal(m._lo_arr, m0._lo_arr)
+                    and np.array_equal(m._hi_arr, m0._hi_arr)
+                    and (m.exclude_far, m.drop_inactive, m.shortcut)
+                    == (m0.exclude_far, m0.drop_inactive, m0.shortcut))
+            if not same:
+                raise ValueError("batched MPC needs the same horizon, dt, gamma, bounds, flags")
+        self.m0 = m0
+        self.Gx, self.Gu, self.Hinv = (np.zeros((R, n, n)) for _ in range(3))
+        self.ub, self.reach = np.ones((R, n)), np.ones((R, n))
+        self.step_s = np.zeros(R)
+        K = max(len(ctrls[i][0].ref.t) for i in self.idx)
+        self.path_t, self.path_x = np.zeros((R, K)), np.zeros((R, K, 2))
+        self.path_dx, self.path_n = np.zeros((R, K - 1, 2)), np.full(R, 2, np.int64)
+        self.v_max, self.w_max, self.k = np.ones(R), np.ones(R), np.ones(R)
+        for i in self.idx:
+            tr, filt = ctrls[i]
+            m = tr.mpc
+            self.Gx[i], self.Gu[i], self.Hinv[i] = m._Gx, m._Gu, m._Hinv
+            self.ub[i], self.reach[i], self.step_s[i] = m._ub, m._reach, m._step
+            t_, x_, dx_ = tr._path
+            k_ = len(t_)
+            self.path_t[i, :k_], self.path_x[i, :k_], self.path_dx[i, : k_ - 1] = t_, x_, dx_
+            self.path_n[i] = k_
+            self.v_max[i], self.w_max[i] = filt.v_max, filt.omega_max
+        rows = M * N + n
+        self.p0, self.pts, self.uref = np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
+        self.err, self.codes = np.zeros(R), np.zeros(R, np.int64)
+        self.ms, self.n_used = np.zeros(R, np.int64), np.zeros(R, np.int64)
+        self.A, self.lo, self.up = np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows))
+        self.g, self.U = np.zeros((R, n)), np.zeros((R, n))
+        self.Xbar, self.prev = np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
+        self.warm = np.zeros(R, bool)
+        self.taus = np.zeros(R)
+        self.U0 = np.zeros((R, 2))
+        self.fcodes, self.v_out, self.w_out = np.zeros(R, np.int64), np.zeros(R), np.zeros(R)
+
+    def step(self, t: float, poses, centres, radii, fc0, fv, r2, k):
+        """``[(v, omega, filter status, MPCResult) or None per robot]`` at time ``t``.
+
+        ``poses (R, 3)``; ``centres (R, M, N+1, 2)``, ``radii (R, M)``: each robot's MPC
+        discs; ``fc0``, ``fv (R, M, 2)``, ``r2 (R, M)``, ``k (R,)``: its filter's discs.
+        """
+        ctrls, m0 = self.ctrls, self.m0
+        for i in self.idx:
+            tr = ctrls[i][0]
+            self.taus[i] = tr.clock.tau if tr.governed else t
+            w = tr.mpc.warm_start_ok(t)
+            self.warm[i] = w
+            if w:
+                self.prev[i] = tr.mpc._prev_U
+        t0 = time.perf_counter()
+        _mk.mpc_prepare_batch(
+            self.active, poses, ctrls[self.idx[0]][0].lookahead, self.taus, m0.dt,
+            self.path_t, self.path_x, self.path_dx, self.path_n, centres, radii, self.prev,
+            self.warm, self.Gx, self.Gu, self.Hinv, self.ub, m0.gamma, self.step_s,
+            m0.state_lo is not None, m0._lo_arr, m0._hi_arr, self.reach, m0._S,
+            m0.exclude_far, m0.drop_inactive, m0.shortcut, SHORTCUT_TOL, self.p0, self.pts,
+            self.uref, self.err, self.codes, self.ms, self.n_used, self.A, self.lo, self.up,
+            self.g, self.U, self.Xbar)
+        share = (time.perf_counter() - t0) / len(self.idx)
+        err, codes, ms, n_used = self.err.tolist(), self.codes.tolist(), self.ms.tolist(), \
+            self.n_used.tolist()
+        results = [None] * self.R
+        for i in self.idx:
+            tr = ctrls[i][0]
+            tr.clock.advance(err[i])
+            tr.mpc.stats.calls += 1
+            res = tr.mpc.finish(codes[i], ms[i], n_used[i], self.p0[i], t, self.uref[i],
+                                centres[i], radii[i], bool(self.warm[i]), self.g[i],
+                                self.U[i].copy(), self.A[i], self.lo[i], self.up[i],
+                                time.perf_counter() - share)
+            self.U0[i] = res.u0
+            results[i] = res
+        _mk.command_batch(self.active, poses, self.U0, ctrls[self.idx[0]][0].lookahead, t,
+                          fc0, fv, r2, k, self.v_max, self.w_max, FEAS_TOL, POINT_TOL,
+                          self.fcodes, self.v_out, self.w_out)
+        fcodes, v_out, w_out = self.fcodes.tolist(), self.v_out.tolist(), self.w_out.tolist()
+        out = [None] * self.R
+        n_rows = r2.shape[1]
+        for i in self.idx:
+            filt = ctrls[i][1]
+            v, w, status = filt._finish(filt.qp.interval_result(fcodes[i], v_out[i], n_rows),
+                                        w_out[i])
+            out[i] = (v, w, status, results[i])
+        return out
 
 
 def mpc_box(robot, spec, lookahead: float, u_max: float | None) -> float:
@@ -286,6 +404,11 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             assert np.array_equal(filt.barrier.discs.velocities, circ.velocities)
         k_filt = [filt.barrier.k for _, filt in ctrls]
         cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
+        batch = (BatchedMPCStep(ctrls, Mc + R - 1) if cv_pred and BATCHED and planned.any()
+                 else None)
+        radii_arr, r2_arr, k_arr = np.array(mpc_radii), np.array(filt_r2), np.array(k_filt)
+    else:
+        batch = None
         stale: dict[int, np.ndarray | None] = {}
 
     video = None
@@ -327,11 +450,15 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         for k in range(1, T):
             t = scene.data.time
             if use_mpc:
+                poses_arr = np.array(pl).reshape(R, 3)
                 constant_velocity_predictions(
-                    np.array(pl).reshape(R, 3), np.array(scene.robot_velocity_list()).reshape(R, 2),
+                    poses_arr, np.array(scene.robot_velocity_list()).reshape(R, 2),
                     l, t, kdt, circ.centers, circ.velocities, others, pred_C, pred_fc0, pred_fv,
                     lp, lpv)
                 fresh: dict[int, np.ndarray | None] = {}
+                if batch is not None:
+                    stepped = batch.step(t, poses_arr, pred_C, radii_arr, pred_fc0, pred_fv,
+                                         r2_arr, k_arr)
             cmd_row = [(0.0, 0.0)] * R
             cmd_list.append(cmd_row)
             for i in order:
@@ -340,13 +467,16 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     cmd_row[i] = scene.set_unicycle_command(i, 0.0, 0.0)
                     continue
                 if use_mpc:
-                    if cv_pred:
-                        centres, radii = pred_C[i], mpc_radii[i]
+                    if batch is not None:
+                        v, w, status, res = stepped[i]
                     else:
-                        discs = DiscUnion([*mpc_discs[i].parts,
-                                           rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
-                        centres, radii = tracker.mpc.predicted_centres(discs, t)
-                    v, w, res = tracker.command(t, pl[i], centres, radii)
+                        if cv_pred:
+                            centres, radii = pred_C[i], mpc_radii[i]
+                        else:
+                            discs = DiscUnion([*mpc_discs[i].parts,
+                                               rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
+                            centres, radii = tracker.mpc.predicted_centres(discs, t)
+                        v, w, res = tracker.command(t, pl[i], centres, radii)
                     solve_s[k - 1, i] = res.solve_time_s
                     horizon[k - 1, i] = res.X_pred
                     fresh[i] = res.X_pred
@@ -358,8 +488,9 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                         fb_filter[i] += 1
                     elif res.fallback_used == "brake":
                         fb_brake[i] += 1
-                    v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i], pred_fv[i],
-                                                     filt_r2[i], k_filt[i])
+                    if batch is None:
+                        v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i],
+                                                         pred_fv[i], filt_r2[i], k_filt[i])
                 else:
                     v, w = tracker.command(t, pl[i])
                     v, w, status = filt.filter(t, pl[i], v, w)
