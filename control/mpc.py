@@ -151,6 +151,7 @@ import enum
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -186,6 +187,21 @@ class MPCResult:
     n_discs: int = 0  # discs given
     n_discs_used: int = 0  # discs whose rows were built (not excluded as far)
     linearised_about: str = ""  # "previous" (shifted previous solution) | "reference"
+
+
+class MPCKernelConstants(NamedTuple):
+    """Arrays of :class:`CBFMPC` that do not change between steps (compiled-step inputs)."""
+
+    Gx: np.ndarray  # (2N, 2N): g = Gx (1 p0 - Xref) - Gu Uref
+    Gu: np.ndarray  # (2N, 2N)
+    Hinv: np.ndarray  # (2N, 2N) inverse Hessian: the unconstrained minimiser is -Hinv g
+    ub: np.ndarray  # (2N,) input bound per variable
+    reach: np.ndarray  # (2N,) largest displacement after k steps, per axis
+    step: float  # s = dt |u_max|_2, the longest step [m]
+    S: np.ndarray  # (2N, 2N) X[1:] = p0 + S U
+    bounded: bool  # state bounds given
+    lo: np.ndarray  # (2,) state bounds (zeros when not bounded)
+    hi: np.ndarray
 
 
 @dataclass
@@ -495,6 +511,18 @@ class CBFMPC:
             self.shortcut, SHORTCUT_TOL, A_buf, lo_buf, up_buf, g, Uu, self._Xbar)
         return self.finish(code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g,
                            Uu, A_buf, lo_buf, up_buf, t_call)
+
+    def kernel_constants(self) -> MPCKernelConstants:
+        """The data-independent arrays the compiled step needs
+        (:func:`control.mpc_kernel.mpc_prepare`)."""
+        return MPCKernelConstants(self._Gx, self._Gu, self._Hinv, self._ub, self._reach,
+                                  self._step, self._S, self.state_lo is not None,
+                                  self._lo_arr, self._hi_arr)
+
+    @property
+    def previous_solution(self) -> np.ndarray | None:
+        """``U (N, 2)`` of the last solved step (``None`` after :meth:`reset`)."""
+        return self._prev_U
 
     def warm_start_ok(self, t0: float) -> bool:
         """Whether the previous solution is the step before ``t0`` (linearise about it)."""

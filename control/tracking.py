@@ -46,6 +46,12 @@ class PathReference:
         self._tl = self.t.tolist()
         self._xl, self._dxl = self.x.tolist(), self._dx.tolist()
 
+    def planar_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Knot times ``(K,)``, positions ``(K, 2)`` and segment rates ``(K-1, 2)`` of the
+        first two components, contiguous (the compiled reference sampler's input)."""
+        return (self.t, np.ascontiguousarray(self.x[:, :2]),
+                np.ascontiguousarray(self._dx[:, :2]))
+
     @property
     def t_end(self) -> float:
         return float(self.t[-1])
@@ -214,7 +220,13 @@ class UnicycleSafetyFilter:
         w = min(max(float(omega), -self.omega_max), self.omega_max)
         code, u = _fk.disc_interval_1d(x, y, c, s, float(t), centers, velocities, r2, float(k),
                                        v_ref, -self.v_max, self.v_max, FEAS_TOL, POINT_TOL)
-        return self._finish(self.qp.interval_result(code, u, len(r2)), w)
+        return self.record_compiled(code, u, len(r2), w)
+
+    def record_compiled(self, code: int, u: float, n_rows: int,
+                        w: float) -> tuple[float, float, QPStatus]:
+        """:meth:`filter_discs`'s result and statistics from the compiled filter's ``code``
+        and value ``u`` (:func:`planning.kernels.disc_interval_1d`; ``w`` already clipped)."""
+        return self._finish(self.qp.interval_result(code, u, n_rows), w)
 
     def _finish(self, res: FilterResult, w: float) -> tuple[float, float, QPStatus]:
         self.last = res

@@ -10,7 +10,7 @@ Trackers (``sim.tracker``):
 
 * ``"plain"``: :class:`~control.tracking.PointTracker` / ``UnicycleTracker``; the safety
   filter sees the circles only (no robot-robot barriers, paper Figs. 4-6).
-* ``"mpc"`` (single-integrator robots): :class:`MPCTracker`, one
+* ``"mpc"`` (single-integrator robots): :class:`control.mpc_tracking.MPCTracker`, one
   :class:`control.mpc.CBFMPC` per robot on its look-ahead point ``p_l = p + l e(yaw)``.
   The reference is the planned path (extended to the goal centre) resampled at the
   control period: ``ref_k = path(tau + k dt)``, ``uref_k = (ref_{k+1} - ref_k) / dt``,
@@ -38,17 +38,16 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from control import mpc_kernel as _mk
-from control.mpc import CBFMPC, SHORTCUT_TOL, MPCStatus, horizon_discs, predicted_discs
-from control.mpc_kernel import constant_velocity_predictions, sample_reference
+from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from control.mpc_kernel import constant_velocity_predictions
+from control.mpc_tracking import BatchedMPCStep, MPCTracker
 from control.tracking import (
     PathReference,
     PointTracker,
-    TimeGovernor,
     UnicycleSafetyFilter,
     UnicycleTracker,
 )
@@ -56,7 +55,7 @@ from experiments.errors import RendererUnavailable, RunFailed
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
-from planning.safety_filter import FEAS_TOL, POINT_TOL, QPStatus
+from planning.safety_filter import QPStatus
 from sim import clearance_kernel as _ck
 
 ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1.0),
@@ -85,159 +84,6 @@ def build_scene(scn):
 def _initial_heading(robot) -> float:
     """Point robots have no heading: the diff-drive robot starts facing its goal."""
     return float(np.arctan2(robot.goal[1] - robot.start[1], robot.goal[0] - robot.start[0]))
-
-
-@dataclass
-class MPCTracker:
-    """CBF-MPC on the look-ahead point, reference on governed time (module docstring)."""
-
-    ref: PathReference
-    mpc: CBFMPC
-    lookahead: float
-    governed: bool = False  # reference on TimeGovernor time instead of the simulation time
-    e_max: float = 0.3
-
-    def __post_init__(self):
-        self.dt = self.mpc.dt
-        self.clock = TimeGovernor(self.dt, self.e_max)
-        self._path = (self.ref.t, np.ascontiguousarray(self.ref.x[:, :2]),
-                      np.ascontiguousarray(self.ref._dx[:, :2]))
-
-    def reference(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
-        """Reference sub-nodes ``(N+1, 2)`` at ``tau + k dt`` and their inputs ``(N, 2)``."""
-        N = self.mpc.N
-        pts, uref = np.empty((N + 1, 2)), np.empty((N, 2))
-        sample_reference(*self._path, float(tau), self.dt, pts, uref)
-        return pts, uref
-
-    def command(self, t: float, pose, centres, radii):
-        """``(v, omega, MPCResult)`` for the discs' predicted centres ``(M, N+1, 2)`` (of the
-        look-ahead point's disc set) and radii ``(M,)``."""
-        x, y, yaw = pose
-        l = self.lookahead
-        c, s = math.cos(yaw), math.sin(yaw)
-        px, py = x + l * c, y + l * s
-        pts, uref = self.reference(self.clock.tau if self.governed else t)
-        self.clock.advance(math.hypot(pts[0, 0] - px, pts[0, 1] - py))
-        res = self.mpc.solve_centres(np.array([px, py]), t, pts, uref, centres, radii)
-        u1, u2 = res.u0.tolist()
-        # unicycle_from_point_velocity, inlined
-        return c * u1 + s * u2, (-s * u1 + c * u2) / l, res
-
-
-class BatchedMPCStep:
-    """Every robot's :meth:`MPCTracker.command` and chassis filter
-    (:meth:`~control.tracking.UnicycleSafetyFilter.filter_discs`) of one control step, in
-    two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`, then
-    :func:`~control.mpc_kernel.command_batch`) around each robot's
-    :meth:`~control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
-    the per-robot calls, bit for bit (``tests/test_multi_robot.py``), with one Python call
-    per step instead of a dozen per robot.  Only for constant-velocity robot prediction
-    (robots decide simultaneously); ``"horizon"`` prediction decides in priority order and
-    takes the per-robot path.
-
-    ``solve_time_s`` of each robot's result is its share of the first compiled call plus
-    its own :meth:`~control.mpc.CBFMPC.finish`.
-    """
-
-    def __init__(self, ctrls, M: int):
-        R = len(ctrls)
-        self.R, self.M = R, M
-        self.idx = [i for i, (tr, _) in enumerate(ctrls) if tr is not None]
-        self.active = np.array([tr is not None for tr, _ in ctrls])
-        self.ctrls = ctrls
-        m0 = ctrls[self.idx[0]][0].mpc
-        N, n = m0.N, m0.n_var
-        self.N, self.n = N, n
-        for i in self.idx:
-            m = ctrls[i][0].mpc
-            same = (m.N == N and m.dt == m0.dt and m.gamma == m0.gamma
-                    and (m.state_lo is None) == (m0.state_lo is None)
-                    and np.array_equal(m._lo_arr, m0._lo_arr)
-                    and np.array_equal(m._hi_arr, m0._hi_arr)
-                    and (m.exclude_far, m.drop_inactive, m.shortcut)
-                    == (m0.exclude_far, m0.drop_inactive, m0.shortcut))
-            if not same:
-                raise ValueError("batched MPC needs the same horizon, dt, gamma, bounds, flags")
-        self.m0 = m0
-        self.Gx, self.Gu, self.Hinv = (np.zeros((R, n, n)) for _ in range(3))
-        self.ub, self.reach = np.ones((R, n)), np.ones((R, n))
-        self.step_s = np.zeros(R)
-        K = max(len(ctrls[i][0].ref.t) for i in self.idx)
-        self.path_t, self.path_x = np.zeros((R, K)), np.zeros((R, K, 2))
-        self.path_dx, self.path_n = np.zeros((R, K - 1, 2)), np.full(R, 2, np.int64)
-        self.v_max, self.w_max, self.k = np.ones(R), np.ones(R), np.ones(R)
-        for i in self.idx:
-            tr, filt = ctrls[i]
-            m = tr.mpc
-            self.Gx[i], self.Gu[i], self.Hinv[i] = m._Gx, m._Gu, m._Hinv
-            self.ub[i], self.reach[i], self.step_s[i] = m._ub, m._reach, m._step
-            t_, x_, dx_ = tr._path
-            k_ = len(t_)
-            self.path_t[i, :k_], self.path_x[i, :k_], self.path_dx[i, : k_ - 1] = t_, x_, dx_
-            self.path_n[i] = k_
-            self.v_max[i], self.w_max[i] = filt.v_max, filt.omega_max
-        rows = M * N + n
-        self.p0, self.pts, self.uref = np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
-        self.err, self.codes = np.zeros(R), np.zeros(R, np.int64)
-        self.ms, self.n_used = np.zeros(R, np.int64), np.zeros(R, np.int64)
-        self.A, self.lo, self.up = np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows))
-        self.g, self.U = np.zeros((R, n)), np.zeros((R, n))
-        self.Xbar, self.prev = np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
-        self.warm = np.zeros(R, bool)
-        self.taus = np.zeros(R)
-        self.U0 = np.zeros((R, 2))
-        self.fcodes, self.v_out, self.w_out = np.zeros(R, np.int64), np.zeros(R), np.zeros(R)
-
-    def step(self, t: float, poses, centres, radii, fc0, fv, r2, k):
-        """``[(v, omega, filter status, MPCResult) or None per robot]`` at time ``t``.
-
-        ``poses (R, 3)``; ``centres (R, M, N+1, 2)``, ``radii (R, M)``: each robot's MPC
-        discs; ``fc0``, ``fv (R, M, 2)``, ``r2 (R, M)``, ``k (R,)``: its filter's discs.
-        """
-        ctrls, m0 = self.ctrls, self.m0
-        for i in self.idx:
-            tr = ctrls[i][0]
-            self.taus[i] = tr.clock.tau if tr.governed else t
-            w = tr.mpc.warm_start_ok(t)
-            self.warm[i] = w
-            if w:
-                self.prev[i] = tr.mpc._prev_U
-        t0 = time.perf_counter()
-        _mk.mpc_prepare_batch(
-            self.active, poses, ctrls[self.idx[0]][0].lookahead, self.taus, m0.dt,
-            self.path_t, self.path_x, self.path_dx, self.path_n, centres, radii, self.prev,
-            self.warm, self.Gx, self.Gu, self.Hinv, self.ub, m0.gamma, self.step_s,
-            m0.state_lo is not None, m0._lo_arr, m0._hi_arr, self.reach, m0._S,
-            m0.exclude_far, m0.drop_inactive, m0.shortcut, SHORTCUT_TOL, self.p0, self.pts,
-            self.uref, self.err, self.codes, self.ms, self.n_used, self.A, self.lo, self.up,
-            self.g, self.U, self.Xbar)
-        share = (time.perf_counter() - t0) / len(self.idx)
-        err, codes, ms, n_used = self.err.tolist(), self.codes.tolist(), self.ms.tolist(), \
-            self.n_used.tolist()
-        results = [None] * self.R
-        for i in self.idx:
-            tr = ctrls[i][0]
-            tr.clock.advance(err[i])
-            tr.mpc.stats.calls += 1
-            res = tr.mpc.finish(codes[i], ms[i], n_used[i], self.p0[i], t, self.uref[i],
-                                centres[i], radii[i], bool(self.warm[i]), self.g[i],
-                                self.U[i].copy(), self.A[i], self.lo[i], self.up[i],
-                                time.perf_counter() - share)
-            self.U0[i] = res.u0
-            results[i] = res
-        _mk.command_batch(self.active, poses, self.U0, ctrls[self.idx[0]][0].lookahead, t,
-                          fc0, fv, r2, k, self.v_max, self.w_max, FEAS_TOL, POINT_TOL,
-                          self.fcodes, self.v_out, self.w_out)
-        fcodes, v_out, w_out = self.fcodes.tolist(), self.v_out.tolist(), self.w_out.tolist()
-        out = [None] * self.R
-        n_rows = r2.shape[1]
-        for i in self.idx:
-            filt = ctrls[i][1]
-            v, w, status = filt._finish(filt.qp.interval_result(fcodes[i], v_out[i], n_rows),
-                                        w_out[i])
-            out[i] = (v, w, status, results[i])
-        return out
 
 
 def mpc_box(robot, spec, lookahead: float, u_max: float | None) -> float:
