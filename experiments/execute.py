@@ -246,16 +246,17 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         filt_r2 = [np.concatenate([filt.barrier._r2, rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
                    for i, (_, filt) in enumerate(ctrls)]
         for _, filt in ctrls:  # the same circles as the predictions'
-            assert np.array_equal(filt.barrier.discs.centers, circ.centers)
-            assert np.array_equal(filt.barrier.discs.velocities, circ.velocities)
+            if not (np.array_equal(filt.barrier.discs.centers, circ.centers)
+                    and np.array_equal(filt.barrier.discs.velocities, circ.velocities)):
+                raise RuntimeError("chassis filter circles differ from the scenario's")
         k_filt = [filt.barrier.k for _, filt in ctrls]
         cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
         batch = (BatchedMPCStep(ctrls, Mc + R - 1) if cv_pred and BATCHED and planned.any()
                  else None)
         radii_arr, r2_arr, k_arr = np.array(mpc_radii), np.array(filt_r2), np.array(k_filt)
+        stale: dict[int, np.ndarray | None] = {}
     else:
         batch = None
-        stale: dict[int, np.ndarray | None] = {}
 
     video = None
     render_s = 0.0

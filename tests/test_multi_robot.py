@@ -162,3 +162,14 @@ def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, override
         for k in ("filter_active_steps", "filter_brake_steps", "reached_goal"):
             assert ra[k] == rb[k]
     assert a["summary"]["mpc"]["fallbacks"] == b["summary"]["mpc"]["fallbacks"]
+
+
+def test_horizon_prediction_runs_the_per_robot_path_collision_free(tmp_path):
+    """``robot_prediction = "horizon"``: robots decide in priority order on the others' MPC
+    predictions (the per-robot path, not the batched one)."""
+    scn, plans, res = _execute("four-robots-mpc", 0, tmp_path,
+                               **{"sim.mpc.robot_prediction": "horizon"})
+    s = res["summary"]
+    assert s["mpc"]["robot_prediction"] == "horizon"
+    assert s["reached_goal"] and s["collisions"] == 0 and s["robot_collisions"] == 0
+    assert s["min_robot_clearance_m"] > 0
