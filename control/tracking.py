@@ -154,12 +154,15 @@ class UnicycleTracker:
         tau = self.clock.tau
         xr, dr = self.ref.state_rate_list(tau)
         pose = [float(pose[0]), float(pose[1]), float(pose[2])]
-        self.clock.advance(math.hypot(xr[0] - pose[0], xr[1] - pose[1]))
-        v_r = math.hypot(dr[0], dr[1])
-        w_r = dr[2]
         c, s = math.cos(pose[2]), math.sin(pose[2])
         ex = c * (xr[0] - pose[0]) + s * (xr[1] - pose[1])
         ey = -s * (xr[0] - pose[0]) + c * (xr[1] - pose[1])
+        # The governor waits for a robot that lags (ex > 0) or strays (ey), never for one
+        # that is ahead: a reference frozen behind the robot stalls Kanayama's law
+        # (v = v_r cos + kx ex -> 0 with the reference behind and beside it).
+        self.clock.advance(math.hypot(max(ex, 0.0), ey))
+        v_r = math.hypot(dr[0], dr[1])
+        w_r = dr[2]
         epsi = (xr[2] - pose[2] + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
         v = v_r * math.cos(epsi) + self.kx * ex
         w = w_r + v_r * (self.ky * ey + self.kpsi * math.sin(epsi))

@@ -52,9 +52,11 @@ def _cmd_run(args) -> int:
 def _cmd_list(args) -> int:
     from experiments import scenario
 
-    for name in scenario.available():
+    names = scenario.available()
+    width = max(map(len, names), default=0)
+    for name in names:
         scn = scenario.load(name)
-        print(f"{name:22s} {scn.description}")
+        print(f"{name:{width}s}  {scn.description}")
     return 0
 
 

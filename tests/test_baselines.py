@@ -53,7 +53,7 @@ def test_geometric_point_robot_valid_path(planner, seed):
 
 
 def test_kinodynamic_unicycle_runs():
-    scn = load("unicycle")
+    scn = load("unicycle-paper-start")
     robot = scn.robots[0]
     r = bl.plan(scn, "kinodynamic", 0, time_limit=1.0)
     assert isinstance(r, bl.BaselineResult) and r.planner == "kinodynamic"
@@ -95,9 +95,9 @@ def test_geometric_arm_valid_path():
 
 
 def test_not_applicable_reasons():
-    assert "moving" in bl.not_applicable(load("unicycle-moving"), "kinodynamic")
+    assert "moving" in bl.not_applicable(load("unicycle-moving-paper-start"), "kinodynamic")
     assert "multi-robot" in bl.not_applicable(load("four-robots"), "rrt")
-    assert bl.not_applicable(load("unicycle"), "rrt") is not None
+    assert bl.not_applicable(load("unicycle-paper-start"), "rrt") is not None
     assert bl.not_applicable(load("single-robot"), "rrtconnect") is None
     assert bl.not_applicable(load("two-link-arm"), "rrt") is None
 
@@ -140,7 +140,7 @@ def test_bench_unknown_baseline_is_bad_input(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name,iters", [("single-robot", 150), ("unicycle", 60),
+@pytest.mark.parametrize("name,iters", [("single-robot", 150), ("unicycle-paper-start", 60),
                                         ("two-link-arm", 60)])
 def test_qp_backends_agree_on_recorded_instances(name, iters):
     scn = load(name, {"planner.max_iterations": iters, "planner.closed_form": False})

@@ -289,7 +289,7 @@ def test_bad_set(item, tmp_path, capsys):
 
 def test_unicycle_paper_start_rejected(tmp_path, capsys):
     """The paper's unicycle start lies inside a circle: 'reject' refuses it."""
-    d = tomllib.loads((scenario.SCENARIO_DIR / "unicycle.toml").read_text())
+    d = tomllib.loads((scenario.SCENARIO_DIR / "unicycle-paper-start.toml").read_text())
     d["robots"][0]["unsafe_start"] = "reject"
     path = tmp_path / "u.toml"
     path.write_text(dump_toml(d))

@@ -50,6 +50,41 @@ def test_single_robot_executes_without_collision(seed, tmp_path):
     assert s["min_clearance_m"] >= 0.0  # measured with mj_geomDistance, not a barrier
 
 
+@pytest.mark.parametrize(("name", "seed"), [("unicycle", 0), ("unicycle", 1),
+                                            ("unicycle-moving", 0), ("unicycle-moving", 2)])
+def test_unicycle_executes_without_collision(name, seed, tmp_path):
+    """Kanayama tracking of the constant-speed plan (paper §6, start moved out of the
+    circle it is printed in) reaches the goal; clearance measured by MuJoCo."""
+    _, _, res = _execute(name, seed, tmp_path)
+    s = res["summary"]
+    assert s["reached_goal"]
+    assert s["collisions"] == 0
+    assert s["min_clearance_m"] >= 0.0
+    assert s["tracking_error_m"]["max"] < 0.5
+
+
+def test_unicycle_paper_start_cannot_be_executed_cleanly(tmp_path):
+    """The printed start is inside a circle: the run begins in penetration, and says so."""
+    _, _, res = _execute("unicycle-paper-start", 0, tmp_path)
+    s = res["summary"]
+    assert s["min_clearance_m"] < 0 and s["collisions"] > 0 and not s["reached_goal"]
+
+
+def test_governor_does_not_wait_for_a_robot_ahead_of_its_reference():
+    """A robot ahead of the reference (ex < 0) keeps the reference time running: waiting
+    would leave the reference behind it and stall Kanayama's law (v -> 0)."""
+    from control.tracking import PathReference, UnicycleTracker
+
+    t = np.array([0.0, 10.0])
+    x = np.array([[0.0, 0.0, 0.0], [15.0, 0.0, 0.0]])  # 1.5 m/s along +x
+    tr = UnicycleTracker(PathReference(t, x), dt=0.02)
+    tr.clock.tau = 2.0  # reference at x = 3
+    tr.command(2.0, (3.8, 0.0, 0.0))  # robot 0.8 m ahead (> e_max)
+    assert tr.clock.tau == pytest.approx(2.02)
+    tr.command(2.0, (2.2, 0.0, 0.0))  # 0.8 m behind: the reference waits
+    assert tr.clock.tau == pytest.approx(2.02)
+
+
 def test_moving_obstacles_follow_their_velocity(tmp_path):
     scn = scenario.load("single-robot", {"obstacles": [
         {"center": [3.0, 6.0], "radius": 0.3, "velocity": [0.1, -0.05]}]})

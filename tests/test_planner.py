@@ -161,7 +161,7 @@ def _worst_h_unicycle(scn, seeds):
 UNICYCLE_H_TOL = 1e-3
 
 
-@pytest.mark.parametrize("name", ["unicycle", "unicycle-moving"])
+@pytest.mark.parametrize("name", ["unicycle-paper-start", "unicycle-moving-paper-start"])
 def test_unicycle_worst_h_exact_solver(name):
     scn = make(name, {"max_iterations": 150, "closed_form": True})
     worst_safe, drop = _worst_h_unicycle(scn, range(4))
@@ -172,7 +172,7 @@ def test_unicycle_worst_h_exact_solver(name):
 def test_unicycle_worst_h_default_solver():
     """Regression (fixed in 4a9d173): with stale warm-started ProxQP answers this tree left
     the safe set (barrier x>=lo down to h = -0.055); exact solvers stay >= 0.35 here."""
-    scn = scenario.load("unicycle")
+    scn = scenario.load("unicycle-paper-start")
     worst_safe, drop = _worst_h_unicycle(scn, [4])
     assert worst_safe >= -UNICYCLE_H_TOL and drop <= 1e-12
 
@@ -202,8 +202,8 @@ def assert_same_tree(a, b, tol):
 
 @pytest.mark.parametrize(("name", "planner", "seeds"), [
     ("single-robot", {}, [0]),
-    ("unicycle", {"max_iterations": 30}, [0]),
-    ("unicycle-moving", {"max_iterations": 30, "closed_form": True}, [1]),
+    ("unicycle-paper-start", {"max_iterations": 30}, [0]),
+    ("unicycle-moving-paper-start", {"max_iterations": 30, "closed_form": True}, [1]),
 ])
 def test_batch_and_stepwise_give_the_same_tree(name, planner, seeds):
     scn = make(name, planner)
@@ -257,12 +257,12 @@ def test_goal_reached_single_robot_30_seeds():
 
 
 @pytest.mark.skipif(not SLOW, reason="10 unicycle plans of seconds each: set CBFRRT_SLOW=1")
-@pytest.mark.parametrize("name", ["unicycle", "unicycle-moving"])
+@pytest.mark.parametrize("name", ["unicycle-paper-start", "unicycle-moving-paper-start"])
 def test_goal_reached_unicycle_10_seeds(name):
     _check_goal(scenario.load(name), range(10))
 
 
-@pytest.mark.parametrize(("name", "seed"), [("unicycle", 0), ("unicycle-moving", 1)])
+@pytest.mark.parametrize(("name", "seed"), [("unicycle-paper-start", 0), ("unicycle-moving-paper-start", 1)])
 def test_goal_reached_unicycle_smoke(name, seed):
     """One seed per unicycle scenario in the default run, with the exact 1-D solver."""
     _check_goal(make(name, {"closed_form": True}), [seed])
@@ -317,7 +317,7 @@ def test_infeasible_qp_cuts_the_edge_which_is_kept():
 
 
 def test_stats_add_up_on_a_real_run():
-    (p,) = plan_all(make("unicycle", {"max_iterations": 30, "closed_form": True}), 0)
+    (p,) = plan_all(make("unicycle-paper-start", {"max_iterations": 30, "closed_form": True}), 0)
     st, tree = p.result.stats, p.result.tree
     assert st.edges + st.empty_edges == st.iterations == 30
     assert st.edges == len(tree) - 1
@@ -346,7 +346,7 @@ def test_time_budget():
 
 
 def test_unicycle_paper_start_is_unsafe_and_reported():
-    (p,) = plan_all(make("unicycle", {"max_iterations": 3}), 0)
+    (p,) = plan_all(make("unicycle-paper-start", {"max_iterations": 3}), 0)
     assert p.start_safe is False
     h0 = p.barrier.values(p.x_init, 0.0)
     assert h0.min() < 0 and p.barrier.labels[int(np.argmin(h0))] == "disc2"
@@ -354,7 +354,7 @@ def test_unicycle_paper_start_is_unsafe_and_reported():
 
 def test_unicycle_paper_start_with_reject_raises():
     with pytest.raises(InputError, match="start"):
-        make("unicycle", robot={"unsafe_start": "reject"})
+        make("unicycle-paper-start", robot={"unsafe_start": "reject"})
 
 
 def test_start_inside_the_planning_margin_with_reject_raises_in_plan_all():

@@ -457,8 +457,8 @@ def record_planner_qps() -> dict[str, list]:
         for seed in (0, 1):
             plan_all(scenario.load("single-robot"), seed)
         calls["single-robot"], sink = sink, []
-        plan_all(scenario.load("unicycle", {"planner.max_iterations": 40}), 0)
-        calls["unicycle"] = sink
+        plan_all(scenario.load("unicycle-paper-start", {"planner.max_iterations": 40}), 0)
+        calls["unicycle-paper-start"] = sink
     return calls
 
 
@@ -472,7 +472,7 @@ def _sample(recs, k=400):
     return [recs[i] + (int(i),) for i in sorted(pick)]
 
 
-@pytest.mark.parametrize("name", ["single-robot", "unicycle"])
+@pytest.mark.parametrize("name", ["single-robot", "unicycle-paper-start"])
 def test_planner_instances(recorded, name):
     """On the QPs of real runs: DAQP satisfies KKT, the planner's answers are feasible and
     near-optimal, the closed form is exact, and every INFEASIBLE really is infeasible."""
@@ -503,7 +503,7 @@ def test_planner_instances(recorded, name):
         r3 = SafetyFilter(lb, ub, backend="daqp").solve(u_ref, A, b)
         assert_kkt(r3.u, u_ref, A, b, lb, ub, f"{name} call {i} (daqp filter)")
     assert n_solved >= 100 and n_closed >= 50
-    if name == "unicycle":
+    if name == "unicycle-paper-start":
         assert n_infeasible >= 1  # the unicycle runs do hit infeasible QPs
 
 
@@ -512,7 +512,7 @@ def test_planner_instances(recorded, name):
 # stale x violated CBF rows (26 of 1512 unicycle answers, by up to 0.77 rad/s).
 
 
-@pytest.mark.parametrize("name", ["single-robot", "unicycle"])
+@pytest.mark.parametrize("name", ["single-robot", "unicycle-paper-start"])
 def test_planner_answers_are_feasible(recorded, name):
     """Every answer the planner used satisfies every CBF row and bound (the safety claim)."""
     for lb, ub, u_ref, A, b, res in recorded[name]:
@@ -520,7 +520,7 @@ def test_planner_answers_are_feasible(recorded, name):
             assert kkt_residual(res.u, u_ref, A, b, lb, ub)["primal"] <= 1e-9
 
 
-@pytest.mark.parametrize("name", ["single-robot", "unicycle"])
+@pytest.mark.parametrize("name", ["single-robot", "unicycle-paper-start"])
 def test_planner_instances_proxsuite_agrees_with_daqp(recorded, name):
     n = len(recorded[name][0][0])
     prox = _ProxQPBackend(n, 1e-9, 50)

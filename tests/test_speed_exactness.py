@@ -178,8 +178,8 @@ def _assert_same_tree(r1, r2):
 
 
 @pytest.mark.parametrize("name,seeds,iters", [
-    ("unicycle", (0, 1), 40),
-    ("unicycle-moving", (0, 3), 40),
+    ("unicycle-paper-start", (0, 1), 40),
+    ("unicycle-moving-paper-start", (0, 3), 40),
     ("single-robot", (0, 1, 2), 5000),
 ])
 @pytest.mark.parametrize("closed_form", [False, True])

@@ -230,7 +230,7 @@ def test_obstacle_speed_level_moves_every_obstacle():
     again = robustness.moved_obstacles(scn, 0.5, seed=3)
     assert [o.velocity for o in again.obstacles] == [o.velocity for o in moved.obstacles]
     # a moving obstacle keeps its direction
-    uni = scenario.load("unicycle-moving")
+    uni = scenario.load("unicycle-moving-paper-start")
     fast = robustness.moved_obstacles(uni, 0.5, seed=0)
     for o, f in zip(uni.obstacles, fast.obstacles, strict=True):
         if any(o.velocity):
