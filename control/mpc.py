@@ -180,7 +180,8 @@ class MPCResult:
     U: np.ndarray  # (N, 2) planned inputs [m/s]
     X_pred: np.ndarray  # (N+1, 2) predicted positions at t0 + k dt [m], X_pred[0] = p0
     status: MPCStatus
-    solve_time_s: float  # wall time of the whole call (rows, solve, fallback)
+    solve_time_s: float  # wall time of the step: compiled rows, solver, fallback (batched:
+    # this robot's share of the compiled call); the disc predictions are not included
     n_constraints: int  # general rows handed to the QP (CBF + state bounds), box excluded
     fallback_used: str  # "none" | "safety_filter" | "brake"
     solver: str = ""  # "unconstrained" (exact shortcut), "proxsuite", "daqp", "" (none)
@@ -533,7 +534,7 @@ class CBFMPC:
                A_buf, lo_buf, up_buf, t_call) -> MPCResult:
         """The rest of a step after :func:`control.mpc_kernel.mpc_prepare`: solver, status,
         fallback, statistics and the result (shared by :meth:`solve_centres` and
-        :class:`MultiRobotMPC`)."""
+        :class:`control.mpc_tracking.BatchedMPCStep`)."""
         N, dt, st = self.N, self.dt, self.stats
         if code == _k.NON_FINITE:
             if not np.all(np.isfinite(p0)):

@@ -212,6 +212,8 @@ def mpc_prepare(p0, ref_points, ref_inputs, Cc, radii, prev_U, warm, Gx, Gu, Hin
             rollout_into(p0x, p0y, Ubar, dt, Xbar)
             m, impossible = _disc_rows_into(p0x, p0y, Cc, radii, keep, Xbar, dt, gamma, N,
                                             ub, drop_inactive, A_out, lo_out)
+            if impossible:  # no rows are reported (the numpy reference returns none)
+                m = 0
             for r in range(m):
                 up_out[r] = INF_ROW
     if bounds and not impossible:
@@ -230,8 +232,8 @@ def mpc_prepare(p0, ref_points, ref_inputs, Cc, radii, prev_U, warm, Gx, Gu, Hin
                         A_out[m, q] = S[a, q]
                     lo_out[m], up_out[m] = slo, shi
                     m += 1
-    if impossible:
-        return IMPOSSIBLE, 0, n_used
+    if impossible:  # m: the rows built (disc rows and every state-bound row kept)
+        return IMPOSSIBLE, m, n_used
     if shortcut:
         ok = True
         for a in range(n):

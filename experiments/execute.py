@@ -243,16 +243,23 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         mpc_discs = [DiscUnion([ConstantVelocityDiscs(circ.centers, circ.velocities,
                                                       mpc_radii[i][:Mc])]) for i in range(R)]
         # The chassis filters: their circles (make_controllers) and the other robots.
-        filt_r2 = [np.concatenate([filt.barrier._r2, rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
-                   for i, (_, filt) in enumerate(ctrls)]
+        # The chassis filters see their circles and the other robots' chassis (radii
+        # r_i + r_j + sim.safety_margin) at constant measured velocity.
+        filt_circles = [filt.barrier.discs for _, filt in ctrls]
+        filt_r2 = [np.asarray(c.radii, float) ** 2 for c in filt_circles]  # DiscBarrier's
+        filt_r2 = [np.concatenate([r2, rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
+                   for i, r2 in enumerate(filt_r2)]
+        # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
+        # its `filter` with the barrier swapped in, per robot.
+        plain_filter = [type(filt) is UnicycleSafetyFilter for _, filt in ctrls]
         for _, filt in ctrls:  # the same circles as the predictions'
             if not (np.array_equal(filt.barrier.discs.centers, circ.centers)
                     and np.array_equal(filt.barrier.discs.velocities, circ.velocities)):
                 raise RuntimeError("chassis filter circles differ from the scenario's")
         k_filt = [filt.barrier.k for _, filt in ctrls]
         cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
-        batch = (BatchedMPCStep(ctrls, Mc + R - 1) if cv_pred and BATCHED and planned.any()
-                 else None)
+        batch = (BatchedMPCStep(ctrls, Mc + R - 1)
+                 if cv_pred and BATCHED and all(plain_filter) else None)
         radii_arr, r2_arr, k_arr = np.array(mpc_radii), np.array(filt_r2), np.array(k_filt)
         stale: dict[int, np.ndarray | None] = {}
     else:
@@ -336,8 +343,14 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     elif res.fallback_used == "brake":
                         fb_brake[i] += 1
                     if batch is None:
-                        v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i],
-                                                         pred_fv[i], filt_r2[i], k_filt[i])
+                        if plain_filter[i]:
+                            v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i],
+                                                             pred_fv[i], filt_r2[i], k_filt[i])
+                        else:
+                            o = rdiscs.others[i]
+                            filt.barrier = DiscBarrier(DiscUnion([filt_circles[i], ConstantVelocityDiscs(
+                                pred_fc0[i, Mc:], pred_fv[i, Mc:], rdiscs.filt_r[i, o])]), k_filt[i])
+                            v, w, status = filt.filter(t, pl[i], v, w)
                 else:
                     v, w = tracker.command(t, pl[i])
                     v, w, status = filt.filter(t, pl[i], v, w)

@@ -257,10 +257,10 @@ class VideoWriter:
 
     Example::
 
-        with VideoWriter("run.mp4", scene.model) as video:
+        with VideoWriter("run.mp4", scene.render_model) as video:
             while scene.time < T:
                 scene.step(10)
-                video.capture(scene.data, [Polyline(path_xy, rgba=(0, 0, 1, 1))])
+                video.capture(scene.render_data(), [Polyline(path_xy, rgba=(0, 0, 1, 1))])
     """
 
     def __init__(

@@ -436,7 +436,6 @@ def test_all_far_solution_equals_the_unreduced_one():
         C = np.swapaxes(discs.state_batch(times)[0], 0, 1)
         if mpc.far_mask(p0, C, discs.radii).all():
             n_far += 1
-            assert mpc.far_mask(p0, C, discs.radii).all()
             if h_values(p0, discs, t0).min() > 0 and np.all((p0 > -2) & (p0 < 8)):
                 pts, us = line_reference(p0, rng.normal(0, 0.3, 2), t0, dt)
                 r1 = mpc.solve(p0, t0, pts, us, discs)

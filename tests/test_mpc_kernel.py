@@ -68,13 +68,13 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
         _, p0, Cc, radii, U = random_instance(rng, mpc, t0)
         Ubar = np.clip(U, -mpc.u_max, mpc.u_max)
         Xbar = mpc.rollout(p0, Ubar)
-        A_ref, b_ref, n_ref, imp_ref = mpc.disc_rows(p0, Cc, radii, Xbar)
+        A_ref, b_ref, n_ref, imp_disc = mpc.disc_rows(p0, Cc, radii, Xbar)
         # state-bound reduction (module docstring of control.mpc)
         slo, shi = np.tile(lo - p0, N), np.tile(hi - p0, N)
         reach = mpc._reach
-        if not imp_ref:
-            imp_ref = bool(np.any(reach < slo) or np.any(-reach > shi))
         keep = (-reach < slo) | (reach > shi)
+        imp_bounds = not imp_disc and bool(np.any(reach < slo) or np.any(-reach > shi))
+        imp_ref = imp_disc or imp_bounds
         pts = p0 + np.cumsum(np.tile([0.1, 0.0], (N + 1, 1)), axis=0)
         A = np.empty((len(radii) * N + n, n))
         lo_o, up_o = np.empty(len(A)), np.empty(len(A))
@@ -85,7 +85,8 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
             False, 0.0, A, lo_o, up_o, g, Uu, Xb)
         assert n_used == n_ref
         if imp_ref:
-            assert code == K.IMPOSSIBLE and m == 0
+            # rows reported: none when a disc row is impossible, else every row built
+            assert code == K.IMPOSSIBLE and m == (0 if imp_disc else len(b_ref) + keep.sum())
             counts["impossible"] += 1
             continue
         assert code == K.NEEDS_QP
@@ -108,29 +109,100 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
     assert counts["inside"] > 10, counts
 
 
-def test_solve_equals_a_reference_qp_on_random_instances():
-    """CBFMPC.solve (kernel + solver) against the QP built from the numpy rows, solved by
-    DAQP without shortcut: same status, same inputs."""
+def _reference_qp(mpc, p0, pts, us, Cc, radii, Ubar):
+    """The MPC QP from the numpy reference (disc_rows, the state-bound reduction of the
+    module docstring, the cost of the condensed formulation), solved by DAQP directly."""
+    N_, lo, hi = mpc.N, mpc.state_lo, mpc.state_hi
+    Xbar = mpc.rollout(p0, np.clip(Ubar, -mpc.u_max, mpc.u_max))
+    A, b, _, impossible = mpc.disc_rows(p0, Cc, radii, Xbar)
+    slo, shi, reach = np.tile(lo - p0, N_), np.tile(hi - p0, N_), mpc._reach
+    if impossible or np.any(reach < slo) or np.any(-reach > shi):
+        return None, MPCStatus.INFEASIBLE
+    keep = (-reach < slo) | (reach > shi)
+    C = np.concatenate([A, mpc._S[keep]])
+    lo_r = np.concatenate([b, slo[keep]])
+    up_r = np.concatenate([np.full(len(b), K.INF_ROW), shi[keep]])
+    g = mpc._Gx @ (np.tile(p0, N_) - pts[1:].reshape(-1)) - mpc._Gu @ us.reshape(-1)
+    daqp = CBFMPC(dt=mpc.dt, horizon=N_, u_max=mpc.u_max, state_lo=lo, state_hi=hi,
+                  gamma=mpc.gamma, backend="daqp")._backend
+    return daqp.solve(g, C, lo_r, up_r)
+
+
+def test_solve_equals_the_qp_of_the_numpy_rows_on_random_instances():
+    """CBFMPC.solve (compiled rows, shortcut, ProxSuite) against the QP built from the
+    numpy rows and solved by DAQP; warm-started steps (linearised about the shifted
+    previous solution) included."""
     rng = np.random.default_rng(11)
     lo, hi = np.array([-2.0, -2.0]), np.array([8.0, 8.0])
     kw = dict(dt=DT, u_max=0.5, gamma=0.1, state_lo=lo, state_hi=hi)
-    n_qp = n_short = 0
+    n_qp = n_short = n_warm = n_inf = 0
     for _ in range(300):
         t0 = float(rng.uniform(0, 20))
-        discs, p0, Cc, radii, _ = random_instance(rng, CBFMPC(**kw), t0)
+        fast = CBFMPC(**kw)
+        discs, p0, Cc, radii, _ = random_instance(rng, fast, t0)
         pts = p0 + np.cumsum(np.tile(rng.normal(0, 0.01, 2), (N + 1, 1)), axis=0)
         us = np.diff(pts, axis=0) / DT
-        fast = CBFMPC(**kw)
-        ref = CBFMPC(**kw, backend="daqp", shortcut=False, exclude_far=False,
-                     drop_inactive=False)
-        r1, r2 = fast.solve(p0, t0, pts, us, discs), ref.solve(p0, t0, pts, us, discs)
-        assert r1.status == r2.status
+        Ubar = us
+        if rng.random() < 0.5:  # a previous solution one step before: warm linearisation
+            prev = np.clip(rng.normal(0, 0.3, (N, 2)), -0.5, 0.5)
+            fast._prev_U, fast._prev_t = prev, t0 - DT
+            Ubar = np.concatenate([prev[1:], prev[-1:]])
+        r1 = fast.solve(p0, t0, pts, us, discs)
+        U2, status2 = _reference_qp(fast, p0, pts, us, Cc, radii, Ubar)
+        assert r1.status == status2
+        n_warm += r1.linearised_about == "previous"
         if r1.status is MPCStatus.SOLVED:
-            np.testing.assert_allclose(r1.U, r2.U, atol=2e-6, rtol=0)
+            np.testing.assert_allclose(r1.U.reshape(-1), U2, atol=2e-6, rtol=0)
             n_qp += r1.solver != "unconstrained"
             n_short += r1.solver == "unconstrained"
+        else:
+            n_inf += 1
         np.testing.assert_allclose(r1.X_pred, fast.rollout(p0, r1.U), rtol=0, atol=0)
-    assert n_qp > 30 and n_short > 30, (n_qp, n_short)
+    assert n_qp > 30 and n_short > 30 and n_warm > 100 and n_inf > 5, (n_qp, n_short, n_warm,
+                                                                        n_inf)
+
+
+def test_sample_reference_is_path_reference_state():
+    from control.tracking import PathReference
+
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.uniform(0.05, 0.5, 12))
+    ref = PathReference(t, rng.uniform(-2, 8, (12, 3)))
+    pts, uref = np.empty((N + 1, 2)), np.empty((N, 2))
+    for tau in np.r_[t[0] - 1.0, rng.uniform(t[0], t[-1], 200), t[-1], t[-1] + 1.0, t]:
+        K.sample_reference(*ref.planar_arrays(), float(tau), DT, pts, uref)
+        want = np.array([ref.state(float(tau) + k * DT)[:2] for k in range(N + 1)])
+        np.testing.assert_array_equal(pts, want)
+        np.testing.assert_array_equal(uref, (want[1:] - want[:-1]) / DT)
+
+
+def test_constant_velocity_predictions_are_the_documented_discs():
+    rng = np.random.default_rng(4)
+    R, Mc, l, t = 4, 5, 0.05, 3.7
+    poses = np.c_[rng.uniform(-2, 8, (R, 2)), rng.uniform(-np.pi, np.pi, R)]
+    vel = rng.normal(0, 0.5, (R, 2))
+    kdt = DT * np.arange(N + 1)
+    c0, cv = rng.uniform(-2, 8, (Mc, 2)), rng.normal(0, 0.1, (Mc, 2))
+    others = np.array([[j for j in range(R) if j != i] for i in range(R)], dtype=np.int64)
+    C = np.empty((R, Mc + R - 1, N + 1, 2))
+    fc0, fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
+    lp, lpv = np.empty((R, 2)), np.empty((R, 2))
+    K.constant_velocity_predictions(poses, vel, l, t, kdt, c0, cv, others, C, fc0, fv, lp, lpv)
+    e = np.c_[np.cos(poses[:, 2]), np.sin(poses[:, 2])]
+    n = np.c_[-e[:, 1], e[:, 0]]
+    np.testing.assert_allclose(lp, poses[:, :2] + l * e, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lpv, vel[:, :1] * e + l * vel[:, 1:] * n, rtol=0, atol=1e-15)
+    for i in range(R):
+        o = others[i]
+        np.testing.assert_allclose(C[i, :Mc], c0[:, None] + cv[:, None] * (t + kdt)[None, :, None],
+                                   rtol=0, atol=1e-14)
+        np.testing.assert_allclose(C[i, Mc:], lp[o][:, None] + lpv[o][:, None] * kdt[None, :, None],
+                                   rtol=0, atol=1e-14)
+        cvel = vel[o, :1] * e[o]
+        np.testing.assert_allclose(fv[i], np.r_[cv, cvel], rtol=0, atol=0)
+        # the chassis discs are at the robots' positions at time t
+        np.testing.assert_allclose(fc0[i, Mc:] + cvel * t, poses[o, :2], rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(fc0[i, :Mc], c0)
 
 
 def test_path_discs_go_through_the_same_kernel():

@@ -311,3 +311,26 @@ def test_physics_model_without_visual_geoms_moves_bit_for_bit_like_the_full_mode
     rd = scene.render_data()
     np.testing.assert_array_equal(rd.xpos, scene.data.xpos)
     np.testing.assert_array_equal(rd.qpos, scene.data.qpos)
+
+
+def test_robot_velocity_list_is_heading_speed_and_world_yaw_rate():
+    """Against MuJoCo's rotation (mju_quat2Mat): v = lin . R e_x, omega = (R w_body)_z, on
+    random (tilted) orientations and velocities of two robots."""
+    robots = [DiffDriveSpec(f"r{i}", 0.1, (float(i), 0.0), 0.0) for i in range(2)]
+    scene = build_mobile_scene(robots, [], BOUNDS)
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        for i in range(2):
+            q, v = scene._qadr[i], scene._vadr[i]
+            quat = rng.normal(size=4)
+            scene.data.qpos[q + 3 : q + 7] = quat / np.linalg.norm(quat)
+            scene.data.qvel[v : v + 6] = rng.normal(size=6)
+        got = scene.robot_velocity_list()
+        for i in range(2):
+            q, v = scene._qadr[i], scene._vadr[i]
+            rot = np.empty(9)
+            mujoco.mju_quat2Mat(rot, scene.data.qpos[q + 3 : q + 7])
+            rot = rot.reshape(3, 3)
+            want_v = scene.data.qvel[v : v + 3] @ rot[:, 0]
+            want_w = (rot @ scene.data.qvel[v + 3 : v + 6])[2]
+            assert got[i] == pytest.approx((want_v, want_w), abs=1e-12)

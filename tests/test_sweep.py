@@ -221,6 +221,25 @@ def test_perturbations_change_the_model_and_restore_execute():
     assert (execute.build_scene, execute.make_controllers) == (build0, ctrls0)
 
 
+def test_noise_level_runs_with_the_mpc_tracker(tmp_path):
+    """Sensing noise wraps the chassis filters (NoisyFilter): the CBF-MPC loop then takes the
+    per-robot path and calls them with the circles and the other robots swapped in."""
+    from experiments import execute
+    from experiments.mobile import plan_all
+    from experiments.outputs import OutputDir
+    from experiments.run import RunOptions
+
+    scn = scenario.load("four-robots-mpc")
+    plans = plan_all(scn, 0)
+    opts = RunOptions(video=False, recording=False, quiet=True)
+    with robustness.perturbed_execution(scn, 0, {"noise": 0.05}) as s:
+        res = execute.execute_mobile(s, plans, OutputDir(tmp_path), opts, lambda *a: None)
+    summ = res["summary"]
+    assert summ["executed"] and summ["robots_planned"] == 4
+    assert summ["collisions"] == 0 and summ["robot_collisions"] == 0
+    assert sum(r["filter_active_steps"] for r in summ["robots_exec"]) > 0
+
+
 def test_obstacle_speed_level_moves_every_obstacle():
     scn = scenario.load("single-robot")
     moved = robustness.moved_obstacles(scn, 0.5, seed=3)
