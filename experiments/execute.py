@@ -29,7 +29,9 @@ Trackers (``sim.tracker``):
   (circles and the other robots' chassis at constant measured velocity, radii
   ``+ sim.safety_margin``) is the last line of defence.  MPC infeasible / not-converged
   steps and its fallbacks (``control.mpc``: safety filter, else brake) are counted, every
-  solve is timed.
+  solve is timed.  With constant-velocity prediction every robot's MPC step and chassis
+  filter of a control period run through :class:`control.mpc_tracking.BatchedMPCStep`
+  (bit for bit the per-robot calls, which ``BATCHED = False`` restores).
 
 A robot without a plan stays at its start (zero command) and is reported; the others run.
 """
