@@ -482,8 +482,6 @@ class CBFMPC:
         """
         if t_call is None:
             t_call = time.perf_counter()
-        st = self.stats
-        st.calls += 1
         N, dt = self.N, self.dt
         p0 = np.ascontiguousarray(p0, dtype=float).reshape(-1)
         ref_points = np.ascontiguousarray(ref_points, dtype=float)
@@ -536,6 +534,7 @@ class CBFMPC:
         fallback, statistics and the result (shared by :meth:`solve_centres` and
         :class:`control.mpc_tracking.BatchedMPCStep`)."""
         N, dt, st = self.N, self.dt, self.stats
+        st.calls += 1
         if code == _k.NON_FINITE:
             if not np.all(np.isfinite(p0)):
                 raise ValueError(f"p0 must be a finite (2,) position, got {p0}")

@@ -76,35 +76,33 @@ class BatchedMPCStep:
 
     def __init__(self, ctrls, M: int):
         R = len(ctrls)
-        self.R, self.M = R, M
+        self.R = R
         self.idx = [i for i, (tr, _) in enumerate(ctrls) if tr is not None]
         self.active = np.array([tr is not None for tr, _ in ctrls])
         self.ctrls = ctrls
-        m0 = ctrls[self.idx[0]][0].mpc
+        tr0 = ctrls[self.idx[0]][0]
+        m0, k0 = tr0.mpc, tr0.mpc.kernel_constants()
+        self.m0, self.k0, self.lookahead = m0, k0, tr0.lookahead
         N, n = m0.N, m0.n_var
-        self.N, self.n = N, n
-        k0 = m0.kernel_constants()
-        for i in self.idx:
-            m = ctrls[i][0].mpc
-            kc = m.kernel_constants()
-            same = (m.N == N and m.dt == m0.dt and m.gamma == m0.gamma
-                    and kc.bounded == k0.bounded and np.array_equal(kc.lo, k0.lo)
-                    and np.array_equal(kc.hi, k0.hi)
-                    and (m.exclude_far, m.drop_inactive, m.shortcut)
-                    == (m0.exclude_far, m0.drop_inactive, m0.shortcut))
-            if not same:
-                raise ValueError("batched MPC needs the same horizon, dt, gamma, bounds, flags")
-        self.m0, self.k0 = m0, k0
         self.Gx, self.Gu, self.Hinv = (np.zeros((R, n, n)) for _ in range(3))
         self.ub, self.reach = np.ones((R, n)), np.ones((R, n))
         self.step_s = np.zeros(R)
         K = max(len(ctrls[i][0].ref.t) for i in self.idx)
         self.path_t, self.path_x = np.zeros((R, K)), np.zeros((R, K, 2))
         self.path_dx, self.path_n = np.zeros((R, K - 1, 2)), np.full(R, 2, np.int64)
-        self.v_max, self.w_max, self.k = np.ones(R), np.ones(R), np.ones(R)
+        self.v_max, self.w_max = np.ones(R), np.ones(R)
         for i in self.idx:
             tr, filt = ctrls[i]
-            kc = tr.mpc.kernel_constants()
+            m, kc = tr.mpc, tr.mpc.kernel_constants()
+            same = (m.N == N and m.dt == m0.dt and m.gamma == m0.gamma
+                    and tr.lookahead == self.lookahead
+                    and kc.bounded == k0.bounded and np.array_equal(kc.lo, k0.lo)
+                    and np.array_equal(kc.hi, k0.hi)
+                    and (m.exclude_far, m.drop_inactive, m.shortcut)
+                    == (m0.exclude_far, m0.drop_inactive, m0.shortcut))
+            if not same:
+                raise ValueError("batched MPC needs the same horizon, dt, gamma, look-ahead, "
+                                 "bounds and flags for every robot")
             self.Gx[i], self.Gu[i], self.Hinv[i] = kc.Gx, kc.Gu, kc.Hinv
             self.ub[i], self.reach[i], self.step_s[i] = kc.ub, kc.reach, kc.step
             t_, x_, dx_ = tr.ref.planar_arrays()
@@ -140,7 +138,7 @@ class BatchedMPCStep:
                 self.prev[i] = tr.mpc.previous_solution
         t0 = time.perf_counter()
         _mk.mpc_prepare_batch(
-            self.active, poses, ctrls[self.idx[0]][0].lookahead, self.taus, m0.dt,
+            self.active, poses, self.lookahead, self.taus, m0.dt,
             self.path_t, self.path_x, self.path_dx, self.path_n, centres, radii, self.prev,
             self.warm, self.Gx, self.Gu, self.Hinv, self.ub, m0.gamma, self.step_s,
             k0.bounded, k0.lo, k0.hi, self.reach, k0.S,
@@ -154,14 +152,13 @@ class BatchedMPCStep:
         for i in self.idx:
             tr = ctrls[i][0]
             tr.clock.advance(err[i])
-            tr.mpc.stats.calls += 1
             res = tr.mpc.finish(codes[i], ms[i], n_used[i], self.p0[i], t, self.uref[i],
                                 centres[i], radii[i], bool(self.warm[i]), self.g[i],
                                 self.U[i].copy(), self.A[i], self.lo[i], self.up[i],
                                 time.perf_counter() - share)
             self.U0[i] = res.u0
             results[i] = res
-        _mk.command_batch(self.active, poses, self.U0, ctrls[self.idx[0]][0].lookahead, t,
+        _mk.command_batch(self.active, poses, self.U0, self.lookahead, t,
                           fc0, fv, r2, k, self.v_max, self.w_max, FEAS_TOL, POINT_TOL,
                           self.fcodes, self.v_out, self.w_out)
         fcodes, v_out, w_out = self.fcodes.tolist(), self.v_out.tolist(), self.w_out.tolist()

@@ -195,19 +195,21 @@ class UnicycleSafetyFilter:
         self.qp = SafetyFilter([-self.v_max], [self.v_max], backend=backend, closed_form=True)
         self.last: FilterResult | None = None
 
-    def filter(self, t: float, pose, v: float, omega: float,
-               barrier: Barrier | None = None) -> tuple[float, float, QPStatus]:
-        """Filtered ``(v, omega)`` and the status; ``barrier`` replaces :attr:`barrier` for
-        this call (the closed loop's barrier against the other robots' current states)."""
-        bar = self.barrier if barrier is None else barrier
+    def _inputs(self, pose, v: float, omega: float):
+        """``(x, y, cos yaw, sin yaw, v clipped, omega clipped)`` as Python floats."""
+        yaw = float(pose[2])
+        return (float(pose[0]), float(pose[1]), math.cos(yaw), math.sin(yaw),
+                min(max(float(v), -self.v_max), self.v_max),
+                min(max(float(omega), -self.omega_max), self.omega_max))
+
+    def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
+        """Filtered ``(v, omega)`` and the status."""
+        bar = self.barrier
         discs = getattr(bar, "discs", None)
         if type(bar) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
             return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
-                                     bar._r2, bar.k)
-        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        c, s = math.cos(yaw), math.sin(yaw)
-        v_ref = min(max(float(v), -self.v_max), self.v_max)
-        w = min(max(float(omega), -self.omega_max), self.omega_max)
+                                     bar.squared_radii, bar.k)
+        x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
         A_pt, b = bar.rows_py([x, y], t)
         return self._finish(self.qp.solve_1d(v_ref, [a[0] * c + a[1] * s for a in A_pt], b), w)
 
@@ -217,10 +219,7 @@ class UnicycleSafetyFilter:
         :class:`~planning.obstacles.ConstantVelocityDiscs` given as arrays (``centers`` at
         ``t = 0``, ``velocities``, squared radii ``r2``), compiled: the same rows and
         interval bit for bit (:mod:`planning.kernels`)."""
-        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        c, s = math.cos(yaw), math.sin(yaw)
-        v_ref = min(max(float(v), -self.v_max), self.v_max)
-        w = min(max(float(omega), -self.omega_max), self.omega_max)
+        x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
         code, u = _fk.disc_interval_1d(x, y, c, s, float(t), centers, velocities, r2, float(k),
                                        v_ref, -self.v_max, self.v_max, FEAS_TOL, POINT_TOL)
         return self.record_compiled(code, u, len(r2), w)

@@ -169,12 +169,16 @@ class _RobotDiscs:
         self.mpc_r = r[:, None] + r[None, :] + 2 * l + scn.sim.mpc.robot_margin
         self.filt_r = r[:, None] + r[None, :] + scn.sim.safety_margin
         self.others = [np.array([j for j in range(self.R) if j != i], int) for i in range(self.R)]
-        self.prediction = scn.sim.mpc.robot_prediction
 
     def mpc(self, i, t, dt, lp, lpv, fresh, stale):
-        """``fresh[j]``: j's prediction from this step (at t), ``stale[j]``: from t - dt."""
+        """The other robots along their latest MPC predictions ("horizon" prediction; the
+        constant-velocity one is an array, ``control.mpc_kernel.constant_velocity_predictions``).
+
+        ``fresh[j]``: j's prediction from this step (at t), ``stale[j]``: from t - dt; a
+        robot with neither is predicted at constant velocity.
+        """
         o = self.others[i]
-        if self.prediction == "constant-velocity" or not len(o):
+        if not len(o):
             return predicted_discs(lp[o], lpv[o], self.mpc_r[i, o], t0=t)
         parts, cv = [], []
         for group, t0, ext in ((fresh, t, 0), (stale, t - dt, 1)):
@@ -242,24 +246,24 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         mpc_radii = [np.concatenate([circ.radii + p.spec.radius + l + scn.sim.mpc.margin,
                                      rdiscs.mpc_r[i, rdiscs.others[i]]])
                      for i, p in enumerate(plans)]
-        mpc_discs = [DiscUnion([ConstantVelocityDiscs(circ.centers, circ.velocities,
-                                                      mpc_radii[i][:Mc])]) for i in range(R)]
-        # The chassis filters: their circles (make_controllers) and the other robots.
-        # The chassis filters see their circles and the other robots' chassis (radii
-        # r_i + r_j + sim.safety_margin) at constant measured velocity.
+        cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
+        if not cv_pred:  # "horizon" prediction: disc sets per step (rdiscs.mpc)
+            mpc_circles = [ConstantVelocityDiscs(circ.centers, circ.velocities, r[:Mc])
+                           for r in mpc_radii]
+        # The chassis filters see their circles (make_controllers) and the other robots'
+        # chassis (radii r_i + r_j + sim.safety_margin) at constant measured velocity.
         filt_circles = [filt.barrier.discs for _, filt in ctrls]
-        filt_r2 = [np.asarray(c.radii, float) ** 2 for c in filt_circles]  # DiscBarrier's
-        filt_r2 = [np.concatenate([r2, rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
-                   for i, r2 in enumerate(filt_r2)]
+        for c in filt_circles:  # the same circles as the predictions'
+            if not (np.array_equal(c.centers, circ.centers)
+                    and np.array_equal(c.velocities, circ.velocities)):
+                raise RuntimeError("chassis filter circles differ from the scenario's")
+        filt_r2 = [np.concatenate([filt.barrier.squared_radii,
+                                   rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
+                   for i, (_, filt) in enumerate(ctrls)]
+        k_filt = [filt.barrier.k for _, filt in ctrls]
         # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
         # its `filter` with the barrier swapped in, per robot.
         plain_filter = [type(filt) is UnicycleSafetyFilter for _, filt in ctrls]
-        for _, filt in ctrls:  # the same circles as the predictions'
-            if not (np.array_equal(filt.barrier.discs.centers, circ.centers)
-                    and np.array_equal(filt.barrier.discs.velocities, circ.velocities)):
-                raise RuntimeError("chassis filter circles differ from the scenario's")
-        k_filt = [filt.barrier.k for _, filt in ctrls]
-        cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
         batch = (BatchedMPCStep(ctrls, Mc + R - 1)
                  if cv_pred and BATCHED and all(plain_filter) else None)
         radii_arr, r2_arr, k_arr = np.array(mpc_radii), np.array(filt_r2), np.array(k_filt)
@@ -329,7 +333,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                         if cv_pred:
                             centres, radii = pred_C[i], mpc_radii[i]
                         else:
-                            discs = DiscUnion([*mpc_discs[i].parts,
+                            discs = DiscUnion([mpc_circles[i],
                                                rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
                             centres, radii = tracker.mpc.predicted_centres(discs, t)
                         v, w, res = tracker.command(t, pl[i], centres, radii)

@@ -188,6 +188,11 @@ class _DiscRows(Barrier):
     def labels(self):
         return self._labels
 
+    @property
+    def squared_radii(self) -> np.ndarray:
+        """``R_j^2 (M,)``, the disc radii squared (as the rows use them)."""
+        return self._r2
+
 
 class DiscBarrier(_DiscRows):
     r"""Point robot ``p' = u`` (first two state components) outside moving discs.

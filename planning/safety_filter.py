@@ -280,12 +280,10 @@ class SafetyFilter:
 
     def _interval_lists(self, u_ref, w: float, a_list: list, b_list: list) -> FilterResult:
         """:meth:`_solve_interval` on Python floats (``u_ref``: the array to return, or None)."""
-        st = self.stats
         w_min, w_max = self._lo_list[0], self._hi_list[0]
         in_box = w_min <= w <= w_max
         if in_box and all(bj - aj * w <= FEAS_TOL for aj, bj in zip(a_list, b_list, strict=True)):
-            st.skipped += 1
-            return FilterResult(u_ref if u_ref is not None else np.array([w]), QPStatus.SKIPPED, 0)
+            return self._interval_outcome(_kernels.SKIPPED, w, 0, u_ref)
         lo, hi = w_min, w_max
         for aj, bj in zip(a_list, b_list, strict=True):
             if aj >= 1e-12:
@@ -295,13 +293,26 @@ class SafetyFilter:
             elif bj > 0:
                 lo = math.inf  # 0 * w >= b > 0: no w
         if lo > hi + POINT_TOL * (1.0 + abs(hi)):
+            return self._interval_outcome(_kernels.INFEASIBLE, min(max(w, w_min), w_max), 0)
+        u = min(max(w, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+        return self._interval_outcome(_kernels.SOLVED, u, len(b_list))
+
+    def _interval_outcome(self, code: int, w: float, n_rows: int, u_ref=None) -> FilterResult:
+        """Result and statistics of the 1-D interval (list path and compiled path alike):
+        ``code`` SKIPPED (``u_ref``, the caller's array, returned as is when given),
+        INFEASIBLE (``w`` the clipped reference) or SOLVED (``w`` the projection)."""
+        st = self.stats
+        if code == _kernels.SKIPPED:
+            st.skipped += 1
+            return FilterResult(u_ref if u_ref is not None else np.array([w]), QPStatus.SKIPPED, 0)
+        if code == _kernels.INFEASIBLE:
             st.infeasible += 1
             self._last_u = None
-            return FilterResult(np.array([min(max(w, w_min), w_max)]), QPStatus.INFEASIBLE, 0)
-        u = np.array([min(max(w, lo), hi)]) if lo <= hi else np.array([0.5 * (lo + hi)])
+            return FilterResult(np.array([w]), QPStatus.INFEASIBLE, 0)
         st.closed_form += 1
+        u = np.array([w])
         self._last_u = u
-        return FilterResult(u, QPStatus.SOLVED, len(b_list))
+        return FilterResult(u, QPStatus.SOLVED, n_rows)
 
     def solve(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
         """Filter ``u_ref`` through the rows ``A u >= b`` (``A (m, n_u)``, ``b (m,)``)."""
@@ -341,19 +352,8 @@ class SafetyFilter:
         (:func:`planning.kernels.disc_interval_1d`'s ``code`` and value)."""
         if not (self.n == 1 and self.closed_form):
             raise ValueError("interval_result needs one input and closed_form=True")
-        st = self.stats
-        st.calls += 1
-        if code == _kernels.SKIPPED:
-            st.skipped += 1
-            return FilterResult(np.array([w]), QPStatus.SKIPPED, 0)
-        if code == _kernels.INFEASIBLE:
-            st.infeasible += 1
-            self._last_u = None
-            return FilterResult(np.array([w]), QPStatus.INFEASIBLE, 0)
-        st.closed_form += 1
-        u = np.array([w])
-        self._last_u = u
-        return FilterResult(u, QPStatus.SOLVED, n_rows)
+        self.stats.calls += 1
+        return self._interval_outcome(code, w, n_rows)
 
     def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:
         """The skip test and the one-row projection with Python floats, then the solver.

@@ -449,8 +449,6 @@ class MobileScene:
         self._obst_geoms = self.obstacle_geom_ids.tolist()
         self._rbound_robot_arr = m.geom_rbound[self.chassis_geom_ids].copy()
         self._rbound_obst_arr = m.geom_rbound[self.obstacle_geom_ids].copy()
-        self._rr_i_arr = np.array(iu[0], dtype=np.int64)
-        self._rr_k_arr = np.array(iu[1], dtype=np.int64)
         M_ = self.n_obstacles
         self._lb_bufs = (np.empty((R, M_)), np.empty((R, M_), np.int64),
                          np.empty(len(self._rr_ik)), np.empty(len(self._rr_ik), np.int64))
@@ -691,8 +689,8 @@ class MobileScene:
         R = self.n_robots
         lb_o, order_o, lb_rr, order_rr = self._lb_bufs
         _ck.pair_lower_bounds(self._geom_xpos, self.chassis_geom_ids, self._rbound_robot_arr,
-                              self.obstacle_geom_ids, self._rbound_obst_arr, self._rr_i_arr,
-                              self._rr_k_arr, lb_o, order_o, lb_rr, order_rr)
+                              self.obstacle_geom_ids, self._rbound_obst_arr, *self._rr_index,
+                              lb_o, order_o, lb_rr, order_rr)
         cg = self._chassis_geoms
         to_obst = [math.inf] * R
         if self.n_obstacles:
