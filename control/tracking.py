@@ -210,8 +210,9 @@ class UnicycleSafetyFilter:
             return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
                                      bar.squared_radii, bar.k)
         x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
-        A_pt, b = bar.rows_py([x, y], t)
-        return self._finish(self.qp.solve_1d(v_ref, [a[0] * c + a[1] * s for a in A_pt], b), w)
+        A_pt, b = bar.rows(np.array([x, y]), t)
+        a = A_pt[:, 0] * c + A_pt[:, 1] * s
+        return self._finish(self.qp.solve(np.array([v_ref]), a[:, None], b), w)
 
     def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
                      k: float) -> tuple[float, float, QPStatus]:

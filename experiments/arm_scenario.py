@@ -63,7 +63,7 @@ class ArmPlannerSpec(_Model):
     max_iterations: Annotated[int, Field(ge=1)] = 5000
     max_time_s: Pos = 10.0
     qp_backend: Literal["proxsuite", "daqp"] = "proxsuite"
-    closed_form: bool = False
+    closed_form: bool = True  # exact closed forms (false: ProxSuite for every QP that needs one)
     u_max: Pos = 2.0  # |u_i| <= u_max [rad/s]
 
     @model_validator(mode="after")

@@ -30,8 +30,7 @@ baseline`` of the median plan times and tree sizes, where ``ours`` is CBF-RRT in
 reference configuration.  A baseline that does not apply to a scenario (moving obstacles,
 several robots, the wrong robot kind) is reported as skipped with the reason.
 
-QP instances (on unless ``--no-qp-instances``): every call of ``SafetyFilter.solve`` (or
-``solve_lists``)
+QP instances (on unless ``--no-qp-instances``): every call of ``SafetyFilter.solve``
 during one CBF-RRT plan per scenario (first seed, reference configuration) is recorded
 (``u_ref, A, b`` and the input box; the planner only calls it when ``u_ref`` violates a
 row or the box), and each instance is solved again by ProxSuite, DAQP (both on the full
@@ -294,11 +293,12 @@ MAX_QP_INSTANCES = 3000  # per scenario; more are subsampled evenly (stated in t
 
 @contextlib.contextmanager
 def recording_qp():
-    """Record ``(u_ref, A, b, u_min, u_max)`` of every filter call inside (``SafetyFilter.solve``
-    and ``solve_lists``, the planner's single-state entry: the same code path)."""
+    """Record ``(u_ref, A, b, u_min, u_max)`` of every ``SafetyFilter.solve`` call inside
+    (the compiled edges call it for every QP their exact forms leave undecided: with
+    ``closed_form = false`` every QP whose ``u_ref`` violates a row or the box)."""
     from planning import safety_filter as sf
 
-    originals = {name: getattr(sf.SafetyFilter, name) for name in ("solve", "solve_lists")}
+    originals = {name: getattr(sf.SafetyFilter, name) for name in ("solve",)}
     recorded: list[tuple] = []
 
     def recorder(original):

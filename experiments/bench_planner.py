@@ -12,7 +12,8 @@ does: same options, same seeded generator):
   of a worker process; scenario settings (``closed_form`` as in the file);
 * ``after``       the working tree, scenario settings;
 * ``after+cf``    the working tree with ``planner.closed_form = true``;
-* ``ref``         (``--with-reference``) the working tree with ``batch = False``.
+* ``ref``         (``--with-reference``) the working tree with ``compiled = False`` (the
+  numpy reference of the compiled edges).
 
 Seeds are split into chunks and the configurations take turns chunk by chunk, so
 that a busy machine slows them alike.  Trees are compared vertex by vertex:
@@ -76,7 +77,7 @@ def _worker(args) -> int:
                           closed_form=scn.planner.closed_form)
         opts = planner_options(scn, robot)
         if not args.batch:
-            opts = dataclasses.replace(opts, batch=False)
+            opts = dataclasses.replace(opts, compiled=False)
         planner = SteeringCBFRRT(model_for(scn, robot),
                                  barrier_for(scn, robot, circle_discs(scn, robot)), qp, opts)
         # as experiments.mobile.plan_all for one robot
@@ -158,7 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default=DEFAULT_BASELINE,
                     help="git revision for 'before' ('none': skip)")
     ap.add_argument("--with-reference", action="store_true",
-                    help="also run batch=False (the one-step-at-a-time reference; slow)")
+                    help="also run compiled=False (the numpy reference; slow)")
     ap.add_argument("--chunk", type=int, default=5, help="seeds per turn")
     ap.add_argument("--set", action="append", metavar="KEY=JSON",
                     help="scenario override for every configuration, "
@@ -195,7 +196,7 @@ def main(argv=None) -> int:
                 trees[c["name"]].update(t)
         print(f"\n== {scenario}: {n} seeds")
         print(f"{'config':10s} {'median s':>9s} {'mean s':>8s} {'max s':>7s} {'success':>8s} "
-              f"{'budget':>6s} {'vertices':>9s} {'ms/vertex':>9s}")
+              f"{'budget':>6s} {'vertices':>9s} {'ms/vertex':>9s} {'us/substep':>10s}")
         for c in cfgs:
             rr = rows[c["name"]]
             tt = np.array([r["time_s"] for r in rr])
@@ -203,7 +204,8 @@ def main(argv=None) -> int:
             print(f"{c['name']:10s} {np.median(tt):9.3f} {tt.mean():8.3f} {tt.max():7.2f} "
                   f"{sum(r['success'] for r in rr):4d}/{len(rr):<3d} "
                   f"{sum(r['budget_hit'] for r in rr):6d} {np.median(ver):9.0f} "
-                  f"{1e3 * tt.sum() / ver.sum():9.3f}")
+                  f"{1e3 * tt.sum() / ver.sum():9.3f} "
+                  f"{1e6 * tt.sum() / max(1, sum(r['substeps'] for r in rr)):10.3f}")
         ref = "before" if "before" in trees else "after"
         for c in cfgs:
             if c["name"] == ref:

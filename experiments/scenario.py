@@ -82,7 +82,7 @@ class PlannerSpec(_Model):
     max_time_s: Pos = 10.0
     margin: NonNeg = 0.05  # extra clearance [m] added to every obstacle radius when planning
     qp_backend: Literal["proxsuite", "daqp"] = "proxsuite"
-    closed_form: bool = False  # return exact one-active-row projections without the solver
+    closed_form: bool = True  # exact closed forms (false: ProxSuite for every QP that needs one)
     # Prioritised planning (paper §3): robot order[i] sees the planned paths of order[:i].
     # "file": the order of [[robots]]; "random": a permutation drawn from the run's seed
     # (as in the paper); or an explicit list of robot indices.

@@ -78,7 +78,6 @@ planner asks for up to ``n_sub`` states per call.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from math import cos, sin
 
 import numpy as np
 import pinocchio as pin
@@ -268,8 +267,6 @@ class CapsuleSphereBarrier(Barrier):
     Rows are ordered capsule-major: row ``j * S + i`` is capsule ``j`` vs sphere ``i``.
     """
 
-    PYTHON_ROWS_MAX_JOINTS = 2  # chains up to this length evaluate rows with Python floats
-
     def __init__(
         self,
         kin: ArmKinematics,
@@ -319,18 +316,32 @@ class CapsuleSphereBarrier(Barrier):
         self._labels = [
             f"{cap.name}|sphere{i}" for cap in kin.capsules for i in range(len(self.spheres))
         ]
-        self._py = self._py_tables()
-        # Short chains (the planar 2-link arm): rows_at uses the Python-float pass, which
-        # beats numpy's per-call overhead (12 us vs 55 us); it agrees with rows_batch to
-        # round-off (< 3e-15 relative, tests/test_arm_speed_exactness.py), not bit for bit.
-        # Longer chains (Baxter: 40-47 us vs 65-70 us) keep the numpy pass in rows_at, so
-        # their batched and stepwise planner paths stay bit-identical.
-        self.python_rows = len(self._py[0]) <= self.PYTHON_ROWS_MAX_JOINTS
 
     # ---------------------------------------------------------------- helpers
     @property
     def labels(self) -> list[str]:
         return self._labels
+
+    def kernel_tables(self) -> tuple:
+        """The arrays of :func:`planning.kernels.edge_arm`'s rows, from the Pinocchio model
+        this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed``, the
+        planned joints, joint parents, joint ``q`` indices, the axis-aligned placements
+        ``M'_j``, each capsule point's joint slot and local position, the joint slot of
+        each planned column, the support mask (point, column), sphere centres,
+        activation thresholds and radius sums squared, and the gain ``k``."""
+        bk = self.batched
+        cols = np.asarray(self.active_dofs, np.int64)
+        return (
+            self.q_fixed.copy(), cols, np.array(bk._parent_slot, np.int64),
+            np.asarray(bk._qidx, np.int64), np.ascontiguousarray(bk._M, float),
+            np.asarray(bk._pt_slot, np.int64),
+            np.ascontiguousarray(bk._local[:, :3, 0], float),
+            np.asarray(bk._slot_of_col[cols], np.int64),
+            np.ascontiguousarray(bk._support[:, cols], float),
+            np.ascontiguousarray(self.centers, float).reshape(-1, 3),
+            np.ascontiguousarray(self._act1, float), np.ascontiguousarray(self._act2, float),
+            np.ascontiguousarray(self._rsum2, float), self.k,
+        )
 
     def full_q(self, X: np.ndarray) -> np.ndarray:
         """Full configurations ``(K, nq)`` from planner states ``(K, n_u)``."""
@@ -389,155 +400,12 @@ class CapsuleSphereBarrier(Barrier):
         return self.grad_batch(np.asarray(x, float)[None])[0] @ np.asarray(u, float)
 
     def rows_batch(self, X, T=None):
-        return self._rows_numpy(X)
-
-    def _rows_numpy(self, X):
-        """The batched numpy rows (every chain length; the reference of the Python pass)."""
         _, J, s_raw, s, d = self._geometry(X, True)
         dist2 = np.einsum("klsa,klsa->kls", d, d)
         active = self._flat(self._active(s_raw, s, dist2))
         A = self._grad(J, s, d)
         A *= active[..., None]
         b = np.where(active, self._flat(dist2 - self._rsum2) * -self.k, INACTIVE_B)
-        return A, b
-
-
-    # ------------------------------------------------- single-state fast path
-    def _py_tables(self):
-        """Constants of :meth:`_rows_py` as Python floats and tuples.
-
-        The chain is the one of :class:`BatchedCapsuleKinematics` (axis-aligned joint
-        frames, ``T_j = T_parent * M'_j * Rz(q_j)``), kept as 3x4 affine maps. Joints
-        that do not move any capsule point through an active column are still composed
-        (they carry the fixed joints), but only the active Jacobian columns with a
-        nonzero support are evaluated.
-        """
-        bk = self.batched
-        chain = []
-        for j, p in enumerate(bk._parent_slot):
-            M = bk._M[j]
-            chain.append((int(p), tuple(float(v) for v in M[:3, :].ravel()), int(bk._qidx[j])))
-        points = []
-        for r in range(len(bk._pt_slot)):
-            loc = tuple(float(v) for v in bk._local[r, :3, 0])
-            cols = tuple(
-                (a, int(bk._slot_of_col[c]))
-                for a, c in enumerate(self._cols)
-                if bk._support[r, c] != 0.0
-            )
-            points.append((int(bk._pt_slot[r]), loc, cols))
-        centers = [tuple(float(v) for v in c) for c in self.centers]
-        pairs = []
-        L, S = self.rsum.shape
-        for j in range(L):
-            pairs.append([
-                (centers[i], float(self._act1[j, i]), float(self._act2[j, i]),
-                 float(self._rsum2[j, i]))
-                for i in range(S)
-            ])
-        return (
-            chain, points, pairs,
-            self.q_fixed.tolist(), self.active_dofs.tolist(), self._identity,
-        )
-
-    def _rows_py(self, x, t):
-        """Rows at one state with Python floats, or ``None`` for long chains.
-
-        See :meth:`Barrier.rows_at` and :attr:`python_rows`.
-        """
-        if not self.python_rows:
-            return None
-        return self._rows_python(x)
-
-    def _rows_python(self, x):
-        """Rows at one state with Python floats (any chain length).
-
-        The same formulas as :meth:`rows_batch` (forward pass, closest points,
-        activation, ``[(1-s) d, s d] . [J0; J1]``), evaluated per scalar; only the
-        summation order of the small products differs from numpy's, so the rows agree
-        with :meth:`_rows_numpy` to round-off (``tests/test_arm_speed_exactness.py``),
-        and inactive rows are exactly ``A = 0``, ``b = INACTIVE_B``.
-        """
-        chain, points, pairs, q_fixed, dofs, identity = self._py
-        if identity:
-            q = x
-        else:
-            q = q_fixed[:]
-            for a, i in zip(dofs, x, strict=True):
-                q[a] = i
-        # Forward pass: 3x4 affine maps, row-major (r00 r01 r02 t0 r10 ... t2).
-        T = []
-        for p, m, qi in chain:
-            if p >= 0:
-                a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23 = T[p]
-                b00, b01, b02, b03, b10, b11, b12, b13, b20, b21, b22, b23 = m
-                m = (
-                    a00 * b00 + a01 * b10 + a02 * b20,
-                    a00 * b01 + a01 * b11 + a02 * b21,
-                    a00 * b02 + a01 * b12 + a02 * b22,
-                    a00 * b03 + a01 * b13 + a02 * b23 + a03,
-                    a10 * b00 + a11 * b10 + a12 * b20,
-                    a10 * b01 + a11 * b11 + a12 * b21,
-                    a10 * b02 + a11 * b12 + a12 * b22,
-                    a10 * b03 + a11 * b13 + a12 * b23 + a13,
-                    a20 * b00 + a21 * b10 + a22 * b20,
-                    a20 * b01 + a21 * b11 + a22 * b21,
-                    a20 * b02 + a21 * b12 + a22 * b22,
-                    a20 * b03 + a21 * b13 + a22 * b23 + a23,
-                )
-            c = cos(q[qi])
-            s = sin(q[qi])
-            m00, m01, m02, m03, m10, m11, m12, m13, m20, m21, m22, m23 = m
-            T.append((
-                m00 * c + m01 * s, m01 * c - m00 * s, m02, m03,
-                m10 * c + m11 * s, m11 * c - m10 * s, m12, m13,
-                m20 * c + m21 * s, m21 * c - m20 * s, m22, m23,
-            ))
-        # Points and their Jacobian columns w x (p - o) (zero outside the support).
-        n_u = self.n_u
-        P, J = [], []
-        for slot, (lx, ly, lz), cols in points:
-            r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = T[slot]
-            px = r00 * lx + r01 * ly + r02 * lz + t0
-            py = r10 * lx + r11 * ly + r12 * lz + t1
-            pz = r20 * lx + r21 * ly + r22 * lz + t2
-            P.append((px, py, pz))
-            jac = [(0.0, 0.0, 0.0)] * n_u
-            for a, sl in cols:
-                Tc = T[sl]
-                wx, wy, wz = Tc[2], Tc[6], Tc[10]
-                vx, vy, vz = px - Tc[3], py - Tc[7], pz - Tc[11]
-                jac[a] = (wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx)
-            J.append(jac)
-        k = self.k
-        A, b = [], []
-        zero = [0.0] * n_u
-        for j, row in enumerate(pairs):
-            p0x, p0y, p0z = P[2 * j]
-            p1x, p1y, p1z = P[2 * j + 1]
-            J0, J1 = J[2 * j], J[2 * j + 1]
-            ex, ey, ez = p1x - p0x, p1y - p0y, p1z - p0z
-            ee = ex * ex + ey * ey + ez * ez
-            if ee < 1e-300:  # np.maximum(ee, 1e-300)
-                ee = 1e-300
-            for (cx, cy, cz), a1, a2, r2 in row:
-                wx, wy, wz = cx - p0x, cy - p0y, cz - p0z
-                s_raw = (wx * ex + wy * ey + wz * ez) / ee
-                s = 0.0 if s_raw < 0.0 else (1.0 if s_raw > 1.0 else s_raw)
-                dx, dy, dz = s * ex - wx, s * ey - wy, s * ez - wz
-                dist2 = dx * dx + dy * dy + dz * dz
-                if dist2 < (a1 if s_raw == s else a2):
-                    ex1, ey1, ez1 = s * dx, s * dy, s * dz
-                    ex0, ey0, ez0 = dx - ex1, dy - ey1, dz - ez1
-                    A.append([
-                        2.0 * (ex0 * j0[0] + ey0 * j0[1] + ez0 * j0[2]
-                               + ex1 * j1[0] + ey1 * j1[1] + ez1 * j1[2])
-                        for j0, j1 in zip(J0, J1, strict=True)
-                    ])
-                    b.append((dist2 - r2) * -k)
-                else:
-                    A.append(zero[:])
-                    b.append(INACTIVE_B)
         return A, b
 
 

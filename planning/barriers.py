@@ -27,13 +27,12 @@ wrongly; see ``docs/paper-notes.md``.)
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
 import numpy as np
 
-from planning.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion
+from planning.obstacles import DiscSet
 
 
 class Barrier(ABC):
@@ -60,37 +59,6 @@ class Barrier(ABC):
     def rows(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         A, b = self.rows_batch(np.asarray(x, float)[None], np.array([t]))
         return A[0], b[0]
-
-    def rows_at(self, x: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """CBF rows at one state: ``A (m, n_u)``, ``b (m,)``, bit for bit ``rows``.
-
-        The planner calls this once per QP sub-step.  Subclasses with a
-        :meth:`_rows_py` evaluate the rows with Python floats (no numpy call per
-        term: at ``m`` of a few rows the per-call overhead of numpy dominates);
-        the arithmetic is the same operations in the same order as
-        :meth:`rows_batch`, so the results are identical, not merely close.
-        """
-        rows = self._rows_py(np.asarray(x, float).tolist(), float(t))
-        if rows is None:
-            return self.rows(x, t)
-        A, b = rows
-        return np.array(A, float).reshape(len(b), self.n_u), np.array(b, float)
-
-    def rows_py(self, x, t: float) -> tuple[list, list]:
-        """:meth:`rows_at` as Python lists ``(A rows, b)``, bit for bit the same numbers.
-
-        ``x``: an array, or a list of Python floats (used as is, no conversion).
-        """
-        xl = x if isinstance(x, list) else np.asarray(x, float).tolist()
-        rows = self._rows_py(xl, float(t))
-        if rows is None:
-            A, b = self.rows(x, t)
-            return A.tolist(), b.tolist()
-        return rows
-
-    def _rows_py(self, x: list, t: float):
-        """``(A, b)`` as nested lists at one state, or ``None`` (no fast path)."""
-        return None
 
     @property
     def n_rows(self) -> int:
@@ -126,63 +94,18 @@ class BarrierStack(Barrier):
             np.concatenate([p[1] for p in parts], axis=1),
         )
 
-    def _rows_py(self, x, t):
-        A, b = [], []
-        for bar in self.barriers:
-            rows = bar._rows_py(x, t)
-            if rows is None:
-                return None
-            A += rows[0]
-            b += rows[1]
-        return A, b
-
-    def rows_at(self, x, t):
-        if not self.barriers:
-            return np.zeros((0, self.n_u)), np.zeros(0)
-        return super().rows_at(x, t)
-
-
-def _static_disc_states(discs: DiscSet):
-    """``[(cx, cy, 0, 0), ...]`` for static :class:`ConstantVelocityDiscs`, else ``None``.
-
-    ``c + 0 t == c`` exactly, so these are the states at every (finite) time.
-    """
-    if isinstance(discs, ConstantVelocityDiscs) and discs.static:
-        return [(cx, cy, vx, vy) for (cx, cy), (vx, vy)
-                in zip(discs.centers.tolist(), discs.velocities.tolist(), strict=False)]
-    return None
-
-
-def _disc_states_at(discs: DiscSet, t: float) -> list[tuple[float, float, float, float]]:
-    """``(cx, cy, vx, vy)`` of every disc at time ``t``, as Python floats.
-
-    For :class:`ConstantVelocityDiscs` this is ``c + v t`` with the operations of
-    ``state_batch`` (one multiply, one add per coordinate, so bit for bit the same); a
-    :class:`DiscUnion` is its parts in order (as its ``state_batch`` concatenates them);
-    other disc sets go through ``state_batch``.
-    """
-    if isinstance(discs, ConstantVelocityDiscs):
-        return [(cx + vx * t, cy + vy * t, vx, vy) for (cx, cy), (vx, vy)
-                in zip(discs.centers.tolist(), discs.velocities.tolist(), strict=False)]
-    if isinstance(discs, DiscUnion):
-        return [state for part in discs.parts for state in _disc_states_at(part, t)]
-    pos, vel = discs.state_batch(np.array([t]))
-    return [(p[0], p[1], v[0], v[1]) for p, v in zip(pos[0].tolist(), vel[0].tolist(), strict=False)]
-
 
 # --------------------------------------------------------------------------- single integrator
 
 
 class _DiscRows(Barrier):
-    """Shared set-up of the disc barriers: labels, squared radii, static centres."""
+    """Shared set-up of the disc barriers: labels and squared radii."""
 
     def _init_discs(self, discs: DiscSet, names: Sequence[str] | None) -> None:
         self.discs = discs
         m = len(discs.radii)
         self._labels = list(names) if names is not None else [f"disc{j}" for j in range(m)]
         self._r2 = np.asarray(discs.radii, float) ** 2
-        self._r2_py = self._r2.tolist()
-        self._static_states = _static_disc_states(discs)
 
     @property
     def labels(self):
@@ -228,19 +151,6 @@ class DiscBarrier(_DiscRows):
         b = 2.0 * np.einsum("kmi,kmi->km", d, vel) - self.k * h
         return A, b
 
-    def _rows_py(self, x, t):
-        """Rows ``[2 dx, 2 dy, 0...] u >= 2 d.c' - k h`` with Python floats (see :meth:`rows_at`)."""
-        px, py = x[0], x[1]
-        k, pad = self.k, [0.0] * (self.n_u - 2)
-        A, b = [], []
-        states = self._static_states or _disc_states_at(self.discs, t)
-        for (cx, cy, vx, vy), r2 in zip(states, self._r2_py, strict=True):
-            dx, dy = px - cx, py - cy
-            h = (dx * dx + dy * dy) - r2
-            A.append([2.0 * dx, 2.0 * dy, *pad])
-            b.append(2.0 * (dx * vx + dy * vy) - k * h)
-        return A, b
-
 
 class BoxBarrier(Barrier):
     r"""State bounds ``lo <= x_i <= hi`` for ``x' = u`` (first ``n`` components).
@@ -259,7 +169,6 @@ class BoxBarrier(Barrier):
         self._labels = [f"{s}>=lo" for s in base] + [f"{s}<=hi" for s in base]
         eye = np.eye(n)
         self._A = np.concatenate([eye, -eye])
-        self._A_py, self._lo_py, self._hi_py = self._A.tolist(), self.lo.tolist(), self.hi.tolist()
 
     @property
     def labels(self):
@@ -276,12 +185,6 @@ class BoxBarrier(Barrier):
     def rows_batch(self, X, T):
         h = self.values_batch(X, T)
         return np.broadcast_to(self._A, (len(h),) + self._A.shape), -self.k * h
-
-    def _rows_py(self, x, t):
-        """Rows ``+-e_i u >= -k h`` with Python floats (see :meth:`rows_at`)."""
-        lo, hi, k, n = self._lo_py, self._hi_py, self.k, self.n_u
-        b = [-k * (x[i] - lo[i]) for i in range(n)] + [-k * (hi[i] - x[i]) for i in range(n)]
-        return [row[:] for row in self._A_py], b
 
 
 # --------------------------------------------------------------------------- unicycle
@@ -328,30 +231,6 @@ class UnicycleDiscECBF(_DiscRows):
         h, hd, drift2, gain = self._terms(X, T)
         return gain[..., None], -(drift2 + self.k2 * hd + self.k1 * h)
 
-    def _rows_py(self, x, t):
-        """The rows of :meth:`rows_batch` at one state, with Python floats.
-
-        Per disc: ``d = p - c``, ``w = v e - v_o``, ``h = |d|^2 - R^2``,
-        ``h' = 2 d.w``, ``2|w|^2``, gain ``2 v (d.n)``; row
-        ``gain * omega >= -(2|w|^2 + k2 h' + k1 h)``.
-        """
-        px, py, th = x[0], x[1], x[2]
-        c, s = math.cos(th), math.sin(th)
-        v, k1, k2 = self.v, self.k1, self.k2
-        ex, ey = v * c, v * s
-        g = 2.0 * v
-        A, b = [], []
-        states = self._static_states or _disc_states_at(self.discs, t)
-        for (cx, cy, vx, vy), r2 in zip(states, self._r2_py, strict=True):
-            dx, dy = px - cx, py - cy
-            wx, wy = ex - vx, ey - vy
-            h = (dx * dx + dy * dy) - r2
-            hd = 2.0 * (dx * wx + dy * wy)
-            drift2 = 2.0 * (wx * wx + wy * wy)
-            A.append([g * (dx * -s + dy * c)])
-            b.append(-(drift2 + k2 * hd + k1 * h))
-        return A, b
-
 
 class UnicycleBoxECBF(Barrier):
     r"""Position bounds for the unicycle at constant speed, as exponential CBFs.
@@ -367,7 +246,6 @@ class UnicycleBoxECBF(Barrier):
         self.hi = np.asarray(hi, float).reshape(2)
         self.v, self.k1, self.k2 = float(v), float(k1), float(k2)
         self._labels = ["x>=lo", "y>=lo", "x<=hi", "y<=hi"]
-        self._lo_py, self._hi_py = self.lo.tolist(), self.hi.tolist()
 
     @property
     def labels(self):
@@ -394,15 +272,3 @@ class UnicycleBoxECBF(Barrier):
         h = self.values_batch(X, T)
         hd, gain = self._derivs(X)
         return gain[..., None], -(self.k2 * hd + self.k1 * h)
-
-    def _rows_py(self, x, t):
-        """The rows of :meth:`rows_batch` at one state, with Python floats."""
-        px, py, th = x[0], x[1], x[2]
-        v, k1, k2 = self.v, self.k1, self.k2
-        c, s = v * math.cos(th), v * math.sin(th)
-        (lx, ly), (hx, hy) = self._lo_py, self._hi_py
-        return (
-            [[-s], [c], [s], [-c]],
-            [-(k2 * c + k1 * (px - lx)), -(k2 * s + k1 * (py - ly)),
-             -(k2 * -c + k1 * (hx - px)), -(k2 * -s + k1 * (hy - py))],
-        )

@@ -1,10 +1,10 @@
 """Compiled (numba) inner loops of the safety filter for disc barriers.
 
-:func:`disc_interval_1d` is :meth:`planning.barriers.DiscBarrier.rows_py` over
+:func:`disc_interval_1d` is the rows of :class:`planning.barriers.DiscBarrier` over
 :class:`~planning.obstacles.ConstantVelocityDiscs`, projected on a unit heading, followed
-by :meth:`planning.safety_filter.SafetyFilter.solve_1d`: the same floating-point
-operations in the same order (no ``fastmath``), so the answers are bit for bit those of
-the list path (``tests/test_filter_kernel.py``).  It is what
+by the one-input :meth:`planning.safety_filter.SafetyFilter.solve`: the same
+floating-point operations in the same order (no ``fastmath``), so the answers are bit for
+bit those of the numpy path (``tests/test_filter_kernel.py``).  It is what
 :class:`control.tracking.UnicycleSafetyFilter` runs every control period for every robot;
 in Python the rows and the interval cost ~8 us for eight circles, compiled ~1 us.
 
@@ -70,3 +70,525 @@ def warm_up() -> None:
     z = np.zeros((1, 2))
     disc_interval_1d(1.0, 1.0, 1.0, 0.0, 0.0, z, z, np.array([0.25]), 1.0, 0.1, -1.0, 1.0,
                      1e-10, 1e-12)
+
+
+# =========================================================================== SafeSteer edges
+#
+# One call integrates the sub-steps of one SafeSteer edge (paper Alg. 3): the CBF rows at
+# (x_k, t_k), the QP by its exact forms, the step, the goal test and the truncation rule
+# (§7.4).  The numpy reference is ``SteeringCBFRRT`` with ``compiled=False``
+# (``Barrier.rows_batch``, ``SafetyFilter.solve``, ``model.rollout``/``step``); the
+# operations follow it term by term (no ``fastmath``), so trees agree to round-off
+# (``tests/test_steer_kernel.py``).  Where the exact forms cannot decide a QP the call
+# returns FALLBACK with the rows and ``u_ref`` in its buffers; Python solves that QP
+# (:meth:`planning.safety_filter.SafetyFilter.solve`) and resumes the edge with the answer.
+
+EDGE_DONE = 0  # all n_sub sub-steps integrated
+EDGE_GOAL = 1  # a sub-node entered the goal ball: the edge ends there
+EDGE_INFEASIBLE = 2  # the 1-D interval is empty at sub-step k: the edge is cut there
+EDGE_FALLBACK = 3  # the exact forms do not decide the QP at sub-step k: Python solves it
+
+QP_SKIP = 0
+QP_CLOSED = 1
+QP_INFEASIBLE = 2
+QP_FALLBACK = 3
+
+# counters: calls, skipped, closed forms, infeasible, last-solution state (0 unchanged,
+# 1 ``last_u`` holds the latest closed-form answer, 2 cleared by an infeasible interval)
+C_CALLS, C_SKIP, C_CLOSED, C_INFEAS, C_LAST = 0, 1, 2, 3, 4
+
+
+@njit(cache=True)
+def _kkt_2d(u0, u1, A, b, m, lo0, lo1, hi0, hi1, kkt_tol, cons, out):
+    """:meth:`planning.safety_filter.SafetyFilter._kkt_2d` on ``m`` rows; True if found."""
+    if not (math.isfinite(u0) and math.isfinite(u1)):
+        return False
+    for i in range(m):
+        a0, a1, bj = A[i, 0], A[i, 1], b[i]
+        norm = math.sqrt(a0 * a0 + a1 * a1)
+        if not norm > 1e-12:
+            return False
+        d = bj / norm
+        if not math.isfinite(d):
+            return False
+        cons[i, 0], cons[i, 1], cons[i, 2] = a0 / norm, a1 / norm, d
+    n = m + 4
+    cons[m, 0], cons[m, 1], cons[m, 2] = 1.0, 0.0, lo0
+    cons[m + 1, 0], cons[m + 1, 1], cons[m + 1, 2] = -1.0, 0.0, -hi0
+    cons[m + 2, 0], cons[m + 2, 1], cons[m + 2, 2] = 0.0, 1.0, lo1
+    cons[m + 3, 0], cons[m + 3, 1], cons[m + 3, 2] = 0.0, -1.0, -hi1
+    for i in range(n):
+        c0, c1, d = cons[i, 0], cons[i, 1], cons[i, 2]
+        v = d - (c0 * u0 + c1 * u1)
+        if v > 0.0:
+            p0, p1 = u0 + v * c0, u1 + v * c1
+            if _kkt_feasible(p0, p1, cons, n, kkt_tol):
+                out[0], out[1] = p0, p1
+                return True
+    for i in range(n):
+        ci0, ci1, di = cons[i, 0], cons[i, 1], cons[i, 2]
+        for j in range(i + 1, n):
+            cj0, cj1, dj = cons[j, 0], cons[j, 1], cons[j, 2]
+            det = ci0 * cj1 - ci1 * cj0
+            if abs(det) <= 1e-9:
+                continue
+            p0 = (di * cj1 - ci1 * dj) / det
+            p1 = (ci0 * dj - di * cj0) / det
+            g0, g1 = 2.0 * (p0 - u0), 2.0 * (p1 - u1)
+            lam_i = (g0 * cj1 - cj0 * g1) / det
+            lam_j = (ci0 * g1 - g0 * ci1) / det
+            scale = kkt_tol * (1.0 + abs(g0) + abs(g1))
+            if lam_i >= -scale and lam_j >= -scale and _kkt_feasible(p0, p1, cons, n, kkt_tol):
+                out[0], out[1] = p0, p1
+                return True
+    return False
+
+
+@njit(cache=True)
+def _kkt_feasible(p0, p1, cons, n, kkt_tol):
+    if not (math.isfinite(p0) and math.isfinite(p1)):
+        return False
+    for i in range(n):
+        t0, t1 = cons[i, 0] * p0, cons[i, 1] * p1
+        d = cons[i, 2]
+        if not t0 + t1 >= d - kkt_tol * (1.0 + abs(d) + abs(t0) + abs(t1)):
+            return False
+    return True
+
+
+@njit(cache=True)
+def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
+    """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
+
+    :meth:`planning.safety_filter.SafetyFilter.solve` step by step: one input with
+    ``closed``: the interval (SKIP, CLOSED or INFEASIBLE, always decided); otherwise the
+    rows that can never be active (``a = 0``, ``b <= 0``) are dropped (``A``, ``b`` and
+    ``m`` compacted in place; returned), then the skip test, and with ``closed`` the
+    projection onto the most violated row and, for two inputs and at most
+    ``tols[3]`` rows, the active-set enumeration.  Anything else: FALLBACK.
+    ``tols``: FEAS_TOL, PROJ_TOL, KKT_TOL, KKT_2D_MAX_ROWS, POINT_TOL.
+    Returns ``(code, m)``; ``out`` holds the answer of CLOSED and INFEASIBLE.
+    """
+    n = u.shape[0]
+    feas_tol, proj_tol = tols[0], tols[1]
+    if n == 1 and closed:
+        w, w_min, w_max = u[0], u_min[0], u_max[0]
+        skip = w_min <= w <= w_max
+        if skip:
+            for j in range(m):
+                if not b[j] - A[j, 0] * w <= feas_tol:
+                    skip = False
+                    break
+        if skip:
+            return QP_SKIP, m
+        lo, hi = w_min, w_max
+        for j in range(m):
+            aj, bj = A[j, 0], b[j]
+            if aj >= 1e-12:
+                q = bj / aj
+                if q > lo:
+                    lo = q
+            elif aj <= -1e-12:
+                q = bj / aj
+                if q < hi:
+                    hi = q
+            elif bj > 0:
+                lo = math.inf
+        if lo > hi + tols[4] * (1.0 + abs(hi)):
+            out[0] = min(max(w, w_min), w_max)
+            return QP_INFEASIBLE, m
+        out[0] = min(max(w, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+        return QP_CLOSED, m
+    in_box = True
+    for i in range(n):
+        if not (u_min[i] <= u[i] <= u_max[i]):
+            in_box = False
+    r = 0
+    for j in range(m):
+        keep = b[j] > 0.0
+        if not keep:
+            for i in range(n):
+                if A[j, i] != 0.0:
+                    keep = True
+                    break
+        if keep:
+            if r != j:
+                for i in range(n):
+                    A[r, i] = A[j, i]
+                b[r] = b[j]
+            r += 1
+    m = r
+    vmax = -math.inf
+    for j in range(m):
+        s = 0.0
+        for i in range(n):
+            s += A[j, i] * u[i]
+        v = b[j] - s
+        if v != v:
+            return QP_FALLBACK, m
+        viol[j] = v
+        if v > vmax:
+            vmax = v
+    if in_box and (m == 0 or vmax <= feas_tol):
+        return QP_SKIP, m
+    if not (closed and in_box):
+        return QP_FALLBACK, m
+    best, jb, sq_j = -math.inf, -1, 0.0
+    for j in range(m):
+        v = viol[j]
+        if v <= 0.0:
+            continue
+        sq = 0.0
+        for i in range(n):
+            sq += A[j, i] * A[j, i]
+        score = v / math.sqrt(sq if sq > 1e-300 else 1e-300)
+        if score > best:
+            best, jb, sq_j = score, j, sq
+    if jb >= 0 and sq_j > 1e-24:
+        c = viol[jb] / sq_j
+        for i in range(n):
+            out[i] = u[i] + c * A[jb, i]
+        tol = proj_tol * (1.0 + abs(b[jb]))
+        ok = True
+        for i in range(n):
+            if not (u_min[i] <= out[i] <= u_max[i]):
+                ok = False
+        if ok:
+            for j in range(m):
+                s = 0.0
+                for i in range(n):
+                    s += A[j, i] * out[i]
+                if not s >= b[j] - tol:
+                    ok = False
+                    break
+        if ok:
+            return QP_CLOSED, m
+        if n == 2 and m <= tols[3]:
+            if _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1], tols[2],
+                       cons, out):
+                return QP_CLOSED, m
+        return QP_FALLBACK, m
+    if n == 2 and m <= tols[3]:
+        if _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1], tols[2],
+                   cons, out):
+            return QP_CLOSED, m
+    return QP_FALLBACK, m
+
+
+@njit(cache=True)
+def _path_state(t, pt, px, lo, hi):
+    """Centre and velocity at ``t`` of a disc on the polyline ``pt[lo:hi]``, ``px[lo:hi]``:
+    ``np.interp`` per coordinate and the segment slope (``PathDiscs.state_batch``)."""
+    n = hi - lo
+    vx = vy = 0.0
+    if n == 1 or t < pt[lo]:
+        return px[lo, 0], px[lo, 1], vx, vy
+    if t > pt[hi - 1]:
+        return px[hi - 1, 0], px[hi - 1, 1], vx, vy
+    # j: the last sample with pt[j] <= t (searchsorted side="right" - 1)
+    a, c = lo, hi
+    while c - a > 1:
+        mid = (a + c) // 2
+        if pt[mid] <= t:
+            a = mid
+        else:
+            c = mid
+    j = a
+    if j == hi - 1:
+        return px[j, 0], px[j, 1], vx, vy
+    dt = pt[j + 1] - pt[j]
+    sx = (px[j + 1, 0] - px[j, 0]) / dt
+    sy = (px[j + 1, 1] - px[j, 1]) / dt
+    if pt[j] == t:
+        return px[j, 0], px[j, 1], sx, sy
+    cx = sx * (t - pt[j]) + px[j, 0]
+    if cx != cx:
+        cx = sx * (t - pt[j + 1]) + px[j + 1, 0]
+        if cx != cx and px[j, 0] == px[j + 1, 0]:
+            cx = px[j, 0]
+    cy = sy * (t - pt[j]) + px[j, 1]
+    if cy != cy:
+        cy = sy * (t - pt[j + 1]) + px[j + 1, 1]
+        if cy != cy and px[j, 1] == px[j + 1, 1]:
+            cy = px[j, 1]
+    return cx, cy, sx, sy
+
+
+@njit(cache=True)
+def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
+                 A, b):
+    """Rows of the disc barrier (constant-velocity discs, then path discs) and the state
+    bounds at ``(x, t)``: ``DiscBarrier`` + ``BoxBarrier`` (``kind`` 0, single integrator)
+    or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``kind`` 1).  Returns the row count.
+    ``gains``: ``k`` of the discs and of the bounds (kind 0) or ``v`` and ``k1, k2`` of the
+    discs and of the bounds (kind 1); ``box``: ``lo_x, lo_y, hi_x, hi_y``."""
+    px, py = x[0], x[1]
+    M = cv_c.shape[0]
+    P = p_r2.shape[0]
+    v = k1 = k2 = bk1 = bk2 = kk = bk = c = s = ex = ey = g = 0.0
+    if kind == 1:
+        v, k1, k2 = gains[0], gains[1], gains[2]
+        bk1, bk2 = gains[3], gains[4]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        ex, ey = v * c, v * s
+        g = 2.0 * v
+    else:
+        kk, bk = gains[0], gains[1]
+    for j in range(M + P):
+        if j < M:
+            vx, vy = cv_v[j, 0], cv_v[j, 1]
+            cx, cy = cv_c[j, 0] + vx * t, cv_c[j, 1] + vy * t
+            r2 = cv_r2[j]
+        else:
+            q = j - M
+            cx, cy, vx, vy = _path_state(t, p_t, p_x, p_off[q], p_off[q + 1])
+            r2 = p_r2[q]
+        dx, dy = px - cx, py - cy
+        h = (dx * dx + dy * dy) - r2
+        if kind == 1:
+            wx, wy = ex - vx, ey - vy
+            hd = 2.0 * (dx * wx + dy * wy)
+            drift2 = 2.0 * (wx * wx + wy * wy)
+            A[j, 0] = g * (dx * -s + dy * c)
+            b[j] = -(drift2 + k2 * hd + k1 * h)
+        else:
+            A[j, 0] = 2.0 * dx
+            A[j, 1] = 2.0 * dy
+            b[j] = 2.0 * (dx * vx + dy * vy) - kk * h
+    m = M + P
+    if has_box:
+        lx, ly, hx, hy = box[0], box[1], box[2], box[3]
+        if kind == 1:
+            cv, sv = v * c, v * s
+            A[m, 0], A[m + 1, 0], A[m + 2, 0], A[m + 3, 0] = -sv, cv, sv, -cv
+            b[m] = -(bk2 * cv + bk1 * (px - lx))
+            b[m + 1] = -(bk2 * sv + bk1 * (py - ly))
+            b[m + 2] = -(bk2 * -cv + bk1 * (hx - px))
+            b[m + 3] = -(bk2 * -sv + bk1 * (hy - py))
+        else:
+            nk = -bk
+            A[m, 0], A[m, 1] = 1.0, 0.0
+            A[m + 1, 0], A[m + 1, 1] = 0.0, 1.0
+            A[m + 2, 0], A[m + 2, 1] = -1.0, -0.0
+            A[m + 3, 0], A[m + 3, 1] = -0.0, -1.0
+            b[m] = nk * (px - lx)
+            b[m + 1] = nk * (py - ly)
+            b[m + 2] = nk * (hx - px)
+            b[m + 3] = nk * (hy - py)
+        m += 4
+    return m
+
+
+@njit(cache=True)
+def _omega_ref(th, steer, gain, omega_max):
+    e = ((steer - th) + math.pi) % (2.0 * math.pi) - math.pi
+    return min(omega_max, max(-omega_max, gain * e))
+
+
+@njit(cache=True)
+def _unicycle_step(x, om, dt, v, out):
+    half = 0.5 * om * dt
+    y = math.pi * (half / math.pi)
+    if y == 0.0:
+        y = 2.220446049250313e-16
+    chord = v * dt * (math.sin(y) / y)
+    mid = x[2] + half
+    out[0] = x[0] + chord * math.cos(mid)
+    out[1] = x[1] + chord * math.sin(mid)
+    out[2] = x[2] + om * dt
+
+
+@njit(cache=True)
+def _goal_hit(x, goal, r_goal2):
+    dg = 0.0
+    for i in range(goal.shape[0]):
+        e = x[i] - goal[i]
+        dg += e * e
+    return dg <= r_goal2
+
+
+@njit(cache=True)
+def _record(code, counters, out, last_u):
+    counters[C_CALLS] += 1
+    if code == QP_SKIP:
+        counters[C_SKIP] += 1
+    elif code == QP_CLOSED:
+        counters[C_CLOSED] += 1
+        for i in range(last_u.shape[0]):
+            last_u[i] = out[i]
+        counters[C_LAST] = 1
+    elif code == QP_INFEASIBLE:
+        counters[C_INFEAS] += 1
+        counters[C_LAST] = 2
+
+
+@njit(cache=True)
+def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
+                cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
+                u_min, u_max, closed, tols, u_given, use_given,
+                A, b, u_ref, cons, viol, out, last_u, counters):
+    """Sub-steps ``k .. n_sub - 1`` of one edge of a planar robot; ``X[k]`` is the state.
+
+    ``kind`` 0: single integrator in the plane, ``u_ref = v_ref * steer``
+    (``model_par = (v_ref,)``); ``kind`` 1: constant-speed unicycle, ``omega_ref =
+    sat(gain * wrap(steer[0] - th))`` (``model_par = (v, gain, omega_max)``).
+    ``use_given``: the first sub-step applies ``u_given`` (the solver's answer to the
+    QP the previous call handed back).  Returns ``(code, k, m)``: EDGE_* and the sub-step
+    reached (``X[:k + 1]`` are the edge's states); for FALLBACK the ``m`` rows of that
+    sub-step are ``A[:m]``, ``b[:m]`` and its reference ``u_ref``.
+    """
+    n_u = u_min.shape[0]
+    while k < n_sub:
+        x = X[k]
+        if use_given:
+            use_given = False
+            for i in range(n_u):
+                out[i] = u_given[i]
+        else:
+            t = t0 + dt * k
+            if kind == 1:
+                u_ref[0] = _omega_ref(x[2], steer[0], model_par[1], model_par[2])
+            else:
+                for i in range(n_u):
+                    u_ref[i] = model_par[0] * steer[i]
+            m = _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains,
+                             box, has_box, A, b)
+            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            if code == QP_FALLBACK:
+                return EDGE_FALLBACK, k, m
+            _record(code, counters, out, last_u)
+            if code == QP_INFEASIBLE:
+                return EDGE_INFEASIBLE, k, m
+            if code == QP_SKIP:
+                for i in range(n_u):
+                    out[i] = u_ref[i]
+        if kind == 1:
+            _unicycle_step(x, out[0], dt, model_par[0], X[k + 1])
+        else:
+            for i in range(X.shape[1]):
+                X[k + 1, i] = x[i] + dt * out[i]
+        k += 1
+        if _goal_hit(X[k], goal, r_goal2):
+            return EDGE_GOAL, k, 0
+    return EDGE_DONE, k, 0
+
+
+@njit(cache=True)
+def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, centers,
+              act1, act2, rsum2, k, box_lo, box_hi, box_k, T, pts, J, A, b):
+    """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
+    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``; returns the count.
+
+    The forward pass is the one of
+    :class:`planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
+    Pinocchio model (joint placements, axes, parents): ``T_j = T_parent (M'_j Rz(q_j))``,
+    points ``T_slot p_local``, Jacobian columns ``w x (p - o)`` on the supporting joints.
+    """
+    n_u = x.shape[0]
+    for a in range(n_u):
+        q[dofs[a]] = x[a]
+    for j in range(parent.shape[0]):
+        c, s = math.cos(q[qidx[j]]), math.sin(q[qidx[j]])
+        p = parent[j]
+        for r in range(3):  # L = M'_j Rz(q_j), into T[j]
+            m0, m1 = Mj[j, r, 0], Mj[j, r, 1]
+            T[j, r, 0] = m0 * c + m1 * s
+            T[j, r, 1] = m0 * -s + m1 * c
+            T[j, r, 2], T[j, r, 3] = Mj[j, r, 2], Mj[j, r, 3]
+        if p >= 0:  # T_j = T_p L (the last row of both is e_4)
+            for cc in range(4):
+                l0, l1, l2 = T[j, 0, cc], T[j, 1, cc], T[j, 2, cc]
+                for r in range(3):
+                    v = T[p, r, 0] * l0 + T[p, r, 1] * l1 + T[p, r, 2] * l2
+                    if cc == 3:
+                        v += T[p, r, 3]
+                    T[j, r, cc] = v
+    for r in range(pt_slot.shape[0]):
+        sl = pt_slot[r]
+        for i in range(3):
+            pts[r, i] = (T[sl, i, 0] * local[r, 0] + T[sl, i, 1] * local[r, 1]
+                         + T[sl, i, 2] * local[r, 2] + T[sl, i, 3])
+        for a in range(n_u):
+            if supp[r, a] == 0.0:
+                J[r, 0, a] = J[r, 1, a] = J[r, 2, a] = 0.0
+                continue
+            sl = colslot[a]
+            wx, wy, wz = T[sl, 0, 2], T[sl, 1, 2], T[sl, 2, 2]
+            vx, vy, vz = pts[r, 0] - T[sl, 0, 3], pts[r, 1] - T[sl, 1, 3], pts[r, 2] - T[sl, 2, 3]
+            J[r, 0, a] = wy * vz - wz * vy
+            J[r, 1, a] = wz * vx - wx * vz
+            J[r, 2, a] = wx * vy - wy * vx
+    L, S = act1.shape[0], act1.shape[1]
+    m = 0
+    nk = -k
+    for j in range(L):
+        i0, i1 = 2 * j, 2 * j + 1
+        p0x, p0y, p0z = pts[i0, 0], pts[i0, 1], pts[i0, 2]
+        ex, ey, ez = pts[i1, 0] - p0x, pts[i1, 1] - p0y, pts[i1, 2] - p0z
+        ee = ex * ex + ey * ey + ez * ez
+        if ee < 1e-300:
+            ee = 1e-300
+        for i in range(S):
+            wx, wy, wz = centers[i, 0] - p0x, centers[i, 1] - p0y, centers[i, 2] - p0z
+            s_raw = (wx * ex + wy * ey + wz * ez) / ee
+            s = 0.0 if s_raw < 0.0 else (1.0 if s_raw > 1.0 else s_raw)
+            dx, dy, dz = s * ex - wx, s * ey - wy, s * ez - wz
+            dist2 = dx * dx + dy * dy + dz * dz
+            if dist2 < (act1[j, i] if s_raw == s else act2[j, i]):
+                e1x, e1y, e1z = s * dx, s * dy, s * dz
+                e0x, e0y, e0z = dx - e1x, dy - e1y, dz - e1z
+                for a in range(n_u):
+                    A[m, a] = 2.0 * (e0x * J[i0, 0, a] + e0y * J[i0, 1, a] + e0z * J[i0, 2, a]
+                                     + e1x * J[i1, 0, a] + e1y * J[i1, 1, a]
+                                     + e1z * J[i1, 2, a])
+                b[m] = (dist2 - rsum2[j, i]) * nk
+            else:
+                for a in range(n_u):
+                    A[m, a] = 0.0
+                b[m] = -1e30
+            m += 1
+    nbk = -box_k
+    for i in range(n_u):
+        for a in range(n_u):
+            A[m + i, a] = 1.0 if a == i else 0.0
+            A[m + n_u + i, a] = -1.0 if a == i else -0.0
+        b[m + i] = nbk * (x[i] - box_lo[i])
+        b[m + n_u + i] = nbk * (box_hi[i] - x[i])
+    return m + 2 * n_u
+
+
+@njit(cache=True)
+def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, qidx, Mj,
+             pt_slot, local, colslot, supp, centers, act1, act2, rsum2, kk, box_lo, box_hi,
+             box_k, u_min, u_max, closed, tols, u_given, use_given, T, pts, J,
+             A, b, u_ref, cons, viol, out, last_u, counters):
+    """:func:`edge_planar` for a joint-space single integrator ``q' = u`` among spheres
+    (capsule-sphere rows with activation, joint limits), ``u_ref = speed * steer``."""
+    n_u = u_min.shape[0]
+    while k < n_sub:
+        x = X[k]
+        if use_given:
+            use_given = False
+            for i in range(n_u):
+                out[i] = u_given[i]
+        else:
+            for i in range(n_u):
+                u_ref[i] = speed * steer[i]
+            m = _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp,
+                          centers, act1, act2, rsum2, kk, box_lo, box_hi, box_k, T, pts, J,
+                          A, b)
+            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            if code == QP_FALLBACK:
+                return EDGE_FALLBACK, k, m
+            _record(code, counters, out, last_u)
+            if code == QP_INFEASIBLE:
+                return EDGE_INFEASIBLE, k, m
+            if code == QP_SKIP:
+                for i in range(n_u):
+                    out[i] = u_ref[i]
+        for i in range(n_u):
+            X[k + 1, i] = x[i] + dt * out[i]
+        k += 1
+        if _goal_hit(X[k], goal, r_goal2):
+            return EDGE_GOAL, k, 0
+    return EDGE_DONE, k, 0

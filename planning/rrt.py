@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from planning.barriers import Barrier
+from planning.compiled_steer import compile_steer
 from planning.safety_filter import QPStatus, SafetyFilter
 
 
@@ -45,7 +46,7 @@ class PlannerOptions:
     goal_radius: float = 0.25
     max_iterations: int = 5000
     max_time_s: float = 10.0
-    batch: bool = True  # skip QPs exactly by rolling out u_ref ahead (False: one check per step)
+    compiled: bool = True  # one compiled call per edge where the kernels cover it (False: numpy)
 
     def __post_init__(self):
         if self.vertex_sampling not in ("uniform", "mixed"):
@@ -167,8 +168,6 @@ class SteeringCBFRRT:
     (default: Euclidean on the first ``len(goal)`` components).
     """
 
-    RESUME = 8  # batch mode: QP-free sub-steps in a row before windows resume
-
     def __init__(self, model, barrier: Barrier, qp: SafetyFilter, options: PlannerOptions,
                  goal_dims: int = 2):
         self.model = model
@@ -176,135 +175,56 @@ class SteeringCBFRRT:
         self.qp = qp
         self.opt = options
         self.goal_dims = goal_dims
+        self.kernel = (compile_steer(model, barrier, qp, options.n_sub)
+                       if options.compiled else None)
 
     # ------------------------------------------------------------------ SafeSteer
     def safe_steer(self, x0, t0, steer, goal, stats: PlanStats):
         """Integrate one edge; returns (states (K,n), times (K,), reached_goal, status).
 
-        Every sub-step ``k`` at state ``x_k``, time ``t_k = t0 + k dt`` does the same
-        thing: if ``u_ref(x_k)`` satisfies every CBF row (slack ``1e-10``) and the
-        input bounds it is applied as is (the QP's minimiser, no solve), otherwise
-        the QP gives ``u_k``; ``x_{k+1} = step(x_k, u_k)``.  How that is evaluated
-        does not change the result (``tests/test_speed_exactness.py``):
+        Every sub-step ``k`` at state ``x_k``, time ``t_k = t0 + k dt``: the CBF rows at
+        ``(x_k, t_k)``, ``u_k`` the safety filter's answer for ``u_ref(x_k)`` (``u_ref``
+        itself when it satisfies every row within ``1e-10`` and the bounds),
+        ``x_{k+1} = step(x_k, u_k)``; the edge ends when a sub-node enters the goal ball,
+        and is cut before the first sub-step whose QP is infeasible (§7.4).
 
-        * ``batch=False``: the reference, one sub-step at a time through
-          ``rollout``/``rows_batch``;
-        * ``batch=True``: windows of ``u_ref`` rollouts are checked at once
-          (``rollout`` has the arithmetic of repeated ``step`` calls), doubling while
-          they are accepted; after a QP step the edge goes on one sub-step at a
-          time with the single-state fast paths (``rows_at``, ``step``), where
-          the QP is typically active again at once (exponential CBFs), and returns
-          to windows after ``RESUME`` consecutive QP-free sub-steps.
+        With ``compiled`` (and a robot the kernels cover, :mod:`planning.compiled_steer`)
+        one compiled call integrates the edge and hands back only the QPs its exact forms
+        cannot decide; otherwise :meth:`reference_steer` does it in numpy.
         """
+        opt = self.opt
+        if self.kernel is None:
+            return self.reference_steer(x0, t0, steer, goal, stats)
+        gd = self.goal_dims
+        X, reached, status = self.kernel.steer(
+            x0, t0, steer, np.ascontiguousarray(goal[:gd], float), opt.goal_radius ** 2,
+            opt.n_sub, opt.dt)
+        stats.substeps += len(X) - 1
+        return X, t0 + opt.dt * np.arange(len(X)), reached, status
+
+    def reference_steer(self, x0, t0, steer, goal, stats: PlanStats):
+        """:meth:`safe_steer` one sub-step at a time with ``Barrier.rows_batch``,
+        ``SafetyFilter.solve`` and ``model.step``: the reference of the kernels."""
         opt, dt = self.opt, self.opt.dt
         model, barrier, qp = self.model, self.barrier, self.qp
         r_goal2 = opt.goal_radius ** 2
-        gd = self.goal_dims
-        goal_g = goal[:gd]
-        xs = [np.asarray(x0, float)[None]]
-        x, k = xs[0][0], 0
-        window = opt.n_sub if opt.batch else 1
-        status = QPStatus.SKIPPED
-        n_rows = barrier.n_rows
-        u_min, u_max = qp.u_min, qp.u_max
-        lo_l, hi_l, goal_l = u_min.tolist(), u_max.tolist(), goal_g.tolist()
-        py_sums = model.n_u <= 2
-        py_goal = gd < 8  # np.sum adds fewer than 8 terms in index order
-        stepwise, free = False, 0
-        while k < opt.n_sub:
-            if stepwise:
-                # One sub-step with the single-state fast paths, in Python floats: the
-                # rows as lists (Barrier.rows_py), the goal test summed in index order as
-                # np.sum does, and for one or two inputs the row check too (einsum sums
-                # three or more terms in another order; bit for bit either way,
-                # tests/test_speed_exactness.py).
-                u = model.reference(x, steer)
-                ul = u.tolist()
-                ok = all(lo <= v <= hi for lo, v, hi in zip(lo_l, ul, hi_l, strict=True))
-                if n_rows:
-                    A_l, b_l = barrier.rows_py(x, t0 + dt * k)
-                    if ok and not py_sums:
-                        A = np.array(A_l, float).reshape(len(b_l), model.n_u)
-                        ok = bool(np.all(np.einsum("mi,i->m", A, u) >= np.array(b_l) - 1e-10))
-                    elif ok and len(ul) == 2:
-                        u0, u1 = ul
-                        ok = all(a[0] * u0 + a[1] * u1 >= bj - 1e-10
-                                 for a, bj in zip(A_l, b_l, strict=True))
-                    elif ok:  # one input
-                        u0 = ul[0]
-                        ok = all(a[0] * u0 >= bj - 1e-10 for a, bj in zip(A_l, b_l, strict=True))
-                else:
-                    A_l, b_l = [], []
-                if ok:
-                    qp.stats.calls += 1
-                    qp.stats.skipped += 1
-                    free += 1
-                else:
-                    res = qp.solve_lists(ul, A_l, b_l)
-                    if not res.status.ok:
-                        status = res.status
-                        break
-                    u, free = res.u, 0
-                x = model.step(x, u, dt)
-                xs.append(x[None])
-                k += 1
-                if py_goal:
-                    dg = 0.0
-                    for xi, gi in zip(x[:gd].tolist(), goal_l, strict=True):
-                        dg += (xi - gi) * (xi - gi)
-                else:  # np.sum adds 8 or more terms pairwise: use it, as the batch path
-                    dg = np.sum((x[:gd] - goal_g) ** 2)
-                if dg <= r_goal2:
-                    return self._finish(xs, t0, dt, k, stats, True, status)
-                if free >= self.RESUME:
-                    stepwise, window = False, self.RESUME
-                continue
-            n = min(window, opt.n_sub - k)
-            X, U = model.rollout(x, steer, n, dt)
-            T = t0 + dt * (k + np.arange(n))
-            if n_rows:
-                A, b = barrier.rows_batch(X[:-1], T)
-                lhs = np.einsum("kmi,ki->km", A, U)
-                ok = np.all(lhs >= b - 1e-10, axis=1)
-            else:
-                A, b = np.zeros((n, 0, model.n_u)), np.zeros((n, 0))
-                ok = np.ones(n, bool)
-            ok &= np.all((U >= u_min) & (U <= u_max), axis=1)
-            j = n if ok.all() else int(np.argmin(ok))
-            # Accepted: the steps from states 0..j-1 (u_ref feasible there).
-            if j:
-                acc = X[1 : j + 1]
-                dg = np.sum((acc[:, :gd] - goal_g) ** 2, axis=1)
-                hit = np.flatnonzero(dg <= r_goal2)
-                qp.stats.calls += j
-                qp.stats.skipped += j
-                if hit.size:
-                    xs.append(acc[: hit[0] + 1])
-                    k += hit[0] + 1
-                    return self._finish(xs, t0, dt, k, stats, True, status)
-                xs.append(acc)
-                k += j
-                x = acc[-1]
-            if j == n:
-                window = min(2 * window, opt.n_sub) if opt.batch else 1
-                continue
-            # QP step at state X[j].
-            res = qp.solve(U[j], A[j], b[j])
+        goal_g = goal[: self.goal_dims]
+        x = np.asarray(x0, float)
+        xs = [x]
+        status, reached = QPStatus.SKIPPED, False
+        for k in range(opt.n_sub):
+            A, b = barrier.rows_batch(x[None], np.array([t0 + dt * k]))
+            res = qp.solve(model.reference(x, steer), A[0], b[0])
             if not res.status.ok:
                 status = res.status
                 break
             x = model.step(x, res.u, dt)
-            xs.append(x[None])
-            k += 1
-            if np.sum((x[:gd] - goal_g) ** 2) <= r_goal2:
-                return self._finish(xs, t0, dt, k, stats, True, status)
-            stepwise, free = opt.batch, 0
-        return self._finish(xs, t0, dt, k, stats, False, status)
-
-    @staticmethod
-    def _finish(xs, t0, dt, k, stats, reached, status):
-        X = np.concatenate(xs)
-        stats.substeps += k
+            xs.append(x)
+            if np.sum((x[: self.goal_dims] - goal_g) ** 2) <= r_goal2:
+                reached = True
+                break
+        X = np.array(xs)
+        stats.substeps += len(X) - 1
         return X, t0 + dt * np.arange(len(X)), reached, status
 
     # ------------------------------------------------------------------ sampling

@@ -19,9 +19,10 @@ Exact shortcuts keep the answer identical to a full solve (up to the solver's to
   :math:`\max_{u \in box} a^\top u < b` proves infeasibility without a solve.
 
 The skip test and the one-row projection run on Python floats (at a dozen rows a numpy
-call costs more than the arithmetic); :meth:`SafetyFilter.solve_lists` takes the rows
-as lists directly.  The QP objects are built once per row count and reused (``update`` +
-``solve``).
+call costs more than the arithmetic).  The planner's compiled edges
+(:mod:`planning.kernels`) repeat these exact forms and call :meth:`SafetyFilter.solve`
+only for the QPs they leave undecided.  The QP objects are built once per row count and
+reused (``update`` + ``solve``).
 Backends: ``proxsuite`` (default, dense ProxQP) and ``daqp`` (dual active set, used
 for cross-checks and to classify ProxQP runs that stop without converging:
 ProxQP 0.8 does not detect primal infeasibility of these small box-constrained
@@ -42,7 +43,7 @@ from planning import kernels as _kernels
 FEAS_TOL = 1e-10  # slack allowed when testing whether u_ref already satisfies a row
 PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its row
 KKT_TOL = 1e-12  # relative round-off allowed in the two-input active-set closed form
-KKT_2D_MAX_ROWS = 12  # more rows than this: the reduction and the solver instead
+KKT_2D_MAX_ROWS = 48  # more rows than this: the reduction and the solver instead
 POINT_TOL = 1e-12  # a 1-D feasible interval [lo, hi] with lo > hi by rounding only is a point
 
 
@@ -186,6 +187,11 @@ class SafetyFilter:
         self.closed_form = closed_form
         self._lo_list, self._hi_list = self.u_min.tolist(), self.u_max.tolist()
 
+    def set_last_solution(self, u: np.ndarray | None) -> None:
+        """The latest solution (``None``: none), as a compiled edge that answered the
+        filter's QPs itself leaves it: the hint :meth:`reduce` starts from."""
+        self._last_u = u
+
     def feasible(self, u: np.ndarray, A: np.ndarray, b: np.ndarray, tol: float = FEAS_TOL) -> bool:
         """Whether ``u`` satisfies every row and the bounds."""
         return bool(
@@ -328,27 +334,8 @@ class SafetyFilter:
             return self._solve_interval(u_ref, A, b)
         return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, A, b)
 
-    def solve_lists(self, u_ref: list, A: list, b: list) -> FilterResult:
-        """:meth:`solve` for rows given as Python lists (``A`` a list of ``m`` rows).
-
-        The same code path as :meth:`solve` (which converts its arrays to lists), so both
-        give identical answers; the planner's single-state steps call this with the lists
-        of :meth:`planning.barriers.Barrier.rows_py` and skip two conversions.
-        """
-        self.stats.calls += 1
-        if self.n == 1 and self.closed_form:
-            return self._interval_lists(None, float(u_ref[0]), [a[0] for a in A], list(b))
-        return self._solve(u_ref, A, b, None, None, None)
-
-    def solve_1d(self, w_ref: float, a: list, b: list) -> FilterResult:
-        """One input, ``closed_form=True``: :meth:`solve` for the rows ``a_j w >= b_j``."""
-        if not (self.n == 1 and self.closed_form):
-            raise ValueError("solve_1d needs one input and closed_form=True")
-        self.stats.calls += 1
-        return self._interval_lists(None, w_ref, a, b)
-
     def interval_result(self, code: int, w: float, n_rows: int) -> FilterResult:
-        """The result (and statistics) of a compiled :meth:`solve_1d`
+        """The result (and statistics) of a compiled one-input :meth:`solve`
         (:func:`planning.kernels.disc_interval_1d`'s ``code`` and value)."""
         if not (self.n == 1 and self.closed_form):
             raise ValueError("interval_result needs one input and closed_form=True")
@@ -467,7 +454,7 @@ class SafetyFilter:
         # Unit normals: the tolerances and the multiplier test do not depend on row scale.
         cons = []
         for a, bj in zip(A, b, strict=True):
-            norm = math.hypot(a[0], a[1])
+            norm = math.sqrt(a[0] * a[0] + a[1] * a[1])  # as the compiled kernel
             if not (norm > 1e-12 and math.isfinite(bj / norm)):
                 return None  # zero, huge or non-finite rows: the general path decides
             cons.append((a[0] / norm, a[1] / norm, bj / norm))

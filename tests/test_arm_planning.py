@@ -271,9 +271,9 @@ def test_execute_arm_tracks_the_plan(plans):
     assert out["contacts"].sum() == 0 and out["link_clearance"].min() > 0
 
 
-def test_batched_and_stepwise_planner_grow_the_same_tree(plans):
-    """The planner's batch windows call rows_batch with many states, the reference one at a
-    time: the capsule rows are the same bit for bit, so the trees are identical."""
+def test_compiled_and_reference_planner_grow_the_same_tree(plans):
+    """The compiled edges (the default) and the numpy reference grow the same tree; the
+    capsule rows differ by round-off only (summation order), far below 1e-9."""
     import dataclasses
 
     from experiments.arm import build_barrier, planner_options
@@ -286,16 +286,17 @@ def test_batched_and_stepwise_planner_grow_the_same_tree(plans):
     dofs = plan.active_dofs
     n = len(dofs)
     paths = []
-    for batch in (True, False):
+    for compiled in (True, False):
         bar, _ = build_barrier(scn, plan.spheres, plan.q_start)
         qp = SafetyFilter(-scn.planner.u_max * np.ones(n), scn.planner.u_max * np.ones(n),
                           closed_form=scn.planner.closed_form)
-        opt = dataclasses.replace(planner_options(scn), batch=batch)
-        res = SteeringCBFRRT(SingleIntegrator(n, scn.planner.speed), bar, qp, opt,
-                             goal_dims=n).plan(plan.q_start[dofs], plan.q_goal[dofs],
-                                               np.random.default_rng(plan.seed))
+        opt = dataclasses.replace(planner_options(scn), compiled=compiled)
+        pl = SteeringCBFRRT(SingleIntegrator(n, scn.planner.speed), bar, qp, opt, goal_dims=n)
+        assert (pl.kernel is not None) == compiled
+        res = pl.plan(plan.q_start[dofs], plan.q_goal[dofs], np.random.default_rng(plan.seed))
         paths.append(res.path_x)
-    np.testing.assert_array_equal(paths[0], paths[1])
+    assert paths[0].shape == paths[1].shape
+    np.testing.assert_allclose(paths[0], paths[1], rtol=0, atol=1e-9)
     np.testing.assert_array_equal(paths[0], plan.result.path_x)
 
 

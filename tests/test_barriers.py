@@ -87,14 +87,6 @@ def _close(a, b, rel, scale):
 
 
 
-def _same_rows_at(bar, x, t, A, b):
-    """The planner's single-state path (``rows_at``) gives the rows checked here, bit for bit."""
-    if hasattr(bar, "rows_at"):
-        A2, b2 = bar.rows_at(x, t)
-        np.testing.assert_array_equal(A2, A)
-        np.testing.assert_array_equal(b2, b)
-
-
 # --------------------------------------------------------------------------- single integrator
 
 
@@ -109,7 +101,6 @@ def _check_disc_barrier(bar: DiscBarrier, rng, times):
         # rows are the CBF condition h' + k h >= 0, exactly
         A, b = bar.rows(p, t)
         _close(A @ u - b, hd + bar.k * h, 1e-12, h)
-        _same_rows_at(bar, p, t, A, b)
 
 
 @pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])
@@ -177,7 +168,6 @@ def test_box_barrier_h_dot_and_rows():
         _close(hd, fd, 1e-6, h)
         A, b = bar.rows(x, t)
         _close(A @ u - b, hd + bar.k * h, 1e-12, h)
-        _same_rows_at(bar, x, t, A, b)
 
 
 def test_stack_rows_are_the_concatenation():
@@ -216,7 +206,6 @@ def _check_unicycle(bar, rng, times, v):
         # rows are the exponential CBF condition h'' + k2 h' + k1 h >= 0, exactly
         A, b = bar.rows(x, t)
         assert A.shape == (bar.n_rows, 1)
-        _same_rows_at(bar, x, t, A, b)
         _close(A[:, 0] * om - b, hdd + bar.k2 * hd + bar.k1 * h, 1e-12, np.abs(h) + np.abs(hd))
 
 

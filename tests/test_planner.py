@@ -180,12 +180,12 @@ def test_unicycle_worst_h_default_solver():
 # --------------------------------------------------------------------------- determinism
 
 
-def build_planner(scn, batch: bool) -> tuple[SteeringCBFRRT, np.ndarray, np.ndarray]:
+def build_planner(scn, compiled: bool) -> tuple[SteeringCBFRRT, np.ndarray, np.ndarray]:
     robot = scn.robots[0]
     barrier = barrier_for(scn, robot, circle_discs(scn, robot))
     lo, hi = input_bounds(robot)
     qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=scn.planner.closed_form)
-    opts = dataclasses.replace(planner_options(scn, robot), batch=batch)
+    opts = dataclasses.replace(planner_options(scn, robot), compiled=compiled)
     planner = SteeringCBFRRT(model_for(scn, robot), barrier, qp, opts)
     return planner, initial_state(robot), np.array(robot.goal)
 
@@ -205,12 +205,12 @@ def assert_same_tree(a, b, tol):
     ("unicycle-paper-start", {"max_iterations": 30}, [0]),
     ("unicycle-moving-paper-start", {"max_iterations": 30, "closed_form": True}, [1]),
 ])
-def test_batch_and_stepwise_give_the_same_tree(name, planner, seeds):
+def test_compiled_and_reference_give_the_same_tree(name, planner, seeds):
     scn = make(name, planner)
     for seed in seeds:
         trees = []
-        for batch in (True, False):
-            pl, x0, goal = build_planner(scn, batch)
+        for compiled in (True, False):
+            pl, x0, goal = build_planner(scn, compiled)
             res = pl.plan(x0, goal, np.random.default_rng(seed))
             trees.append(res)
         a, b = trees

@@ -27,6 +27,7 @@ from scipy.optimize import nnls
 
 from experiments import scenario
 from experiments.mobile import plan_all
+from planning import rrt
 from planning.safety_filter import (
     FEAS_TOL,
     QPStatus,
@@ -445,15 +446,18 @@ def record_planner_qps() -> dict[str, list]:
     def recorder(orig):
         def wrapped(self, u_ref, A, b):
             res = orig(self, u_ref, A, b)
+            if res.status is QPStatus.SKIPPED and np.array_equal(res.u, u_ref):
+                return res  # u_ref feasible: the planner applies it without a QP
             sink.append((self.u_min.copy(), self.u_max.copy(), np.array(u_ref, float),
                          np.array(A, float).reshape(len(b), self.n), np.array(b, float), res))
             return res
         return wrapped
 
     with pytest.MonkeyPatch.context() as mp:
-        # solve_lists (the planner's stepwise calls) is the same code path as solve
+        # The numpy reference planner asks the filter at every sub-step (the compiled edges
+        # only where their exact forms do not decide).
+        mp.setattr(rrt, "compile_steer", lambda *args, **kwargs: None)
         mp.setattr(SafetyFilter, "solve", recorder(SafetyFilter.solve))
-        mp.setattr(SafetyFilter, "solve_lists", recorder(SafetyFilter.solve_lists))
         for seed in (0, 1):
             plan_all(scenario.load("single-robot"), seed)
         calls["single-robot"], sink = sink, []

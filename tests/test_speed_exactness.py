@@ -1,90 +1,18 @@
-"""The planner's fast paths are exact: they change the run time, not the answer.
+"""Exact shortcuts change the run time, not the answer.
 
-* single-state barrier rows (``Barrier.rows_at``, Python floats) are bit for bit the
-  rows of ``rows_batch``, for every barrier with a fast path and for the fallback;
 * ``ConstantSpeedUnicycle.step`` (scalar arc) is bit for bit one row of ``rollout``;
-* ``batch=True`` (windows + stepwise fast path) and ``batch=False`` (the reference,
-  one sub-step at a time through ``rollout``/``rows_batch``) grow identical trees;
 * the exact 1-D QP solution (``closed_form=True``, one input: projection onto an
   interval) agrees with DAQP and ProxQP to 1e-8, infeasible instances included.
+
+The compiled edges against the numpy reference: ``tests/test_steer_kernel.py``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
-import pytest
 
-from experiments import scenario
-from experiments.mobile import (
-    barrier_for,
-    circle_discs,
-    initial_state,
-    input_bounds,
-    model_for,
-    planner_options,
-)
-from planning.barriers import (
-    BarrierStack,
-    BoxBarrier,
-    DiscBarrier,
-    UnicycleBoxECBF,
-    UnicycleDiscECBF,
-)
 from planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator, wrap_angle
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
-from planning.rrt import SteeringCBFRRT
 from planning.safety_filter import QPStatus, SafetyFilter, _DAQPBackend, _ProxQPBackend
-
-# --------------------------------------------------------------------------- barriers
-
-
-def _discs(rng, m, static):
-    vel = np.zeros((m, 2)) if static else rng.uniform(-0.5, 0.5, (m, 2))
-    return ConstantVelocityDiscs(rng.uniform(-5, 5, (m, 2)), vel, rng.uniform(0.2, 2.0, m))
-
-
-def _barriers(rng):
-    static, moving = _discs(rng, 4, True), _discs(rng, 3, False)
-    path = PathDiscs([(np.array([0.0, 1.0, 2.5]), rng.uniform(-3, 3, (3, 2)))], [0.4])
-    union = DiscUnion([moving, path])
-    lo, hi = np.array([-8.0, -4.0]), np.array([13.0, 10.0])
-    return {
-        "si-static": (BarrierStack([DiscBarrier(static, 1.0), BoxBarrier(lo, hi, 1.0)]), 2),
-        "si-moving": (BarrierStack([DiscBarrier(moving, 1.5), BoxBarrier(lo, hi, 1.5)]), 2),
-        "si-paths": (DiscBarrier(union, 1.0), 2),
-        "si-3d-input": (DiscBarrier(static, 2.0, n_u=3), 3),
-        "box-3d": (BoxBarrier([-2, -1, 0], [8, 3, 1], 1.7), 3),
-        "uni-static": (BarrierStack([UnicycleDiscECBF(static, 1.5, 2.0, 4.0),
-                                     UnicycleBoxECBF(lo, hi, 1.5, 2.0, 4.0)]), 3),
-        "uni-moving": (BarrierStack([UnicycleDiscECBF(moving, 1.5, 2.0, 4.0),
-                                     UnicycleBoxECBF(lo, hi, 1.5, 2.0, 4.0)]), 3),
-        "uni-paths": (UnicycleDiscECBF(union, 1.0, 1.0, 3.0), 3),
-    }
-
-
-@pytest.mark.parametrize("name", list(_barriers(np.random.default_rng(0))))
-def test_rows_at_is_bitwise_rows_batch(name):
-    rng = np.random.default_rng(1)
-    bar, n_x = _barriers(rng)[name]
-    X = rng.uniform(-9, 14, (400, n_x))
-    X[:50] *= 1e-3  # near the origin / discs
-    T = rng.uniform(0.0, 4.0, 400)
-    T[:10] = 0.0
-    A, b = bar.rows_batch(X, T)
-    for i in range(len(X)):
-        Ai, bi = bar.rows_at(X[i], T[i])
-        assert Ai.shape == A[i].shape and bi.shape == b[i].shape
-        np.testing.assert_array_equal(Ai, A[i])
-        np.testing.assert_array_equal(bi, b[i])
-
-
-def test_rows_at_empty_stack():
-    st = BarrierStack([])
-    A, b = st.rows_at(np.zeros(2), 0.0)
-    assert A.shape[0] == 0 and b.shape == (0,)
-
 
 # --------------------------------------------------------------------------- dynamics
 
@@ -114,81 +42,6 @@ def test_omega_ref_matches_wrap_angle():
         e = float(wrap_angle(s - th))
         ref = min(model.omega_max, max(-model.omega_max, model.heading_gain * e))
         assert model._omega_ref(th, s) == ref
-
-
-@pytest.mark.parametrize("n_u", [1, 2, 3, 4, 7])
-def test_single_state_check_is_bitwise_batch_check(n_u):
-    """The planner's stepwise feasibility test (``mi,i->m``) equals the batch one (``kmi,ki->km``)."""
-    rng = np.random.default_rng(4)
-    A = rng.normal(size=(500, 7, n_u)) * 10
-    U = rng.normal(size=(500, n_u))
-    batch = np.einsum("kmi,ki->km", A, U)
-    for k in range(500):
-        np.testing.assert_array_equal(np.einsum("mi,i->m", A[k], U[k]), batch[k])
-        if n_u > 2:  # einsum sums three or more terms in another order
-            continue
-        # the stepwise planner's Python-float sum, in index order (one or two inputs)
-        py = []
-        for row in A[k].tolist():
-            s = 0.0
-            for a, u in zip(row, U[k].tolist(), strict=True):
-                s += a * u
-            py.append(s)
-        np.testing.assert_array_equal(np.array(py), batch[k])
-
-
-@pytest.mark.parametrize("n", [2, 3, 7])
-def test_python_goal_distance_is_bitwise_numpy(n):
-    """The stepwise goal test (Python sum of squares) equals the batch ``np.sum(..., axis=1)``."""
-    rng = np.random.default_rng(6)
-    X = rng.normal(size=(500, n)) * rng.choice([1e-3, 1.0, 1e3], size=(500, 1))
-    g = rng.normal(size=n)
-    batch = np.sum((X - g) ** 2, axis=1)
-    for k in range(500):
-        s = 0.0
-        for xi, gi in zip(X[k].tolist(), g.tolist(), strict=True):
-            s += (xi - gi) * (xi - gi)
-        assert s == batch[k]
-
-
-# --------------------------------------------------------------------------- trees
-
-
-def _plan(name, seed, batch, closed_form, max_iterations):
-    scn = scenario.load(name)
-    robot = scn.robots[0]
-    discs = circle_discs(scn, robot)
-    lo, hi = input_bounds(robot)
-    qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=closed_form)
-    opts = dataclasses.replace(planner_options(scn, robot), batch=batch,
-                               max_iterations=max_iterations, max_time_s=1e9)
-    planner = SteeringCBFRRT(model_for(scn, robot), barrier_for(scn, robot, discs), qp, opts)
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
-    return planner.plan(initial_state(robot), np.array(robot.goal), rng)
-
-
-def _assert_same_tree(r1, r2):
-    t1, t2 = r1.tree.as_arrays(), r2.tree.as_arrays()
-    assert t1.keys() == t2.keys()
-    for key in t1:
-        np.testing.assert_array_equal(t1[key], t2[key], err_msg=key)
-    assert r1.success == r2.success
-    assert r1.stats.substeps == r2.stats.substeps
-    assert r1.stats.edges_truncated == r2.stats.edges_truncated
-
-
-@pytest.mark.parametrize("name,seeds,iters", [
-    ("unicycle-paper-start", (0, 1), 40),
-    ("unicycle-moving-paper-start", (0, 3), 40),
-    ("single-robot", (0, 1, 2), 5000),
-])
-@pytest.mark.parametrize("closed_form", [False, True])
-def test_batch_and_reference_trees_identical(name, seeds, iters, closed_form):
-    for seed in seeds:
-        fast = _plan(name, seed, True, closed_form, iters)
-        ref = _plan(name, seed, False, closed_form, iters)
-        assert len(fast.tree) > 5
-        _assert_same_tree(fast, ref)
 
 
 def test_single_integrator_step_matches_rollout():

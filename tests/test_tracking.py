@@ -10,7 +10,7 @@ import pytest
 from control.tracking import PathReference, UnicycleSafetyFilter
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs
-from planning.safety_filter import QPStatus, SafetyFilter, _DAQPBackend
+from planning.safety_filter import QPStatus, _DAQPBackend
 
 
 def test_path_reference_lists_are_bitwise_the_arrays():
@@ -45,7 +45,7 @@ def test_unicycle_filter_is_the_two_input_qp(moving):
             continue
         v_ref, w_ref = rng.uniform(-1.5, 1.5), rng.uniform(-5, 5)
         v, w, status = filt.filter(0.7, pose, v_ref, w_ref)
-        A_pt, b = bar.rows_at(pose[:2], 0.7)
+        A_pt, b = bar.rows(pose[:2], 0.7)
         A = np.column_stack([A_pt @ [math.cos(pose[2]), math.sin(pose[2])], np.zeros(len(b))])
         lb, ub = np.array([-v_max, -w_max]), np.array([v_max, w_max])
         norm = np.linalg.norm(A, axis=1)
@@ -61,29 +61,3 @@ def test_unicycle_filter_is_the_two_input_qp(moving):
     assert n_active >= 20
     if moving:
         assert n_infeasible >= 1
-
-
-def test_solve_lists_is_bitwise_solve():
-    """solve_lists (the planner's stepwise entry) and solve take the same path."""
-    rng = np.random.default_rng(3)
-    for n in (2, 3):
-        f1 = SafetyFilter(-np.full(n, 2.0), np.full(n, 2.0), closed_form=True)
-        f2 = SafetyFilter(-np.full(n, 2.0), np.full(n, 2.0), closed_form=True)
-        for _ in range(300):
-            A = rng.normal(size=(int(rng.integers(0, 8)), n))
-            A[rng.random(len(A)) < 0.3] = 0.0  # exactly inactive rows
-            b = rng.normal(size=len(A)) - 0.5
-            u = rng.uniform(-2.5, 2.5, n)
-            r1, r2 = f1.solve(u, A, b), f2.solve_lists(u.tolist(), A.tolist(), b.tolist())
-            assert r1.status is r2.status
-            np.testing.assert_array_equal(r1.u, r2.u)
-        s1, s2 = f1.stats.as_dict(), f2.stats.as_dict()
-        s1.pop("solve_time_s"), s2.pop("solve_time_s")
-        assert s1 == s2
-
-
-def test_solve_1d_needs_one_closed_form_input():
-    with pytest.raises(ValueError):
-        SafetyFilter([-1.0, -1.0], [1.0, 1.0], closed_form=True).solve_1d(0.0, [], [])
-    with pytest.raises(ValueError):
-        SafetyFilter([-1.0], [1.0]).solve_1d(0.0, [], [])

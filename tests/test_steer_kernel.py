@@ -1,0 +1,170 @@
+"""The compiled SafeSteer edge (``planning.kernels``, ``planning.compiled_steer``) against
+its numpy reference (``SteeringCBFRRT.reference_steer``: ``Barrier.rows_batch``,
+``SafetyFilter.solve``, ``model.step``).
+
+For every robot the kernels cover, 20 seeds with a small iteration budget: the same tree
+(equal vertex counts, parents and times; states within 1e-9) and the same statistics
+(sub-steps, truncated and empty edges, QP solves and skips).  Measured: the planar robots
+agree bit for bit (the kernel repeats the reference's operations in order); the arms
+differ by round-off (<= 1e-14 over these trees), because numpy's batched 4x4 products and
+the ``[(1-s) d, s d] @ [J0; J1]`` product sum in another order than the kernel's loops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from experiments import scenario
+from experiments.arm import build_barrier, plan_arm
+from experiments.arm import planner_options as arm_options
+from experiments.mobile import (
+    barrier_for,
+    circle_discs,
+    initial_state,
+    input_bounds,
+    model_for,
+    planner_options,
+)
+from planning import kernels
+from planning.barriers import BarrierStack, DiscBarrier
+from planning.dynamics import SingleIntegrator
+from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from planning.rrt import SteeringCBFRRT
+from planning.safety_filter import SafetyFilter
+
+SEEDS = range(20)
+TOL = 1e-9
+
+
+def _paths():
+    """Two higher-priority robots' time-stamped paths across the single-robot scene: one on
+    the planner's time grid, one off it, both ending before the trees do (then parked)."""
+    t1 = np.arange(0.0, 6.0001, 0.02)
+    x1 = np.stack([1.0 + 0.8 * t1, 6.0 - 0.9 * t1], axis=1)
+    t2 = np.array([0.0, 0.7, 1.9, 3.3, 5.05])
+    x2 = np.array([[6.5, 0.0], [5.0, 1.5], [4.2, 3.9], [2.2, 4.4], [0.5, 2.0]])
+    return PathDiscs([(t1, x1), (t2, x2)], [0.35, 0.3])
+
+
+def _mobile(name, closed_form, iters, with_paths=False):
+    scn = scenario.load(name)
+    robot = scn.robots[0]
+    discs = circle_discs(scn, robot)
+    if with_paths:
+        discs = DiscUnion([discs, _paths()])
+
+    def build(compiled):
+        lo, hi = input_bounds(robot)
+        qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=closed_form)
+        opts = dataclasses.replace(planner_options(scn, robot), compiled=compiled,
+                                   max_iterations=iters, max_time_s=1e9)
+        pl = SteeringCBFRRT(model_for(scn, robot), barrier_for(scn, robot, discs), qp, opts)
+        return pl, initial_state(robot), np.array(robot.goal)
+
+    return build
+
+
+_ARM_PLANS: dict = {}
+
+
+def _arm(name, iters):
+    if name not in _ARM_PLANS:  # start, goal (IK) and spheres: once per scenario
+        _ARM_PLANS[name] = plan_arm(scenario.load(name, {"planner.max_iterations": 1}), 0)
+    plan = _ARM_PLANS[name]
+    scn, dofs = plan.scenario, plan.active_dofs
+
+    def build(compiled):
+        bar, _ = build_barrier(scn, plan.spheres, plan.q_start)
+        n = len(dofs)
+        p = scn.planner
+        qp = SafetyFilter(-p.u_max * np.ones(n), p.u_max * np.ones(n), backend=p.qp_backend,
+                          closed_form=p.closed_form)
+        opts = dataclasses.replace(arm_options(scn), compiled=compiled, max_iterations=iters,
+                                   max_time_s=1e9)
+        pl = SteeringCBFRRT(SingleIntegrator(n, p.speed), bar, qp, opts, goal_dims=n)
+        return pl, plan.q_start[dofs], plan.q_goal[dofs]
+
+    return build
+
+
+def _compare(build, seeds=SEEDS, tol=TOL):
+    worst = 0.0
+    for seed in seeds:
+        results = []
+        for compiled in (True, False):
+            pl, x0, goal = build(compiled)
+            assert (pl.kernel is not None) == compiled
+            results.append(pl.plan(x0, goal, np.random.default_rng(seed)))
+        a, b = results
+        ta, tb = a.tree, b.tree
+        assert len(ta) == len(tb), seed
+        assert ta.parents == tb.parents, seed
+        np.testing.assert_array_equal(np.array(ta.times), np.array(tb.times))
+        for ea, eb in zip(ta.edge_states, tb.edge_states, strict=True):
+            assert ea.shape == eb.shape, seed
+            if ea.size:
+                worst = max(worst, float(np.max(np.abs(ea - eb))))
+        sa, sb = a.stats, b.stats
+        for key in ("iterations", "edges", "edges_truncated", "empty_edges", "substeps",
+                    "qp_solves", "qp_skipped", "qp_infeasible", "qp_not_converged"):
+            assert getattr(sa, key) == getattr(sb, key), (seed, key)
+        assert a.success == b.success
+    assert worst <= tol, worst
+    return worst
+
+
+@pytest.mark.parametrize(("name", "closed_form", "iters"), [
+    ("single-robot", True, 12),
+    ("single-robot", False, 6),
+    ("unicycle", True, 12),
+    ("unicycle-moving", True, 12),
+    ("unicycle-moving", False, 4),
+])
+def test_planar_kernel_tree_equals_reference(name, closed_form, iters):
+    assert _compare(_mobile(name, closed_form, iters)) == 0.0  # bit for bit
+
+
+@pytest.mark.parametrize("name", ["single-robot", "unicycle"])
+def test_planar_kernel_with_higher_priority_paths(name):
+    assert _compare(_mobile(name, True, 12, with_paths=True)) == 0.0
+
+
+@pytest.mark.parametrize(("name", "iters"), [
+    ("two-link-arm", 15), ("baxter-4dof", 6), ("baxter-7dof", 4),
+])
+def test_arm_kernel_tree_equals_reference(name, iters):
+    _compare(_arm(name, iters))
+
+
+def test_uncovered_barrier_runs_the_reference():
+    """A barrier the kernels do not cover (three inputs) plans through the numpy path."""
+    discs = ConstantVelocityDiscs(np.array([[2.0, 2.0]]), np.zeros((1, 2)), np.array([0.5]))
+    bar = BarrierStack([DiscBarrier(discs, 1.0, n_u=3)])
+    qp = SafetyFilter(-np.ones(3), np.ones(3), closed_form=True)
+    from planning.rrt import PlannerOptions
+
+    pl = SteeringCBFRRT(SingleIntegrator(3, 0.5), bar, qp, PlannerOptions(max_iterations=5),
+                        goal_dims=3)
+    assert pl.kernel is None
+    res = pl.plan(np.zeros(3), np.array([4.0, 4.0, 0.0]), np.random.default_rng(0))
+    assert res.stats.edges >= 1
+
+
+def test_path_state_is_numpy_interp():
+    """The kernel's path-disc centre and velocity equal ``PathDiscs.state_batch``, bit for
+    bit, on and between the samples, before the first and after the last."""
+    paths = _paths()
+    T = np.concatenate([np.linspace(-1.0, 7.0, 997), paths.paths[1][0], paths.paths[0][0][::7]])
+    pos, vel = paths.state_batch(T)
+    for j, (t, x) in enumerate(paths.paths):
+        for i, ti in enumerate(T):
+            got = kernels._path_state(ti, t, np.ascontiguousarray(x), 0, len(t))
+            assert got == (pos[i, j, 0], pos[i, j, 1], vel[i, j, 0], vel[i, j, 1]), (j, ti)
+    single = PathDiscs([(np.array([1.0]), np.array([[2.0, 3.0]]))], [0.1])
+    for ti in (0.0, 1.0, 2.0):
+        got = kernels._path_state(ti, single.paths[0][0], single.paths[0][1], 0, 1)
+        p, v = single.state_batch(np.array([ti]))
+        assert got == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
