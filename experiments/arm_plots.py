@@ -9,6 +9,8 @@
   path time (paper Fig. 24; solid where active, dotted where not), and, when executed,
   the per-link MuJoCo clearance over execution time with the planned capsule clearance
   on the same (time-scaled) clock.
+
+Legends sit outside the axes (right), so they never cover a start, a goal or a path.
 """
 
 from __future__ import annotations
@@ -44,18 +46,23 @@ def cspace_obstacles(plan, n: int = CSPACE_GRID):
     return a, b, (g < 0).reshape(n, n)
 
 
-def plot_arm(path: Path, plan, executed: dict | None = None, title: str = "") -> None:
+def plot_arm(path: Path, plan, executed: dict | None = None, title: str = "") -> Figure:
+    """Write the figure to ``path``; returns it (tests read its layout)."""
     if len(plan.active_dofs) == 2:
-        _plot_cspace(path, plan, executed, title)
-    else:
-        _plot_barriers(path, plan, executed, title)
+        return _plot_cspace(path, plan, executed, title)
+    return _plot_barriers(path, plan, executed, title)
+
+
+def _outside_legend(ax, **kw) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+              framealpha=0.9, **kw)
 
 
 def _plot_cspace(path, plan, executed, title) -> None:
     scn = plan.scenario
     dofs = plan.active_dofs
     a, b, mask = cspace_obstacles(plan)
-    fig = Figure(figsize=(6.4, 6.4), dpi=110)  # not registered with pyplot: always freed
+    fig = Figure(figsize=(8.2, 6.4), dpi=110, layout="constrained")  # not registered with pyplot
     ax = fig.subplots()
     ax.imshow(mask, origin="lower", extent=(a[0], a[-1], b[0], b[-1]), cmap="Greys",
               vmin=0, vmax=1, interpolation="nearest", aspect="auto")
@@ -82,15 +89,15 @@ def _plot_cspace(path, plan, executed, title) -> None:
     ax.set_xlabel(f"{names[0]} [rad]")
     ax.set_ylabel(f"{names[1]} [rad]")
     ax.set_title((title or scn.name) + "\nconfiguration space (black: collision)", fontsize=10)
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
-    fig.tight_layout()
+    _outside_legend(ax, fontsize=7)
     fig.savefig(path)
+    return fig
 
 
 def _plot_barriers(path, plan, executed, title) -> None:
     scn = plan.scenario
     n_panels = 2 if executed is not None else 1
-    fig = Figure(figsize=(7.2, 3.6 * n_panels), dpi=110)  # not registered with pyplot
+    fig = Figure(figsize=(9.6, 3.6 * n_panels), dpi=110, layout="constrained")  # not in pyplot
     axes = fig.subplots(n_panels, 1, squeeze=False)
     ax = axes[0, 0]
     caps = plan.capsule_barrier.n_rows
@@ -114,7 +121,7 @@ def _plot_barriers(path, plan, executed, title) -> None:
     ax.set_title((title or scn.name) + f": active capsule-sphere barriers ({shown})",
                  fontsize=10)
     if shown:
-        ax.legend(fontsize=7, ncol=2 if shown > 6 else 1, framealpha=0.85)
+        _outside_legend(ax, fontsize=7, ncol=2 if shown > 12 else 1)
     ax.grid(True, lw=0.3, alpha=0.5)
     if executed is not None:
         ax = axes[1, 0]
@@ -131,7 +138,7 @@ def _plot_barriers(path, plan, executed, title) -> None:
         ax.set_xlabel(f"execution time [s] (reference slowed {scale:.1f}x)")
         ax.set_ylabel("link-obstacle clearance [m]")
         ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]))
-        ax.legend(fontsize=7, framealpha=0.85)
+        _outside_legend(ax, fontsize=7)
         ax.grid(True, lw=0.3, alpha=0.5)
-    fig.tight_layout()
     fig.savefig(path)
+    return fig

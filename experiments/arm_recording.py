@@ -14,16 +14,32 @@ Entity layout:
   ``joints/reference/<joint>`` (``sim_time``);
 * ``clearance/<capsule>``: MuJoCo ``mj_geomDistance`` clearance (``sim_time``);
 * 2-link arm: ``cspace/obstacles`` (colliding grid cells, ``Points2D``), ``cspace/tree/
-  edge_<i>`` (``LineStrips2D``, each at its ``iteration``), ``cspace/plan``,
-  ``cspace/start``, ``cspace/goal``.
+  edge_<i>`` (``LineStrips2D``, each at its ``iteration``, and at 0 on the time
+  timelines), ``cspace/plan``, ``cspace/start``, ``cspace/goal``, ``cspace/configuration``
+  (the planned joint angles on ``path_time``, the executed ones on ``sim_time``); ``cspace``
+  carries a static y-up transform.
+
+Layout (:meth:`ArmRecorder.blueprint`): the 3-D workspace view (and, for the planar arm,
+the C-space view under it) on the left; on the right two tabs, "executed" (joints with
+their reference, barrier values, MuJoCo clearance per link, on ``sim_time``) and "plan"
+(joints and barrier values along the plan, ``path_time``).  The time panel opens on
+``sim_time`` (``path_time`` without execution).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
-from experiments.recording import EXEC_COLOUR, OBST_COLOUR, PLAN_COLOUR, TREE_COLOUR, Recorder
+from experiments.recording import (
+    EXEC_COLOUR,
+    OBST_COLOUR,
+    PLAN_COLOUR,
+    TREE_COLOUR,
+    Recorder,
+    _blueprint,
+)
 
 LINK_COLOUR = [60, 110, 220]
 EXEC_LINK_COLOUR = [230, 120, 30]
@@ -38,6 +54,9 @@ def _entity(label: str) -> str:
 
 class ArmRecorder(Recorder):
     """:class:`experiments.recording.Recorder` with 3-D arm entities (module docstring)."""
+
+    FLIP_Y = ("cspace",)
+    has_cspace = False
 
     def obstacles3d(self, centers: np.ndarray, radii: np.ndarray) -> None:
         if not len(radii):
@@ -76,17 +95,25 @@ class ArmRecorder(Recorder):
         self.rec.log("cspace/goal", rr.Ellipses2D(centers=[plan.q_goal[dofs]],
                                                   half_sizes=[[plan.scenario.goal_radius] * 2],
                                                   colors=[150, 40, 180]), static=True)
+        self.has_cspace = True
         tree = plan.result.tree
         for i, e in enumerate(tree.edge_states):
-            self.rec.set_time("iteration", sequence=i + 1)
+            self._at_zero(i + 1)
             self.rec.log(f"cspace/tree/edge_{i}",
                          rr.LineStrips2D([e], colors=[220, 40, 40], radii=0.01))
         self.rec.reset_time()
         if plan.success:
-            self.rec.set_time("iteration", sequence=len(tree))
+            self._at_zero(len(tree))
             self.rec.log("cspace/plan", rr.LineStrips2D([plan.path_q[:, dofs]],
                                                         colors=[40, 170, 40], radii=0.025))
             self.rec.reset_time()
+            self._configuration("path_time", plan.path_t, plan.path_q[:, dofs], LINK_COLOUR)
+
+    def _configuration(self, timeline: str, t: np.ndarray, q: np.ndarray, colour) -> None:
+        self.rec.send_columns(
+            "cspace/configuration", indexes=[rr.TimeColumn(timeline, duration=np.asarray(t, float))],
+            columns=rr.Points2D.columns(positions=q, radii=np.full(len(t), 0.08),
+                                        colors=np.tile(np.asarray(colour, np.uint8), (len(t), 1))))
 
     def record(self, plan, arm, traj: dict | None, cspace: bool = False) -> None:
         from experiments.arm_run import path_segments
@@ -97,7 +124,9 @@ class ArmRecorder(Recorder):
                          np.array([s.radius for s in spheres], float))
         radii = np.array([c.radius for c in arm.capsules])
         names = list(scn.joint_names)
+        self._robot_index("arm")
         if plan.success:
+            self.planned.add("arm")
             self.links("path_time", plan.path_t, path_segments(plan, arm), radii, LINK_COLOUR)
             kin = arm.kinematics()
             ee = np.array([kin.ee_position(q) for q in plan.path_q])
@@ -109,7 +138,11 @@ class ArmRecorder(Recorder):
         if cspace:
             self.cspace(plan)
         if traj is not None:
+            self.executed.add("arm")
             t = traj["t"]
+            if cspace:
+                self._configuration("sim_time", t, traj["qpos"][:, plan.active_dofs],
+                                    EXEC_LINK_COLOUR)
             self.links("sim_time", t, traj["link_segments"], radii, EXEC_LINK_COLOUR)
             self.scalars("joints/executed", "sim_time", t, names, traj["qpos"])
             self.scalars("joints/reference", "sim_time", t, names, traj["qref"])
@@ -126,6 +159,40 @@ class ArmRecorder(Recorder):
                              rr.LineStrips3D([ee[: k + 1 : stride]], colors=EXEC_COLOUR,
                                              radii=0.004))
             self.rec.reset_time()
+
+
+    def blueprint(self) -> rrb.Blueprint:
+        """The viewer layout (module docstring) of what was logged."""
+        space = [rrb.Spatial3DView(origin="/world",
+                                   name="workspace: capsules, spheres, end-effector paths")]
+        if self.has_cspace:
+            space.append(rrb.Spatial2DView(origin="/", contents="/cspace/**",
+                                           name="configuration space (black: collision)"))
+        left = space[0] if len(space) == 1 else rrb.Vertical(*space, row_shares=[3, 2])
+        tabs = []
+        if self.executed:
+            tabs.append(rrb.Vertical(
+                rrb.TimeSeriesView(origin="/joints", contents=["/joints/executed/**",
+                                                               "/joints/reference/**"],
+                                   name="joints [rad]: executed and reference (sim_time)"),
+                rrb.TimeSeriesView(origin="/barriers/executed",
+                                   name="barrier h, executed joint angles (sim_time)"),
+                rrb.TimeSeriesView(origin="/clearance",
+                                   name="MuJoCo clearance per link [m] (sim_time)"),
+                name="executed"))
+        if self.planned:
+            tabs.append(rrb.Vertical(
+                rrb.TimeSeriesView(origin="/joints/plan", name="joints [rad] along the plan "
+                                                               "(path_time)"),
+                rrb.TimeSeriesView(origin="/barriers/plan",
+                                   name="barrier h along the plan (path_time)"),
+                name="plan"))
+        if not tabs:
+            root = left
+        else:
+            root = rrb.Horizontal(left, tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs),
+                                  column_shares=[3, 2])
+        return _blueprint(root, self.timeline())
 
 
 __all__ = ["ArmRecorder", "TREE_COLOUR"]

@@ -4,8 +4,10 @@
 the plan in MuJoCo without rendering (real-time factor = simulated / wall time of the
 control loop), replays the executed commands through a fresh scene with nothing but
 ``MobileScene.step`` (the physics alone: the ceiling of the closed loop on this machine,
-measured in the same run), then renders 320x240 frames of the same scene with the plan
-overlays (frames per second of wall time, encoding excluded).
+measured in the same run), then steps and renders frames of the same scene at the
+scenario's video size (``sim.video_width`` x ``sim.video_height``) with what the video
+draws: the plan overlays, the executed trails, the heading marks and the clock (frames
+per second of wall time, encoding excluded).
 
 This VM's speed drifts and stalls (other tenants): ``--repeats R`` (default 3) runs each
 seed's closed loop and replay ``R`` times and prints, besides the median of every run,
@@ -30,11 +32,11 @@ import numpy as np
 def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from experiments import scenario
-    from experiments.execute import _static_overlays, build_scene, execute_mobile
+    from experiments.execute import _static_overlays, _trails, build_scene, execute_mobile, headings
     from experiments.mobile import plan_all
     from experiments.outputs import OutputDir
     from experiments.run import RunOptions
-    from sim.video import FrameRenderer
+    from sim.video import FrameRenderer, clock_text
 
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_sim")
     ap.add_argument("scenario", nargs="?", default="single-robot")
@@ -42,6 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, choices=range(1, 21), metavar="R")
     args = ap.parse_args(argv)
     scn = scenario.load(args.scenario)
+    W, H = scn.sim.video_width, scn.sim.video_height
     rtf, fps, phys = [], [], []  # per seed: the fastest of the repeats
     rtf_all, phys_all = [], []
     differ = []  # (seed, largest position difference [m]) of repeats that moved differently
@@ -78,13 +81,17 @@ def main(argv=None) -> int:
         phys.append(max(replays))
         scene.reset()
         overlays = _static_overlays(plans)
-        with FrameRenderer(scene.render_model, 320, 240) as r:
+        radii = [r.radius for r in scn.robots]
+        trail = res["trajectory"]["robot_xy"]
+        with FrameRenderer(scene.render_model, W, H) as r:
             r.render(scene.render_data(), overlays)
             n = 60
             t0 = time.perf_counter()
-            for _ in range(n):
+            for k in range(n):
                 scene.step(10)
-                r.render(scene.render_data(), overlays)
+                j = min(len(trail), 1 + (k + 1) * len(trail) // n)  # trails as they grow
+                r.render(scene.render_data(), overlays + _trails(trail[:j])
+                         + headings(scene.robot_pose_list(), radii), clock_text(scene.data.time))
             fps.append(n / (time.perf_counter() - t0))
     print(f"scenario {scn.name}, {len(rtf)} executed seeds x {args.repeats} runs, "
           f"{os.cpu_count()} CPUs")
@@ -102,8 +109,8 @@ def main(argv=None) -> int:
               f"heap alignment: README, Reproducibility)")
     else:
         print("repeats moved identically, bit for bit")
-    print(f"320x240 rendering with plan overlays: median {np.median(fps):.0f} frames/s "
-          f"(step + render, no encoding)")
+    print(f"{W}x{H} rendering with the video's overlays (plans, trails, headings, clock): "
+          f"median {np.median(fps):.0f} frames/s (step + render, no encoding)")
     return 0
 
 

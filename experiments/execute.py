@@ -53,6 +53,7 @@ from control.tracking import (
     UnicycleSafetyFilter,
     UnicycleTracker,
 )
+from experiments import colours as _colours
 from experiments.errors import RendererUnavailable, RunFailed
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
@@ -60,12 +61,11 @@ from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 from planning.safety_filter import QPStatus
 from sim import clearance_kernel as _ck
 
-ROBOT_RGBA = [(0.15, 0.35, 0.85, 1.0), (0.9, 0.5, 0.1, 1.0), (0.55, 0.25, 0.7, 1.0),
-              (0.5, 0.35, 0.2, 1.0), (0.85, 0.35, 0.6, 1.0), (0.1, 0.65, 0.7, 1.0)]
-# Executed trails (video): one distinct colour per robot; red when there is one robot.
-TRAIL_RGBA = [(0.85, 0.1, 0.1, 1.0), (0.1, 0.6, 0.15, 1.0), (0.95, 0.8, 0.1, 1.0),
-              (0.1, 0.8, 0.85, 1.0), (0.6, 0.0, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)]
+# Video colours: those of plot.png and the recording (experiments.colours).
+ROBOT_RGBA = [_colours.rgba(_colours.robot_hex(i)) for i in range(6)]
 HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
+HEADING_RGBA = (1.0, 1.0, 1.0, 1.0)
+OUTLINE_RGBA = (0.1, 0.1, 0.1, 1.0)
 # CBF-MPC with constant-velocity prediction: all robots' steps through BatchedMPCStep
 # (False: one MPCTracker.command per robot, the reference it is tested against).
 BATCHED = True
@@ -276,6 +276,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     if opts.video:
         video = _open_video(od, scene, scn, plans)
         static = _static_overlays(plans)
+        robot_r = [r.radius for r in scn.robots]
 
     screen = scene.contact_screen_m
     goal_list = [(float(g[0]), float(g[1]), float(r_)) for g, r_ in zip(goals, goal_r, strict=True)]
@@ -382,7 +383,8 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             if video is not None:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
-                video.capture(scene.render_data(), static + _trails(xy[: k + 1]) + extra)
+                video.capture(scene.render_data(), static + _trails(xy[: k + 1]) + extra
+                              + headings(pl, robot_r))
                 render_s += time.perf_counter() - r0
             if not waiting:
                 break
@@ -523,7 +525,7 @@ def _open_video(od, scene, scn, plans):
     try:
         ensure_gl()
         video = VideoWriter(od.path("video.mp4"), scene.render_model, width=scn.sim.video_width,
-                            height=scn.sim.video_height)
+                            height=scn.sim.video_height, clock=True)
         video.__enter__()
     except RenderingUnavailable as err:
         raise RendererUnavailable(f"no OpenGL backend for the video ({err}); "
@@ -533,7 +535,8 @@ def _open_video(od, scene, scn, plans):
 
 def _static_overlays(plans, trees: bool | None = None):
     """Planned paths (robot colours) and, by default for one robot only, the tree edges
-    (four trees of thousands of segments cost ~40 ms a frame and hide the paths)."""
+    (four trees hide the paths), each edge as at most 3 segments: a line costs ~15 us a
+    frame (sim.video)."""
     from sim.video import Polyline, Segments
 
     trees = len(plans) == 1 if trees is None else trees
@@ -541,22 +544,25 @@ def _static_overlays(plans, trees: bool | None = None):
     for i, p in enumerate(plans):
         edges = p.result.tree.edge_states
         if edges and trees:
-            starts = np.concatenate([e[:-1:10, :2] for e in edges])
-            ends = np.concatenate([e[10::10, :2].tolist() + [e[-1, :2].tolist()] for e in edges])
-            n = min(len(starts), len(ends))
-            out.append(Segments(starts[:n], ends[:n], rgba=(0.2, 0.65, 0.2, 0.6), width=1.0))
-        rgba = ROBOT_RGBA[i % len(ROBOT_RGBA)]
+            pts = [e[np.unique(np.linspace(0, len(e) - 1, 4).round().astype(int)), :2]
+                   for e in edges]
+            starts = np.concatenate([q[:-1] for q in pts])
+            ends = np.concatenate([q[1:] for q in pts])
+            out.append(Segments(starts, ends, rgba=_colours.rgba(_colours.TREE_HEX, 0.6),
+                                width=1.0, max_segments=300))
         if p.result.success:
-            out.append(Polyline(p.result.path_x[:, :2], rgba=rgba, width=3.0, z=0.012,
-                                max_segments=100 if len(plans) > 1 else 400))
+            out.append(Polyline(p.result.path_x[:, :2], rgba=ROBOT_RGBA[i % len(ROBOT_RGBA)],
+                                width=3.0, z=0.012, max_segments=100 if len(plans) == 1 else 60))
     return out
 
 
 def _trails(xy_so_far):
+    """Executed trails in plot.png's executed colours (red for a lone robot)."""
     from sim.video import Polyline
 
-    return [Polyline(xy_so_far[:, i], rgba=TRAIL_RGBA[i % len(TRAIL_RGBA)], width=2.0, z=0.015,
-                     max_segments=100) for i in range(xy_so_far.shape[1])]
+    n = xy_so_far.shape[1]
+    return [Polyline(xy_so_far[:, i], rgba=_colours.rgba(_colours.executed_hex(i, n)),
+                     width=2.0, z=0.015, max_segments=60 if n == 1 else 40) for i in range(n)]
 
 
 def _horizons(X):
@@ -566,3 +572,19 @@ def _horizons(X):
     return [Polyline(X[i], rgba=HORIZON_RGBA, width=4.0, z=0.02)
             for i in range(len(X)) if np.all(np.isfinite(X[i]))]
 
+
+def headings(poses, radii, width: float = 3.0):
+    """Per robot a white mark from its centre to its rim along its heading and a dark
+    outline (12 segments) round its chassis, drawn above it (the chassis top is at 1.05
+    radius: assets/diffdrive)."""
+    from sim.video import Polyline
+
+    out = []
+    ring = np.linspace(0.0, 2.0 * np.pi, 13)
+    for (x, y, yaw), r in zip(poses, radii, strict=True):
+        z = 1.2 * r + 0.01
+        out.append(Polyline(np.column_stack([x + r * np.cos(ring), y + r * np.sin(ring),
+                                             np.full(13, z)]), rgba=OUTLINE_RGBA, width=1.5))
+        out.append(Polyline(np.array([[x, y, z], [x + r * math.cos(yaw), y + r * math.sin(yaw), z]]),
+                            rgba=HEADING_RGBA, width=width))
+    return out

@@ -1,4 +1,15 @@
-"""Paper-style figures: obstacles, tree edges, planned and executed paths, start and goal."""
+"""Paper-style figures of mobile runs.
+
+Top panel: circles at t = 0 (moving ones with an arrow and their final outline), every
+robot's tree (thin green), planned path, executed path, start (green dot) and goal
+region (black circle).  Below it, over time: the smallest circle barrier value ``h`` of
+each robot (planned path on its path time, dashed; executed motion on the simulation
+clock, solid) and, when executed, the MuJoCo clearance of each robot to the nearest
+circle (``trajectory.npz`` ``clearance_obstacles``).
+
+Colours come from :mod:`experiments.colours` (the video and the recording use the same).
+Legends sit outside the axes, so they never cover a start, a goal or a path.
+"""
 
 from __future__ import annotations
 
@@ -12,48 +23,53 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-ROBOT_COLOURS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan"]
+from experiments.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, robot_hex  # noqa: E402
 
 
-def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str = "") -> None:
-    """One panel: circles at t = 0 (moving ones with an arrow and their final outline),
-    every robot's tree (thin green), planned path (blue), executed path (red),
-    start (green dot) and goal region (black circle).
+def _executed_states(p, traj, i) -> np.ndarray:
+    xy = traj["robot_xy"][:, i]
+    if p.spec.kind == "unicycle":
+        return np.column_stack([xy, traj["robot_yaw"][:, i]])
+    return xy
+
+
+def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str = "") -> Figure:
+    """Write the figure (module docstring) to ``path``; returns it (tests read its layout).
 
     With several robots each robot has its own colour: planned path solid, executed path
     dashed in a darker shade of the same colour; a robot without a plan is labelled so."""
-    fig = Figure(figsize=(6.4, 6.4), dpi=110)  # not registered with pyplot: always freed
-    ax = fig.subplots()
+    fig = Figure(figsize=(8.6, 9.6), dpi=100, layout="constrained")  # not registered with pyplot
+    gs = fig.add_gridspec(3, 1, height_ratios=[3.2, 1, 1])
+    ax = fig.add_subplot(gs[0])
     xmin, xmax, ymin, ymax = scn.bounds
     t_end = max((float(p.result.path_t[-1]) for p in plans if p.result.success), default=0.0)
     for o in scn.obstacles:
-        ax.add_patch(plt.Circle(o.center, o.radius, color="0.35", alpha=0.75, lw=0))
+        ax.add_patch(plt.Circle(o.center, o.radius, color=OBSTACLE_HEX, alpha=0.75, lw=0))
         if any(o.velocity):
             c1 = np.array(o.center) + t_end * np.array(o.velocity)
-            ax.add_patch(plt.Circle(c1, o.radius, fill=False, ec="0.35", ls="--", lw=0.8))
+            ax.add_patch(plt.Circle(c1, o.radius, fill=False, ec=OBSTACLE_HEX, ls="--", lw=0.8))
             ax.annotate("", xy=c1, xytext=o.center,
                         arrowprops=dict(arrowstyle="->", color="0.2", lw=0.8))
-    multi = len(plans) > 1
+    n = len(plans)
+    multi = n > 1
     for i, p in enumerate(plans):
         tree = p.result.tree
         segs = [e[:, :2] for e in tree.edge_states]
         if segs:
-            ax.add_collection(LineCollection(segs, colors="tab:green", linewidths=0.5, alpha=0.55))
-        colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)] if multi else "tab:blue"
+            ax.add_collection(LineCollection(segs, colors=TREE_HEX, linewidths=0.5, alpha=0.55,
+                                             label="tree" if i == 0 else None))
         if p.result.success:
-            ax.plot(p.result.path_x[:, 0], p.result.path_x[:, 1], color=colour, lw=2.0,
+            ax.plot(p.result.path_x[:, 0], p.result.path_x[:, 1], color=robot_hex(i), lw=2.0,
                     label=f"{p.spec.name} planned" if multi else "planned path")
         if executed is not None and i < executed["robot_xy"].shape[1]:
             xy = executed["robot_xy"][:, i]
-            if multi:
-                dark = tuple(0.6 * c for c in matplotlib.colors.to_rgb(colour))
-                ax.plot(xy[:, 0], xy[:, 1], color=dark, lw=1.3, ls="--",
-                        label=f"{p.spec.name} executed")
-            else:
-                ax.plot(xy[:, 0], xy[:, 1], color="tab:red", lw=1.3, ls="-", label="executed")
-        ax.plot(*p.spec.start, "o", color="tab:green", ms=7, mec="k", zorder=5)
+            ax.plot(xy[:, 0], xy[:, 1], color=executed_hex(i, n), lw=1.3,
+                    ls="--" if multi else "-",
+                    label=f"{p.spec.name} executed" if multi else "executed")
+        ax.plot(*p.spec.start, "o", color="tab:green", ms=7, mec="k", zorder=5,
+                label="start" if i == 0 else None)
         ax.add_patch(plt.Circle(p.spec.goal, p.spec.goal_radius, fill=False, ec="k", lw=1.2))
-        ax.plot(*p.spec.goal, "k*", ms=9, zorder=5)
+        ax.plot(*p.spec.goal, "k*", ms=9, zorder=5, label="goal" if i == 0 else None)
         if multi:
             name = p.spec.name if p.result.success else f"{p.spec.name} (no plan)"
             ax.annotate(name, p.spec.start, textcoords="offset points", xytext=(5, 5),
@@ -65,8 +81,47 @@ def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str
     ax.set_ylabel("y [m]")
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.set_title(title or scn.name, fontsize=10)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="upper left", fontsize=7 if multi else 8, framealpha=0.8,
-                  ncol=2 if multi else 1)
-    fig.tight_layout()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8,
+              framealpha=0.9)
+    _time_panels(fig, gs, plans, executed)
     fig.savefig(path)
+    return fig
+
+
+def _time_panels(fig, gs, plans, executed) -> None:
+    """Smallest circle barrier per robot over time, and the MuJoCo clearance."""
+    n = len(plans)
+    ax_h = fig.add_subplot(gs[1])
+    ax_c = fig.add_subplot(gs[2], sharex=ax_h)
+    for i, p in enumerate(plans):
+        name = p.spec.name
+        bar = p.circle_barrier
+        if not bar.labels:
+            continue
+        if p.result.success:
+            r = p.result
+            h = bar.values_batch(r.path_x, r.path_t).min(axis=1)
+            ax_h.plot(r.path_t, h, color=robot_hex(i), lw=1.0, ls="--", label=f"{name} planned")
+        if executed is not None and i < executed["robot_xy"].shape[1]:
+            t = executed["t"]
+            h = bar.values_batch(_executed_states(p, executed, i), t).min(axis=1)
+            ax_h.plot(t, h, color=executed_hex(i, n), lw=1.3, label=f"{name} executed")
+            ax_c.plot(t, executed["clearance_obstacles"][:, i], color=executed_hex(i, n), lw=1.3,
+                      label=name)
+    for a in (ax_h, ax_c):
+        a.axhline(0.0, color="k", lw=0.8)
+        a.grid(True, lw=0.3, alpha=0.5)
+        a.set_ylim(bottom=min(0.0, a.get_ylim()[0]))
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+                     fontsize=7, framealpha=0.9)
+    ax_h.set_ylabel("min circle barrier h [m²]", fontsize=8)
+    ax_h.set_title("smallest barrier value (planned: path time; executed: simulation time)",
+                   fontsize=9)
+    ax_c.set_ylabel("clearance [m]", fontsize=8)
+    ax_c.set_xlabel("time [s]")
+    if executed is None:
+        ax_c.text(0.5, 0.5, "not executed (--plan-only): no MuJoCo clearance",
+                  transform=ax_c.transAxes, ha="center", va="center", fontsize=8, color="0.4")
+    else:
+        ax_c.set_title("MuJoCo clearance to the nearest circle (mj_geomDistance)", fontsize=9)

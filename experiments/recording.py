@@ -1,17 +1,30 @@
-"""Rerun recordings (``.rrd``) of plans and executions.
+"""Rerun recordings (``.rrd``) of plans and executions, each with its viewer layout.
 
-Entity layout (2-D world in metres):
+Entity layout (2-D world in metres; ``world`` carries a static y-up transform, so the
+2-D view shows the map the way ``plot.png`` does):
 
-* ``world/obstacles``: circles (points with radii), static or on ``sim_time``;
+* ``world/obstacles``: circles (points with radii) at t = 0, then on ``sim_time`` when
+  executed;
 * ``world/<robot>/tree/edge_<i>``: tree edges, each appearing at its ``iteration``;
 * ``world/<robot>/plan``: the planned path; ``world/<robot>/goal``, ``.../start``;
-* ``barriers/<robot>/<label>``: barrier values along the planned path (``path_time``)
-  and, when executed, along the executed motion (``sim_time``);
+  ``world/<robot>/plan_pose``: the robot's planned position on ``path_time``;
+* ``barriers/<robot>/plan/<label>``: barrier values along the planned path (``path_time``);
+  ``barriers/<robot>/executed/<label>`` along the executed motion (``sim_time``);
 * ``world/<robot>/pose``, ``world/<robot>/trail``, ``command/<robot>/{v,omega}``,
   ``clearance/<robot>/{obstacles,robots}`` on ``sim_time`` (from MuJoCo geometry);
 * with CBF-MPC tracking, ``world/<robot>/mpc_horizon``: the predicted look-ahead point
   positions ``x_0..x_N`` made at each control step (``sim_time``; at most
   ``horizon_frames`` steps, evenly subsampled) and ``mpc/<robot>/solve_time_ms``.
+
+Timelines: ``iteration`` (the trees grow), ``path_time`` (the plans' clock), ``sim_time``
+(MuJoCo).  What does not change with a timeline (the final trees, the plans, obstacles at
+t = 0) is also stamped at 0 on the others, so every timeline shows the whole map.
+
+Layout (:meth:`Recorder.blueprint`, sent on :meth:`Recorder.close`): the 2-D world view on
+the left; on the right one tab per executed robot (its barrier values, MuJoCo clearance,
+commands and MPC solve times on ``sim_time``) and a tab "plans (path_time)" (every
+robot's barrier values along its plan).  The time panel opens on ``sim_time``
+(``path_time`` without execution); the blueprint and selection panels start collapsed.
 """
 
 from __future__ import annotations
@@ -20,41 +33,88 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
-PLAN_COLOUR = [40, 90, 220]
-TREE_COLOUR = [60, 170, 60]
-EXEC_COLOUR = [220, 40, 40]
-OBST_COLOUR = [110, 110, 110]
+from experiments.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, rgb8, robot_hex
+
+PLAN_COLOUR = rgb8(robot_hex(0))
+TREE_COLOUR = rgb8(TREE_HEX)
+EXEC_COLOUR = rgb8(executed_hex(0, 1))
+OBST_COLOUR = rgb8(OBSTACLE_HEX)
+TIMELINES = ("iteration", "path_time", "sim_time")
 
 
 class Recorder:
-    """A Rerun file sink; ``close()`` flushes it to ``path``."""
+    """A Rerun file sink; ``close()`` sends the layout and flushes it to ``path``."""
+
+    FLIP_Y: tuple[str, ...] = ("world",)  # 2-D roots shown y up
 
     def __init__(self, path: Path, name: str, recording_id: str):
         self.rec = rr.RecordingStream("cbfrrt", recording_id=recording_id)
         self.rec.save(str(path))
         self.rec.send_recording_name(name)
+        self.robots: list[str] = []  # in the scenario's order (colours follow it)
+        self.planned: set[str] = set()
+        self.executed: set[str] = set()
+        self.has_robot_clearance = False
+        self.has_mpc: set[str] = set()
+        self._n_robots: int | None = None
+        for root in self.FLIP_Y:  # y up in 2-D views (Rerun's draw y down, as images)
+            self.rec.log(root, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
 
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.send_blueprint(self.blueprint())
+        finally:
+            self.rec.flush()
+            self.rec.disconnect()
+
+    def _at_zero(self, iteration: int = 0) -> None:
+        """Stamp the next log calls at ``iteration`` and at 0 on the time timelines."""
+        self.rec.set_time("iteration", sequence=iteration)
+        self.rec.set_time("path_time", duration=0.0)
+        self.rec.set_time("sim_time", duration=0.0)
+
+    def _robot_index(self, robot: str) -> int:
+        if robot not in self.robots:
+            self.robots.append(robot)
+        return self.robots.index(robot)
+
+    def set_robot_count(self, n: int) -> None:
+        """Colours depend on the number of robots (one robot: red trail); default: as seen."""
+        self._n_robots = int(n)
+
+    def _colours(self, robot: str) -> tuple[list[int], list[int]]:
+        i = self._robot_index(robot)
+        n = self._n_robots or len(self.robots)
+        return rgb8(robot_hex(i)), rgb8(executed_hex(i, n))
 
     # ------------------------------------------------------------------ planning
-    def obstacles(self, centers: np.ndarray, radii: np.ndarray, static: bool = True) -> None:
-        self.rec.log("world/obstacles", rr.Points2D(centers, radii=radii, colors=OBST_COLOUR),
-                     static=static)
+    def obstacles(self, centers: np.ndarray, radii: np.ndarray, static: bool = False) -> None:
+        """Circles at t = 0.  Not static by default: a static value would hide the moving
+        positions that :meth:`execution` logs on ``sim_time`` (Rerun: static data wins)."""
+        if static:
+            self.rec.log("world/obstacles", rr.Points2D(centers, radii=radii, colors=OBST_COLOUR),
+                         static=True)
+            return
+        self._at_zero()
+        self.rec.log("world/obstacles", rr.Points2D(centers, radii=radii, colors=OBST_COLOUR))
+        self.rec.reset_time()
 
     def start_goal(self, robot: str, start, goal, goal_radius: float) -> None:
+        colour, _ = self._colours(robot)
         self.rec.log(f"world/{robot}/start", rr.Points2D([start[:2]], radii=0.08,
                                                          colors=[40, 200, 40]), static=True)
         self.rec.log(f"world/{robot}/goal", rr.Ellipses2D(centers=[goal[:2]],
                                                            half_sizes=[[goal_radius] * 2],
-                                                           colors=[0, 0, 0]), static=True)
+                                                           colors=colour), static=True)
 
     def tree(self, robot: str, tree, max_points: int = 12) -> None:
-        """Each edge appears on the ``iteration`` timeline when it was added."""
+        """Each edge appears on the ``iteration`` timeline when it was added (and at 0 on
+        the time timelines: there the whole tree shows)."""
+        self._robot_index(robot)
         for i, e in enumerate(tree.edge_states):
-            self.rec.set_time("iteration", sequence=i + 1)
+            self._at_zero(i + 1)
             idx = np.unique(np.linspace(0, len(e) - 1, min(len(e), max_points)).astype(int))
             self.rec.log(f"world/{robot}/tree/edge_{i}",
                          rr.LineStrips2D([e[idx, :2]], colors=TREE_COLOUR, radii=0.01))
@@ -62,10 +122,18 @@ class Recorder:
 
     def plan(self, robot: str, path_t: np.ndarray, path_x: np.ndarray, iteration: int,
              labels: list[str], values: np.ndarray) -> None:
-        self.rec.set_time("iteration", sequence=iteration)
+        colour, _ = self._colours(robot)
+        self.planned.add(robot)
+        self._at_zero(iteration)
         self.rec.log(f"world/{robot}/plan",
-                     rr.LineStrips2D([path_x[:, :2]], colors=PLAN_COLOUR, radii=0.02))
+                     rr.LineStrips2D([path_x[:, :2]], colors=colour, radii=0.02))
         self.rec.reset_time()
+        idx = [rr.TimeColumn("path_time", duration=np.asarray(path_t, float))]
+        self.rec.send_columns(
+            f"world/{robot}/plan_pose", indexes=idx,
+            columns=rr.Points2D.columns(positions=path_x[:, :2], radii=np.full(len(path_t), 0.1),
+                                        colors=np.tile(np.array(colour, np.uint8),
+                                                       (len(path_t), 1))))
         self.scalars(f"barriers/{robot}/plan", "path_time", path_t, labels, values)
 
     def scalars(self, prefix: str, timeline: str, times: np.ndarray, labels: list[str],
@@ -80,15 +148,22 @@ class Recorder:
     def execution(self, robots: list[str], traj: dict, labels: dict[str, list[str]],
                   barrier_values: dict[str, np.ndarray], trail_frames: int = 60,
                   horizon_frames: int = 1500) -> None:
+        if self._n_robots is None:
+            self.set_robot_count(len(robots))
         t = traj["t"]
         stride = max(1, len(t) // trail_frames)
         idx = [rr.TimeColumn("sim_time", duration=t)]
+        self.has_robot_clearance = traj["clearance_robots"].shape[1] > 1
         for i, name in enumerate(robots):
+            colour, trail_colour = self._colours(name)
+            self.executed.add(name)
             xy = traj["robot_xy"][:, i]
             self.rec.send_columns(
                 f"world/{name}/pose", indexes=idx,
                 columns=rr.Points2D.columns(positions=xy,
-                                            radii=np.full(len(t), traj["robot_radius"][i])),
+                                            radii=np.full(len(t), traj["robot_radius"][i]),
+                                            colors=np.tile(np.array(colour, np.uint8),
+                                                           (len(t), 1))),
             )
             for k, key in enumerate(("v", "omega")):
                 self.rec.send_columns(f"command/{name}/{key}", indexes=idx,
@@ -96,7 +171,7 @@ class Recorder:
             clr = traj["clearance_obstacles"][:, i]
             self.rec.send_columns(f"clearance/{name}/obstacles", indexes=idx,
                                   columns=rr.Scalars.columns(scalars=clr))
-            if traj["clearance_robots"].shape[1] > 1:
+            if self.has_robot_clearance:
                 clr = traj["clearance_robots"][:, i]
                 self.rec.send_columns(f"clearance/{name}/robots", indexes=idx,
                                       columns=rr.Scalars.columns(scalars=clr))
@@ -106,7 +181,7 @@ class Recorder:
             for k in range(0, len(t), stride):
                 self.rec.set_time("sim_time", duration=float(t[k]))
                 self.rec.log(f"world/{name}/trail",
-                             rr.LineStrips2D([xy[: k + 1 : stride]], colors=EXEC_COLOUR,
+                             rr.LineStrips2D([xy[: k + 1 : stride]], colors=trail_colour,
                                              radii=0.015))
         if "mpc_horizon" in traj:
             self.mpc_horizons(robots, t, traj["mpc_horizon"], traj.get("mpc_solve_time_s"),
@@ -141,6 +216,55 @@ class Recorder:
             if solve_s is not None:
                 s = solve_s[:, i]
                 m = np.isfinite(s)
+                self.has_mpc.add(name)
                 self.rec.send_columns(f"mpc/{name}/solve_time_ms",
                                       indexes=[rr.TimeColumn("sim_time", duration=t[m])],
                                       columns=rr.Scalars.columns(scalars=s[m] * 1e3))
+
+    # ------------------------------------------------------------------ layout
+    def timeline(self) -> str:
+        """The timeline the viewer opens on."""
+        if self.executed:
+            return "sim_time"
+        return "path_time" if self.planned else "iteration"
+
+    def blueprint(self) -> rrb.Blueprint:
+        """The viewer layout (module docstring) of what was logged."""
+        world = rrb.Spatial2DView(origin="/", contents="/world/**",
+                                  name="world: obstacles, trees, plans, robots, trails")
+        tabs = []
+        for name in self.robots:
+            if name not in self.executed:
+                continue
+            views = [
+                rrb.TimeSeriesView(origin=f"/barriers/{name}/executed",
+                                   name=f"{name}: barrier h, executed (sim_time)"),
+                rrb.TimeSeriesView(origin=f"/clearance/{name}",
+                                   name=f"{name}: MuJoCo clearance [m]"
+                                        + (" to circles / robots" if self.has_robot_clearance
+                                           else " to circles")),
+                rrb.TimeSeriesView(origin=f"/command/{name}",
+                                   name=f"{name}: command v [m/s], omega [rad/s]"),
+            ]
+            if name in self.has_mpc:
+                views.append(rrb.TimeSeriesView(origin=f"/mpc/{name}",
+                                                name=f"{name}: MPC solve time [ms]"))
+            tabs.append(rrb.Vertical(*views, name=name))
+        planned = [n for n in self.robots if n in self.planned]
+        if planned:
+            tabs.append(rrb.Vertical(
+                *[rrb.TimeSeriesView(origin=f"/barriers/{n}/plan",
+                                     name=f"{n}: barrier h along the plan (path_time)")
+                  for n in planned], name="plans (path_time)"))
+        if not tabs:
+            root = world
+        else:
+            side = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="robots")
+            root = rrb.Horizontal(world, side, column_shares=[3, 2])
+        return _blueprint(root, self.timeline())
+
+
+def _blueprint(root, timeline: str) -> rrb.Blueprint:
+    return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="expanded", timeline=timeline))

@@ -51,6 +51,8 @@ _GROUP_VISUAL, _GROUP_COLLISION = 2, 3
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 1.0)
 _GOAL_RGBA = (0.1, 0.75, 0.2, 0.35)
 _BOUNDS_RGBA = (0.35, 0.35, 0.35, 1.0)
+_FLOOR_RGBA = (0.93, 0.93, 0.93, 1.0)
+_GRID_RGBA = (0.78, 0.78, 0.78, 1.0)
 _GOAL_THICKNESS = 0.002  # [m] disc height; only drawn, never collides
 _OFFSCREEN_SIZE = (1280, 720)  # (width, height) of the offscreen framebuffer
 _MIN_ASPECT = 4.0 / 3.0  # narrowest frame the top camera must fit the workspace into
@@ -229,6 +231,12 @@ def _grid_cell(extent: float) -> float:
     return 10.0 ** math.floor(math.log10(max(extent, 1e-3) / 4.0))
 
 
+def _grid_lines(lo: float, hi: float, cell: float) -> list[float]:
+    """Multiples of ``cell`` strictly inside ``(lo, hi)`` (the outline draws the ends)."""
+    k0, k1 = math.floor(lo / cell) + 1, math.ceil(hi / cell) - 1
+    return [k * cell for k in range(k0, k1 + 1) if lo < k * cell < hi]
+
+
 def _add_environment(root: mjcf.RootElement, bounds: tuple[float, float, float, float]) -> None:
     xmin, xmax, ymin, ymax = bounds
     cx, cy = (xmin + xmax) / 2.0, (ymin + ymax) / 2.0
@@ -247,14 +255,9 @@ def _add_environment(root: mjcf.RootElement, bounds: tuple[float, float, float, 
     root.statistic.extent = math.hypot(width, height)
 
     cell = _grid_cell(extent)
-    root.asset.add(
-        "texture", name="grid", type="2d", builtin="checker", width=512, height=512,
-        rgb1=[0.93, 0.93, 0.93], rgb2=[0.86, 0.86, 0.86], mark="edge", markrgb=[0.7, 0.7, 0.7],
-    )  # fmt: skip
-    root.asset.add(
-        "material", name="floor", texture="grid", texuniform=True,
-        texrepeat=[0.5 / cell, 0.5 / cell], reflectance=0.0,
-    )  # fmt: skip
+    # An untextured floor with the grid as thin strips: a textured plane costs ~7 ms a
+    # 640x640 frame with the software rasteriser, the strips ~0.3 ms.
+    root.asset.add("material", name="floor", rgba=list(_FLOOR_RGBA), reflectance=0.0)
     # size[2] of a plane is its rendering grid spacing: a fine one costs ~10 ms a frame.
     half = [width / 2.0 + extent, height / 2.0 + extent, cell]
     root.worldbody.add(
@@ -275,6 +278,16 @@ def _add_environment(root: mjcf.RootElement, bounds: tuple[float, float, float, 
             "geom", name=f"bounds{k}", dclass="visual", type="box", size=[sx, sy, 0.001],
             pos=[px, py, 0.001], rgba=list(_BOUNDS_RGBA),
         )  # fmt: skip
+    # Floor grid: lines every `cell` metres over the workspace, under its outline.
+    w = 0.0015 * extent
+    for k, x in enumerate(_grid_lines(xmin, xmax, cell)):
+        root.worldbody.add("geom", name=f"grid_x{k}", dclass="visual", type="box",
+                           size=[w, height / 2.0, 0.0005], pos=[x, cy, 0.0005],
+                           rgba=list(_GRID_RGBA))  # fmt: skip
+    for k, y in enumerate(_grid_lines(ymin, ymax, cell)):
+        root.worldbody.add("geom", name=f"grid_y{k}", dclass="visual", type="box",
+                           size=[width / 2.0, w, 0.0005], pos=[cx, y, 0.0005],
+                           rgba=list(_GRID_RGBA))  # fmt: skip
     # Orthographic: fovy is the visible height [m]; fit the workspace in a 4:3 frame or wider.
     fovy = _CAMERA_MARGIN * max(height, width / _MIN_ASPECT)
     root.worldbody.add(

@@ -8,8 +8,11 @@ binding the EGL or OSMesa context explicitly; when nothing works the caller gets
 
 Overlays (planned path, tree edges, executed trail) are extra ``mjvGeom`` lines appended to
 the renderer's scene after ``update_scene``, so the robots and obstacles hide them correctly.
-A line costs about 10 us per frame with the software rasteriser, so long polylines are
-subsampled to ``max_segments``.
+A line costs about 15 us per frame with the software rasteriser (mostly per draw call, not
+per pixel), so long polylines are subsampled to ``max_segments``.
+
+Text (the clock of :class:`VideoWriter` with ``clock=True``) is stamped into the finished
+frame, white on a darkened box in the top-left corner (Pillow's bundled font).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ def ensure_gl() -> str:
 
 ensure_gl()
 
+import functools  # noqa: E402
 import math  # noqa: E402
 import uuid  # noqa: E402
 import warnings  # noqa: E402
@@ -209,12 +213,17 @@ class FrameRenderer:
         self._frame = np.empty((self.height, self.width, 3), dtype=np.uint8)
         self._warned = False
 
-    def render(self, data: mujoco.MjData, overlays: Iterable[Overlay] = ()) -> np.ndarray:
-        """The current frame with ``overlays`` drawn on top of the scene (a new array)."""
+    def render(self, data: mujoco.MjData, overlays: Iterable[Overlay] = (),
+               text: str | None = None) -> np.ndarray:
+        """The current frame with ``overlays`` drawn into the scene and ``text`` stamped in
+        the top-left corner (a new array)."""
         self._renderer.update_scene(data, camera=self.camera)
         self._draw(overlays)
         self._renderer.render(out=self._frame)
-        return self._frame.copy()
+        frame = self._frame.copy()
+        if text:
+            stamp_text(frame, text)
+        return frame
 
     def _draw(self, overlays: Iterable[Overlay]) -> None:
         scene, geoms = self._renderer.scene, self._geoms
@@ -248,6 +257,37 @@ class FrameRenderer:
         self.close()
 
 
+@functools.lru_cache(maxsize=8)
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
+
+
+def text_size(frame_height: int) -> int:
+    """Font size [px] of stamped text: 1/32 of the frame height, at least 10 px."""
+    return max(10, round(frame_height / 32))
+
+
+def stamp_text(frame: np.ndarray, text: str, size: int | None = None) -> tuple[int, int]:
+    """Write ``text`` in white on a darkened box into the top-left corner of ``frame``
+    ``(H, W, 3)`` uint8, in place; returns the box's ``(height, width)`` in pixels."""
+    from PIL import Image, ImageDraw
+
+    H, W = frame.shape[:2]
+    size = size or text_size(H)
+    font = _font(size)
+    _, _, right, bottom = font.getbbox(text)
+    pad = max(2, size // 4)
+    h, w = min(H, bottom + 2 * pad), min(W, right + 2 * pad)
+    box = Image.new("L", (w, h), 0)
+    ImageDraw.Draw(box).text((pad, pad), text, fill=255, font=font)
+    alpha = np.asarray(box, dtype=np.float32)[:, :, None] * (1.0 / 255.0)
+    region = frame[:h, :w].astype(np.float32) * 0.3  # the backdrop: 30 % of the scene
+    frame[:h, :w] = (region + (255.0 - region) * alpha).astype(np.uint8)
+    return h, w
+
+
 class VideoWriter:
     """H.264 mp4 of a simulation, written atomically.
 
@@ -273,7 +313,9 @@ class VideoWriter:
         camera: str = "top",
         quality: float = 6.0,
         max_overlay_geoms: int = 10_000,
+        clock: bool = False,
     ) -> None:
+        """``clock``: stamp ``t = <data.time> s`` into the top-left corner of every frame."""
         if width % 2 or height % 2:
             raise ValueError(f"H.264 (yuv420p) needs even frame sizes, got {width}x{height}")
         if not fps > 0:
@@ -283,6 +325,7 @@ class VideoWriter:
         self.width, self.height, self.fps, self.camera = int(width), int(height), float(fps), camera
         self.quality = float(quality)
         self.max_overlay_geoms = int(max_overlay_geoms)
+        self.clock = bool(clock)
         self.frames_written = 0
         self._tmp = self.path.with_name(f".{self.path.stem}.{uuid.uuid4().hex[:8]}.tmp.mp4")
         self._renderer: FrameRenderer | None = None
@@ -312,7 +355,7 @@ class VideoWriter:
         """Render the current state once and append it ``repeat`` times; returns the frame."""
         if self._writer is None or self._renderer is None:
             raise RuntimeError("VideoWriter must be used inside a with block")
-        frame = self._renderer.render(data, overlays)
+        frame = self._renderer.render(data, overlays, clock_text(data.time) if self.clock else None)
         for _ in range(int(repeat)):
             self._writer.append_data(frame)
         self.frames_written += int(repeat)
@@ -354,6 +397,10 @@ class VideoWriter:
                 self._tmp.unlink()
 
 
+def clock_text(t: float) -> str:
+    return f"t = {t:6.2f} s"
+
+
 def render_frame(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -361,11 +408,12 @@ def render_frame(
     width: int = 640,
     height: int = 480,
     camera: str = "top",
+    text: str | None = None,
 ) -> np.ndarray:
     """One ``(height, width, 3)`` uint8 image (opens and closes a renderer: for stills only)."""
     count = sum(len(o.segments) for o in overlays)
     with FrameRenderer(model, width, height, camera, max_overlay_geoms=count) as renderer:
-        return renderer.render(data, overlays)
+        return renderer.render(data, overlays, text)
 
 
 __all__ = [
@@ -375,6 +423,9 @@ __all__ = [
     "RenderingUnavailable",
     "Segments",
     "VideoWriter",
+    "clock_text",
     "ensure_gl",
     "render_frame",
+    "stamp_text",
+    "text_size",
 ]

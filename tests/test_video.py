@@ -113,3 +113,84 @@ def test_frames_show_the_robot_drawn_from_the_full_model(scene, renderer):
     img = renderer.render(scene.render_data()).astype(int)
     red = (img[..., 0] > 160) & (img[..., 1] < 110) & (img[..., 2] < 110)
     assert red.sum() > 5
+
+
+# --------------------------------------------------------------------------- legibility
+def _pixel_of(model, width, height, x, y):
+    """(row, col) of world point (x, y) in a frame of the orthographic camera ``top``, and
+    pixels per metre (fovy is the visible height in metres)."""
+    import mujoco
+
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+    cx, cy = model.cam_pos[cam][:2]
+    scale = height / model.cam_fovy[cam]
+    return height / 2 - (y - cy) * scale, width / 2 + (x - cx) * scale, scale
+
+
+def _mobile_scenarios():
+    from experiments import scenario
+
+    return [n for n in scenario.available()
+            if getattr(scenario.load(n), "type", "mobile") == "mobile"]
+
+
+@pytest.mark.parametrize("name", _mobile_scenarios())
+def test_every_robot_is_at_least_8_pixels_across_at_the_scenario_video_size(name):
+    from experiments import scenario
+    from experiments.execute import build_scene
+
+    scn = scenario.load(name)
+    scene = build_scene(scn)
+    _, _, scale = _pixel_of(scene.render_model, scn.sim.video_width, scn.sim.video_height, 0, 0)
+    for r in scn.robots:
+        assert 2 * r.radius * scale >= 8.0, (name, r.name, 2 * r.radius * scale)
+
+
+def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_clock():
+    """Rendered at four-robots-moving's video size: at each robot's projected position its
+    plot.png colour covers a disc >= 8 px across, the heading mark is white on the side
+    the robot faces (not behind), and the clock is stamped in the top-left corner only."""
+    from experiments import scenario
+    from experiments.colours import rgb8, robot_hex
+    from experiments.execute import build_scene, headings
+    from sim.video import clock_text, stamp_text
+
+    scn = scenario.load("four-robots-moving")
+    W, H = scn.sim.video_width, scn.sim.video_height
+    scene = build_scene(scn)
+    scene.reset()
+    poses = [(-0.5, 6.0, 0.0), (6.5, 6.0, np.pi / 2), (6.0, -0.5, np.pi), (0.0, 0.0, -np.pi / 2)]
+    for i, (x, y, yaw) in enumerate(poses):
+        scene.set_robot_pose(i, x, y, yaw)
+    radii = [r.radius for r in scn.robots]
+    try:
+        r = FrameRenderer(scene.render_model, W, H)
+    except RenderingUnavailable as err:
+        pytest.skip(f"no OpenGL: {err}")
+    with r:
+        plain = r.render(scene.render_data(), headings(poses, radii)).astype(int)
+        img = r.render(scene.render_data(), headings(poses, radii), clock_text(12.34)).astype(int)
+    rows, cols = np.mgrid[0:H, 0:W]
+    for i, ((x, y, yaw), rad) in enumerate(zip(poses, radii, strict=True)):
+        row, col, scale = _pixel_of(scene.render_model, W, H, x, y)
+        near = (rows - row) ** 2 + (cols - col) ** 2 <= (2 * rad * scale) ** 2
+        colour = np.abs(img - np.array(rgb8(robot_hex(i)))).max(axis=2) <= 40
+        mask = near & colour
+        assert mask.any(), f"robot{i}: no pixel of its colour near its position"
+        across = (cols[mask].max() - cols[mask].min() + 1, rows[mask].max() - rows[mask].min() + 1)
+        assert min(across) >= 8, (i, across)
+        assert abs(rows[mask].mean() - row) < 2.5 and abs(cols[mask].mean() - col) < 2.5
+        ahead = (round(row - 0.6 * rad * scale * np.sin(yaw)),
+                 round(col + 0.6 * rad * scale * np.cos(yaw)))
+        behind = (round(row + 0.6 * rad * scale * np.sin(yaw)),
+                  round(col - 0.6 * rad * scale * np.cos(yaw)))
+        # white and at least 3 px wide across the heading (the model's own marker is ~1.4 px)
+        side = (round(-np.cos(yaw)), round(-np.sin(yaw)))  # (row, col) step across it
+        for k in (-1, 0, 1):
+            px = (ahead[0] + k * side[0], ahead[1] + k * side[1])
+            assert img[px].min() > 200, f"robot{i}: no white heading mark ahead at {px}"
+        assert colour[behind], f"robot{i}: behind its centre is not its colour"
+    box_h, box_w = stamp_text(np.zeros((H, W, 3), np.uint8), clock_text(12.34))
+    changed = np.any(img != plain, axis=2)
+    assert changed[:box_h, :box_w].any() and not changed[box_h:].any() and not changed[:, box_w:].any()
+    assert (img[:box_h, :box_w].min(axis=2) > 220).sum() > 20  # white glyph pixels
