@@ -96,7 +96,7 @@ class CompiledSteer:
         self.A = np.zeros((max(n_rows, 1), n_u))
         self.b = np.zeros(max(n_rows, 1))
         self.u_ref = np.zeros(n_u)
-        self.cons = np.zeros((max(n_rows, 1) + 4, 3))
+        self.cons = np.zeros((max(n_rows, 1) + 2 * n_u + 4, n_u + 3))
         self.viol = np.zeros(max(n_rows, 1))
         self.out = np.zeros(n_u)
         self.last_u = np.zeros(n_u)
@@ -130,7 +130,8 @@ class CompiledSteer:
             use_given = False
             if code == K.EDGE_FALLBACK:
                 self._flush()
-                res = qp.solve(self.u_ref.copy(), self.A[:m].copy(), self.b[:m].copy())
+                args = (self.u_ref.copy(), self.A[:m].copy(), self.b[:m].copy())
+                res = qp.solve_undecided(*args) if qp.closed_form else qp.solve(*args)
                 if not res.status.ok:
                     status = res.status
                     break

@@ -157,6 +157,92 @@ def _kkt_feasible(p0, p1, cons, n, kkt_tol):
 
 
 @njit(cache=True)
+def _kkt_pairs(u, A, b, m, u_min, u_max, kkt_tol, cons, out):
+    """:meth:`planning.safety_filter.SafetyFilter._kkt_pairs` (three or more inputs) on
+    ``m`` rows; True if found.  ``cons`` (``m + 2n`` rows): unit normals, ``d``, residual."""
+    n = u.shape[0]
+    for k in range(n):
+        if not math.isfinite(u[k]):
+            return False
+    for i in range(m):
+        sq = 0.0
+        for k in range(n):
+            sq += A[i, k] * A[i, k]
+        norm = math.sqrt(sq)
+        if not norm > 1e-12:
+            return False
+        d = b[i] / norm
+        if not math.isfinite(d):
+            return False
+        for k in range(n):
+            cons[i, k] = A[i, k] / norm
+        cons[i, n] = d
+    for k in range(n):
+        lo, hi = m + 2 * k, m + 2 * k + 1
+        for kk in range(n):
+            cons[lo, kk] = 0.0
+            cons[hi, kk] = 0.0
+        cons[lo, k], cons[lo, n] = 1.0, u_min[k]
+        cons[hi, k], cons[hi, n] = -1.0, -u_max[k]
+    nc = m + 2 * n
+    for i in range(nc):
+        s = 0.0
+        for k in range(n):
+            s += cons[i, k] * u[k]
+        cons[i, n + 1] = cons[i, n] - s
+    for i in range(nc):
+        r = cons[i, n + 1]
+        if r > 0.0:
+            for k in range(n):
+                out[k] = u[k] + r * cons[i, k]
+            if _kkt_feasible_nd(out, cons, nc, n, kkt_tol):
+                return True
+    bound = 2.0 * math.sqrt(n)
+    for i in range(nc):
+        ri = cons[i, n + 1]
+        for j in range(i + 1, nc):
+            rj = cons[j, n + 1]
+            g = 0.0
+            for k in range(n):
+                g += cons[i, k] * cons[j, k]
+            det = 1.0 - g * g
+            if det <= 1e-9:
+                continue
+            li = (ri - g * rj) / det
+            lj = (rj - g * ri) / det
+            pre = -kkt_tol * (1.0 + bound * (abs(li) + abs(lj)))
+            if 2.0 * li < pre or 2.0 * lj < pre:
+                continue
+            s_abs = 0.0
+            for k in range(n):
+                out[k] = u[k] + li * cons[i, k] + lj * cons[j, k]
+                s_abs += abs(2.0 * (out[k] - u[k]))
+            scale = kkt_tol * (1.0 + s_abs)
+            if (2.0 * li >= -scale and 2.0 * lj >= -scale
+                    and _kkt_feasible_nd(out, cons, nc, n, kkt_tol)):
+                return True
+    return False
+
+
+@njit(cache=True)
+def _kkt_feasible_nd(p, cons, nc, n, kkt_tol):
+    for k in range(n):
+        if not math.isfinite(p[k]):
+            return False
+    for i in range(nc):
+        s = 0.0
+        sa = 0.0
+        for k in range(n):
+            t = cons[i, k] * p[k]
+            s += t
+            sa += abs(t)
+        d = cons[i, n]
+        if not s >= d - kkt_tol * (1.0 + abs(d) + sa):
+            return False
+    return True
+
+
+@njit(cache=True)
 def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
     """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
 
@@ -164,8 +250,9 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
     ``closed``: the interval (SKIP, CLOSED or INFEASIBLE, always decided); otherwise the
     rows that can never be active (``a = 0``, ``b <= 0``) are dropped (``A``, ``b`` and
     ``m`` compacted in place; returned), then the skip test, and with ``closed`` the
-    projection onto the most violated row and, for two inputs and at most
-    ``tols[3]`` rows, the active-set enumeration.  Anything else: FALLBACK.
+    projection onto the most violated row and, for at most ``tols[3]`` rows, the
+    enumeration of active sets of one or two constraints (rows or box faces).  Anything
+    else: FALLBACK.  ``cons``: ``m + 2 n`` rows of ``n + 2`` (at least 3) columns.
     ``tols``: FEAS_TOL, PROJ_TOL, KKT_TOL, KKT_2D_MAX_ROWS, POINT_TOL.
     Returns ``(code, m)``; ``out`` holds the answer of CLOSED and INFEASIBLE.
     """
@@ -263,14 +350,13 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
                     break
         if ok:
             return QP_CLOSED, m
-        if n == 2 and m <= tols[3]:
-            if _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1], tols[2],
-                       cons, out):
-                return QP_CLOSED, m
-        return QP_FALLBACK, m
-    if n == 2 and m <= tols[3]:
-        if _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1], tols[2],
-                   cons, out):
+    if m <= tols[3]:
+        if n == 2:
+            found = _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1],
+                            tols[2], cons, out)
+        else:
+            found = _kkt_pairs(u, A, b, m, u_min, u_max, tols[2], cons, out)
+        if found:
             return QP_CLOSED, m
     return QP_FALLBACK, m
 

@@ -11,9 +11,10 @@ Exact shortcuts keep the answer identical to a full solve (up to the solver's to
 * (optional, ``closed_form=True``, one input only) the problem is a projection onto
   an interval, solved exactly in closed form without a solver (see
   :meth:`SafetyFilter._solve_interval`);
-* (optional, ``closed_form=True``, two inputs) an enumeration of the active sets of at
-  most two constraints (rows or bounds) returns the first KKT point, the minimiser (see
-  :meth:`SafetyFilter._kkt_2d`); when none passes, the solver decides;
+* (optional, ``closed_form=True``) an enumeration of the active sets of at most two
+  constraints (rows or bounds) returns the first KKT point, the minimiser (see
+  :meth:`SafetyFilter._kkt_2d`, two inputs, and :meth:`SafetyFilter._kkt_pairs`, more);
+  when none passes, the solver decides;
 * a row with :math:`\min_{u \in [u_{min}, u_{max}]} a^\top u \ge b` holds for every
   admissible ``u`` and can never be active, so it is left out.  Conversely a row with
   :math:`\max_{u \in box} a^\top u < b` proves infeasibility without a solve.
@@ -334,6 +335,17 @@ class SafetyFilter:
             return self._solve_interval(u_ref, A, b)
         return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, A, b)
 
+    def solve_undecided(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
+        """:meth:`solve` for a QP whose exact forms were already tried and did not decide
+        (``closed_form=True``, rows without the never-active ``a = 0, b <= 0`` ones): the
+        compiled edges (:func:`planning.kernels.qp_exact`) hand such QPs here, and
+        :meth:`solve` would go on exactly so (reduction, then the backend)."""
+        if not self.closed_form:
+            raise ValueError("solve_undecided needs closed_form=True (else call solve)")
+        self.stats.calls += 1
+        return self._solve_arrays(np.asarray(u_ref, float), np.asarray(A, float).reshape(
+            len(b), self.n), np.asarray(b, float), True, None)
+
     def interval_result(self, code: int, w: float, n_rows: int) -> FilterResult:
         """The result (and statistics) of a compiled one-input :meth:`solve`
         (:func:`planning.kernels.disc_interval_1d`'s ``code`` and value)."""
@@ -412,9 +424,9 @@ class SafetyFilter:
                     st.closed_form += 1
                     self._last_u = np.array(p, float)
                     return FilterResult(self._last_u, QPStatus.SOLVED, 1)
-        if (self.closed_form and self.n == 2 and in_box and p is None
+        if (self.closed_form and self.n >= 2 and in_box and p is None
                 and len(b) <= KKT_2D_MAX_ROWS):
-            found = self._kkt_2d(u, A, b)
+            found = self._kkt_2d(u, A, b) if self.n == 2 else self._kkt_pairs(u, A, b)
             if found is not None:
                 q, n_active = found
                 st.closed_form += 1
@@ -491,6 +503,95 @@ class SafetyFilter:
                 scale = KKT_TOL * (1.0 + abs(g0) + abs(g1))
                 if lam_i >= -scale and lam_j >= -scale and feasible(p0, p1):
                     return [p0, p1], 2
+        return None
+
+    def _kkt_pairs(self, u, A, b):
+        r"""Three or more inputs: :meth:`_kkt_2d`'s enumeration for active sets of one or
+        two constraints, or ``None``.
+
+        Constraints :math:`c_i^\top u \ge d_i`: the rows scaled to unit normals, then the
+        box faces (``e_k u >= lo_k``, ``-e_k u >= -hi_k``).  With the residuals
+        :math:`r_i = d_i - c_i^\top u_{ref}`, one active constraint gives
+        :math:`u = u_{ref} + r_i c_i` (``r_i > 0``); two, with :math:`g = c_i^\top c_j`,
+        :math:`\lambda_i = (r_i - g r_j) / (1 - g^2)`, :math:`\lambda_j = (r_j - g r_i) /
+        (1 - g^2)` and :math:`u = u_{ref} + \lambda_i c_i + \lambda_j c_j` (the multipliers
+        of :math:`2 (u - u_{ref})` are :math:`2 \lambda`, they must be non-negative).  The
+        first candidate that satisfies every constraint is a KKT point of the strictly
+        convex QP, hence the minimiser.  Tolerances as :meth:`_kkt_2d`; the operations in
+        the order of :func:`planning.kernels._kkt_pairs`.  ``None``: the solver decides
+        (three or more active constraints, degenerate or infeasible instances).
+        """
+        n = self.n
+        if not all(math.isfinite(x) for x in u):
+            return None
+        cons = []
+        for a, bj in zip(A, b, strict=True):
+            sq = 0.0
+            for ak in a:
+                sq += ak * ak
+            norm = math.sqrt(sq)
+            if not norm > 1e-12:
+                return None
+            d = bj / norm
+            if not math.isfinite(d):
+                return None
+            cons.append(([ak / norm for ak in a], d))
+        for k, (lo, hi) in enumerate(zip(self._lo_list, self._hi_list, strict=True)):
+            e = [0.0] * n
+            e[k] = 1.0
+            f = [0.0] * n
+            f[k] = -1.0
+            cons += [(e, lo), (f, -hi)]
+        res = []
+        for c, d in cons:
+            s = 0.0
+            for ck, uk in zip(c, u, strict=True):
+                s += ck * uk
+            res.append(d - s)
+
+        def feasible(p):
+            if not all(math.isfinite(x) for x in p):
+                return False
+            for c, d in cons:
+                s = sa = 0.0
+                for ck, pk in zip(c, p, strict=True):
+                    t = ck * pk
+                    s += t
+                    sa += abs(t)
+                if not s >= d - KKT_TOL * (1.0 + abs(d) + sa):
+                    return False
+            return True
+
+        for (c, _), r in zip(cons, res, strict=True):
+            if r > 0.0:
+                p = [uk + r * ck for uk, ck in zip(u, c, strict=True)]
+                if feasible(p):
+                    return p, 1
+        bound = 2.0 * math.sqrt(n)
+        nc = len(cons)
+        for i in range(nc):
+            ci, ri = cons[i][0], res[i]
+            for j in range(i + 1, nc):
+                cj, rj = cons[j][0], res[j]
+                g = 0.0
+                for a1, a2 in zip(ci, cj, strict=True):
+                    g += a1 * a2
+                det = 1.0 - g * g
+                if det <= 1e-9:
+                    continue
+                li = (ri - g * rj) / det
+                lj = (rj - g * ri) / det
+                pre = -KKT_TOL * (1.0 + bound * (abs(li) + abs(lj)))
+                if 2.0 * li < pre or 2.0 * lj < pre:
+                    continue
+                p, s_abs = [], 0.0
+                for uk, a1, a2 in zip(u, ci, cj, strict=True):
+                    pk = uk + li * a1 + lj * a2
+                    p.append(pk)
+                    s_abs += abs(2.0 * (pk - uk))
+                scale = KKT_TOL * (1.0 + s_abs)
+                if 2.0 * li >= -scale and 2.0 * lj >= -scale and feasible(p):
+                    return p, 2
         return None
 
     def _solve_arrays(self, u_ref, A, b, in_box: bool, p) -> FilterResult:

@@ -30,10 +30,12 @@ from experiments.mobile import (
 )
 from planning import kernels
 from planning.barriers import BarrierStack, DiscBarrier
+from planning.compiled_steer import _TOLS
 from planning.dynamics import SingleIntegrator
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 from planning.rrt import SteeringCBFRRT
-from planning.safety_filter import SafetyFilter
+from planning.safety_filter import QPStatus, SafetyFilter
+from tests.test_safety_filter import random_instance
 
 SEEDS = range(20)
 TOL = 1e-9
@@ -168,3 +170,78 @@ def test_path_state_is_numpy_interp():
         got = kernels._path_state(ti, single.paths[0][0], single.paths[0][1], 0, 1)
         p, v = single.state_batch(np.array([ti]))
         assert got == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
+
+
+def _qp_kernel(u, A, b, lb, ub, closed):
+    n, m = len(u), len(b)
+    A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
+    A2[:m], b2[:m] = A, b
+    cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
+    out = np.zeros(n)
+    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, _TOLS, cons,
+                                np.zeros(max(m, 1)), out)
+    return code, out, A2[:m2], b2[:m2]
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_qp_exact_decides_as_the_filter(closed):
+    """``kernels.qp_exact`` takes the filter's decisions bit for bit: SKIP = the filter
+    returns ``u_ref`` unchanged, CLOSED = its closed-form answer, INFEASIBLE = its empty
+    interval; FALLBACK only where the filter goes on to the reduction and the solver (and
+    ``solve_undecided`` of the rows handed back answers exactly as ``solve``)."""
+    rng = np.random.default_rng(5)
+    seen = {kernels.QP_SKIP: 0, kernels.QP_CLOSED: 0, kernels.QP_INFEASIBLE: 0,
+            kernels.QP_FALLBACK: 0}
+    for i in range(900):
+        n = (1, 2, 3, 4, 7)[i % 5]
+        m = int(rng.integers(0, 15))
+        u_ref, A, b, lb, ub = random_instance(rng, n, m)
+        if m and rng.random() < 0.3:
+            A[rng.random(m) < 0.3] = 0.0  # never-active rows (b <= 0) and impossible ones
+        if i % 11 == 0:
+            u_ref = np.clip(u_ref, lb, ub)  # references on the box faces
+        f = SafetyFilter(lb, ub, closed_form=closed, backend="daqp")
+        res = f.solve(u_ref.copy(), A.copy(), b.copy())
+        code, out, Ar, br = _qp_kernel(u_ref, A, b, lb, ub, closed)
+        seen[code] += 1
+        st = f.stats
+        if code == kernels.QP_SKIP:
+            assert res.status is QPStatus.SKIPPED and st.solves == 0, i
+            np.testing.assert_array_equal(res.u, u_ref)
+        elif code == kernels.QP_CLOSED:
+            assert res.status is QPStatus.SOLVED and st.closed_form == 1 and st.solves == 0, i
+            np.testing.assert_array_equal(res.u, out)
+        elif code == kernels.QP_INFEASIBLE:
+            assert res.status is QPStatus.INFEASIBLE and n == 1, i
+            np.testing.assert_array_equal(res.u, out[:1])
+        elif closed:
+            g = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
+            r2 = g.solve_undecided(u_ref, Ar, br)
+            assert r2.status is res.status, i
+            np.testing.assert_array_equal(r2.u, res.u)
+    assert seen[kernels.QP_SKIP] >= 20 and seen[kernels.QP_FALLBACK] >= 20, seen
+    if closed:
+        assert seen[kernels.QP_CLOSED] >= 150 and seen[kernels.QP_INFEASIBLE] >= 1, seen
+    else:
+        assert seen[kernels.QP_CLOSED] == seen[kernels.QP_INFEASIBLE] == 0, seen
+
+
+def test_pair_closed_form_is_the_minimiser():
+    """Three or more inputs, two active constraints: the closed form equals DAQP's
+    minimiser to 1e-9 (rows normalised); the others have three or more active constraints
+    (the solver decides) or need no QP."""
+    rng = np.random.default_rng(9)
+    n_closed = n_two = 0
+    for i in range(300):
+        n = (3, 4, 7)[i % 3]
+        u_ref, A, b, lb, ub = random_instance(rng, n, int(rng.integers(2, 12)))
+        u_ref = np.clip(u_ref, 0.9 * lb, 0.9 * ub)
+        f = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
+        r = f.solve(u_ref, A, b)
+        d = SafetyFilter(lb, ub, closed_form=False, backend="daqp").solve(u_ref, A, b)
+        if r.n_rows == 2 and f.stats.closed_form:
+            n_two += 1
+        if f.stats.closed_form:
+            n_closed += 1
+            assert np.max(np.abs(r.u - d.u)) <= 1e-9 * (1 + np.max(np.abs(d.u))), i
+    assert n_closed >= 80 and n_two >= 50, (n_closed, n_two)  # measured: 95, 67
