@@ -38,6 +38,14 @@ row set scaled to unit normals) and by the filter's exact closed forms where the
 (one active row, one input, or the two-input active sets): agreement with DAQP and time
 per solve.
 
+Per CBF-RRT configuration the table gives the median over seeds of plan time / sub-steps
+(all sub-steps of all edges, microseconds) and, in brackets, of the time inside the
+compiled edge calls / sub-steps (without the Python loop around them and the QPs they
+hand back).  "Compiled kernels": the edge kernels' compile
+or cache-load time in the bench process (taken before the first plan), and the first
+``cbfrrt run single-robot --plan-only`` in a fresh process with an empty numba cache, then
+with the cache it wrote (:func:`first_run_costs`).
+
 Plots (``--plots``, the default, with ``--out``): box plots of plan time and tree size per
 scenario and planner (``plan_time.png``, ``tree_size.png``).
 """
@@ -91,6 +99,8 @@ def mobile_record(scn, seed: int) -> dict:
         "qp_infeasible": sum(r["qp_infeasible"] for r in robots),
         "qp_not_converged": sum(r["qp_not_converged"] for r in robots),
         "edges_truncated": sum(r["edges_truncated"] for r in robots),
+        "substeps": sum(int(p.result.stats.substeps) for p in plans),
+        "kernel_time_s": sum(p.result.stats.kernel_time_s for p in plans),
         "path_length": sum(r["path_length"] for r in robots) if success else None,
         "min_barrier": min(r["min_barrier"] for r in robots) if success else None,
         "start_safe": all(r["start_safe"] for r in robots),
@@ -117,6 +127,8 @@ def arm_record(scn, seed: int) -> dict:
         "qp_infeasible": st.qp_infeasible,
         "qp_not_converged": st.qp_not_converged,
         "edges_truncated": st.edges_truncated,
+        "substeps": int(st.substeps),
+        "kernel_time_s": st.kernel_time_s,
         "path_length": length,
         "min_barrier": float(plan.values.min()) if r.success and plan.values.size else None,
         "min_clearance": plan.min_clearance if r.success else None,
@@ -265,6 +277,14 @@ def summarize(records: list[dict]) -> dict:
         "qp_infeasible_total": sum(r["qp_infeasible"] for r in records),
         "qp_not_converged_total": sum(r.get("qp_not_converged", 0) for r in records),
         "path_length_median": (statistics.median(lengths) if lengths else None),
+        "us_per_substep_median": (
+            float(np.median([1e6 * r["plan_time_s"] / r["substeps"] for r in records
+                             if r.get("substeps")]))
+            if any(r.get("substeps") for r in records) else None),
+        "kernel_us_per_substep_median": (
+            float(np.median([1e6 * r["kernel_time_s"] / r["substeps"] for r in records
+                             if r.get("substeps") and r.get("kernel_time_s")]))
+            if any(r.get("substeps") and r.get("kernel_time_s") for r in records) else None),
     }
 
 
@@ -286,6 +306,65 @@ def machine_info() -> dict:
             "platform": platform.platform()}
 
 
+# --------------------------------------------------------------------------- kernels
+
+FIRST_RUN = ["run", "single-robot", "--plan-only", "--no-video", "--no-recording", "-q"]
+
+
+def kernel_load_s() -> float:
+    """Seconds to compile, or load from numba's cache, the planner's edge kernels in this
+    process (:func:`planning.compiled_steer.warm_up`), before any timed plan."""
+    from planning import compiled_steer
+
+    t0 = time.perf_counter()
+    compiled_steer.warm_up()
+    return time.perf_counter() - t0
+
+
+def first_run_costs() -> dict:
+    """What a fresh install pays once: ``cbfrrt run single-robot --plan-only`` (no video,
+    no recording) in a new process with an empty numba cache (``NUMBA_CACHE_DIR``; every
+    kernel it uses compiles and is cached), then again with that cache (loaded); wall time
+    of each process, and inside each the edge kernels' warm-up alone."""
+    import subprocess
+    import tempfile
+
+    code = ("import sys, time; t0 = time.perf_counter(); "
+            "from planning import compiled_steer; t1 = time.perf_counter(); "
+            "compiled_steer.warm_up(); t2 = time.perf_counter(); "
+            "from experiments.cli import main; rc = main(sys.argv[1:]); "
+            "print(f'{t2 - t1} {time.perf_counter() - t0}'); raise SystemExit(rc)")
+    out: dict = {"command": "cbfrrt " + " ".join(FIRST_RUN)}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
+        for key in ("fresh", "cached"):
+            t0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-c", code, *FIRST_RUN, "--out",
+                                str(Path(tmp) / key)], env=env, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if p.returncode != 0 or not p.stdout.split():
+                out[key] = {"error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
+                continue
+            kernels, inner = (float(v) for v in p.stdout.split()[-2:])
+            out[key] = {"process_wall_s": wall, "run_s": inner, "edge_kernels_s": kernels}
+    return out
+
+
+def format_kernels(results: dict) -> str:
+    k = results["kernels"]
+    lines = [f"- edge kernels in this process before the first plan (compile, or load from "
+             f"numba's cache): {k['load_s']:.2f} s"]
+    for key, what in (("fresh", "fresh install, empty numba cache"),
+                      ("cached", "second run, cache written by the first")):
+        r = k["first_run"].get(key, {})
+        if "error" in r:
+            lines.append(f"- `{k['first_run']['command']}`, {what}: failed ({r['error']})")
+        elif r:
+            lines.append(f"- `{k['first_run']['command']}`, {what}: {r['process_wall_s']:.1f} s "
+                         f"process wall time, of which edge kernels {r['edge_kernels_s']:.2f} s")
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- QP instances
 
 MAX_QP_INSTANCES = 3000  # per scenario; more are subsampled evenly (stated in the report)
@@ -293,30 +372,31 @@ MAX_QP_INSTANCES = 3000  # per scenario; more are subsampled evenly (stated in t
 
 @contextlib.contextmanager
 def recording_qp():
-    """Record ``(u_ref, A, b, u_min, u_max)`` of every ``SafetyFilter.solve`` call inside
-    (the compiled edges call it for every QP their exact forms leave undecided: with
-    ``closed_form = false`` every QP whose ``u_ref`` violates a row or the box)."""
+    """Record ``(u_ref, A, b, u_min, u_max)`` of every QP the planner needs inside: the
+    planner runs its numpy reference (``compiled=False``, which asks
+    ``SafetyFilter.solve`` at every sub-step; the compiled edges answer most QPs
+    themselves) and the calls whose ``u_ref`` satisfies every row and the box (returned
+    unchanged, no QP) are left out."""
+    from planning import rrt
     from planning import safety_filter as sf
 
-    originals = {name: getattr(sf.SafetyFilter, name) for name in ("solve",)}
+    original, compile_steer = sf.SafetyFilter.solve, rrt.compile_steer
     recorded: list[tuple] = []
 
-    def recorder(original):
-        def solve(self, u_ref, A, b):
-            recorded.append((np.array(u_ref, float).reshape(-1),
-                             np.array(A, float).reshape(len(b), self.n),
-                             np.array(b, float).reshape(-1), self.u_min.copy(),
-                             self.u_max.copy()))
-            return original(self, u_ref, A, b)
-        return solve
+    def solve(self, u_ref, A, b):
+        inst = (np.array(u_ref, float).reshape(-1), np.array(A, float).reshape(len(b), self.n),
+                np.array(b, float).reshape(-1), self.u_min.copy(), self.u_max.copy())
+        res = original(self, u_ref, A, b)
+        if not (res.status is sf.QPStatus.SKIPPED and np.array_equal(res.u, inst[0])):
+            recorded.append(inst)
+        return res
 
-    for name, original in originals.items():
-        setattr(sf.SafetyFilter, name, recorder(original))
+    sf.SafetyFilter.solve = solve
+    rrt.compile_steer = lambda *args, **kwargs: None
     try:
         yield recorded
     finally:
-        for name, original in originals.items():
-            setattr(sf.SafetyFilter, name, original)
+        sf.SafetyFilter.solve, rrt.compile_steer = original, compile_steer
 
 
 def record_qp_instances(scn, seed: int) -> list[tuple]:
@@ -451,7 +531,7 @@ def format_table(results: dict) -> str:
     base = results["baseline"]
     head = ["scenario", "planner", "success", "95% CI", "median plan [s]", "p90 plan [s]",
             "median nodes", "median path length", "median QP solves", "QP time share",
-            f"median time / {base}"]
+            "median us / sub-step (in kernel)", f"median time / {base}"]
     rows = []
     for name, by_cfg in results["scenarios"].items():
         base_med = by_cfg[base]["summary"]["plan_time_median_s"]
@@ -466,6 +546,9 @@ def format_table(results: dict) -> str:
                 _fmt(s["tree_nodes_median"], ".0f"), _fmt(s.get("path_length_median"), ".2f"),
                 _fmt(s["qp_solves_median"], ".0f") if kind == "config" else "-",
                 _fmt(s["qp_time_share"], ".1%") if kind == "config" else "-",
+                (f"{_fmt(s.get('us_per_substep_median'), '.2f')} "
+                 f"({_fmt(s.get('kernel_us_per_substep_median'), '.2f')})"
+                 if kind == "config" else "-"),
                 _fmt(ratio, ".2f"),
             ])
     return _md_table(head, rows)
@@ -576,6 +659,8 @@ def format_report(results: dict) -> str:
     if results.get("ratios"):
         lines += ["## Ratios (ours / baseline, medians; > 1: CBF-RRT takes longer)", "",
                   format_ratios(results), ""]
+    if results.get("kernels"):
+        lines += ["## Compiled kernels", "", format_kernels(results), ""]
     if results.get("execution"):
         lines += ["## Executed in MuJoCo (plans of the first configuration; clearance and "
                   "contacts from mj_geomDistance)", "", format_execution(results), ""]
@@ -680,6 +765,7 @@ def run_bench(args) -> int:
     exec_records: dict[str, list] = {n: [] for n in names}
     total = sum(len(configs) + len(runs[n]) + execute for n in names) * args.seeds
     qp_results = {}
+    kernels = {"load_s": kernel_load_s(), "first_run": first_run_costs()}
     with tqdm(total=total + (len(names) if qp_check else 0), file=sys.stderr, unit="plan",
               desc="bench", dynamic_ncols=True) as bar:
         for name in names:
@@ -723,6 +809,7 @@ def run_bench(args) -> int:
         "overrides": overrides,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": machine_info(),
+        "kernels": kernels,
         "versions": {**versions(), **({"ompl": bl.ompl_version()} if planners else {})},
     }
     results["ratios"] = ratio_rows(results)

@@ -21,6 +21,8 @@ kernel then resumes the edge with that answer.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from planning import kernels as K
@@ -102,6 +104,7 @@ class CompiledSteer:
         self.last_u = np.zeros(n_u)
         self.u_given = np.zeros(n_u)
         self.counters = np.zeros(5, np.int64)
+        self.kernel_time_s = 0.0  # wall time inside the kernel calls (not their fallbacks)
         self.fn = K.edge_planar if kind in ("si", "unicycle") else K.edge_arm
 
     def _call(self, k, n_sub, dt, t0, steer, goal, r_goal2, use_given):
@@ -119,17 +122,18 @@ class CompiledSteer:
 
     def steer(self, x0, t0: float, steer, goal, r_goal2: float, n_sub: int, dt: float):
         """One edge: ``(X (k + 1, n_x) copy, reached, status)``."""
-        qp, X, cnt = self.qp, self.X, self.counters
+        qp, X = self.qp, self.X
         X[0] = x0
         steer = np.atleast_1d(np.asarray(steer, float))
-        cnt[:] = 0
         k, use_given, status = 0, False, QPStatus.SKIPPED
         reached = False
         while True:
+            t_in = time.perf_counter()
             code, k, m = self._call(k, n_sub, dt, t0, steer, goal, r_goal2, use_given)
+            self.kernel_time_s += time.perf_counter() - t_in
             use_given = False
             if code == K.EDGE_FALLBACK:
-                self._flush()
+                self.flush()
                 args = (self.u_ref.copy(), self.A[:m].copy(), self.b[:m].copy())
                 res = qp.solve_undecided(*args) if qp.closed_form else qp.solve(*args)
                 if not res.status.ok:
@@ -142,11 +146,11 @@ class CompiledSteer:
                 status = QPStatus.INFEASIBLE
             reached = code == K.EDGE_GOAL
             break
-        self._flush()
         return X[: k + 1].copy(), reached, status
 
-    def _flush(self):
-        """The kernel's QP decisions into the filter's statistics (and its last answer)."""
+    def flush(self):
+        """The kernel's QP decisions so far into the filter's statistics and its last
+        answer (before the filter solves a QP itself, and at the end of a plan)."""
         cnt, st = self.counters, self.qp.stats
         st.calls += int(cnt[K.C_CALLS])
         st.skipped += int(cnt[K.C_SKIP])
@@ -230,3 +234,31 @@ def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
         return None
     kind, args, n_rows = found
     return CompiledSteer(kind, args, model, qp, n_rows, n_sub)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) both edge kernels now, with the argument types
+    of real calls, outside any timed loop."""
+    from planning.barriers import BoxBarrier, DiscBarrier
+    from planning.obstacles import ConstantVelocityDiscs
+    from planning.safety_filter import SafetyFilter
+
+    discs = ConstantVelocityDiscs(np.array([[1.0, 1.0]]), np.zeros((1, 2)), np.array([0.3]))
+    bar = BarrierStack([DiscBarrier(discs, 1.0), BoxBarrier(-np.ones(2) * 5, np.ones(2) * 5, 1.0)])
+    qp = SafetyFilter(-np.ones(2), np.ones(2), closed_form=True)
+    planar = compile_steer(SingleIntegrator(2, 0.5), bar, qp, 2)
+    planar.steer(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
+    n, nJ, P, S = 2, 2, 2, 1
+    Mj = np.zeros((nJ, 4, 4))
+    Mj[:] = np.eye(4)
+    i64 = np.int64
+    tables = (np.zeros(n), np.arange(n, dtype=i64), np.array([-1, 0], i64),
+              np.arange(nJ, dtype=i64), Mj, np.array([1, 1], i64), np.zeros((P, 3)),
+              np.arange(n, dtype=i64), np.ones((P, n)), np.full((S, 3), 9.0),
+              np.ones((1, S)), np.ones((1, S)), np.ones((1, S)), 1.0,
+              -np.ones(n), np.ones(n), 1.0)
+    work = (np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n)))
+    arm = CompiledSteer("arm", (0.5, tables, work), SingleIntegrator(n, 0.5), qp, S + 2 * n, 2)
+    arm.steer(np.zeros(n), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
+    arm.counters[:] = 0
+    planar.counters[:] = 0

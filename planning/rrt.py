@@ -85,6 +85,7 @@ class Tree:
     children: list[int] = field(default_factory=list)
     edge_states: list[np.ndarray] = field(default_factory=list)
     edge_times: list[np.ndarray] = field(default_factory=list)
+    leaves: list[int] = field(default_factory=list)  # vertices without children, ascending
 
     def add(self, x, t, parent: int, poly_x=None, poly_t=None) -> int:
         self.states.append(np.asarray(x, float))
@@ -93,8 +94,11 @@ class Tree:
         self.children.append(0)
         if parent >= 0:
             self.children[parent] += 1
+            if self.children[parent] == 1:
+                self.leaves.remove(parent)
             self.edge_states.append(poly_x)
             self.edge_times.append(poly_t)
+        self.leaves.append(len(self.states) - 1)
         return len(self.states) - 1
 
     def __len__(self) -> int:
@@ -146,6 +150,7 @@ class PlanStats:
     qp_infeasible: int = 0
     qp_not_converged: int = 0
     qp_skipped: int = 0
+    kernel_time_s: float = 0.0  # inside the compiled edge calls (sub-steps they integrate)
     stop_reason: str = ""
 
 
@@ -192,13 +197,19 @@ class SteeringCBFRRT:
         one compiled call integrates the edge and hands back only the QPs its exact forms
         cannot decide; otherwise :meth:`reference_steer` does it in numpy.
         """
-        opt = self.opt
         if self.kernel is None:
             return self.reference_steer(x0, t0, steer, goal, stats)
-        gd = self.goal_dims
-        X, reached, status = self.kernel.steer(
-            x0, t0, steer, np.ascontiguousarray(goal[:gd], float), opt.goal_radius ** 2,
-            opt.n_sub, opt.dt)
+        out = self._compiled_steer(x0, t0, steer, self._goal_array(goal), stats)
+        self.kernel.flush()
+        return out
+
+    def _goal_array(self, goal):
+        return np.ascontiguousarray(np.asarray(goal, float)[: self.goal_dims])
+
+    def _compiled_steer(self, x0, t0, steer, goal_g, stats: PlanStats):
+        opt = self.opt
+        X, reached, status = self.kernel.steer(x0, t0, steer, goal_g, opt.goal_radius ** 2,
+                                               opt.n_sub, opt.dt)
         stats.substeps += len(X) - 1
         return X, t0 + opt.dt * np.arange(len(X)), reached, status
 
@@ -232,8 +243,8 @@ class SteeringCBFRRT:
         opt = self.opt
         if opt.vertex_sampling == "uniform" or rng.random() < opt.eta_vs / (1.0 + opt.eta_vs):
             return int(rng.integers(len(tree)))
-        counts = np.asarray(tree.children)
-        fewest = np.flatnonzero(counts == counts.min())
+        # Every vertex enters as a leaf, so the fewest children are always 0: the leaves.
+        fewest = tree.leaves
         if opt.fewest_children_tie == "newest":
             return int(fewest[-1])
         if opt.fewest_children_tie == "oldest":
@@ -260,6 +271,7 @@ class SteeringCBFRRT:
         tree = Tree()
         tree.add(np.asarray(x_init, float), t_init, -1)
         q0 = self.qp.stats.as_dict()
+        k0 = self.kernel.kernel_time_s if self.kernel is not None else 0.0
         start = time.perf_counter()
         deadline = start + opt.max_time_s
         goal_vertex = -1
@@ -267,6 +279,7 @@ class SteeringCBFRRT:
         if np.sum((x0[: self.goal_dims] - goal[: self.goal_dims]) ** 2) <= opt.goal_radius ** 2:
             goal_vertex = 0
             stats.stop_reason = "start in goal region"
+        goal_g = self._goal_array(goal)
         while goal_vertex < 0:
             if stats.iterations >= opt.max_iterations:
                 stats.stop_reason = f"iteration budget ({opt.max_iterations}) exhausted"
@@ -278,7 +291,10 @@ class SteeringCBFRRT:
             v = self._pick_vertex(rng, tree)
             xv, tv = tree.states[v], tree.times[v]
             steer = self.model.sample_steer(rng, xv, goal, opt.sigma2, self._biased_state(rng))
-            X, T, reached, status = self.safe_steer(xv, tv, steer, goal, stats)
+            if self.kernel is not None:
+                X, T, reached, status = self._compiled_steer(xv, tv, steer, goal_g, stats)
+            else:
+                X, T, reached, status = self.reference_steer(xv, tv, steer, goal, stats)
             if len(X) < 2:
                 stats.empty_edges += 1
                 continue
@@ -293,6 +309,9 @@ class SteeringCBFRRT:
                 stats.stop_reason = "goal reached"
         if goal_vertex < 0 and len(tree) == 1 and stats.empty_edges:
             stats.stop_reason += "; every edge was infeasible at its first sub-step"
+        if self.kernel is not None:
+            self.kernel.flush()
+            stats.kernel_time_s = self.kernel.kernel_time_s - k0
         stats.plan_time_s = time.perf_counter() - start
         q1 = self.qp.stats.as_dict()
         stats.qp_solves = q1["solves"] - q0["solves"]
