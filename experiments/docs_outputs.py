@@ -1,0 +1,94 @@
+"""Regenerate the README's pictures of the outputs (``docs/outputs/*.png``).
+
+``xvfb-run -a python -m experiments.docs_outputs`` runs ``four-robots-moving`` and
+``two-link-arm`` (seed 0, video on) in a temporary folder and writes, for each, the
+figure (``plot.png``), one video frame and a screenshot of the Rerun viewer opened on the
+recording with its layout (``rerun --screenshot-to``, which needs a display: without one
+the screenshots are skipped with a message).  The images are shrunk and stored with a
+256-colour palette to keep them small.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "outputs"
+RUNS = {"mobile": ("four-robots-moving", 15.0), "arm": ("two-link-arm", 8.0)}  # video still at [s]
+
+
+def _save(img, path: Path, width: int) -> None:
+    from PIL import Image
+
+    img = img.convert("RGB")
+    if img.width > width:
+        img = img.resize((width, round(img.height * width / img.width)), Image.LANCZOS)
+    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+    print(f"wrote {path} ({path.stat().st_size // 1024} KiB)")
+
+
+def _video_frame(video: Path, t: float):
+    import imageio.v2 as imageio
+    from PIL import Image
+
+    reader = imageio.get_reader(video, format="FFMPEG")
+    try:
+        fps = reader.get_meta_data()["fps"]
+        last = None
+        for k, frame in enumerate(reader):
+            last = frame
+            if k >= round(t * fps):
+                break
+    finally:
+        reader.close()
+    return Image.fromarray(last)
+
+
+def _screenshot(rrd: Path, out: Path) -> bool:
+    from PIL import Image
+
+    from experiments.view import has_display, viewer_binary
+
+    if not has_display():
+        print(f"skipped {out.name}: no display (run under xvfb-run)", file=sys.stderr)
+        return False
+    shot = out.with_suffix(".full.png")
+    subprocess.run([viewer_binary(), str(rrd), "--window-size", "1280x800",
+                    "--screenshot-to", str(shot)], check=True, timeout=300,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _save(Image.open(shot), out, 1280)
+    finally:
+        shot.unlink(missing_ok=True)
+    return True
+
+
+def main(argv=None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from PIL import Image
+
+    from experiments.cli import main as cbfrrt
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.docs_outputs")
+    ap.add_argument("--out", type=Path, default=DOCS)
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind, (name, t_still) in RUNS.items():
+            run = Path(tmp) / name
+            code = cbfrrt(["run", name, "--seed", "0", "--out", str(run), "-q"])
+            if code != 0:
+                print(f"cbfrrt run {name} exited with {code}", file=sys.stderr)
+                return code
+            _save(Image.open(run / "plot.png"), args.out / f"{kind}-plot.png", 720)
+            _save(_video_frame(run / "video.mp4", t_still), args.out / f"{kind}-video.png", 640)
+            _screenshot(run / "recording.rrd", args.out / f"{kind}-rerun.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
