@@ -24,12 +24,16 @@ from __future__ import annotations
 
 import re
 import time
-from pathlib import Path
 
 import numpy as np
 
 from experiments.errors import EXIT_FAILED, EXIT_OK, RendererUnavailable
-from experiments.outputs import atomic_output_dir, versions
+from experiments.outputs import (
+    atomic_output_dir,
+    check_destination,
+    recording_write_errors,
+    versions,
+)
 from experiments.run import RunOptions, default_out, log, planner_stats
 
 TRACKING_LAG_RAD = 0.05  # steady servo lag allowed per joint when choosing the time scale
@@ -176,7 +180,7 @@ def run_arm(scn, opts: RunOptions) -> int:
     from experiments.arm_scenario import robot_model
 
     seed = scn.seed if opts.seed is None else opts.seed
-    out = Path(opts.out) if opts.out else default_out(scn.name, seed)
+    out = check_destination(opts.out or default_out(scn.name, seed), "run")
     t_wall = time.perf_counter()
     arm = robot_model(scn.robot)
     if scn.ee_goal is not None:
@@ -195,7 +199,7 @@ def run_arm(scn, opts: RunOptions) -> int:
                   f"min capsule clearance {plan.min_clearance:.3f} m, min active barrier "
                   f"{summary['min_barrier']:.4g} ({summary['min_barrier_label']})")
     executed = None
-    with atomic_output_dir(out) as od:
+    with atomic_output_dir(out, "run") as od:
         if not opts.plan_only and plan.success:
             executed = execute(plan, arm, od, opts)
             summary.update(executed["summary"])
@@ -207,7 +211,8 @@ def run_arm(scn, opts: RunOptions) -> int:
         plot_arm(od.path("plot.png"), plan, executed["trajectory"] if executed else None,
                  title=f"{scn.name}, seed {seed}")
         if opts.recording:
-            _write_recording(od, plan, arm, executed)
+            with recording_write_errors(od.path("recording.rrd")):
+                _write_recording(od, plan, arm, executed)
         summary["wall_time_total_s"] = time.perf_counter() - t_wall
         summary["versions"] = versions()
         summary["artifacts"] = dict(od.artifacts) | {"summary": "summary.json"}

@@ -24,14 +24,28 @@ import numpy as np
 import pinocchio as pin
 from pydantic import Field, model_validator
 
-from experiments.scenario import PhysicsSpec, _Model
+from experiments.scenario import (
+    Budget,
+    Coord,
+    Duration,
+    Gain,
+    Iterations,
+    Margin,
+    Mix,
+    PhysicsSpec,
+    ScenarioName,
+    Variance,
+    _Model,
+)
 from planning.arm_barriers import capsule_clearances
 from planning.geometry import Sphere
 
-Pos = Annotated[float, Field(gt=0)]
-NonNeg = Annotated[float, Field(ge=0)]
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
+Vec4 = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(min_length=4, max_length=4)]
+Joints = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=64)]  # [rad]
+Radius = Annotated[float, Field(gt=0, le=1e3)]  # [m]
+JointSpeed = Annotated[float, Field(gt=0, le=1e2)]  # [rad/s]
+Threshold = Annotated[float, Field(gt=0, le=1e3)]  # [m]
 
 ARM_BASE_BODY = {"two-link-arm": "base", "baxter": "left_arm_mount"}
 
@@ -40,31 +54,31 @@ ARM_BASE_BODY = {"two-link-arm": "base", "baxter": "left_arm_mount"}
 
 class SphereSpec(_Model):
     center: Vec3
-    radius: Pos
+    radius: Radius
     frame: Literal["world", "arm_base"] = "world"
 
 
 class ArmPlannerSpec(_Model):
     """Steering CBF-RRT in joint space (see :class:`planning.rrt.PlannerOptions`)."""
 
-    k: Pos = 2.0  # CBF gain: grad_h . u >= -k h (also the joint-limit barriers)
-    sigma2: Pos = 0.4  # variance of the Gaussian added to the goal direction
-    speed: Pos = 1.0  # |u_ref| [rad/s]
+    k: Gain = 2.0  # CBF gain: grad_h . u >= -k h (also the joint-limit barriers)
+    sigma2: Variance = 0.4  # variance of the Gaussian added to the goal direction
+    speed: JointSpeed = 1.0  # |u_ref| [rad/s]
     n_sub: Annotated[int, Field(ge=1, le=100000)] = 30
-    edge_duration: Pos = 0.3  # t_h [s]
+    edge_duration: Duration = 0.3  # t_h [s]
     vertex_sampling: Literal["uniform", "mixed"] = "mixed"
-    eta_vs: NonNeg = 3.0
+    eta_vs: Mix = 3.0
     fewest_children_tie: Literal["newest", "oldest", "random"] = "newest"
     state_sampling: Literal["goal-biased", "mixed"] = "mixed"
-    eta_ss: NonNeg = 3.0
-    delta_1: Pos = 5.0  # activation threshold, centre projects inside the link [m]
-    delta_2: Pos = 0.5  # activation threshold, centre projects beyond a link end [m]
-    margin: NonNeg = 0.0  # extra clearance added to every capsule-sphere radius sum [m]
-    max_iterations: Annotated[int, Field(ge=1)] = 5000
-    max_time_s: Pos = 10.0
+    eta_ss: Mix = 3.0
+    delta_1: Threshold = 5.0  # activation threshold, centre projects inside the link [m]
+    delta_2: Threshold = 0.5  # activation threshold, centre projects beyond a link end [m]
+    margin: Margin = 0.0  # extra clearance added to every capsule-sphere radius sum [m]
+    max_iterations: Iterations = 5000
+    max_time_s: Budget = 10.0
     qp_backend: Literal["proxsuite", "daqp"] = "proxsuite"
     closed_form: bool = True  # exact closed forms (false: ProxSuite for every QP that needs one)
-    u_max: Pos = 2.0  # |u_i| <= u_max [rad/s]
+    u_max: JointSpeed = 2.0  # |u_i| <= u_max [rad/s]
 
     @model_validator(mode="after")
     def _speeds(self):
@@ -79,11 +93,11 @@ class ArmPlannerSpec(_Model):
 class IKSpec(_Model):
     """Inverse kinematics for ``ee_goal`` (mink, see :mod:`planning.ik`)."""
 
-    position_tolerance: Pos = 1e-3  # [m]
-    orientation_tolerance: Pos = 1e-2  # [rad], only with ee_goal_quat
+    position_tolerance: Annotated[float, Field(gt=0, le=1.0)] = 1e-3  # [m]
+    orientation_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 1e-2  # [rad]
     max_iterations: Annotated[int, Field(ge=1, le=100000)] = 500
-    min_clearance: NonNeg = 0.02  # capsule-obstacle distance kept by the IK [m]
-    seed: list[float] | None = None  # IK seed (active joints); default: start
+    min_clearance: Annotated[float, Field(ge=0, le=10.0)] = 0.02  # kept by the IK [m]
+    seed: Joints | None = None  # IK seed (active joints); default: start
     solver: Literal["daqp", "proxqp"] = "daqp"
 
 
@@ -134,17 +148,17 @@ class ArmScenario(_Model):
     """A manipulator among static spheres, planned in joint space."""
 
     type: Literal["arm"]
-    name: str
-    description: str = ""
+    name: ScenarioName
+    description: Annotated[str, Field(max_length=1000)] = ""
     seed: Annotated[int, Field(ge=0)] = 0
     robot: Literal["two-link-arm", "baxter"]
     active_joints: list[str] | None = None  # default: all joints, in model order
-    fixed: dict[str, float] = {}  # joint name -> angle, for every joint not active
-    start: list[float]  # active joints [rad]
-    goal: list[float] | None = None  # active joints [rad]
+    fixed: dict[str, Annotated[float, Field(ge=-1e3, le=1e3)]] = {}  # joint -> angle [rad]
+    start: Joints  # active joints [rad]
+    goal: Joints | None = None  # active joints [rad]
     ee_goal: Vec3 | None = None  # end-effector target, world frame [m]
     ee_goal_quat: Vec4 | None = None  # optional target orientation (w, x, y, z), world
-    goal_radius: Pos = 0.1  # joint-space goal ball radius [rad]
+    goal_radius: Annotated[float, Field(gt=0, le=100.0)] = 0.1  # goal ball radius [rad]
     obstacles: list[SphereSpec] = []
     planner: ArmPlannerSpec = ArmPlannerSpec()
     ik: IKSpec = IKSpec()

@@ -65,7 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import EXIT_OK, InputError
-from experiments.outputs import atomic_output_dir, versions
+from experiments.outputs import atomic_output_dir, check_destination, versions
 from experiments.stats import wilson_interval
 
 CONFIGS: dict[str, dict] = {
@@ -733,7 +733,6 @@ def run_bench(args) -> int:
 
     from experiments import baselines as bl
     from experiments import scenario
-    from experiments.cli import _parse_set
 
     configs = parse_configs(args.backends)
     planners = bl.parse_planners(getattr(args, "baselines", None))
@@ -741,7 +740,7 @@ def run_bench(args) -> int:
         raise InputError("--baselines needs the ompl package: pip install .[baselines]")
     qp_check = getattr(args, "qp_instances", True)
     plots = getattr(args, "plots", True)
-    overrides = _parse_set(args.set)
+    overrides = scenario.parse_overrides(args.set)
     names = list(dict.fromkeys(args.scenarios))
     if not names:
         raise InputError("no scenario given")
@@ -755,6 +754,8 @@ def run_bench(args) -> int:
                 raise InputError(f"{name}: bench supports {', '.join(sorted(RECORDERS))} "
                                  f"scenarios only, not {kind!r}")
             scns[name, cfg] = scn
+    if args.out:
+        check_destination(args.out, "bench")
     baseline = BASELINE if BASELINE in configs else configs[0]
     skipped = {n: {p: bl.not_applicable(scns[n, baseline], p) for p in planners} for n in names}
     runs = {n: [p for p in planners if skipped[n][p] is None] for n in names}
@@ -821,7 +822,7 @@ def run_bench(args) -> int:
         results["qp_instances"] = qp_results
     if args.out:
         out = Path(args.out)
-        with atomic_output_dir(out) as od:
+        with atomic_output_dir(out, "bench") as od:
             if plots:
                 results["plots"] = write_plots(results, od.staging)
                 for f in results["plots"]:

@@ -1,44 +1,48 @@
-"""Command line: ``cbfrrt run | list | bench | sweep``.
-
-Exit codes: 0 success; 1 no path within the budget, or a failed run; 2 bad input
-(malformed scenario, unknown name, unsafe start or goal, bad flags); 3 no OpenGL
-backend for a requested video.  Errors are one line on stderr; set
-``CBFRRT_DEBUG=1`` to see the traceback of an internal error.
-"""
+"""Command line: ``cbfrrt run | list | bench | sweep | view``."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import warnings
 from pathlib import Path
 
-from experiments.errors import EXIT_BAD_INPUT, EXIT_FAILED, CbfrrtError, InputError
+from experiments.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_SIGNAL_BASE,
+    CbfrrtError,
+    Interrupted,
+    RendererUnavailable,
+)
 
 DEFAULT_SCENARIO = "four-robots-moving"
+DESCRIPTION = "CBF-RRT motion planning with CBF-MPC tracking, simulated in MuJoCo."
+EXIT_CODES = """\
+exit codes:
+  0    success
+  1    no path within the budget, a run that failed (contact, instability, IK), a crashed
+       sweep job, or an output that could not be written (disk full, file-size limit)
+  2    bad input: malformed scenario, unknown name, unsafe start or goal, bad flags, or an
+       --out that would replace something that is not an earlier cbfrrt output
+  3    a video was asked for and no OpenGL backend works (try MUJOCO_GL=egl or osmesa)
+  4    cbfrrt view: no display to open the Rerun viewer on (DISPLAY, WAYLAND_DISPLAY unset)
+  129  stopped by SIGHUP; 130 by SIGINT (Ctrl-C); 143 by SIGTERM (nothing half-written
+       is left behind)
 
-
-def _parse_set(items: list[str]) -> dict:
-    """``--set planner.k=2`` pairs; values parsed as TOML scalars."""
-    import tomllib
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise InputError(f"--set {item!r}: expected KEY=VALUE")
-        key, value = item.split("=", 1)
-        try:
-            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = value
-    return out
+Errors are one line on stderr; CBFRRT_DEBUG=1 shows the traceback of an internal error."""
+# MUJOCO_GL values mujoco accepts on Linux ("disable" turns rendering off)
+GL_BACKENDS = ("egl", "osmesa", "glfw", "glx", "enable", "enabled", "on", "true", "1", "")
+GL_DISABLED = ("disable", "disabled", "off", "false", "0")
 
 
 def _cmd_run(args) -> int:
     from experiments import scenario
     from experiments.run import RunOptions, run_mobile
 
-    scn = scenario.load(args.scenario, _parse_set(args.set))
+    scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     opts = RunOptions(seed=args.seed, out=Path(args.out) if args.out else None,
                       plan_only=args.plan_only, video=not args.no_video,
                       recording=not args.no_recording, quiet=args.quiet)
@@ -72,6 +76,12 @@ def _cmd_sweep(args) -> int:
     return run_sweep(args)
 
 
+def _cmd_view(args) -> int:
+    from experiments.view import cmd_view
+
+    return cmd_view(args)
+
+
 def _nonneg_int(text: str) -> int:
     """argparse type: an integer >= 0 (seeds); anything else is a usage error (exit 2)."""
     try:
@@ -90,8 +100,19 @@ def _pos_int(text: str) -> int:
     return value
 
 
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return f"cbfrrt {metadata.version('cbfrrt')}"
+    except metadata.PackageNotFoundError:
+        return "cbfrrt (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cbfrrt", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="cbfrrt", description=DESCRIPTION, epilog=EXIT_CODES,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--version", action="version", version=_version())
     sub = ap.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="plan (and execute) a scenario, write results")
@@ -151,24 +172,80 @@ def build_parser() -> argparse.ArgumentParser:
                          "--robustness)")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=_cmd_sweep)
+
+    v = sub.add_parser("view", help="open a run's recording.rrd in the Rerun viewer")
+    v.add_argument("run_dir", help="a run folder (or a .rrd file)")
+    v.set_defaults(func=_cmd_view)
     return ap
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def _needs_video(args) -> bool:
+    return args.command == "run" and not (args.no_video or args.plan_only)
+
+
+def _check_gl(args) -> None:
+    """An unknown ``MUJOCO_GL`` stops a run that renders (exit 3, before any work); any
+    other command runs with rendering disabled (mujoco refuses to import otherwise)."""
+    value = os.environ.get("MUJOCO_GL")
+    if value is None or value.lower().strip() in GL_BACKENDS + GL_DISABLED:
+        return
+    if _needs_video(args):
+        raise RendererUnavailable(f"MUJOCO_GL={value!r} is not an OpenGL backend mujoco knows "
+                             "(egl, osmesa, glfw, glx); set one or use --no-video")
+    os.environ["MUJOCO_GL"] = "disable"
+
+
+_received: list[int] = []  # the signal that stopped this process, once one has
+
+
+def _install_signal_handlers() -> None:
+    """INT, TERM and HUP raise :class:`Interrupted` once (cleanup then runs undisturbed);
+    SIGXFSZ is ignored so that a file-size limit is a failed write, not a killed process."""
+    def handler(signum, frame):
+        if _received:
+            return
+        _received.append(signum)
+        raise Interrupted(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, handler)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"cbfrrt: warning: {_one_line(message)}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    _install_signal_handlers()
+    warnings.showwarning = _show_warning
+    os.environ.setdefault("RUST_LOG", "off")  # Rerun's own log lines; errors still raise
     try:
+        _check_gl(args)
         return args.func(args)
     except CbfrrtError as err:
-        print(f"cbfrrt: error: {err}", file=sys.stderr)
+        print(f"cbfrrt: error: {_one_line(err)}", file=sys.stderr)
         return err.exit_code if err.exit_code else EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("cbfrrt: interrupted", file=sys.stderr)
-        return 130
-    except Exception as err:  # never a traceback for the user
+    except BaseException as err:
+        if _received or isinstance(err, KeyboardInterrupt):
+            # a signal may also surface as another exception (an import it cut short)
+            signum = _received[0] if _received else signal.SIGINT
+            print(f"cbfrrt: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+            return EXIT_SIGNAL_BASE + signum
+        if not isinstance(err, Exception):
+            raise  # SystemExit
+        if isinstance(err, RecursionError):
+            print("cbfrrt: error: input nested too deeply", file=sys.stderr)
+            return EXIT_BAD_INPUT
         if os.environ.get("CBFRRT_DEBUG"):
             raise
-        print(f"cbfrrt: internal error: {type(err).__name__}: {err} "
+        print(f"cbfrrt: internal error: {type(err).__name__}: {_one_line(err)} "
               "(set CBFRRT_DEBUG=1 for the traceback)", file=sys.stderr)
         return EXIT_FAILED
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import signal
+
 EXIT_OK = 0
-EXIT_FAILED = 1  # no path within the budget, or a run that failed (instability, IK)
-EXIT_BAD_INPUT = 2  # malformed scenario, unknown name, unsafe start/goal, bad flags
+EXIT_FAILED = 1  # no path within the budget, a run that failed (instability, IK), a failed write
+EXIT_BAD_INPUT = 2  # malformed scenario, unknown name, unsafe start/goal, bad flags or --out
 EXIT_NO_RENDERER = 3  # a video was asked for and no OpenGL backend works
+EXIT_SIGNAL_BASE = 128  # interrupted by signal N: exit 128 + N (INT 130, TERM 143, HUP 129)
 
 
 class CbfrrtError(Exception):
@@ -22,5 +25,23 @@ class RunFailed(CbfrrtError):
     exit_code = EXIT_FAILED
 
 
+class OutputWriteError(CbfrrtError):
+    """The output could not be written (disk full, file-size limit, read-only)."""
+
+    exit_code = EXIT_FAILED
+
+
 class RendererUnavailable(CbfrrtError):
     exit_code = EXIT_NO_RENDERER
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal (INT, TERM, HUP) asked the process to stop; cleanup runs as for Ctrl-C."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_SIGNAL_BASE + self.signum

@@ -10,7 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import EXIT_FAILED, EXIT_OK
-from experiments.outputs import atomic_output_dir, versions
+from experiments.outputs import (
+    atomic_output_dir,
+    check_destination,
+    recording_write_errors,
+    versions,
+)
 
 
 @dataclass
@@ -85,7 +90,7 @@ def run_mobile(scn, opts: RunOptions) -> int:
     from experiments.plots import plot_mobile
 
     seed = scn.seed if opts.seed is None else opts.seed
-    out = opts.out or default_out(scn.name, seed)
+    out = check_destination(opts.out or default_out(scn.name, seed), "run")
     t_wall = time.perf_counter()
     order = priority_order(scn, seed)
     if len(scn.robots) > 1:
@@ -116,7 +121,7 @@ def run_mobile(scn, opts: RunOptions) -> int:
         "robots": robots,
     }
     executed = None
-    with atomic_output_dir(out) as od:
+    with atomic_output_dir(out, "run") as od:
         if not opts.plan_only and any_planned:
             # Robots without a plan stay at their starts; the others run (and see them).
             from experiments.execute import execute_mobile
@@ -135,7 +140,8 @@ def run_mobile(scn, opts: RunOptions) -> int:
                     executed["trajectory"] if executed else None,
                     title=f"{scn.name}, seed {seed}")
         if opts.recording:
-            _write_recording(od, scn, plans, seed, executed)
+            with recording_write_errors(od.path("recording.rrd")):
+                _write_recording(od, scn, plans, seed, executed)
         summary["wall_time_total_s"] = time.perf_counter() - t_wall
         summary["versions"] = versions()
         summary["artifacts"] = dict(od.artifacts) | {"summary": "summary.json"}

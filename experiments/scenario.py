@@ -23,11 +23,28 @@ from planning.geometry import Circle
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
-Pos = Annotated[float, Field(gt=0)]
-NonNeg = Annotated[float, Field(ge=0)]
-LIMIT = 1e6  # [m], [m/s]: larger magnitudes are rejected as input errors
+# Bounds of every physical quantity (README, "Scenario files"): values outside are input
+# errors, so that nothing overflows into a silently wrong run.
+LIMIT = 1e6  # positions and obstacle radii [m]
+Pos = Annotated[float, Field(gt=0, le=LIMIT)]
+NonNeg = Annotated[float, Field(ge=0, le=LIMIT)]
 Coord = Annotated[float, Field(ge=-LIMIT, le=LIMIT)]
 Vec2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]
+Length = Annotated[float, Field(gt=0, le=1e3)]  # robot radius, goal radius [m]
+Margin = Annotated[float, Field(ge=0, le=1e2)]  # extra clearance [m]
+Speed = Annotated[float, Field(gt=0, le=1e3)]  # [m/s], [rad/s]
+Velocity = Annotated[float, Field(ge=-1e3, le=1e3)]  # [m/s]
+Gain = Annotated[float, Field(gt=0, le=1e6)]  # CBF and steering gains [1/s], [1/s^2]
+Weight = Annotated[float, Field(ge=1e-6, le=1e6)]  # MPC cost weights
+Duration = Annotated[float, Field(gt=0, le=1e3)]  # edge duration [s]
+Budget = Annotated[float, Field(gt=0, le=86400)]  # planning time budget [s]
+Iterations = Annotated[int, Field(ge=1, le=10_000_000)]
+Angle = Annotated[float, Field(ge=-1e3, le=1e3)]  # [rad]
+Variance = Annotated[float, Field(gt=0, le=1e3)]  # [rad^2]
+Mix = Annotated[float, Field(ge=0, le=1e6)]  # sampling mixture weights
+# A scenario's name names its output folder (runs/<name>/...): a plain name, never a path.
+ScenarioName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._\-]{0,99}$")]
+MAX_DEPTH = 16  # nesting of arrays and tables in a scenario file or an override
 
 
 class _Model(BaseModel):
@@ -41,22 +58,22 @@ class RobotSpec(_Model):
     kind: Literal["single-integrator", "unicycle"]
     start: Vec2
     goal: Vec2
-    start_yaw: float = 0.0
-    goal_radius: Pos = 0.3
-    radius: Pos = 0.1  # body radius [m]
-    u_max: Pos = 5.0  # single integrator: |u_i| <= u_max [m/s]
-    speed: Pos = 1.0  # unicycle: constant forward speed v [m/s]
-    omega_max: Pos = 3.0  # unicycle: |omega| <= omega_max [rad/s]
+    start_yaw: Angle = 0.0
+    goal_radius: Length = 0.3
+    radius: Length = 0.1  # body radius [m]
+    u_max: Speed = 5.0  # single integrator: |u_i| <= u_max [m/s]
+    speed: Speed = 1.0  # unicycle: constant forward speed v [m/s]
+    omega_max: Speed = 3.0  # unicycle: |omega| <= omega_max [rad/s]
     unsafe_start: Literal["reject", "recover"] = "reject"
     # Per-robot planning budget (default: the [planner] values), e.g. to starve one robot.
-    max_iterations: Annotated[int, Field(ge=1)] | None = None
-    max_time_s: Pos | None = None
+    max_iterations: Iterations | None = None
+    max_time_s: Budget | None = None
 
 
 class ObstacleSpec(_Model):
     center: Vec2
     radius: Pos
-    velocity: Vec2 = [0.0, 0.0]
+    velocity: Annotated[list[Velocity], Field(min_length=2, max_length=2)] = [0.0, 0.0]
 
     def circle(self) -> Circle:
         return Circle(np.array(self.center), self.radius, np.array(self.velocity))
@@ -65,22 +82,22 @@ class ObstacleSpec(_Model):
 class PlannerSpec(_Model):
     """Steering CBF-RRT parameters (see :class:`planning.rrt.PlannerOptions`)."""
 
-    k: Pos = 1.0  # relative-degree-1 gain (single integrator)
-    k1: Pos = 2.0  # exponential CBF gains (unicycle): h'' + k2 h' + k1 h >= 0
-    k2: Pos = 4.0
-    sigma2: Pos = 0.2  # variance of the goal-biased heading [rad^2]
-    v_ref: Pos = 0.5  # reference speed [m/s] (single integrator)
-    heading_gain: Pos = 2.0  # unicycle reference: omega_ref = sat(gain * heading error)
+    k: Gain = 1.0  # relative-degree-1 gain (single integrator)
+    k1: Gain = 2.0  # exponential CBF gains (unicycle): h'' + k2 h' + k1 h >= 0
+    k2: Gain = 4.0
+    sigma2: Variance = 0.2  # variance of the goal-biased heading [rad^2]
+    v_ref: Speed = 0.5  # reference speed [m/s] (single integrator)
+    heading_gain: Gain = 2.0  # unicycle reference: omega_ref = sat(gain * heading error)
     n_sub: Annotated[int, Field(ge=1, le=100000)] = 100
-    edge_duration: Pos = 2.0  # [s]
+    edge_duration: Duration = 2.0  # [s]
     vertex_sampling: Literal["uniform", "mixed"] = "mixed"
-    eta_vs: NonNeg = 0.5
+    eta_vs: Mix = 0.5
     fewest_children_tie: Literal["newest", "oldest", "random"] = "newest"
     state_sampling: Literal["goal-biased", "mixed"] = "goal-biased"
-    eta_ss: NonNeg = 1.0
-    max_iterations: Annotated[int, Field(ge=1)] = 5000
-    max_time_s: Pos = 10.0
-    margin: NonNeg = 0.05  # extra clearance [m] added to every obstacle radius when planning
+    eta_ss: Mix = 1.0
+    max_iterations: Iterations = 5000
+    max_time_s: Budget = 10.0
+    margin: Margin = 0.05  # extra clearance [m] added to every obstacle radius when planning
     qp_backend: Literal["proxsuite", "daqp"] = "proxsuite"
     closed_form: bool = True  # exact closed forms (false: ProxSuite for every QP that needs one)
     # Prioritised planning (paper §3): robot order[i] sees the planned paths of order[:i].
@@ -98,17 +115,17 @@ class MPCSpec(_Model):
 
     horizon: Annotated[int, Field(ge=1, le=50)] = 3  # N (paper: 3)
     gamma: Annotated[float, Field(gt=0, le=1)] = 0.1  # DCBF decay: h_{k+1} >= (1 - gamma) h_k
-    Q: Pos = 10.0  # stage position weight (times I)
-    R: Pos = 0.1  # input weight on u - u_ref (times I)
-    P: Pos | None = None  # terminal weight (default Q)
+    Q: Weight = 10.0  # stage position weight (times I)
+    R: Weight = 0.1  # input weight on u - u_ref (times I)
+    P: Weight | None = None  # terminal weight (default Q)
     # Box on the look-ahead point velocity [m/s]; default: the robot's u_max, lowered to the
     # largest box the wheels follow without saturating (so the MPC's prediction holds).
-    u_max: Pos | None = None
+    u_max: Speed | None = None
     # Disc radii for the look-ahead point p_l (at distance l = sim.lookahead ahead of the
     # chassis centre): circles r_obs + r + l + margin, other robots' look-ahead points
     # r_i + r_j + 2 l + robot_margin; so h >= 0 for p_l keeps the chassis bodies apart.
-    margin: NonNeg = 0.05  # [m]
-    robot_margin: NonNeg = 0.05  # [m]
+    margin: Margin = 0.05  # [m]
+    robot_margin: Margin = 0.05  # [m]
     # Reference time of the sub-nodes: "sim" (the plan's own time stamps, t + k dt, as the
     # paper's time-indexed sub-nodes: the robot stays in step with the moving obstacles the
     # plan avoided) or "governed" (the TimeGovernor of control.tracking: the reference waits
@@ -125,8 +142,8 @@ class MPCSpec(_Model):
 class PhysicsSpec(_Model):
     """Physics step and control period, shared by the mobile and the arm ``[sim]`` tables."""
 
-    physics_dt: Pos = 0.002  # [s]
-    control_dt: Pos = 0.02  # [s]
+    physics_dt: Annotated[float, Field(ge=1e-4, le=0.05)] = 0.002  # [s]
+    control_dt: Annotated[float, Field(ge=1e-3, le=1.0)] = 0.02  # [s]
 
     @model_validator(mode="after")
     def _periods(self):
@@ -140,9 +157,10 @@ class PhysicsSpec(_Model):
 class SimSpec(PhysicsSpec):
     """MuJoCo execution (closed loop)."""
 
-    lookahead: Pos = 0.1  # look-ahead distance of the near-identity map [m]
-    safety_margin: NonNeg = 0.02  # extra radius [m] in the execution-time safety filter
-    extra_time_s: NonNeg = 5.0  # time allowed after the plan's end to reach the goal
+    lookahead: Annotated[float, Field(gt=0, le=10.0)] = 0.1  # near-identity map offset [m]
+    safety_margin: Margin = 0.02  # extra radius [m] in the execution-time safety filter
+    # time allowed after the plan's end to reach the goal [s]
+    extra_time_s: Annotated[float, Field(ge=0, le=3600.0)] = 5.0
     video_width: Annotated[int, Field(ge=64, le=1920)] = 480
     video_height: Annotated[int, Field(ge=64, le=1080)] = 480
     # "plain": PointTracker / UnicycleTracker, safety filter against the circles only (no
@@ -157,8 +175,8 @@ class MobileScenario(_Model):
     """Mobile robots among circles in the plane."""
 
     type: Literal["mobile"] = "mobile"
-    name: str
-    description: str = ""
+    name: ScenarioName
+    description: Annotated[str, Field(max_length=1000)] = ""
     seed: Annotated[int, Field(ge=0)] = 0
     bounds: Annotated[list[Coord], Field(min_length=4, max_length=4)]  # xmin, xmax, ymin, ymax
     robots: Annotated[list[RobotSpec], Field(min_length=1)]
@@ -211,9 +229,12 @@ class MobileScenario(_Model):
 def _format_error(path: str, err: ValidationError) -> str:
     e = err.errors()[0]
     loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in e["loc"]).replace(".[", "[")
-    msg = e["msg"]
+    msg = " ".join(str(e["msg"]).split())
     if e["type"] == "extra_forbidden":
         msg = "unknown key"
+    elif e["type"] == "string_pattern_mismatch" and e["loc"][-1:] == ("name",):
+        msg = ("must be a plain name (letters, digits, '.', '_', '-', starting with a letter "
+               "or digit, at most 100 characters), not a path")
     where = f"{loc}: " if loc else ""
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
     return f"{path}: {where}{msg}{more}"
@@ -221,6 +242,8 @@ def _format_error(path: str, err: ValidationError) -> str:
 
 def resolve(name_or_path: str) -> Path:
     """Path of a scenario given by name or by path."""
+    if "\0" in name_or_path:
+        raise InputError("scenario: the name contains a NUL byte")
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists() or "/" in name_or_path:
         if not p.is_file():
@@ -253,6 +276,41 @@ def parse(data: dict, source: str = "<scenario>"):
         raise InputError(f"{source}: {err}") from None
 
 
+def parse_value(text: str, what: str):
+    """A TOML value (``2``, ``"x"``, ``[1, 2]``), or ``text`` itself when it is not one."""
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+    except RecursionError:
+        raise InputError(f"{what}: nested more than {MAX_DEPTH} levels deep") from None
+    if _depth(value) > MAX_DEPTH:
+        raise InputError(f"{what}: nested more than {MAX_DEPTH} levels deep")
+    return value
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """``--set planner.k=2`` pairs as ``{"planner.k": 2}``; values parsed as TOML."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        if not key or any(not part.strip() for part in key.split(".")):
+            raise InputError(f"--set {item!r}: expected KEY=VALUE with a dotted KEY")
+        out[key] = parse_value(value, f"--set {key}")
+    return out
+
+
+def _depth(x, level: int = 0) -> int:
+    """Nesting depth of lists and dicts, stopping once past :data:`MAX_DEPTH`."""
+    if level > MAX_DEPTH or not isinstance(x, (list, dict)):
+        return level
+    children = x.values() if isinstance(x, dict) else x
+    return max((_depth(c, level + 1) for c in children), default=level + 1)
+
+
 def load(name_or_path: str, overrides: dict | None = None):
     """Load, override (dotted keys, e.g. ``{"planner.k": 2.0}``) and validate a scenario."""
     path = resolve(name_or_path)
@@ -262,6 +320,10 @@ def load(name_or_path: str, overrides: dict | None = None):
         raise InputError(f"{path}: cannot read: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"{path}: malformed TOML: {err}") from None
+    except RecursionError:
+        raise InputError(f"{path}: nested more than {MAX_DEPTH} levels deep") from None
+    if _depth(data) > MAX_DEPTH:
+        raise InputError(f"{path}: nested more than {MAX_DEPTH} levels deep")
     for key, value in (overrides or {}).items():
         node = data
         parts = key.split(".")

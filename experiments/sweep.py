@@ -38,12 +38,18 @@ import os
 import sys
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from experiments import scenario
 from experiments.errors import EXIT_FAILED, EXIT_OK, InputError
+from experiments.outputs import (
+    incremental_output_dir,
+    remove_stale_temporaries,
+    write_json_atomic,
+    write_text_atomic,
+)
 from experiments.stats import wilson_interval
 
 RECORD_KEYS = ("success", "plan_time_s", "tree_nodes", "qp_solves", "qp_time_s", "path_length",
@@ -79,13 +85,6 @@ def split_values(text: str) -> list[str]:
     return [p.strip() for p in parts]
 
 
-def _scalar(text: str):
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
 def parse_axes(items: list[str] | None) -> list[tuple[str, list]]:
     """``["planner.k=0.5,1,2", ...]`` -> ``[("planner.k", [0.5, 1, 2]), ...]`` (file order)."""
     axes: dict[str, list] = {}
@@ -96,7 +95,7 @@ def parse_axes(items: list[str] | None) -> list[tuple[str, list]]:
         key = key.strip()
         if not key:
             raise InputError(f"--set {item!r}: empty key")
-        values = [_scalar(v) for v in split_values(value)]
+        values = [scenario.parse_value(v, f"--set {key}") for v in split_values(value)]
         if any(v == "" for v in values):
             raise InputError(f"--set {item!r}: empty value")
         if key in axes:
@@ -119,8 +118,6 @@ def _canon(x) -> str:
 
 def scenario_identity(name: str) -> dict:
     """Name, resolved path and SHA-256 of the scenario file (edits make new jobs)."""
-    from experiments import scenario
-
     path = scenario.resolve(name)
     try:
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -224,40 +221,43 @@ def _execute(scn, plans, seed: int, perturbation: dict | None) -> dict:
 # --------------------------------------------------------------------------- job files
 
 
-def write_json_atomic(path: Path, data) -> None:
-    from experiments.outputs import _jsonable
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(data), f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+_NUMBER = (int, float)
+# the fields summarize() reads, with their types (None allowed where a run may lack them)
+_RECORD_TYPES = {"success": (bool,), "plan_success": (bool,), "plan_time_s": _NUMBER,
+                 "tree_nodes": (int,), "qp_solves": (int,), "qp_time_s": _NUMBER}
+_OPTIONAL_TYPES = {"path_length": _NUMBER, "min_barrier": _NUMBER}
+_EXEC_TYPES = {"reached_goal": (bool,), "collisions": (int,)}
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+def valid_record(rec) -> bool:
+    """A finished job's record has every field the statistics read, of the right type."""
+    if not isinstance(rec, dict) or rec.get("error"):
+        return False
+    checks = [(k, t, False) for k, t in _RECORD_TYPES.items()]
+    checks += [(k, t, True) for k, t in _OPTIONAL_TYPES.items()]
+    if rec.get("executed"):
+        checks += [(k, t, False) for k, t in _EXEC_TYPES.items()]
+        checks += [("min_clearance_m", _NUMBER, True), ("robot_collisions", (int,), True)]
+    for key, types, optional in checks:
+        v = rec.get(key)
+        if v is None and optional:
+            continue
+        if isinstance(v, bool) and bool not in types:
+            return False
+        if not isinstance(v, types):
+            return False
+    return True
 
 
 def load_finished(jobs_dir: Path, key: str) -> dict | None:
-    """The stored record of a finished job, or ``None`` (missing, unreadable or crashed)."""
+    """The stored record of a finished job, or ``None`` (missing, unreadable, crashed or
+    incomplete: such a job runs again)."""
     f = jobs_dir / f"{key}.json"
     try:
         rec = json.loads(f.read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
-    if not isinstance(rec, dict) or rec.get("key") != key or rec.get("error"):
+    if not valid_record(rec) or rec.get("key") != key:
         return None
     return rec
 
@@ -274,7 +274,7 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
     if ctx.get_start_method() == "forkserver":
         ctx.set_forkserver_preload(["experiments.sweep", "experiments.mobile",
                                     "experiments.execute"])
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
     try:
         futures = {pool.submit(run_job, s): s for s in specs}
         for fut in as_completed(futures):
@@ -284,10 +284,35 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
             except Exception as err:  # a worker died (killed, out of memory)
                 rec = _crash_record(spec, err)
             on_done(rec)
-    except BaseException:  # Ctrl-C: drop the queued jobs (finished ones are on disk)
+    except BaseException:  # a signal: drop the queued jobs (finished ones are on disk)
         pool.shutdown(wait=False, cancel_futures=True)
+        _stop_workers()
         raise
     pool.shutdown()
+
+
+def _worker_init() -> None:
+    """Workers leave Ctrl-C to the driver (which stops them), and die on SIGTERM."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
+def _stop_workers(timeout: float = 5.0) -> None:
+    """Terminate this process's worker processes (running jobs are lost, not recorded)."""
+    import multiprocessing as mp
+
+    children = mp.active_children()
+    for p in children:
+        p.terminate()
+    deadline = time.monotonic() + timeout
+    for p in children:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
 
 
 def run_ray(specs: list[dict], address: str, workers: int | None, on_done) -> None:
@@ -333,12 +358,13 @@ def _crash_record(spec: dict, err: BaseException) -> dict:
 
 
 def _median(xs):
+    xs = [x for x in xs if x is not None]
     return float(np.median(xs)) if len(xs) else None
 
 
 def summarize(records: list[dict]) -> dict:
     """Statistics of one grid point (crashed jobs counted apart, not in the rates)."""
-    done = [r for r in records if not r.get("error")]
+    done = [r for r in records if valid_record(r)]
     n = len(done)
     k = sum(bool(r["success"]) for r in done)
     lo, hi = wilson_interval(k, n)
@@ -475,12 +501,6 @@ def build_specs(ident: dict, grid: list[dict], fixed: dict, seeds, execute: bool
 
 
 def run_sweep(args) -> int:
-    from tqdm import tqdm
-
-    from experiments import scenario
-    from experiments.bench import machine_info
-    from experiments.outputs import versions
-
     axes = parse_axes(args.set)
     fixed = {k: v[0] for k, v in axes if len(v) == 1}
     axes = [(k, v) for k, v in axes if len(v) > 1]
@@ -507,8 +527,20 @@ def run_sweep(args) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     specs = build_specs(ident, grid, fixed, seeds, execute, levels)
     out = Path(args.out) if args.out else Path("runs") / "sweep" / scn.name
+    with incremental_output_dir(out, "sweep") as out:
+        return _sweep_in(out, args, specs, grid, axes, fixed, levels, execute, robust, ident)
+
+
+def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust, ident) -> int:
+    from tqdm import tqdm
+
+    from experiments.bench import machine_info
+    from experiments.outputs import versions
+
     jobs_dir = out / "jobs"
-    jobs_dir.mkdir(parents=True, exist_ok=True)
+    jobs_dir.mkdir(exist_ok=True)
+    remove_stale_temporaries(out)
+    remove_stale_temporaries(jobs_dir)
 
     records: dict[str, dict] = {}
     todo = []

@@ -323,7 +323,7 @@ def test_known_bad_inputs_are_exit_2(edit):
     lambda d: None,
     # overlapping circles (one inside another) are a valid, if odd, scene
     lambda d: d["obstacles"].append({"center": [1.5, 1.5], "radius": 0.7}),
-    lambda d: d["planner"].update(max_time_s=1e300),
+    lambda d: d["planner"].update(max_time_s=86400.0),  # the largest budget allowed
     lambda d: d["robots"][0].update(unsafe_start="recover", start=[1.4, 1.4]),
 ], ids=["as-is", "overlapping", "huge-time-budget", "start-inside-recover"])
 def test_valid_variants_run(edit):
