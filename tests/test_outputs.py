@@ -550,3 +550,24 @@ def test_normal_runs_print_no_warnings(tmp_path):
                tmp_path)
     assert r.returncode == 0, r.stderr
     assert "Warning" not in r.stderr and "\x1b[" not in r.stderr, r.stderr
+
+
+def test_disk_full_is_exit_1_and_keeps_earlier(tmp_path, monkeypatch, capsys):
+    import errno
+
+    out = tmp_path / "o"
+    assert cli.main(["run", "single-robot", "--plan-only", "--no-recording", "--out", str(out),
+                     "-q"]) == 0
+    before = snapshot(out)
+
+    def full(self, name, **arrays):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.path(name)))
+
+    monkeypatch.setattr(outputs.OutputDir, "write_npz", full)
+    capsys.readouterr()
+    assert cli.main(["run", "single-robot", "--plan-only", "--seed", "3", "--out", str(out),
+                     "-q"]) == 1
+    line = one_line(capsys.readouterr().err)
+    assert "No space left on device" in line and "earlier output is kept" in line
+    assert snapshot(out) == before
+    assert leftovers(tmp_path) == []
