@@ -109,9 +109,17 @@ def _version() -> str:
         return "cbfrrt (not installed)"
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (exit 2), pointing at ``--help`` instead of printing usage."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {_one_line(message)} "
+                                  f"(see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cbfrrt", description=DESCRIPTION, epilog=EXIT_CODES,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(prog="cbfrrt", description=DESCRIPTION, epilog=EXIT_CODES,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=_version())
     sub = ap.add_subparsers(dest="command", required=True)
 

@@ -571,3 +571,13 @@ def test_disk_full_is_exit_1_and_keeps_earlier(tmp_path, monkeypatch, capsys):
     assert "No space left on device" in line and "earlier output is kept" in line
     assert snapshot(out) == before
     assert leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("argv", [["run", "--seed", "x"], ["bogus"], [], ["bench", "--seeds", "0"],
+                                  ["sweep"], ["run", "--nope"]])
+def test_usage_errors_are_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith("cbfrrt") and "--help" in line
