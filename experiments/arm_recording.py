@@ -167,7 +167,8 @@ class ArmRecorder(Recorder):
                                    name="workspace: capsules, spheres, end-effector paths")]
         if self.has_cspace:
             space.append(rrb.Spatial2DView(origin="/", contents="/cspace/**",
-                                           name="configuration space (black: collision)"))
+                                           name="configuration space (black: collision)",
+                                           background=[255, 255, 255]))
         left = space[0] if len(space) == 1 else rrb.Vertical(*space, row_shares=[3, 2])
         tabs = []
         if self.executed:

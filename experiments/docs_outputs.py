@@ -1,20 +1,26 @@
 """Regenerate the README's pictures of the outputs (``docs/outputs/*.png``).
 
-``xvfb-run -a python -m experiments.docs_outputs`` runs ``four-robots-moving`` and
-``two-link-arm`` (seed 0, video on) in a temporary folder and writes, for each, the
-figure (``plot.png``), one video frame and a screenshot of the Rerun viewer opened on the
-recording with its layout (``rerun --screenshot-to``, which needs a display: without one
-the screenshots are skipped with a message).  The images are shrunk and stored with a
-256-colour palette to keep them small.
+``python -m experiments.docs_outputs`` runs ``four-robots-moving`` and ``two-link-arm``
+(seed 0, video on) in a temporary folder and writes, for each, the figure
+(``plot.png``), one video frame and a screenshot of the Rerun viewer opened on the
+recording with its layout (``rerun --screenshot-to``).  The screenshots need a display:
+without one the script starts a virtual one (``Xvfb``, e.g. ``apt-get install xvfb
+mesa-vulkan-drivers``; the viewer then renders with Mesa's software Vulkan), larger than
+the window so that the pointer, at the screen's centre, hovers over nothing; without
+``Xvfb`` the screenshots are skipped with a message.  The images are shrunk and stored
+with a 256-colour palette to keep them small.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "outputs"
@@ -48,17 +54,40 @@ def _video_frame(video: Path, t: float):
     return Image.fromarray(last)
 
 
-def _screenshot(rrd: Path, out: Path) -> bool:
+@contextlib.contextmanager
+def _display():
+    """Environment with a display for the viewer (a virtual one if need be), else None."""
+    from experiments.view import has_display
+
+    if has_display():
+        yield dict(os.environ)
+        return
+    xvfb = shutil.which("Xvfb")
+    if xvfb is None:
+        yield None
+        return
+    n = next(k for k in range(90, 200) if not Path(f"/tmp/.X11-unix/X{k}").exists())
+    proc = subprocess.Popen([xvfb, f":{n}", "-screen", "0", "5400x3600x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        yield {**os.environ, "DISPLAY": f":{n}"}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def _screenshot(rrd: Path, out: Path, env) -> bool:
     from PIL import Image
 
-    from experiments.view import has_display, viewer_binary
+    from experiments.view import viewer_binary
 
-    if not has_display():
-        print(f"skipped {out.name}: no display (run under xvfb-run)", file=sys.stderr)
+    if env is None:
+        print(f"skipped {out.name}: no display and no Xvfb", file=sys.stderr)
         return False
     shot = out.with_suffix(".full.png")
     subprocess.run([viewer_binary(), str(rrd), "--window-size", "1280x800",
-                    "--screenshot-to", str(shot)], check=True, timeout=300,
+                    "--screenshot-to", str(shot)], check=True, timeout=300, env=env,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _save(Image.open(shot), out, 1280)
@@ -77,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=DOCS)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _display() as env:
         for kind, (name, t_still) in RUNS.items():
             run = Path(tmp) / name
             code = cbfrrt(["run", name, "--seed", "0", "--out", str(run), "-q"])
@@ -86,7 +115,7 @@ def main(argv=None) -> int:
                 return code
             _save(Image.open(run / "plot.png"), args.out / f"{kind}-plot.png", 720)
             _save(_video_frame(run / "video.mp4", t_still), args.out / f"{kind}-video.png", 640)
-            _screenshot(run / "recording.rrd", args.out / f"{kind}-rerun.png")
+            _screenshot(run / "recording.rrd", args.out / f"{kind}-rerun.png", env)
     return 0
 
 

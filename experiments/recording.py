@@ -3,14 +3,16 @@
 Entity layout (2-D world in metres; ``world`` carries a static y-up transform, so the
 2-D view shows the map the way ``plot.png`` does):
 
-* ``world/obstacles``: circles (points with radii) at t = 0, then on ``sim_time`` when
-  executed;
+* ``world/obstacles``: circles (points with radii) at t = 0, then, when executed, where
+  they are at each step on ``sim_time`` and ``path_time`` (their motion depends on time
+  alone);
 * ``world/<robot>/tree/edge_<i>``: tree edges, each appearing at its ``iteration``;
 * ``world/<robot>/plan``: the planned path; ``world/<robot>/goal``, ``.../start``;
   ``world/<robot>/plan_pose``: the robot's planned position on ``path_time``;
 * ``barriers/<robot>/plan/<label>``: barrier values along the planned path (``path_time``);
   ``barriers/<robot>/executed/<label>`` along the executed motion (``sim_time``);
-* ``world/<robot>/pose``, ``world/<robot>/trail``, ``command/<robot>/{v,omega}``,
+* ``world/<robot>/pose``, ``world/<robot>/heading`` (an arrow, centre to rim),
+  ``world/<robot>/trail``, ``command/<robot>/{v,omega}``,
   ``clearance/<robot>/{obstacles,robots}`` on ``sim_time`` (from MuJoCo geometry);
 * with CBF-MPC tracking, ``world/<robot>/mpc_horizon``: the predicted look-ahead point
   positions ``x_0..x_N`` made at each control step (``sim_time``; at most
@@ -24,7 +26,8 @@ Layout (:meth:`Recorder.blueprint`, sent on :meth:`Recorder.close`): the 2-D wor
 the left; on the right one tab per executed robot (its barrier values, MuJoCo clearance,
 commands and MPC solve times on ``sim_time``) and a tab "plans (path_time)" (every
 robot's barrier values along its plan).  The time panel opens on ``sim_time``
-(``path_time`` without execution); the blueprint and selection panels start collapsed.
+(``path_time`` without execution); the blueprint, selection and time panels start
+collapsed (the time panel as its compact bar).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ TREE_COLOUR = rgb8(TREE_HEX)
 EXEC_COLOUR = rgb8(executed_hex(0, 1))
 OBST_COLOUR = rgb8(OBSTACLE_HEX)
 TIMELINES = ("iteration", "path_time", "sim_time")
+FLOOR_BACKGROUND = [238, 238, 238]  # the 2-D views on a light ground, as plot.png and the video
 
 
 class Recorder:
@@ -165,6 +169,15 @@ class Recorder:
                                             colors=np.tile(np.array(colour, np.uint8),
                                                            (len(t), 1))),
             )
+            yaw = traj["robot_yaw"][:, i]
+            rad = traj["robot_radius"][i]
+            self.rec.send_columns(
+                f"world/{name}/heading", indexes=idx,
+                columns=rr.Arrows2D.columns(
+                    origins=xy, vectors=rad * np.column_stack([np.cos(yaw), np.sin(yaw)]),
+                    radii=np.full(len(t), 0.25 * rad),
+                    colors=np.tile(np.array([255, 255, 255], np.uint8), (len(t), 1))),
+            )
             for k, key in enumerate(("v", "omega")):
                 self.rec.send_columns(f"command/{name}/{key}", indexes=idx,
                                       columns=rr.Scalars.columns(scalars=traj["command"][:, i, k]))
@@ -188,8 +201,10 @@ class Recorder:
                               horizon_frames)
         obs = traj["obstacle_xy"]
         if obs.shape[1]:
+            # An obstacle's position is a function of time alone (c + v t), the same on the
+            # plans' clock: logged on both, the obstacles move when path_time is scrubbed too.
             self.rec.send_columns(
-                "world/obstacles", indexes=idx,
+                "world/obstacles", indexes=idx + [rr.TimeColumn("path_time", duration=t)],
                 columns=rr.Points2D.columns(
                     positions=obs.reshape(-1, 2),
                     radii=np.tile(traj["obstacle_radius"], len(t)),
@@ -231,7 +246,8 @@ class Recorder:
     def blueprint(self) -> rrb.Blueprint:
         """The viewer layout (module docstring) of what was logged."""
         world = rrb.Spatial2DView(origin="/", contents="/world/**",
-                                  name="world: obstacles, trees, plans, robots, trails")
+                                  name="world: obstacles, trees, plans, robots, trails",
+                                  background=FLOOR_BACKGROUND)
         tabs = []
         for name in self.robots:
             if name not in self.executed:
@@ -267,4 +283,4 @@ class Recorder:
 def _blueprint(root, timeline: str) -> rrb.Blueprint:
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"),
                          rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="expanded", timeline=timeline))
+                         rrb.TimePanel(state="collapsed", timeline=timeline))

@@ -84,7 +84,7 @@ def test_mobile_recording_carries_its_layout(four_robots):
     (world,) = [v for v in views if v["kind"] == "2D"]
     shown = _shows(world, entities)
     for robot in ("robot0", "robot3"):
-        for part in ("plan", "pose", "trail", "mpc_horizon", "goal", "start"):
+        for part in ("plan", "pose", "heading", "trail", "mpc_horizon", "goal", "start"):
             assert f"/world/{robot}/{part}" in shown
     assert "/world/obstacles" in shown and any("/tree/edge_" in e for e in shown)
     series = {v["origin"]: v for v in views if v["kind"] == "TimeSeries"}
@@ -99,7 +99,7 @@ def test_mobile_recording_carries_its_layout(four_robots):
     # scrubbing path_time: the planned pose moves and the planned barriers show
     assert "sim_time" in entities["/world/robot0/tree/edge_0"]
     assert {"iteration", "path_time", "sim_time"} <= entities["/world/robot0/plan"]
-    assert "sim_time" in entities["/world/obstacles"]
+    assert {"sim_time", "path_time"} <= entities["/world/obstacles"]
     assert "path_time" in entities["/world/robot0/plan_pose"]
     assert "/world" in entities  # the y-up transform of the 2-D view
 
