@@ -161,8 +161,8 @@ class SimSpec(PhysicsSpec):
     safety_margin: Margin = 0.02  # extra radius [m] in the execution-time safety filter
     # time allowed after the plan's end to reach the goal [s]
     extra_time_s: Annotated[float, Field(ge=0, le=3600.0)] = 5.0
-    video_width: Annotated[int, Field(ge=64, le=1920)] = 480
-    video_height: Annotated[int, Field(ge=64, le=1080)] = 480
+    video_width: Annotated[int, Field(ge=64, le=1920)] = 640
+    video_height: Annotated[int, Field(ge=64, le=1080)] = 640
     # "plain": PointTracker / UnicycleTracker, safety filter against the circles only (no
     # robot-robot barriers); "mpc": CBF-MPC per robot (single-integrator robots), then the
     # safety filter against the circles and the other robots.
