@@ -245,3 +245,24 @@ def test_pair_closed_form_is_the_minimiser():
             n_closed += 1
             assert np.max(np.abs(r.u - d.u)) <= 1e-9 * (1 + np.max(np.abs(d.u))), i
     assert n_closed >= 80 and n_two >= 50, (n_closed, n_two)  # measured: 95, 67
+
+
+@pytest.mark.parametrize("tie", ["newest", "oldest", "random"])
+def test_tree_leaves_are_the_fewest_children(tie):
+    """The planner picks among ``Tree.leaves``: it equals the vertices with the fewest
+    children (``np.flatnonzero(children == min)``) after every edge."""
+    scn = scenario.load("single-robot", {"planner.fewest_children_tie": tie,
+                                         "planner.max_iterations": 40})
+    robot = scn.robots[0]
+    lo, hi = input_bounds(robot)
+    pl = SteeringCBFRRT(model_for(scn, robot), barrier_for(scn, robot, circle_discs(scn, robot)),
+                        SafetyFilter(lo, hi, closed_form=True), planner_options(scn, robot))
+    checked = []
+
+    def check(_it, tree):
+        counts = np.asarray(tree.children)
+        assert tree.leaves == np.flatnonzero(counts == counts.min()).tolist()
+        checked.append(len(tree))
+
+    pl.plan(initial_state(robot), np.array(robot.goal), np.random.default_rng(3), on_edge=check)
+    assert len(checked) >= 10
