@@ -5,9 +5,10 @@ Each model knows how to
 * ``step(x, u, dt)``: integrate one sub-step exactly for a constant input;
 * ``sample_steer(rng, x, goal, sigma2, biased)``: draw the steering parameter of
   an edge (a heading angle, or a unit direction in joint space);
-* ``reference(x, steer)``: the reference input ``u_ref`` at state ``x``;
-* ``rollout(x, steer, n, dt)``: ``n`` sub-steps under ``u_ref`` with the same
-  arithmetic as ``n`` calls of ``step`` (the planner uses it to skip QPs exactly).
+* ``reference(x, steer)``: the reference input ``u_ref`` at state ``x``.
+
+The compiled edges (:mod:`planning.kernels`) repeat ``step`` and ``reference`` operation
+by operation.
 """
 
 from __future__ import annotations
@@ -66,13 +67,6 @@ class SingleIntegrator:
     def reference(self, x, steer):
         return self.v_ref * steer
 
-    def rollout(self, x, steer, n, dt):
-        u = self.reference(x, steer)
-        inc = np.empty((n + 1, self.n_x))
-        inc[0] = x
-        inc[1:] = dt * u
-        return np.cumsum(inc, axis=0), np.broadcast_to(u, (n, self.n_u))
-
 
 class ConstantSpeedUnicycle:
     r"""Unicycle ``(x, y, th)`` at constant speed ``v``; the input is ``omega`` only (paper §6).
@@ -93,19 +87,10 @@ class ConstantSpeedUnicycle:
     def position(self, X):
         return X[..., :2]
 
-    def _increments(self, th, omega, dt):
-        half = 0.5 * omega * dt
-        chord = self.v * dt * np.sinc(half / np.pi)
-        mid = th + half
-        return chord * np.cos(mid), chord * np.sin(mid), omega * dt
-
     def step(self, x, u, dt):
-        """One exact arc, with Python floats; bit for bit :meth:`_increments` (as ``rollout``).
-
-        ``np.sinc(z) = sin(pi z) / (pi z)`` (with ``pi z`` replaced by machine epsilon
-        when it is 0); here ``z = (omega dt / 2) / pi``, written out with the same
-        operations so that ``step`` and ``rollout`` give identical states.
-        """
+        """One exact arc, with Python floats: the chord ``v dt sinc(omega dt / 2)`` along
+        ``th + omega dt / 2`` (``sinc(y) = sin(y) / y``, ``y`` replaced by machine epsilon
+        when it is 0)."""
         om = float(np.ravel(u)[0])
         x0, x1, th = (float(a) for a in x[:3])
         half = 0.5 * om * dt
@@ -126,18 +111,3 @@ class ConstantSpeedUnicycle:
 
     def reference(self, x, steer):
         return np.array([self._omega_ref(x[2], steer)])
-
-    def rollout(self, x, steer, n, dt):
-        th = np.empty(n + 1)
-        om = np.empty(n)
-        th[0] = x[2]
-        for i in range(n):
-            om[i] = self._omega_ref(th[i], steer)
-            th[i + 1] = th[i] + om[i] * dt
-        dx, dy, _ = self._increments(th[:-1], om, dt)
-        X = np.empty((n + 1, 3))
-        X[0] = x
-        X[1:, 0], X[1:, 1] = dx, dy
-        X[:, :2] = np.cumsum(X[:, :2], axis=0)
-        X[:, 2] = th
-        return X, om[:, None]

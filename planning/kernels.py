@@ -77,7 +77,7 @@ def warm_up() -> None:
 # One call integrates the sub-steps of one SafeSteer edge (paper Alg. 3): the CBF rows at
 # (x_k, t_k), the QP by its exact forms, the step, the goal test and the truncation rule
 # (§7.4).  The numpy reference is ``SteeringCBFRRT`` with ``compiled=False``
-# (``Barrier.rows_batch``, ``SafetyFilter.solve``, ``model.rollout``/``step``); the
+# (``Barrier.rows_batch``, ``SafetyFilter.solve``, ``model.step``); the
 # operations follow it term by term (no ``fastmath``), so trees agree to round-off
 # (``tests/test_steer_kernel.py``).  Where the exact forms cannot decide a QP the call
 # returns FALLBACK with the rows and ``u_ref`` in its buffers; Python solves that QP

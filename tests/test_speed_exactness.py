@@ -1,6 +1,6 @@
 """Exact shortcuts change the run time, not the answer.
 
-* ``ConstantSpeedUnicycle.step`` (scalar arc) is bit for bit one row of ``rollout``;
+* ``ConstantSpeedUnicycle.step`` is the exact arc;
 * the exact 1-D QP solution (``closed_form=True``, one input: projection onto an
   interval) agrees with DAQP and ProxQP to 1e-8, infeasible instances included.
 
@@ -11,28 +11,29 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator, wrap_angle
+from planning.dynamics import ConstantSpeedUnicycle, wrap_angle
 from planning.safety_filter import QPStatus, SafetyFilter, _DAQPBackend, _ProxQPBackend
 
 # --------------------------------------------------------------------------- dynamics
 
 
-def test_unicycle_step_is_bitwise_rollout():
+def test_unicycle_step_is_the_exact_arc():
+    """``step`` at constant ``omega`` lands on the circular arc (straight line at 0)."""
     rng = np.random.default_rng(2)
     model = ConstantSpeedUnicycle(1.5, 4.0, 4.0)
     for _i in range(300):
         x = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-10, 10)])
-        steer = rng.uniform(-4, 4)
-        X, U = model.rollout(x, steer, 6, 0.01)
-        y = x
-        for k in range(6):
-            y = model.step(y, U[k], 0.01)
-            np.testing.assert_array_equal(y, X[k + 1])
-        # omega = 0 (sinc at 0), tiny and saturated omegas
-        for om in (0.0, 1e-300, -1e-17, 4.0, -4.0):
-            dx, dy, dth = model._increments(np.array([x[2]]), np.array([om]), 0.01)
-            ref = np.array([x[0] + dx[0], x[1] + dy[0], x[2] + dth[0]])
-            np.testing.assert_array_equal(model.step(x, np.array([om]), 0.01), ref)
+        for om in (rng.uniform(-4, 4), 4.0, -4.0, 1e-3):
+            y = model.step(x, np.array([om]), 0.01)
+            th1 = x[2] + om * 0.01
+            arc = x[:2] + model.v / om * np.array([np.sin(th1) - np.sin(x[2]),
+                                                   np.cos(x[2]) - np.cos(th1)])
+            np.testing.assert_allclose(y[:2], arc, rtol=0, atol=1e-12)
+            assert y[2] == th1
+        for om in (0.0, 1e-300, -1e-17):  # sinc at 0
+            y = model.step(x, np.array([om]), 0.01)
+            line = x[:2] + 0.015 * np.array([np.cos(x[2]), np.sin(x[2])])
+            np.testing.assert_allclose(y[:2], line, rtol=0, atol=1e-15)
 
 
 def test_omega_ref_matches_wrap_angle():
@@ -42,20 +43,6 @@ def test_omega_ref_matches_wrap_angle():
         e = float(wrap_angle(s - th))
         ref = min(model.omega_max, max(-model.omega_max, model.heading_gain * e))
         assert model._omega_ref(th, s) == ref
-
-
-def test_single_integrator_step_matches_rollout():
-    rng = np.random.default_rng(5)
-    model = SingleIntegrator(2, 0.5)
-    for _ in range(100):
-        x = rng.uniform(-2, 8, 2)
-        steer = rng.normal(size=2)
-        steer /= np.linalg.norm(steer)
-        X, U = model.rollout(x, steer, 7, 0.02)
-        y = x
-        for k in range(7):
-            y = model.step(y, U[k], 0.02)
-            np.testing.assert_array_equal(y, X[k + 1])
 
 
 # --------------------------------------------------------------------------- 1-D QP
