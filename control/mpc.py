@@ -102,16 +102,25 @@ shortcut below) is one compiled call, :func:`control.mpc_kernel.mpc_prepare`, te
 against the numpy methods :meth:`CBFMPC.far_mask`, :meth:`CBFMPC.linearised_rows` and
 :meth:`CBFMPC.disc_rows`.  If the unconstrained minimiser satisfies every kept row and
 the bounds it is the solution (exact: the QP is strictly convex), and no solver runs.  Otherwise one dense
-ProxQP object per row count is kept and reused (``update`` + ``solve``), warm-started
-from its previous result after its first solve (proxsuite 0.8.0 segfaults when the
-warm start is set before the first solve).  ProxQP does not detect infeasibility of
+ProxQP object per row count is kept and reused (``update`` + ``solve``), without a warm
+start (warm-started, ProxQP reported SOLVED at non-optimal points with a negative
+multiplier in 4 of ~8,600 steps).  ProxQP does not detect infeasibility of
 these small problems (it runs to its iteration limit), so ``max_iter`` (default 30) caps
 both its outer and inner loops (solved steps need at most ~25 outer iterations here;
 uncapped inner loops took up to 27 000 iterations, 0.6 s, on a nearly infeasible step),
 and a run that stops without converging is re-solved by DAQP, which classifies it
 (solved / infeasible).  ProxQP also checks the duality gap (``eps``): without it, it
 can stop with a multiplier on a row that is not tight, ~1e-6 away from the optimum.
-``backend="daqp"`` uses DAQP throughout (cross-checks).  Rows are unit-normalised.
+``backend="daqp"`` uses DAQP throughout (cross-checks), at primal and dual tolerance
+``eps``.  Rows are unit-normalised.
+
+Every SOLVED answer of either solver is then made exact and reproducible by
+:func:`polish`: the rows (and bounds) the solver's answer holds tight are solved as
+equalities (the KKT system of that active set), and the result is kept when it passes
+the KKT test (feasible, multipliers >= 0); otherwise DAQP's answer is polished the same
+way, and the solver's own answer is kept only when neither passes (counted,
+``polish_rejected``).  So the same step gives the same input bit for bit, whatever the
+last bits of ProxQP's iterates (which follow heap alignment).
 
 Statuses and fallback (always counted in :attr:`CBFMPC.stats`, never silent)
 ----------------------------------------------------------------------------
@@ -211,6 +220,7 @@ class MPCStats:
     shortcut: int = 0  # unconstrained minimiser feasible: no solver call
     qp_solves: int = 0
     daqp_rescues: int = 0  # ProxQP did not converge, DAQP classified/solved
+    polish_rejected: int = 0  # no exact active-set answer passed the KKT test
     solved: int = 0
     infeasible: int = 0
     not_converged: int = 0
@@ -267,8 +277,6 @@ class _ProxBackend:
             qp.settings.eps_duality_gap_rel = 0.0
             qp.init(self.H, g, None, None, Cm, lm, um, self.lb, self.ub)
             qp.solve()
-            # Only now (proxsuite 0.8.0 segfaults if set before the first solve).
-            qp.settings.initial_guess = self._px.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             self._qps[m] = qp
         else:
             if m:
@@ -289,6 +297,7 @@ class _DAQPBackend:
 
         self._daqp = daqp
         self.H, self.lb, self.ub = np.ascontiguousarray(H), lb, ub
+        self.eps = eps
 
     def solve(self, g, C, l, u):
         m = len(l)
@@ -298,7 +307,8 @@ class _DAQPBackend:
         blower = np.concatenate([self.lb, l])
         sense = np.zeros(n + m, dtype=np.int32)
         A = np.ascontiguousarray(C) if m else np.zeros((0, n))
-        x, _, flag, _ = self._daqp.solve(self.H, g, A, bupper, blower, sense)
+        x, _, flag, _ = self._daqp.solve(self.H, g, A, bupper, blower, sense,
+                                         primal_tol=self.eps, dual_tol=self.eps)
         if flag >= 1:
             return np.asarray(x, float), MPCStatus.SOLVED
         if flag == -1:
@@ -307,6 +317,45 @@ class _DAQPBackend:
 
 
 _BACKENDS = {"proxsuite": _ProxBackend, "daqp": _DAQPBackend}
+
+
+def polish(H, g, C, lo, up, lb, ub, x, tol):
+    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test.
+
+    QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
+    ``tol`` of a bound at ``x`` are taken as equalities; the KKT system
+    ``[H A'; A 0] [z; y] = [-g; b]`` is solved; the answer is returned when every row
+    holds to ``tol`` and every multiplier (``y`` signed by the bound it sits on) is
+    ``>= -tol`` (then it is the QP's unique minimiser, ``H`` being positive definite).
+    """
+    n = len(g)
+    A = np.vstack([np.eye(n), C]) if len(C) else np.eye(n)
+    lower = np.concatenate([lb, lo])
+    upper = np.concatenate([ub, up])
+    r = A @ x
+    at_up = r >= upper - tol
+    at_lo = (r <= lower + tol) & ~at_up
+    act = at_up | at_lo
+    k = int(act.sum())
+    if k > n:
+        return None  # degenerate: more tight rows than inputs
+    Aa = A[act]
+    K = np.zeros((n + k, n + k))
+    K[:n, :n] = H
+    K[:n, n:] = Aa.T
+    K[n:, :n] = Aa
+    rhs = np.concatenate([-g, np.where(at_up, upper, lower)[act]])
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    z, y = sol[:n], sol[n:]
+    mu = np.where(at_up[act], y, -y)
+    rz = A @ z
+    if not (np.all(np.isfinite(z)) and np.all(rz <= upper + tol) and np.all(rz >= lower - tol)
+            and np.all(mu >= -tol)):
+        return None
+    return z
 
 
 class CBFMPC:
@@ -420,6 +469,7 @@ class CBFMPC:
         self._no_prev = np.zeros((N, 2))
 
         self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
+        self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
         self._checker = (
             _DAQPBackend(H, self._lb, self._ub, eps, max_iter) if backend != "daqp" else None
         )
@@ -523,6 +573,18 @@ class CBFMPC:
         """``U (N, 2)`` of the last solved step (``None`` after :meth:`reset`)."""
         return self._prev_U
 
+    def _exact(self, g, C, lo, up, U):
+        """The polished answer (:func:`polish`) of the solver's, else of DAQP's."""
+        z = polish(self.H, g, C, lo, up, self._lb, self._ub, U, self._polish_tol)
+        if z is None and self._checker is not None:
+            U2, status2 = self._checker.solve(g, C, lo, up)
+            if status2 is MPCStatus.SOLVED:
+                z = polish(self.H, g, C, lo, up, self._lb, self._ub, U2, self._polish_tol)
+        if z is None:
+            self.stats.polish_rejected += 1
+            return U
+        return z
+
     def warm_start_ok(self, t0: float) -> bool:
         """Whether the previous solution is the step before ``t0`` (linearise about it)."""
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
@@ -560,6 +622,8 @@ class CBFMPC:
                 st.daqp_rescues += 1
                 if status2 is not MPCStatus.NOT_CONVERGED:
                     U, status, solver = U2, status2, self._checker.name
+            if status is MPCStatus.SOLVED:
+                U = self._exact(g, C, lo, up, U)
 
         fallback = "none"
         if status is MPCStatus.SOLVED:
