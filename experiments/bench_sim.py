@@ -32,7 +32,7 @@ import numpy as np
 def main(argv=None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from experiments import scenario
-    from experiments.execute import _static_overlays, _trails, build_scene, execute_mobile, headings
+    from experiments.execute import _static_overlays, _trails, build_scene, execute_mobile, robot_marks
     from experiments.mobile import plan_all
     from experiments.outputs import OutputDir
     from experiments.run import RunOptions
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
                 scene.step(10)
                 j = min(len(trail), 1 + (k + 1) * len(trail) // n)  # trails as they grow
                 r.render(scene.render_data(), overlays + _trails(trail[:j])
-                         + headings(scene.robot_pose_list(), radii), clock_text(scene.data.time))
+                         + robot_marks(scene.robot_pose_list(), radii), clock_text(scene.data.time))
             fps.append(n / (time.perf_counter() - t0))
     print(f"scenario {scn.name}, {len(rtf)} executed seeds x {args.repeats} runs, "
           f"{os.cpu_count()} CPUs")
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
               f"heap alignment: README, Reproducibility)")
     else:
         print("repeats moved identically, bit for bit")
-    print(f"{W}x{H} rendering with the video's overlays (plans, trails, headings, clock): "
+    print(f"{W}x{H} rendering with the video's overlays (plans, trails, heading marks and outlines, clock): "
           f"median {np.median(fps):.0f} frames/s (step + render, no encoding)")
     return 0
 

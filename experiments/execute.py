@@ -384,7 +384,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
                 video.capture(scene.render_data(), static + _trails(xy[: k + 1]) + extra
-                              + headings(pl, robot_r))
+                              + robot_marks(pl, robot_r))
                 render_s += time.perf_counter() - r0
             if not waiting:
                 break
@@ -573,7 +573,7 @@ def _horizons(X):
             for i in range(len(X)) if np.all(np.isfinite(X[i]))]
 
 
-def headings(poses, radii, width: float = 3.0):
+def robot_marks(poses, radii, width: float = 3.0):
     """Per robot a white mark from its centre to its rim along its heading and a dark
     outline (12 segments) round its chassis, drawn above it (the chassis top is at 1.05
     radius: assets/diffdrive)."""

@@ -152,7 +152,7 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     the robot faces (not behind), and the clock is stamped in the top-left corner only."""
     from experiments import scenario
     from experiments.colours import rgb8, robot_hex
-    from experiments.execute import build_scene, headings
+    from experiments.execute import build_scene, robot_marks
     from sim.video import clock_text, stamp_text
 
     scn = scenario.load("four-robots-moving")
@@ -168,8 +168,8 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     except RenderingUnavailable as err:
         pytest.skip(f"no OpenGL: {err}")
     with r:
-        plain = r.render(scene.render_data(), headings(poses, radii)).astype(int)
-        img = r.render(scene.render_data(), headings(poses, radii), clock_text(12.34)).astype(int)
+        plain = r.render(scene.render_data(), robot_marks(poses, radii)).astype(int)
+        img = r.render(scene.render_data(), robot_marks(poses, radii), clock_text(12.34)).astype(int)
     rows, cols = np.mgrid[0:H, 0:W]
     for i, ((x, y, yaw), rad) in enumerate(zip(poses, radii, strict=True)):
         row, col, scale = _pixel_of(scene.render_model, W, H, x, y)
