@@ -1,4 +1,9 @@
-"""Compiled (numba) inner loops of the safety filter for disc barriers.
+"""Compiled (numba) inner loops: the planner's SafeSteer edges and the chassis filter.
+
+:func:`edge_planar` and :func:`edge_arm` integrate one planner edge per call (rows, the
+exact QP forms of :func:`qp_exact`, step, goal test, truncation); the Python side that
+builds their arguments and solves the QPs they hand back is
+:mod:`planning.compiled_steer`.
 
 :func:`disc_interval_1d` is the rows of :class:`planning.barriers.DiscBarrier` over
 :class:`~planning.obstacles.ConstantVelocityDiscs`, projected on a unit heading, followed
