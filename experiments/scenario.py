@@ -111,6 +111,11 @@ class MPCSpec(_Model):
 
     The MPC moves each robot's look-ahead point as a single integrator; its output goes
     through the near-identity map and then the chassis-centre safety filter.
+
+    Differences from the paper's eq. (13): the input is the 2-D velocity ``u_k`` itself
+    (the paper's Gaussian-sampled heading ``theta`` inside the MPC model is dropped: the
+    reference already carries the planned headings), and the terminal weight is ``P``
+    (default ``Q``) where the paper's terminal term is unweighted (``P = I``).
     """
 
     horizon: Annotated[int, Field(ge=1, le=50)] = 3  # N (paper: 3)
