@@ -266,3 +266,24 @@ def test_tree_leaves_are_the_fewest_children(tie):
 
     pl.plan(initial_state(robot), np.array(robot.goal), np.random.default_rng(3), on_edge=check)
     assert len(checked) >= 10
+
+
+def test_four_robots_with_priorities_same_trees(monkeypatch):
+    """``four-robots-moving`` planned with priorities (every robot after the first sees the
+    earlier robots' time-stamped paths): the compiled edges and the numpy reference grow the
+    same four trees, bit for bit."""
+    from experiments import mobile
+    from planning import rrt
+
+    scn = scenario.load("four-robots-moving")
+    for seed in (0, 2):
+        fast = mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
+        with monkeypatch.context() as mp:
+            mp.setattr(rrt, "compile_steer", lambda *args, **kwargs: None)
+            ref = mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
+        assert sum(p.priority > 0 and p.result.success for p in fast) >= 2
+        for a, b in zip(fast, ref, strict=True):
+            ta, tb = a.result.tree.as_arrays(), b.result.tree.as_arrays()
+            for key in ta:
+                np.testing.assert_array_equal(ta[key], tb[key], err_msg=f"{seed} {key}")
+            assert a.result.stats.substeps == b.result.stats.substeps
