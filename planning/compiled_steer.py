@@ -226,12 +226,22 @@ def _arm(model, parts):
     return "arm", (model.v_ref, tables, work), n_rows
 
 
+_warm = False
+
+
 def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
-    """The kernel for this planner, or ``None`` where the kernels do not cover it."""
+    """The kernel for this planner, or ``None`` where the kernels do not cover it.
+
+    The first call in a process compiles the kernels or loads them from numba's cache
+    (:func:`warm_up`), so that no plan timer counts it."""
+    global _warm
     parts = _parts(barrier)
     found = _planar(model, parts) or _arm(model, parts)
     if found is None:
         return None
+    if not _warm:
+        _warm = True
+        warm_up()
     kind, args, n_rows = found
     return CompiledSteer(kind, args, model, qp, n_rows, n_sub)
 
@@ -239,6 +249,8 @@ def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
 def warm_up() -> None:
     """Compile (or load from numba's cache) both edge kernels now, with the argument types
     of real calls, outside any timed loop."""
+    global _warm
+    _warm = True
     from planning.barriers import BoxBarrier, DiscBarrier
     from planning.obstacles import ConstantVelocityDiscs
     from planning.safety_filter import SafetyFilter
