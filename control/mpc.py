@@ -320,7 +320,8 @@ _BACKENDS = {"proxsuite": _ProxBackend, "daqp": _DAQPBackend}
 
 
 def polish(H, g, C, lo, up, lb, ub, x, tol):
-    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test.
+    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test
+    (numpy reference of :func:`control.mpc_kernel.polish_active_set`).
 
     QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
     ``tol`` of a bound at ``x`` are taken as equalities; the KKT system
@@ -574,16 +575,18 @@ class CBFMPC:
         return self._prev_U
 
     def _exact(self, g, C, lo, up, U):
-        """The polished answer (:func:`polish`) of the solver's, else of DAQP's."""
-        z = polish(self.H, g, C, lo, up, self._lb, self._ub, U, self._polish_tol)
-        if z is None and self._checker is not None:
+        """The polished answer (:func:`polish`, compiled) of the solver's, else of DAQP's."""
+        z = np.empty(len(g))
+        args = (self.H, g, C, lo, up, self._lb, self._ub)
+        if _k.polish_active_set(*args, U, self._polish_tol, z):
+            return z
+        if self._checker is not None:
             U2, status2 = self._checker.solve(g, C, lo, up)
-            if status2 is MPCStatus.SOLVED:
-                z = polish(self.H, g, C, lo, up, self._lb, self._ub, U2, self._polish_tol)
-        if z is None:
-            self.stats.polish_rejected += 1
-            return U
-        return z
+            if status2 is MPCStatus.SOLVED and _k.polish_active_set(*args, U2, self._polish_tol,
+                                                                     z):
+                return z
+        self.stats.polish_rejected += 1
+        return U
 
     def warm_start_ok(self, t0: float) -> bool:
         """Whether the previous solution is the step before ``t0`` (linearise about it)."""

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from control.mpc import CBFMPC, MPCStatus, _DAQPBackend, _ProxBackend, polish
+from control.mpc_kernel import polish_active_set
 
 N = 3
 n = 2 * N
@@ -60,6 +61,24 @@ def test_polished_answers_pass_kkt_and_match(backend):
         z2 = polish(H, g, C, lo, up, lb, ub, x + rng.normal(scale=1e-12, size=n), 1e-6)
         assert np.array_equal(z, z2)
     assert polished > 250
+
+
+def test_compiled_polish_matches_the_reference():
+    rng = np.random.default_rng(1)
+    agree = 0
+    for _ in range(400):
+        H, g, C, lo, up, lb, ub = random_qp(rng)
+        x, status = _DAQPBackend(H, lb, ub, 1e-9, 200).solve(g, C, lo, up)
+        if rng.random() < 0.3:
+            x = x + rng.normal(scale=1e-3, size=n)  # a wrong active set now and then
+        ref = polish(H, g, C, lo, up, lb, ub, x, 1e-6)
+        z = np.empty(n)
+        ok = polish_active_set(H, g, C, lo, up, lb, ub, x, 1e-6, z)
+        assert ok == (ref is not None)
+        if ok:
+            agree += 1
+            assert np.max(np.abs(z - ref)) < 1e-11
+    assert agree > 250
 
 
 def test_non_optimal_solver_answer_is_replaced():
