@@ -66,6 +66,7 @@ ROBOT_RGBA = [_colours.rgba(_colours.robot_hex(i)) for i in range(6)]
 HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
 HEADING_RGBA = (1.0, 1.0, 1.0, 1.0)
 OUTLINE_RGBA = (0.1, 0.1, 0.1, 1.0)
+PATH_TOLERANCE = 0.005  # [m] planned paths drawn simplified (0.3 px at 640 px over 10.8 m)
 # CBF-MPC with constant-velocity prediction: all robots' steps through BatchedMPCStep
 # (False: one MPCTracker.command per robot, the reference it is tested against).
 BATCHED = True
@@ -535,8 +536,8 @@ def _open_video(od, scene, scn, plans):
 
 def _static_overlays(plans, trees: bool | None = None):
     """Planned paths (robot colours) and, by default for one robot only, the tree edges
-    (four trees hide the paths), each edge as at most 3 segments: a line costs ~15 us a
-    frame (sim.video)."""
+    (four trees hide the paths), each edge as at most 3 segments, the paths simplified to
+    within ``PATH_TOLERANCE``: a line costs ~15 us a frame (sim.video)."""
     from sim.video import Polyline, Segments
 
     trees = len(plans) == 1 if trees is None else trees
@@ -552,7 +553,7 @@ def _static_overlays(plans, trees: bool | None = None):
                                 width=1.0, max_segments=300))
         if p.result.success:
             out.append(Polyline(p.result.path_x[:, :2], rgba=ROBOT_RGBA[i % len(ROBOT_RGBA)],
-                                width=3.0, z=0.012, max_segments=100 if len(plans) == 1 else 60))
+                                width=3.0, z=0.012, max_segments=100, tolerance=PATH_TOLERANCE))
     return out
 
 
@@ -575,16 +576,16 @@ def _horizons(X):
 
 def robot_marks(poses, radii, width: float = 3.0):
     """Per robot a white mark from its centre to its rim along its heading and a dark
-    outline (12 segments) round its chassis, drawn above it (the chassis top is at 1.05
+    outline (8 segments) round its chassis, drawn above it (the chassis top is at 1.05
     radius: assets/diffdrive)."""
     from sim.video import Polyline
 
     out = []
-    ring = np.linspace(0.0, 2.0 * np.pi, 13)
+    ring = np.linspace(0.0, 2.0 * np.pi, 9)
     for (x, y, yaw), r in zip(poses, radii, strict=True):
         z = 1.2 * r + 0.01
         out.append(Polyline(np.column_stack([x + r * np.cos(ring), y + r * np.sin(ring),
-                                             np.full(13, z)]), rgba=OUTLINE_RGBA, width=1.5))
+                                             np.full(9, z)]), rgba=OUTLINE_RGBA, width=1.5))
         out.append(Polyline(np.array([[x, y, z], [x + r * math.cos(yaw), y + r * math.sin(yaw), z]]),
                             rgba=HEADING_RGBA, width=width))
     return out

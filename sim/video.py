@@ -67,14 +67,44 @@ def _subsample(n: int, max_count: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, max_count).round().astype(int))
 
 
+def simplify(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Ramer-Douglas-Peucker: the fewest of ``points`` (K, D), ends kept, such that every
+    dropped point lies within ``tolerance`` of the chord that replaces it."""
+    n = len(points)
+    if n < 3:
+        return points
+    keep = np.zeros(n, bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b <= a + 1:
+            continue
+        d = points[b] - points[a]
+        q = points[a + 1 : b] - points[a]
+        dd = float(d @ d)
+        if dd > 0.0:  # distance to the chord's line (the chord for projections inside it)
+            u = np.clip(q @ d / dd, 0.0, 1.0)
+            dist = np.linalg.norm(q - u[:, None] * d, axis=1)
+        else:
+            dist = np.linalg.norm(q, axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] > tolerance:
+            m = a + 1 + k
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return points[keep]
+
+
 @dataclass(frozen=True)
 class Polyline:
     """A path drawn through ``points`` ((K, 2) at height ``z``, or (K, 3)) [m, world frame].
 
     ``width`` is in pixels for ``style="line"`` and is the radius in metres for
-    ``style="capsule"`` (solid, but about 20 times dearer to draw).  At most ``max_segments``
-    segments are drawn; longer polylines are subsampled, keeping both ends.  Rows with NaN are
-    dropped.
+    ``style="capsule"`` (solid, but about 20 times dearer to draw).  With ``tolerance`` > 0
+    [m] the points are first simplified (:func:`simplify`: no drawn point moves more than
+    that); then at most ``max_segments`` segments are drawn, longer polylines subsampled,
+    keeping both ends.  Rows with NaN are dropped.
     """
 
     points: np.ndarray
@@ -83,11 +113,14 @@ class Polyline:
     z: float = 0.01
     style: str = "line"
     max_segments: int = 400
+    tolerance: float = 0.0
     segments: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         pts = _as_points(self.points, self.z, "points")
         pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if self.tolerance > 0:
+            pts = simplify(pts, self.tolerance)
         pts = pts[_subsample(len(pts), self.max_segments + 1)]
         object.__setattr__(self, "segments", np.stack([pts[:-1], pts[1:]], axis=1))
         _check_style(self.style, self.rgba)
@@ -426,6 +459,7 @@ __all__ = [
     "clock_text",
     "ensure_gl",
     "render_frame",
+    "simplify",
     "stamp_text",
     "text_size",
 ]

@@ -84,6 +84,21 @@ def test_long_polyline_is_subsampled_keeping_the_ends():
     np.testing.assert_allclose(line.segments[-1, 1], [1, 0, 0.01])
 
 
+def test_simplified_polyline_stays_within_tolerance_and_keeps_the_ends():
+    from experiments.execute import distance_to_polyline
+    from sim.video import simplify
+
+    t = np.linspace(0, 6, 2001)
+    pts = np.column_stack([t, np.sin(t) + 0.3 * np.sign(np.sin(3 * t))])  # curves and jumps
+    for tol in (0.001, 0.01, 0.1):
+        kept = simplify(pts, tol)
+        assert len(kept) < len(pts)
+        np.testing.assert_array_equal(kept[[0, -1]], pts[[0, -1]])
+        assert distance_to_polyline(pts, kept).max() <= tol + 1e-12
+    line = Polyline(pts, tolerance=0.01)
+    assert len(line.segments) == len(simplify(pts, 0.01)) - 1
+
+
 def test_no_file_left_when_writer_raises(scene, renderer, tmp_path):
     path = tmp_path / "broken.mp4"
     with pytest.raises(KeyError):
