@@ -6,8 +6,11 @@ For every robot the kernels cover, 20 seeds with a small iteration budget: the s
 (equal vertex counts, parents and times; states within 1e-9) and the same statistics
 (sub-steps, truncated and empty edges, QP solves and skips).  Measured: the planar robots
 agree bit for bit (the kernel repeats the reference's operations in order); the arms
-differ by round-off (<= 1e-14 over these trees), because numpy's batched 4x4 products and
-the ``[(1-s) d, s d] @ [J0; J1]`` product sum in another order than the kernel's loops.
+differ by round-off, because numpy's batched 4x4 products and the
+``[(1-s) d, s d] @ [J0; J1]`` product (BLAS, fused multiply-adds) sum in another order
+than the kernel's loops: measured over these trees, largest state difference 2.0e-14
+(two-link-arm, 15 iterations), 2.2e-16 (baxter-4dof), 3.3e-16 (baxter-7dof); it never
+changed a decision (same vertices, parents, sub-step counts and QP statistics).
 """
 
 from __future__ import annotations
