@@ -6,11 +6,12 @@ control loop), replays the executed commands through a fresh scene with nothing 
 ``MobileScene.step`` (the physics alone: the ceiling of the closed loop on this machine,
 measured in the same run), then steps and renders frames of the same scene at the
 scenario's video size (``sim.video_width`` x ``sim.video_height``) with what the video
-draws: the plan overlays, the executed trails, the heading marks and the clock (frames
-per second of wall time, encoding excluded).
+draws: the plan overlays, the executed trails, the heading marks and outlines and the
+clock (60 frames, frames per second of wall time, encoding excluded; repeated like the
+closed loop).
 
 This VM's speed drifts and stalls (other tenants): ``--repeats R`` (default 3) runs each
-seed's closed loop and replay ``R`` times and prints, besides the median of every run,
+seed's closed loop, replay and rendering ``R`` times and prints, besides the median of every run,
 the median over seeds of each seed's fastest run (``timeit``'s convention: noise only
 adds time).  The repeats are compared: the motion is the same bit for bit unless a
 ProxSuite solve came out differently in its last bits (it varies with heap alignment;
@@ -46,7 +47,7 @@ def main(argv=None) -> int:
     scn = scenario.load(args.scenario)
     W, H = scn.sim.video_width, scn.sim.video_height
     rtf, fps, phys = [], [], []  # per seed: the fastest of the repeats
-    rtf_all, phys_all = [], []
+    rtf_all, phys_all, fps_all = [], [], []
     differ = []  # (seed, largest position difference [m]) of repeats that moved differently
     opts = RunOptions(video=False, recording=False, quiet=True)
     for seed in range(args.seeds):
@@ -79,20 +80,25 @@ def main(argv=None) -> int:
         phys_all += replays
         rtf.append(max(runs))
         phys.append(max(replays))
-        scene.reset()
         overlays = _static_overlays(plans)
         radii = [r.radius for r in scn.robots]
         trail = res["trajectory"]["robot_xy"]
         with FrameRenderer(scene.render_model, W, H) as r:
-            r.render(scene.render_data(), overlays)
-            n = 60
-            t0 = time.perf_counter()
-            for k in range(n):
-                scene.step(10)
-                j = min(len(trail), 1 + (k + 1) * len(trail) // n)  # trails as they grow
-                r.render(scene.render_data(), overlays + _trails(trail[:j])
-                         + robot_marks(scene.robot_pose_list(), radii), clock_text(scene.data.time))
-            fps.append(n / (time.perf_counter() - t0))
+            rates = []
+            for _ in range(args.repeats):
+                scene.reset()
+                r.render(scene.render_data(), overlays)
+                n = 60
+                t0 = time.perf_counter()
+                for k in range(n):
+                    scene.step(10)
+                    j = min(len(trail), 1 + (k + 1) * len(trail) // n)  # trails as they grow
+                    r.render(scene.render_data(), overlays + _trails(trail[:j])
+                             + robot_marks(scene.robot_pose_list(), radii),
+                             clock_text(scene.data.time))
+                rates.append(n / (time.perf_counter() - t0))
+            fps.append(max(rates))
+            fps_all += rates
     print(f"scenario {scn.name}, {len(rtf)} executed seeds x {args.repeats} runs, "
           f"{os.cpu_count()} CPUs")
     print(f"closed loop without rendering: real-time factor median of the seeds' fastest runs "
@@ -109,8 +115,10 @@ def main(argv=None) -> int:
               f"heap alignment: README, Reproducibility)")
     else:
         print("repeats moved identically, bit for bit")
-    print(f"{W}x{H} rendering with the video's overlays (plans, trails, heading marks and outlines, clock): "
-          f"median {np.median(fps):.0f} frames/s (step + render, no encoding)")
+    print(f"{W}x{H} rendering with the video's overlays (plans, trails, heading marks and "
+          f"outlines, clock), step + render, no encoding: median of the seeds' fastest runs "
+          f"{np.median(fps):.0f} frames/s (min {np.min(fps):.0f}); median of all runs "
+          f"{np.median(fps_all):.0f} frames/s (min {np.min(fps_all):.0f})")
     return 0
 
 

@@ -80,8 +80,25 @@ def build_scene(scn):
                            max_speed=max(2.1, 1.3 * r.speed) if r.kind == "unicycle" else None)
              for i, r in enumerate(scn.robots)]
     goals = [(r.goal, r.goal_radius) for r in scn.robots]
-    return build_mobile_scene(specs, scn.circles(), tuple(scn.bounds), goals,
-                              physics_dt=scn.sim.physics_dt)
+    scene = build_mobile_scene(specs, scn.circles(), tuple(scn.bounds), goals,
+                               physics_dt=scn.sim.physics_dt)
+    hide_under_chassis(scene.render_model)
+    return scene
+
+
+# Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
+# camera never sees them, and each costs ~90 us a frame with the software rasteriser.
+UNDER_CHASSIS = ("wheel_visual", "caster_front_visual", "caster_back_visual")
+
+
+def hide_under_chassis(model) -> list[int]:
+    """Make those geoms transparent (MuJoCo skips alpha-0 geoms); returns their ids."""
+    import mujoco
+
+    ids = [i for i in range(model.ngeom)
+           if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").endswith(UNDER_CHASSIS)]
+    model.geom_rgba[ids, 3] = 0.0
+    return ids
 
 
 def _initial_heading(robot) -> float:

@@ -209,3 +209,26 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     changed = np.any(img != plain, axis=2)
     assert changed[:box_h, :box_w].any() and not changed[box_h:].any() and not changed[:, box_w:].any()
     assert (img[:box_h, :box_w].min(axis=2) > 220).sum() > 20  # white glyph pixels
+
+
+def test_geoms_hidden_under_the_chassis_do_not_change_the_top_view():
+    from experiments import scenario
+    from experiments.execute import build_scene, hide_under_chassis
+
+    scene = build_scene(scenario.load("four-robots-moving"))
+    scene.reset()
+    for i, yaw in enumerate([0.3, 1.2, 2.5, -2.0]):
+        x, y, _ = scene.robot_pose_list()[i]
+        scene.set_robot_pose(i, x, y, yaw)
+    model = scene.render_model
+    ids = hide_under_chassis(model)
+    assert len(ids) == 4 * 4
+    try:
+        r = FrameRenderer(model, 640, 640)
+    except RenderingUnavailable as err:
+        pytest.skip(f"no OpenGL: {err}")
+    with r:
+        hidden = r.render(scene.render_data())
+        model.geom_rgba[ids, 3] = 1.0
+        shown = r.render(scene.render_data())
+    np.testing.assert_array_equal(hidden, shown)
