@@ -405,6 +405,22 @@ def _path_state(t, pt, px, lo, hi):
     return cx, cy, sx, sy
 
 
+@njit(cache=True, inline="always")
+def _disc_row(kind, j, dx, dy, vx, vy, r2, kk, k1, k2, ex, ey, c, s, g, A, b):
+    """Row ``j`` of a disc at offset ``d = p - c(t)`` moving at ``(vx, vy)``."""
+    h = (dx * dx + dy * dy) - r2
+    if kind == 1:
+        wx, wy = ex - vx, ey - vy
+        hd = 2.0 * (dx * wx + dy * wy)
+        drift2 = 2.0 * (wx * wx + wy * wy)
+        A[j, 0] = g * (dx * -s + dy * c)
+        b[j] = -(drift2 + k2 * hd + k1 * h)
+    else:
+        A[j, 0] = 2.0 * dx
+        A[j, 1] = 2.0 * dy
+        b[j] = 2.0 * (dx * vx + dy * vy) - kk * h
+
+
 @njit(cache=True)
 def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
                  A, b):
@@ -425,27 +441,14 @@ def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, bo
         g = 2.0 * v
     else:
         kk, bk = gains[0], gains[1]
-    for j in range(M + P):
-        if j < M:
-            vx, vy = cv_v[j, 0], cv_v[j, 1]
-            cx, cy = cv_c[j, 0] + vx * t, cv_c[j, 1] + vy * t
-            r2 = cv_r2[j]
-        else:
-            q = j - M
-            cx, cy, vx, vy = _path_state(t, p_t, p_x, p_off[q], p_off[q + 1])
-            r2 = p_r2[q]
-        dx, dy = px - cx, py - cy
-        h = (dx * dx + dy * dy) - r2
-        if kind == 1:
-            wx, wy = ex - vx, ey - vy
-            hd = 2.0 * (dx * wx + dy * wy)
-            drift2 = 2.0 * (wx * wx + wy * wy)
-            A[j, 0] = g * (dx * -s + dy * c)
-            b[j] = -(drift2 + k2 * hd + k1 * h)
-        else:
-            A[j, 0] = 2.0 * dx
-            A[j, 1] = 2.0 * dy
-            b[j] = 2.0 * (dx * vx + dy * vy) - kk * h
+    for j in range(M):
+        vx, vy = cv_v[j, 0], cv_v[j, 1]
+        _disc_row(kind, j, px - (cv_c[j, 0] + vx * t), py - (cv_c[j, 1] + vy * t), vx, vy,
+                  cv_r2[j], kk, k1, k2, ex, ey, c, s, g, A, b)
+    for q in range(P):
+        cx, cy, vx, vy = _path_state(t, p_t, p_x, p_off[q], p_off[q + 1])
+        _disc_row(kind, M + q, px - cx, py - cy, vx, vy, p_r2[q], kk, k1, k2, ex, ey, c, s,
+                  g, A, b)
     m = M + P
     if has_box:
         lx, ly, hx, hy = box[0], box[1], box[2], box[3]
