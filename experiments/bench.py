@@ -321,6 +321,44 @@ def kernel_load_s() -> float:
     return time.perf_counter() - t0
 
 
+def substep_microbench(edges: int = 300, repeats: int = 5) -> dict:
+    """Microseconds per sub-step of the single-integrator edge kernel alone on
+    ``single-robot`` (8 circles and 4 bounds: 12 rows): ``edges`` edges of the scenario's
+    ``n_sub`` from random safe states along random headings, each call timed; per edge the
+    fastest of ``repeats`` passes (the VM is shared), then the median over edges."""
+    from experiments import mobile, scenario
+    from planning.compiled_steer import compile_steer
+    from planning.safety_filter import SafetyFilter
+
+    scn = scenario.load("single-robot")
+    robot = scn.robots[0]
+    bar = mobile.barrier_for(scn, robot, mobile.circle_discs(scn, robot))
+    lo, hi = mobile.input_bounds(robot)
+    qp = SafetyFilter(lo, hi, closed_form=True)
+    opt = mobile.planner_options(scn, robot)
+    ker = compile_steer(mobile.model_for(scn, robot), bar, qp, opt.n_sub)
+    rng = np.random.default_rng(0)
+    goal = np.array(robot.goal, float)
+    (x_lo, x_hi, y_lo, y_hi) = scn.bounds
+    starts = []
+    while len(starts) < edges:
+        x = rng.uniform([x_lo, y_lo], [x_hi, y_hi])
+        if bar.values(x, 0.0).min() >= 0:
+            th = rng.uniform(-np.pi, np.pi)
+            starts.append((x, np.array([np.cos(th), np.sin(th)])))
+    best = np.full(edges, np.inf)
+    steps = np.zeros(edges)
+    for _ in range(repeats):
+        for i, (x, steer) in enumerate(starts):
+            t0 = time.perf_counter()
+            X, _, _ = ker.steer(x, 0.0, steer, goal, opt.goal_radius ** 2, opt.n_sub, opt.dt)
+            best[i] = min(best[i], time.perf_counter() - t0)
+            steps[i] = len(X) - 1
+    ok = steps > 0
+    return {"rows": bar.n_rows, "edges": int(ok.sum()), "n_sub": opt.n_sub,
+            "us_per_substep_median": float(np.median(1e6 * best[ok] / steps[ok]))}
+
+
 def first_run_costs() -> dict:
     """What a fresh install pays once: ``cbfrrt run single-robot --plan-only`` (no video,
     no recording) in a new process with an empty numba cache (``NUMBA_CACHE_DIR``; every
@@ -354,6 +392,12 @@ def format_kernels(results: dict) -> str:
     k = results["kernels"]
     lines = [f"- edge kernels in this process before the first plan (compile, or load from "
              f"numba's cache): {k['load_s']:.2f} s"]
+    if k.get("substep"):
+        m = k["substep"]
+        lines.append(f"- single-integrator sub-step, `single-robot` ({m['rows']} rows), kernel "
+                     f"call with its Python wrapper, {m['edges']} edges of up to {m['n_sub']} "
+                     f"sub-steps, fastest of 5 passes per edge: median "
+                     f"{m['us_per_substep_median']:.2f} us per sub-step")
     for key, what in (("fresh", "fresh install, empty numba cache"),
                       ("cached", "second run, cache written by the first")):
         r = k["first_run"].get(key, {})
@@ -766,7 +810,8 @@ def run_bench(args) -> int:
     exec_records: dict[str, list] = {n: [] for n in names}
     total = sum(len(configs) + len(runs[n]) + execute for n in names) * args.seeds
     qp_results = {}
-    kernels = {"load_s": kernel_load_s(), "first_run": first_run_costs()}
+    kernels = {"load_s": kernel_load_s(), "first_run": first_run_costs(),
+               "substep": substep_microbench()}
     with tqdm(total=total + (len(names) if qp_check else 0), file=sys.stderr, unit="plan",
               desc="bench", dynamic_ncols=True) as bar:
         for name in names:
