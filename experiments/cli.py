@@ -82,6 +82,12 @@ def _cmd_view(args) -> int:
     return cmd_view(args)
 
 
+def _cmd_campaign(args) -> int:
+    from experiments.campaign import run_campaign
+
+    return run_campaign(args)
+
+
 def _nonneg_int(text: str) -> int:
     """argparse type: an integer >= 0 (seeds); anything else is a usage error (exit 2)."""
     try:
@@ -180,6 +186,28 @@ def build_parser() -> argparse.ArgumentParser:
                          "--robustness)")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=_cmd_sweep)
+
+    from experiments.campaign import COMMAND, ROBUSTNESS, SCENARIOS
+
+    c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
+                                        "over many seeds, the robustness levels, one report",
+                       description=f"Regenerates docs/campaign.md: {COMMAND}")
+    c.add_argument("--scenarios", default=",".join(SCENARIOS),
+                   help="comma-separated scenarios (default: %(default)s)")
+    c.add_argument("--robustness-scenarios", default=",".join(ROBUSTNESS),
+                   help="executed under every robustness level, '' for none (default: "
+                        "%(default)s)")
+    c.add_argument("--seeds", type=_pos_int, default=1000, help="seeds per scenario")
+    c.add_argument("--robustness-seeds", type=_pos_int, default=100,
+                   help="seeds per robustness level")
+    c.add_argument("--first-seed", type=_nonneg_int, default=0)
+    c.add_argument("--out", default="runs/campaign", help="folder of the sweeps (resumable)")
+    c.add_argument("--report", default="docs/campaign.md", help="the Markdown report")
+    c.add_argument("--workers", type=_pos_int, default=None,
+                   help="parallel workers (default: os.cpu_count())")
+    c.add_argument("--ray", default=None, metavar="ADDRESS|local", help="run on Ray")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    c.set_defaults(func=_cmd_campaign)
 
     v = sub.add_parser("view", help="open a run's recording.rrd in the Rerun viewer")
     v.add_argument("run_dir", help="a run folder (or a .rrd file)")

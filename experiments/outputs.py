@@ -44,7 +44,8 @@ from experiments.errors import InputError, OutputWriteError
 
 PACKAGES = ["cbfrrt", "numpy", "mujoco", "dm-control", "proxsuite", "daqp", "pin", "mink",
             "rerun-sdk", "pydantic", "matplotlib"]
-KINDS = ("run", "bench", "sweep")
+KINDS = ("run", "bench", "sweep", "campaign")
+GROWING = ("sweep", "campaign")  # kinds that add to their folder and delete nothing
 MARKER = ".cbfrrt-output.json"
 STAGING_TAG = ".cbfrrt-staging-"
 _STAGING_LOCK = ".cbfrrt-staging.lock"
@@ -191,7 +192,9 @@ def read_marker(folder: Path) -> dict | None:
 
 def _legacy_files(folder: Path, kind: str) -> set[str] | None:
     """Files of an output written before markers existed (recognised by its index file)."""
-    index = {"run": "summary.json", "bench": "results.json", "sweep": "results.json"}[kind]
+    index = {"run": "summary.json", "bench": "results.json", "sweep": "results.json"}.get(kind)
+    if index is None:
+        return None
     try:
         with open(folder / index) as f:
             data = json.load(f)
@@ -230,8 +233,8 @@ def _why_not_replaceable(folder: Path, kind: str) -> str | None:
         if files is None:
             return (f"is not empty and holds no cbfrrt {kind} output; cbfrrt does not "
                     "replace it (give a new or empty folder)")
-    if kind == "sweep":
-        return None  # a sweep adds to its folder and deletes nothing
+    if kind in GROWING:
+        return None  # it adds to its folder and deletes nothing
     extra = sorted(entries - files)
     if extra:
         shown = ", ".join(extra[:3]) + (f" and {len(extra) - 3} more" if len(extra) > 3 else "")
@@ -468,7 +471,7 @@ def incremental_output_dir(dest: str | os.PathLike, kind: str = "sweep"):
     try:
         os.makedirs(dest, exist_ok=True)
         if read_marker(dest) is None:
-            write_marker(dest, kind, SWEEP_FILES)
+            write_marker(dest, kind, SWEEP_FILES if kind == "sweep" else [])
         fd = os.open(dest / MARKER, os.O_RDONLY)
     except OSError as err:
         _remove_empty(created)

@@ -164,9 +164,9 @@ def _job_body(spec: dict) -> dict:
     from experiments.run import robot_plan_summary
 
     scn = scenario.load(spec["scenario"]["path"], spec["overrides"])
-    if getattr(scn, "type", "mobile") != "mobile":
-        raise InputError(f"{scn.name}: sweep supports mobile scenarios only")
     seed = int(spec["seed"])
+    if scn.type == "arm":
+        return _arm_job(scn, seed, spec["execute"])
     plans = mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
     robots = [robot_plan_summary(p) for p in plans]
     ok = all(r["plan_success"] for r in robots)
@@ -191,6 +191,48 @@ def _job_body(spec: dict) -> dict:
     return out
 
 
+def _arm_job(scn, seed: int, execute: bool) -> dict:
+    """Plan (and execute, no video) an arm scenario: the same record keys as a mobile job."""
+    from experiments.arm import plan_arm
+
+    plan = plan_arm(scn, seed)
+    r, st = plan.result, plan.result.stats
+    ok = bool(r.success)
+    X = r.path_x
+    out = {
+        "success": ok,
+        "plan_success": ok,
+        "plan_time_s": st.plan_time_s,
+        "tree_nodes": len(r.tree),
+        "qp_solves": int(st.qp_solves),
+        "qp_time_s": st.qp_time_s,
+        "qp_infeasible": int(st.qp_infeasible),
+        "path_length": float(np.linalg.norm(np.diff(X, axis=0), axis=1).sum()) if ok else None,
+        "min_barrier": float(plan.values.min()) if ok and plan.values.size else None,
+        "stop_reasons": [st.stop_reason],
+    }
+    if execute and ok:
+        from experiments.arm_run import execute as execute_arm
+        from experiments.arm_scenario import robot_model
+        from experiments.errors import RunFailed
+        from experiments.outputs import OutputDir
+        from experiments.run import RunOptions
+
+        opts = RunOptions(seed=seed, video=False, recording=False, quiet=True)
+        with tempfile.TemporaryDirectory(prefix="cbfrrt-sweep-") as tmp:
+            try:
+                ex = execute_arm(plan, robot_model(scn.robot), OutputDir(Path(tmp)), opts)
+                s, unstable = ex["summary"], None
+            except RunFailed as err:  # MuJoCo reported an unstable simulation
+                s, unstable = {"reached_goal": False, "collisions": 0}, str(err)
+        out.update({"executed": True, "reached_goal": bool(s["reached_goal"]),
+                    "collisions": int(s["collisions"]), "robot_collisions": 0,
+                    "min_clearance_m": s.get("min_clearance_m"),
+                    "sim_time_s": s.get("sim_time_s"), "unstable": unstable})
+        out["success"] = bool(s["reached_goal"] and s["collisions"] == 0 and not unstable)
+    return out
+
+
 def _execute(scn, plans, seed: int, perturbation: dict | None) -> dict:
     from experiments.execute import execute_mobile
     from experiments.outputs import OutputDir
@@ -207,7 +249,10 @@ def _execute(scn, plans, seed: int, perturbation: dict | None) -> dict:
         else:
             res = execute_mobile(scn, plans, od, opts, lambda *_: None)
     s = res["summary"]
+    mpc = s.get("mpc") or {}
     return {
+        "mpc_infeasible": int(mpc.get("infeasible") or 0),
+        "mpc_fallbacks": int(mpc.get("fallbacks") or 0),
         "reached_goal": bool(s["reached_goal"]),
         "collisions": int(s["collisions"]),
         "robot_collisions": int(s.get("robot_collisions") or 0),
@@ -391,6 +436,8 @@ def summarize(records: list[dict]) -> dict:
         reached = sum(bool(r["reached_goal"]) for r in ex)
         free = sum(r["collisions"] == 0 and not r.get("robot_collisions") for r in ex)
         clear = [r["min_clearance_m"] for r in ex if r.get("min_clearance_m") is not None]
+        robot_clear = [r["min_robot_clearance_m"] for r in ex
+                       if r.get("min_robot_clearance_m") is not None]
         out.update({
             "executed": m,
             "reached_goal_rate": reached / m,
@@ -401,8 +448,13 @@ def summarize(records: list[dict]) -> dict:
             "collision_steps_total": int(sum(r["collisions"] for r in ex)),
             "min_clearance_m": min(clear) if clear else None,
             "min_clearance_median_m": _median(clear),
+            "min_robot_clearance_m": min(robot_clear) if robot_clear else None,
             "unstable": sum(bool(r.get("unstable")) for r in ex),
+            "mpc_infeasible_steps": int(sum(r.get("mpc_infeasible") or 0 for r in ex)),
+            "mpc_fallbacks": int(sum(r.get("mpc_fallbacks") or 0 for r in ex)),
+            "runs_with_mpc_infeasible": sum(bool(r.get("mpc_infeasible")) for r in ex),
         })
+    out["job_wall_time_s"] = float(sum(r.get("wall_time_s") or 0.0 for r in done))
     return out
 
 
@@ -509,15 +561,15 @@ def run_sweep(args) -> int:
     # Validate every grid point before the first job (bad input: exit 2, nothing written).
     for params in grid:
         scn = scenario.load(args.scenario, {**fixed, **params})
-        if getattr(scn, "type", "mobile") != "mobile":
-            raise InputError(f"{args.scenario}: sweep supports mobile scenarios only, "
-                             f"not {scn.type!r}")
     levels: list[tuple[str, dict | None]] = [("-", None)]
     execute = bool(args.execute)
     robust = bool(args.robustness or args.levels)
     if robust:
         from experiments.robustness import DEFAULT_LEVELS, parse_levels
 
+        if scn.type != "mobile":
+            raise InputError(f"{args.scenario}: robustness levels apply to mobile scenarios "
+                             f"only, not {scn.type!r}")
         levels = parse_levels(args.levels) if args.levels else list(DEFAULT_LEVELS)
         execute = True
         for _, pert in levels:
