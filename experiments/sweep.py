@@ -369,6 +369,11 @@ def run_ray(specs: list[dict], address: str, workers: int | None, on_done) -> No
     try:
         if not ray.is_initialized():
             if address == "local":
+                import logging
+
+                # the local instance's one-line notice that token authentication is on
+                logging.getLogger("ray._private.authentication.authentication_token_setup"
+                                  ).setLevel(logging.ERROR)
                 ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False,
                          log_to_driver=False, configure_logging=False)
             else:
