@@ -290,3 +290,24 @@ def test_four_robots_with_priorities_same_trees(monkeypatch):
             for key in ta:
                 np.testing.assert_array_equal(ta[key], tb[key], err_msg=f"{seed} {key}")
             assert a.result.stats.substeps == b.result.stats.substeps
+
+
+@pytest.mark.parametrize("parts", ["discs", "bounds"])
+@pytest.mark.parametrize("name", ["single-robot", "unicycle-moving"])
+def test_partial_stacks(name, parts):
+    """Discs without state bounds, and state bounds alone: the kernel still equals the
+    reference tree for tree."""
+    scn = scenario.load(name)
+    robot = scn.robots[0]
+    full = barrier_for(scn, robot, circle_discs(scn, robot))
+    bar = BarrierStack([full.barriers[0] if parts == "discs" else full.barriers[1]])
+
+    def build(compiled):
+        lo, hi = input_bounds(robot)
+        qp = SafetyFilter(lo, hi, closed_form=True)
+        opts = dataclasses.replace(planner_options(scn, robot), compiled=compiled,
+                                   max_iterations=8, max_time_s=1e9)
+        return SteeringCBFRRT(model_for(scn, robot), bar, qp, opts), initial_state(robot), \
+            np.array(robot.goal)
+
+    assert _compare(build, seeds=range(5)) == 0.0
