@@ -431,13 +431,18 @@ def atomic_output_dir(dest: str | os.PathLike, kind: str = "run"):
     staging = dest.with_name(f".{dest.name}{STAGING_TAG}{os.getpid()}-{secrets.token_hex(4)}")
     try:
         os.mkdir(staging)
-        lock_fd = os.open(staging / _STAGING_LOCK, os.O_CREAT | os.O_RDWR, 0o600)
+        # The lock file appears under its name only once locked, so another process never
+        # finds it unlocked while this one lives (it would take the folder for stale).
+        tmp_lock = staging / (_STAGING_LOCK + ".new")
+        lock_fd = os.open(tmp_lock, os.O_CREAT | os.O_RDWR, 0o600)
+        fcntl.flock(lock_fd, fcntl.LOCK_EX)
+        os.rename(tmp_lock, staging / _STAGING_LOCK)
     except OSError as err:
+        shutil.rmtree(staging, ignore_errors=True)
         _remove_empty(created)
         if err.errno in WRITE_ERRNOS:
             raise as_write_error(err, dest) from None
         raise InputError(f"--out {dest}: cannot create the output ({err.strerror})") from None
-    fcntl.flock(lock_fd, fcntl.LOCK_EX)
     try:
         od = OutputDir(staging)
         yield od

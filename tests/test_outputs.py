@@ -226,7 +226,7 @@ def test_concurrent_publishers_to_one_destination(tmp_path):
     dest = str(tmp_path / "out")
     ctx = mp.get_context("fork")
     q = ctx.Queue()
-    procs = [ctx.Process(target=_publisher, args=(dest, w, 8, q)) for w in range(4)]
+    procs = [ctx.Process(target=_publisher, args=(dest, w, 15, q)) for w in range(4)]
     for p in procs:
         p.start()
     errors = [e for _ in procs for e in q.get(timeout=120)]
