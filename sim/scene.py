@@ -54,7 +54,7 @@ _BOUNDS_RGBA = (0.35, 0.35, 0.35, 1.0)
 _FLOOR_RGBA = (0.93, 0.93, 0.93, 1.0)
 _GRID_RGBA = (0.78, 0.78, 0.78, 1.0)
 _GOAL_THICKNESS = 0.002  # [m] disc height; only drawn, never collides
-_OFFSCREEN_SIZE = (1280, 720)  # (width, height) of the offscreen framebuffer
+OFFSCREEN_SIZE = (1920, 1080)  # offscreen framebuffer: the largest video the schema allows
 _MIN_ASPECT = 4.0 / 3.0  # narrowest frame the top camera must fit the workspace into
 _CAMERA_MARGIN = 1.08  # fraction of the workspace extent the top camera shows
 
@@ -246,7 +246,7 @@ def _add_environment(root: mjcf.RootElement, bounds: tuple[float, float, float, 
     root.visual.quality.shadowsize = 0
     root.visual.quality.offsamples = 0
     offscreen = getattr(root.visual, "global")  # `global` is a Python keyword
-    offscreen.offwidth, offscreen.offheight = _OFFSCREEN_SIZE
+    offscreen.offwidth, offscreen.offheight = OFFSCREEN_SIZE
     root.visual.headlight.ambient = [0.35, 0.35, 0.35]
     root.visual.headlight.diffuse = [0.3, 0.3, 0.3]
     root.visual.headlight.specular = [0.0, 0.0, 0.0]

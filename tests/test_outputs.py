@@ -581,3 +581,12 @@ def test_usage_errors_are_one_line(argv, capsys):
     assert e.value.code == 2
     line = one_line(capsys.readouterr().err)
     assert line.startswith("cbfrrt") and "--help" in line
+
+
+def test_largest_video_the_schema_allows_fits_the_framebuffer():
+    from sim import scene as sim_scene
+
+    fields = scenario.SimSpec.model_fields
+    w = _bounds(fields["video_width"])[1]
+    h = _bounds(fields["video_height"])[1]
+    assert (w, h) <= sim_scene.OFFSCREEN_SIZE and h <= sim_scene.OFFSCREEN_SIZE[1]
