@@ -589,4 +589,4 @@ def test_largest_video_the_schema_allows_fits_the_framebuffer():
     fields = scenario.SimSpec.model_fields
     w = _bounds(fields["video_width"])[1]
     h = _bounds(fields["video_height"])[1]
-    assert (w, h) <= sim_scene.OFFSCREEN_SIZE and h <= sim_scene.OFFSCREEN_SIZE[1]
+    assert w <= sim_scene.OFFSCREEN_SIZE[0] and h <= sim_scene.OFFSCREEN_SIZE[1]
