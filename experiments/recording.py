@@ -94,9 +94,13 @@ class Recorder:
         return rgb8(robot_hex(i)), rgb8(executed_hex(i, n))
 
     # ------------------------------------------------------------------ planning
-    def obstacles(self, centers: np.ndarray, radii: np.ndarray, static: bool = False) -> None:
+    def obstacles(self, centers: np.ndarray, radii: np.ndarray, static: bool = False,
+                  velocities: np.ndarray | None = None, path_times: np.ndarray | None = None
+                  ) -> None:
         """Circles at t = 0.  Not static by default: a static value would hide the moving
-        positions that :meth:`execution` logs on ``sim_time`` (Rerun: static data wins)."""
+        positions that :meth:`execution` logs on ``sim_time`` (Rerun: static data wins).
+        With ``velocities`` and ``path_times``, moving circles are also logged at
+        ``c + v t`` on ``path_time``, so they move with the plans (plan-only runs too)."""
         if static:
             self.rec.log("world/obstacles", rr.Points2D(centers, radii=radii, colors=OBST_COLOUR),
                          static=True)
@@ -104,6 +108,16 @@ class Recorder:
         self._at_zero()
         self.rec.log("world/obstacles", rr.Points2D(centers, radii=radii, colors=OBST_COLOUR))
         self.rec.reset_time()
+        if velocities is None or path_times is None or not np.any(velocities):
+            return
+        t = np.asarray(path_times, float)
+        pos = np.asarray(centers, float)[None] + t[:, None, None] * np.asarray(velocities)[None]
+        M = pos.shape[1]
+        self.rec.send_columns(
+            "world/obstacles", indexes=[rr.TimeColumn("path_time", duration=t)],
+            columns=rr.Points2D.columns(positions=pos.reshape(-1, 2),
+                                        radii=np.tile(radii, len(t))).partition(
+                lengths=[M] * len(t)))
 
     def start_goal(self, robot: str, start, goal, goal_radius: float) -> None:
         colour, _ = self._colours(robot)

@@ -191,8 +191,11 @@ def _write_recording(od, scn, plans, seed, executed) -> None:
     try:
         circles = scn.circles()
         if circles:
+            ends = [p.result.path_t[-1] for p in plans if p.result.success]
             rec.obstacles(np.array([c.center for c in circles]),
-                          np.array([c.radius for c in circles]))
+                          np.array([c.radius for c in circles]),
+                          velocities=np.array([c.velocity for c in circles]),
+                          path_times=np.arange(0.0, max(ends, default=0.0) + 0.05, 0.05))
         for p in plans:
             rec.start_goal(p.spec.name, p.x_init, np.array(p.spec.goal), p.spec.goal_radius)
             rec.tree(p.spec.name, p.result.tree)

@@ -187,3 +187,26 @@ def test_has_display():
     assert has_display({"DISPLAY": ":0"}, "linux")
     assert has_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
     assert has_display({}, "darwin") and has_display({}, "win32")
+
+
+def test_plan_only_moving_obstacles_move_on_path_time(tmp_path_factory):
+    """Without execution, moving circles are still at c + v t on the plans' clock."""
+    from rerun.chunk import RrdReader
+
+    from experiments import scenario
+
+    out = _run(tmp_path_factory, "four-robots-moving", "--plan-only")
+    circles = scenario.load("four-robots-moving").circles()
+    c0 = np.array([c.center for c in circles])
+    v = np.array([c.velocity for c in circles])
+    moved = 0
+    for chunk in RrdReader(out / "recording.rrd").stream().collect().stream():
+        if chunk.entity_path.rstrip("/").endswith("world/obstacles") and \
+                chunk.timeline_names == ["path_time"]:
+            b = chunk.to_record_batch()
+            times = b.column("path_time").to_pylist()
+            for t, pos in zip(times, b.column("Points2D:positions").to_pylist(), strict=True):
+                t = t.total_seconds() if hasattr(t, "total_seconds") else t * 1e-9
+                np.testing.assert_allclose(np.array(pos), c0 + v * t, atol=1e-5)
+                moved += t > 1.0
+    assert moved > 10
