@@ -236,19 +236,42 @@ def _check_gl(args) -> None:
 
 
 _received: list[int] = []  # the signal that stopped this process, once one has
+_raised: list[bool] = []  # Interrupted has been raised (cleanup then runs undisturbed)
+_NATIVE = (os.sep + "llvmlite" + os.sep,)  # code that C calls back into (numba's cache)
+
+
+def _in_native_callback(frame) -> bool:
+    """Whether Python code is running inside a C callback (an exception raised there is
+    lost and can crash its caller: llvmlite's object cache segfaulted on one)."""
+    while frame is not None:
+        if any(part in frame.f_code.co_filename for part in _NATIVE):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _raise_when_safe(frame) -> None:
+    if _raised:
+        return
+    if _in_native_callback(frame):
+        signal.setitimer(signal.ITIMER_REAL, 0.02)  # SIGALRM: try again shortly
+        return
+    _raised.append(True)
+    raise Interrupted(_received[0])
 
 
 def _install_signal_handlers() -> None:
-    """INT, TERM and HUP raise :class:`Interrupted` once (cleanup then runs undisturbed);
-    SIGXFSZ is ignored so that a file-size limit is a failed write, not a killed process."""
+    """INT, TERM and HUP raise :class:`Interrupted` once (cleanup then runs undisturbed),
+    outside C callbacks; SIGXFSZ is ignored so that a file-size limit is a failed write,
+    not a killed process."""
     def handler(signum, frame):
-        if _received:
-            return
-        _received.append(signum)
-        raise Interrupted(signum)
+        if not _received:
+            _received.append(signum)
+        _raise_when_safe(frame)
 
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, handler)
+    signal.signal(signal.SIGALRM, lambda signum, frame: _raise_when_safe(frame))
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
 

@@ -139,7 +139,8 @@ def make_controllers(scn, plans, scene, dt_ctrl):
         elif p.spec.kind == "unicycle":
             tracker = UnicycleTracker(PathReference(*_reference_to_goal(p)), dt_ctrl)
         else:
-            tracker = PointTracker(PathReference(*_reference_to_goal(p)), l, dt_ctrl)
+            tracker = PointTracker(PathReference(*_reference_to_goal(p)), l, dt_ctrl,
+                                   e_max=scn.sim.governor_e_max)
         discs = ConstantVelocityDiscs.from_circles(
             scn.circles(), inflate=p.spec.radius + scn.sim.safety_margin)
         k = scn.planner.k if p.spec.kind != "unicycle" else scn.planner.k1
@@ -161,6 +162,13 @@ def _reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
     speed = max(path_speed(t, x), 1e-3)
     end = x[-1].copy()
     end[:2] = goal
+    if len(end) == 3:
+        # A unicycle's reference heading follows the segment (turning by less than pi):
+        # kept at the last sub-node's heading, the reference moved sideways, which Kanayama's
+        # law cannot follow, and the robot skirted the goal's rim (unicycle-moving seed 5).
+        d = goal - x[-1, :2]
+        turn = math.remainder(math.atan2(d[1], d[0]) - x[-1, 2], 2.0 * math.pi)
+        end[2] = x[-1, 2] + turn
     return np.append(t, t[-1] + gap / speed), np.vstack([x, end])
 
 

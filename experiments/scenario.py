@@ -166,6 +166,11 @@ class SimSpec(PhysicsSpec):
     safety_margin: Margin = 0.02  # extra radius [m] in the execution-time safety filter
     # time allowed after the plan's end to reach the goal [s]
     extra_time_s: Annotated[float, Field(ge=0, le=3600.0)] = 5.0
+    # Plain tracking of single-integrator plans: the look-ahead error [m] at which the
+    # governed reference time stops (control.tracking.TimeGovernor). Smaller keeps the
+    # reference closer to a robot held back by the safety filter; larger keeps robots on
+    # their plans' schedule (what prioritised multi-robot plans rely on).
+    governor_e_max: Annotated[float, Field(gt=0, le=10.0)] = 0.3
     video_width: Annotated[int, Field(ge=64, le=1920)] = 640
     video_height: Annotated[int, Field(ge=64, le=1080)] = 640
     # "plain": PointTracker / UnicycleTracker, safety filter against the circles only (no

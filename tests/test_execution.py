@@ -168,3 +168,33 @@ def test_unstable_simulation_fails_with_exit_1_and_keeps_files(tmp_path, monkeyp
     assert not summary["success"] and not summary["reached_goal"]
     traj = np.load(out / "trajectory.npz")
     assert len(traj["t"]) == 51  # the initial sample and 50 good steps (not the bad state)
+
+
+@pytest.mark.parametrize("name,seed,overrides,reaches", [
+    # the reference ran 0.3 m ahead round a circle and the robot stalled on the filter's
+    # boundary; the scenario's governor_e_max = 0.1 keeps it moving
+    ("single-robot", 57, {}, True),
+    ("single-robot", 57, {"sim.governor_e_max": 0.3}, False),
+    # the extension to the goal kept the last heading; the robot skirted the goal's rim
+    ("unicycle-moving", 5, {}, True),
+])
+def test_campaign_misses_reach_the_goal(name, seed, overrides, reaches, tmp_path):
+    _, _, res = _execute(name, seed, tmp_path, **overrides)
+    s = res["summary"]
+    assert s["collisions"] == 0
+    assert s["reached_goal"] is reaches
+
+
+def test_unicycle_goal_extension_heads_along_the_segment():
+    from types import SimpleNamespace
+
+    from experiments.execute import _reference_to_goal
+
+    t = np.array([0.0, 1.0])
+    x = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])  # heading ~ pi, goal straight ahead (+x)
+    p = SimpleNamespace(result=SimpleNamespace(path_t=t, path_x=x),
+                        spec=SimpleNamespace(goal=[1.0, 1.0]))
+    t2, x2 = _reference_to_goal(p)
+    assert len(t2) == 3 and np.allclose(x2[-1, :2], [1.0, 1.0])
+    assert abs(x2[-1, 2] - x2[-2, 2]) <= np.pi
+    assert np.isclose(np.cos(x2[-1, 2]), 0.0, atol=1e-12) and np.sin(x2[-1, 2]) > 0
