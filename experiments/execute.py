@@ -163,9 +163,8 @@ def _reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
     end = x[-1].copy()
     end[:2] = goal
     if len(end) == 3:
-        # A unicycle's reference heading follows the segment (turning by less than pi):
-        # kept at the last sub-node's heading, the reference moved sideways, which Kanayama's
-        # law cannot follow, and the robot skirted the goal's rim (unicycle-moving seed 5).
+        # A unicycle's reference heads along the segment (turning by less than pi): a
+        # reference moving sideways to its own heading is one Kanayama's law cannot follow.
         d = goal - x[-1, :2]
         turn = math.remainder(math.atan2(d[1], d[0]) - x[-1, 2], 2.0 * math.pi)
         end[2] = x[-1, 2] + turn
