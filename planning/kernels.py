@@ -27,6 +27,23 @@ SOLVED = 1  # w projected onto the feasible interval
 INFEASIBLE = 2  # the rows leave no admissible w
 
 
+@njit(cache=True, inline="always")
+def _tighten(a, b, lo, hi):
+    """The interval ``[lo, hi]`` after the row ``a w >= b`` (``lo = inf``: no ``w`` left;
+    a row with ``|a| < 1e-12`` holds or fails by its sign alone)."""
+    if a >= 1e-12:
+        q = b / a
+        if q > lo:
+            lo = q
+    elif a <= -1e-12:
+        q = b / a
+        if q < hi:
+            hi = q
+    elif b > 0:
+        lo = math.inf
+    return lo, hi
+
+
 @njit(cache=True)
 def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_max,
                      feas_tol, point_tol):
@@ -49,16 +66,7 @@ def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_
         b = 2.0 * (dx * vx + dy * vy) - k * h
         if skip and not b - a * w <= feas_tol:
             skip = False
-        if a >= 1e-12:
-            q = b / a
-            if q > lo:
-                lo = q
-        elif a <= -1e-12:
-            q = b / a
-            if q < hi:
-                hi = q
-        elif b > 0:
-            lo = math.inf
+        lo, hi = _tighten(a, b, lo, hi)
     if skip:
         return SKIPPED, w
     if lo > hi + point_tol * (1.0 + abs(hi)):
@@ -275,17 +283,7 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
             return QP_SKIP, m
         lo, hi = w_min, w_max
         for j in range(m):
-            aj, bj = A[j, 0], b[j]
-            if aj >= 1e-12:
-                q = bj / aj
-                if q > lo:
-                    lo = q
-            elif aj <= -1e-12:
-                q = bj / aj
-                if q < hi:
-                    hi = q
-            elif bj > 0:
-                lo = math.inf
+            lo, hi = _tighten(A[j, 0], b[j], lo, hi)
         if lo > hi + tols[4] * (1.0 + abs(hi)):
             out[0] = min(max(w, w_min), w_max)
             return QP_INFEASIBLE, m
