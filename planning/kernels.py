@@ -499,6 +499,19 @@ def _goal_hit(x, goal, r_goal2):
     return dg <= r_goal2
 
 
+@njit(cache=True, inline="always")
+def _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out, counters, last_u):
+    """One sub-step's QP by its exact forms (:func:`qp_exact`); a decided answer is counted
+    and, when ``u_ref`` already holds, copied into ``out``. Returns ``(code, m)``."""
+    code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+    if code != QP_FALLBACK:
+        _record(code, counters, out, last_u)
+        if code == QP_SKIP:
+            for i in range(u_min.shape[0]):
+                out[i] = u_ref[i]
+    return code, m
+
+
 @njit(cache=True)
 def _record(code, counters, out, last_u):
     counters[C_CALLS] += 1
@@ -545,15 +558,12 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
                     u_ref[i] = model_par[0] * steer[i]
             m = _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains,
                              box, has_box, A, b)
-            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
+                              counters, last_u)
             if code == QP_FALLBACK:
                 return EDGE_FALLBACK, k, m
-            _record(code, counters, out, last_u)
             if code == QP_INFEASIBLE:
                 return EDGE_INFEASIBLE, k, m
-            if code == QP_SKIP:
-                for i in range(n_u):
-                    out[i] = u_ref[i]
         if kind == 1:
             _unicycle_step(x, out[0], dt, model_par[0], X[k + 1])
         else:
@@ -669,15 +679,12 @@ def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, 
             m = _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp,
                           centers, act1, act2, rsum2, kk, box_lo, box_hi, box_k, T, pts, J,
                           A, b)
-            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
+                              counters, last_u)
             if code == QP_FALLBACK:
                 return EDGE_FALLBACK, k, m
-            _record(code, counters, out, last_u)
             if code == QP_INFEASIBLE:
                 return EDGE_INFEASIBLE, k, m
-            if code == QP_SKIP:
-                for i in range(n_u):
-                    out[i] = u_ref[i]
         for i in range(n_u):
             X[k + 1, i] = x[i] + dt * out[i]
         k += 1
