@@ -13,6 +13,7 @@ from experiments.errors import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
     EXIT_SIGNAL_BASE,
+    STOP_SIGNALS,
     CbfrrtError,
     Interrupted,
     RendererUnavailable,
@@ -235,7 +236,7 @@ def _check_gl(args) -> None:
     os.environ["MUJOCO_GL"] = "disable"
 
 
-_received: list[int] = []  # the signal that stopped this process, once one has
+_received = STOP_SIGNALS  # the signal that stopped this process, once one has
 _raised: list[bool] = []  # Interrupted has been raised (cleanup then runs undisturbed)
 _NATIVE = (os.sep + "llvmlite" + os.sep,)  # code that C calls back into (numba's cache)
 
@@ -287,7 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RUST_LOG", "off")  # Rerun's own log lines; errors still raise
     try:
         _check_gl(args)
-        return args.func(args)
+        code = args.func(args)
+        if _received:  # the Interrupted raised for it was swallowed somewhere
+            raise Interrupted(_received[0])
+        return code
     except CbfrrtError as err:
         print(f"cbfrrt: error: {_one_line(err)}", file=sys.stderr)
         return err.exit_code if err.exit_code else EXIT_BAD_INPUT

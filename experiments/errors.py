@@ -45,3 +45,16 @@ class Interrupted(KeyboardInterrupt):
     @property
     def exit_code(self) -> int:
         return EXIT_SIGNAL_BASE + self.signum
+
+
+# Signals that asked this process to stop (appended by the CLI's handler). An Interrupted
+# raised by the handler can be swallowed (inside a finaliser or a C callback), so long work
+# also checks this at the points where stopping is safe (before publishing an output).
+STOP_SIGNALS: list[int] = []
+
+
+def check_stop() -> None:
+    """Raise :class:`Interrupted` if a stop signal has arrived."""
+    if STOP_SIGNALS:
+        raise Interrupted(STOP_SIGNALS[0])
+

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.errors import InputError, OutputWriteError
+from experiments.errors import InputError, OutputWriteError, check_stop
 
 PACKAGES = ["cbfrrt", "numpy", "mujoco", "dm-control", "proxsuite", "daqp", "pin", "mink",
             "rerun-sdk", "pydantic", "matplotlib"]
@@ -446,6 +446,7 @@ def atomic_output_dir(dest: str | os.PathLike, kind: str = "run"):
     try:
         od = OutputDir(staging)
         yield od
+        check_stop()  # a stop signal whose exception was swallowed: do not publish
         verify_videos(staging)
         files = [f for f in os.listdir(staging) if f != _STAGING_LOCK]
         write_marker(staging, kind, files)
