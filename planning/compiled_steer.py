@@ -104,6 +104,9 @@ class CompiledSteer:
         self.last_u = np.zeros(n_u)
         self.u_given = np.zeros(n_u)
         self.counters = np.zeros(5, np.int64)
+        self.hb = np.zeros(max(n_rows, 1))  # h of every row at the current sub-node
+        self.hp = np.zeros(max(n_rows, 1))  # ... and at the previous one
+        self.last_cut = False  # the latest edge ended before a sub-node with some h < 0
         self.kernel_time_s = 0.0  # wall time inside the kernel calls (not their fallbacks)
         self.fn = K.edge_planar if kind in ("si", "unicycle") else K.edge_arm
 
@@ -111,7 +114,7 @@ class CompiledSteer:
         tail = (self.qp.u_min, self.qp.u_max, self.qp.closed_form, _TOLS, self.u_given,
                 use_given)
         bufs = (self.A, self.b, self.u_ref, self.cons, self.viol, self.out, self.last_u,
-                self.counters)
+                self.counters, self.hb, self.hp)
         if self.kind == "arm":
             speed, tables, work = self.args
             return self.fn(self.X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, *tables,
@@ -121,7 +124,8 @@ class CompiledSteer:
                        *tail, *bufs)
 
     def steer(self, x0, t0: float, steer, goal, r_goal2: float, n_sub: int, dt: float):
-        """One edge: ``(X (k + 1, n_x) copy, reached, status)``."""
+        """One edge: ``(X (k + 1, n_x) copy, reached, status)``; :attr:`last_cut` says
+        whether it ended before a sub-node where some barrier turned negative."""
         qp, X = self.qp, self.X
         X[0] = x0
         steer = np.atleast_1d(np.asarray(steer, float))
@@ -146,6 +150,7 @@ class CompiledSteer:
                 status = QPStatus.INFEASIBLE
             reached = code == K.EDGE_GOAL
             break
+        self.last_cut = code == K.EDGE_UNSAFE
         return X[: k + 1].copy(), reached, status
 
     def flush(self):

@@ -100,6 +100,7 @@ EDGE_DONE = 0  # all n_sub sub-steps integrated
 EDGE_GOAL = 1  # a sub-node entered the goal ball: the edge ends there
 EDGE_INFEASIBLE = 2  # the 1-D interval is empty at sub-step k: the edge is cut there
 EDGE_FALLBACK = 3  # the exact forms do not decide the QP at sub-step k: Python solves it
+EDGE_UNSAFE = 4  # a barrier turned negative at sub-node k + 1: the edge is cut at k
 
 QP_SKIP = 0
 QP_CLOSED = 1
@@ -404,9 +405,11 @@ def _path_state(t, pt, px, lo, hi):
 
 
 @njit(cache=True, inline="always")
-def _disc_row(kind, j, dx, dy, vx, vy, r2, kk, k1, k2, ex, ey, c, s, g, A, b):
-    """Row ``j`` of a disc at offset ``d = p - c(t)`` moving at ``(vx, vy)``."""
+def _disc_row(kind, j, dx, dy, vx, vy, r2, kk, k1, k2, ex, ey, c, s, g, A, b, hb):
+    """Row ``j`` of a disc at offset ``d = p - c(t)`` moving at ``(vx, vy)``; its ``h``
+    into ``hb[j]``."""
     h = (dx * dx + dy * dy) - r2
+    hb[j] = h
     if kind == 1:
         wx, wy = ex - vx, ey - vy
         hd = 2.0 * (dx * wx + dy * wy)
@@ -421,10 +424,11 @@ def _disc_row(kind, j, dx, dy, vx, vy, r2, kk, k1, k2, ex, ey, c, s, g, A, b):
 
 @njit(cache=True)
 def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
-                 A, b):
+                 A, b, hb):
     """Rows of the disc barrier (constant-velocity discs, then path discs) and the state
     bounds at ``(x, t)``: ``DiscBarrier`` + ``BoxBarrier`` (``kind`` 0, single integrator)
-    or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``kind`` 1).  Returns the row count.
+    or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``kind`` 1), and their ``h`` (``hb``,
+    the order of ``Barrier.values``).  Returns the row count.
     ``gains``: ``k`` of the discs and of the bounds (kind 0) or ``v`` and ``k1, k2`` of the
     discs and of the bounds (kind 1); ``box``: ``lo_x, lo_y, hi_x, hi_y``."""
     px, py = x[0], x[1]
@@ -442,14 +446,15 @@ def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, bo
     for j in range(M):
         vx, vy = cv_v[j, 0], cv_v[j, 1]
         _disc_row(kind, j, px - (cv_c[j, 0] + vx * t), py - (cv_c[j, 1] + vy * t), vx, vy,
-                  cv_r2[j], kk, k1, k2, ex, ey, c, s, g, A, b)
+                  cv_r2[j], kk, k1, k2, ex, ey, c, s, g, A, b, hb)
     for q in range(P):
         cx, cy, vx, vy = _path_state(t, p_t, p_x, p_off[q], p_off[q + 1])
         _disc_row(kind, M + q, px - cx, py - cy, vx, vy, p_r2[q], kk, k1, k2, ex, ey, c, s,
-                  g, A, b)
+                  g, A, b, hb)
     m = M + P
     if has_box:
         lx, ly, hx, hy = box[0], box[1], box[2], box[3]
+        hb[m], hb[m + 1], hb[m + 2], hb[m + 3] = px - lx, py - ly, hx - px, hy - py
         if kind == 1:
             cv, sv = v * c, v * s
             A[m, 0], A[m + 1, 0], A[m + 2, 0], A[m + 3, 0] = -sv, cv, sv, -cv
@@ -528,10 +533,25 @@ def _record(code, counters, out, last_u):
 
 
 @njit(cache=True)
+def _crossed(hb, hp, m, first):
+    """Whether some row's ``h`` went from ``>= 0`` (``hp``, the previous sub-node) to
+    ``< 0`` (``hb``, this one); ``hp`` becomes ``hb``.  ``first``: the edge's first node
+    (its parent vertex, already in the tree): nothing to compare with.  A row already
+    negative before (an unsafe start that the CBF drives back) may stay negative."""
+    crossed = False
+    for j in range(m):
+        h = hb[j]
+        if h < 0.0 and not first and not hp[j] < 0.0:
+            crossed = True
+        hp[j] = h
+    return crossed
+
+
+@njit(cache=True)
 def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
                 cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
                 u_min, u_max, closed, tols, u_given, use_given,
-                A, b, u_ref, cons, viol, out, last_u, counters):
+                A, b, u_ref, cons, viol, out, last_u, counters, hb, hp):
     """Sub-steps ``k .. n_sub - 1`` of one edge of a planar robot; ``X[k]`` is the state.
 
     ``kind`` 0: single integrator in the plane, ``u_ref = v_ref * steer``
@@ -541,9 +561,17 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
     QP the previous call handed back).  Returns ``(code, k, m)``: EDGE_* and the sub-step
     reached (``X[:k + 1]`` are the edge's states); for FALLBACK the ``m`` rows of that
     sub-step are ``A[:m]``, ``b[:m]`` and its reference ``u_ref``.
+
+    Every sub-node's rows give its ``h`` (``hb``; ``hp`` the previous sub-node's, kept
+    across calls): a sub-node where some ``h`` turns negative is not accepted, the edge
+    ends before it (UNSAFE).  The sampled step can overshoot: the unicycle's exponential
+    CBF holds in continuous time only, and a path disc's velocity changes inside a
+    sub-step; the single integrator among constant-velocity discs and bounds cannot
+    (``h`` convex: ``h(x + dt u, t + dt) >= (1 - k dt) h``) but for round-off.
     """
     n_u = u_min.shape[0]
-    while k < n_sub:
+    hit = False
+    while True:
         x = X[k]
         if use_given:
             use_given = False
@@ -557,7 +585,13 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
                 for i in range(n_u):
                     u_ref[i] = model_par[0] * steer[i]
             m = _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains,
-                             box, has_box, A, b)
+                             box, has_box, A, b, hb)
+            if _crossed(hb, hp, m, k == 0):
+                return EDGE_UNSAFE, k - 1, 0
+            if hit:
+                return EDGE_GOAL, k, 0
+            if k >= n_sub:
+                return EDGE_DONE, k, 0
             code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
                               counters, last_u)
             if code == QP_FALLBACK:
@@ -570,16 +604,15 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
             for i in range(X.shape[1]):
                 X[k + 1, i] = x[i] + dt * out[i]
         k += 1
-        if _goal_hit(X[k], goal, r_goal2):
-            return EDGE_GOAL, k, 0
-    return EDGE_DONE, k, 0
+        hit = _goal_hit(X[k], goal, r_goal2)
 
 
 @njit(cache=True)
 def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, centers,
-              act1, act2, rsum2, k, box_lo, box_hi, box_k, T, pts, J, A, b):
+              act1, act2, rsum2, k, box_lo, box_hi, box_k, T, pts, J, A, b, hb):
     """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
-    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``; returns the count.
+    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``, and every row's
+    ``h`` (``hb``, active or not); returns the count.
 
     The forward pass is the one of
     :class:`planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
@@ -636,6 +669,7 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
             s = 0.0 if s_raw < 0.0 else (1.0 if s_raw > 1.0 else s_raw)
             dx, dy, dz = s * ex - wx, s * ey - wy, s * ez - wz
             dist2 = dx * dx + dy * dy + dz * dz
+            hb[m] = dist2 - rsum2[j, i]
             if dist2 < (act1[j, i] if s_raw == s else act2[j, i]):
                 e1x, e1y, e1z = s * dx, s * dy, s * dz
                 e0x, e0y, e0z = dx - e1x, dy - e1y, dz - e1z
@@ -643,7 +677,7 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
                     A[m, a] = 2.0 * (e0x * J[i0, 0, a] + e0y * J[i0, 1, a] + e0z * J[i0, 2, a]
                                      + e1x * J[i1, 0, a] + e1y * J[i1, 1, a]
                                      + e1z * J[i1, 2, a])
-                b[m] = (dist2 - rsum2[j, i]) * nk
+                b[m] = hb[m] * nk
             else:
                 for a in range(n_u):
                     A[m, a] = 0.0
@@ -654,8 +688,10 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
         for a in range(n_u):
             A[m + i, a] = 1.0 if a == i else 0.0
             A[m + n_u + i, a] = -1.0 if a == i else -0.0
-        b[m + i] = nbk * (x[i] - box_lo[i])
-        b[m + n_u + i] = nbk * (box_hi[i] - x[i])
+        hb[m + i] = x[i] - box_lo[i]
+        hb[m + n_u + i] = box_hi[i] - x[i]
+        b[m + i] = nbk * hb[m + i]
+        b[m + n_u + i] = nbk * hb[m + n_u + i]
     return m + 2 * n_u
 
 
@@ -663,11 +699,16 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
 def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, qidx, Mj,
              pt_slot, local, colslot, supp, centers, act1, act2, rsum2, kk, box_lo, box_hi,
              box_k, u_min, u_max, closed, tols, u_given, use_given, T, pts, J,
-             A, b, u_ref, cons, viol, out, last_u, counters):
+             A, b, u_ref, cons, viol, out, last_u, counters, hb, hp):
     """:func:`edge_planar` for a joint-space single integrator ``q' = u`` among spheres
-    (capsule-sphere rows with activation, joint limits), ``u_ref = speed * steer``."""
+    (capsule-sphere rows with activation, joint limits), ``u_ref = speed * steer``.
+
+    The capsule-sphere ``h`` is not convex in ``q``: an Euler sub-step can overshoot
+    (baxter-7dof seed 15: 20 sub-nodes down to ``h = -2.6e-4``), so the edge ends before
+    a sub-node where some ``h`` turns negative (UNSAFE), as in :func:`edge_planar`."""
     n_u = u_min.shape[0]
-    while k < n_sub:
+    hit = False
+    while True:
         x = X[k]
         if use_given:
             use_given = False
@@ -678,7 +719,13 @@ def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, 
                 u_ref[i] = speed * steer[i]
             m = _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp,
                           centers, act1, act2, rsum2, kk, box_lo, box_hi, box_k, T, pts, J,
-                          A, b)
+                          A, b, hb)
+            if _crossed(hb, hp, m, k == 0):
+                return EDGE_UNSAFE, k - 1, 0
+            if hit:
+                return EDGE_GOAL, k, 0
+            if k >= n_sub:
+                return EDGE_DONE, k, 0
             code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
                               counters, last_u)
             if code == QP_FALLBACK:
@@ -688,6 +735,4 @@ def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, 
         for i in range(n_u):
             X[k + 1, i] = x[i] + dt * out[i]
         k += 1
-        if _goal_hit(X[k], goal, r_goal2):
-            return EDGE_GOAL, k, 0
-    return EDGE_DONE, k, 0
+        hit = _goal_hit(X[k], goal, r_goal2)

@@ -85,21 +85,35 @@ class Tree:
     children: list[int] = field(default_factory=list)
     edge_states: list[np.ndarray] = field(default_factory=list)
     edge_times: list[np.ndarray] = field(default_factory=list)
-    leaves: list[int] = field(default_factory=list)  # vertices without children, ascending
+    leaves: list[int] = field(default_factory=list)  # live vertices without children, ascending
+    live: list[int] = field(default_factory=list)  # vertices an edge can grow from, ascending
 
-    def add(self, x, t, parent: int, poly_x=None, poly_t=None) -> int:
+    def add(self, x, t, parent: int, poly_x=None, poly_t=None, dead: bool = False) -> int:
+        """Add a vertex (and the edge from ``parent``).  ``dead``: the QP at ``(x, t)`` is
+        infeasible (the end of an edge cut by §7.4), so every edge from it would be empty:
+        it is kept in the tree but never sampled (not in ``live`` nor ``leaves``)."""
         self.states.append(np.asarray(x, float))
         self.times.append(float(t))
         self.parents.append(parent)
         self.children.append(0)
         if parent >= 0:
             self.children[parent] += 1
-            if self.children[parent] == 1:
+            if self.children[parent] == 1 and self.leaves and self.leaves[-1] == parent:
+                self.leaves.pop()
+            elif self.children[parent] == 1:
                 self.leaves.remove(parent)
             self.edge_states.append(poly_x)
             self.edge_times.append(poly_t)
-        self.leaves.append(len(self.states) - 1)
-        return len(self.states) - 1
+        v = len(self.states) - 1
+        if not dead:
+            self.live.append(v)
+            self.leaves.append(v)
+        return v
+
+    def fewest_children_live(self) -> list[int]:
+        """The live vertices with the fewest children, ascending."""
+        least = min(self.children[v] for v in self.live)
+        return [v for v in self.live if self.children[v] == least]
 
     def __len__(self) -> int:
         return len(self.states)
@@ -142,7 +156,8 @@ class PlanStats:
     iterations: int = 0
     edges: int = 0
     edges_truncated: int = 0  # edges cut short by an infeasible QP (kept, §7.4)
-    empty_edges: int = 0  # infeasible at the first sub-step: nothing added
+    empty_edges: int = 0  # nothing added: infeasible at the first sub-step, or cut there
+    edges_cut_unsafe: int = 0  # ended before a sub-node where some h turned negative
     substeps: int = 0
     plan_time_s: float = 0.0
     qp_time_s: float = 0.0
@@ -191,7 +206,10 @@ class SteeringCBFRRT:
         ``(x_k, t_k)``, ``u_k`` the safety filter's answer for ``u_ref(x_k)`` (``u_ref``
         itself when it satisfies every row within ``1e-10`` and the bounds),
         ``x_{k+1} = step(x_k, u_k)``; the edge ends when a sub-node enters the goal ball,
-        and is cut before the first sub-step whose QP is infeasible (§7.4).
+        and is cut before the first sub-step whose QP is infeasible (§7.4).  A sub-node
+        where some barrier ``h`` turns negative (it was ``>= 0`` at the sub-node before) is
+        not accepted: the discrete step can overshoot where ``h`` is not convex (arms) or
+        the CBF holds in continuous time only (unicycle); the edge ends before it.
 
         With ``compiled`` (and a robot the kernels cover, :mod:`planning.compiled_steer`)
         one compiled call integrates the edge and hands back only the QPs its exact forms
@@ -211,6 +229,7 @@ class SteeringCBFRRT:
         X, reached, status = self.kernel.steer(x0, t0, steer, goal_g, opt.goal_radius ** 2,
                                                opt.n_sub, opt.dt)
         stats.substeps += len(X) - 1
+        stats.edges_cut_unsafe += self.kernel.last_cut
         return X, t0 + opt.dt * np.arange(len(X)), reached, status
 
     def reference_steer(self, x0, t0, steer, goal, stats: PlanStats):
@@ -223,6 +242,7 @@ class SteeringCBFRRT:
         x = np.asarray(x0, float)
         xs = [x]
         status, reached = QPStatus.SKIPPED, False
+        neg = barrier.values(x, t0) < 0.0
         for k in range(opt.n_sub):
             A, b = barrier.rows_batch(x[None], np.array([t0 + dt * k]))
             res = qp.solve(model.reference(x, steer), A[0], b[0])
@@ -230,6 +250,11 @@ class SteeringCBFRRT:
                 status = res.status
                 break
             x = model.step(x, res.u, dt)
+            neg_next = barrier.values(x, t0 + dt * (k + 1)) < 0.0
+            if np.any(neg_next & ~neg):
+                stats.edges_cut_unsafe += 1
+                break
+            neg = neg_next
             xs.append(x)
             if np.sum((x[: self.goal_dims] - goal_g) ** 2) <= r_goal2:
                 reached = True
@@ -241,10 +266,12 @@ class SteeringCBFRRT:
     # ------------------------------------------------------------------ sampling
     def _pick_vertex(self, rng, tree: Tree) -> int:
         opt = self.opt
+        live = tree.live
         if opt.vertex_sampling == "uniform" or rng.random() < opt.eta_vs / (1.0 + opt.eta_vs):
-            return int(rng.integers(len(tree)))
-        # Every vertex enters as a leaf, so the fewest children are always 0: the leaves.
-        fewest = tree.leaves
+            return int(live[rng.integers(len(live))])
+        # Every live vertex enters as a leaf, so the fewest children are 0: the leaves
+        # (unless every live vertex has children, all of them dead ends).
+        fewest = tree.leaves or tree.fewest_children_live()
         if opt.fewest_children_tie == "newest":
             return int(fewest[-1])
         if opt.fewest_children_tie == "oldest":
@@ -300,7 +327,9 @@ class SteeringCBFRRT:
                 continue
             if not status.ok:
                 stats.edges_truncated += 1
-            new = tree.add(X[-1], T[-1], v, X, T)
+            # The end of an edge cut by an infeasible QP is a dead end: that QP (rows and
+            # bounds at (x, t)) does not depend on the steering parameter.
+            new = tree.add(X[-1], T[-1], v, X, T, dead=status is QPStatus.INFEASIBLE)
             stats.edges += 1
             if on_edge is not None:
                 on_edge(stats.iterations, tree)

@@ -318,3 +318,20 @@ def test_ik_with_orientation_target():
                       target_quat=quat, ee_site=scene.ee_site)
     assert res.converged and res.position_error <= 1e-3 and res.orientation_error <= 1e-2
     assert np.all(res.q >= arm.lower) and np.all(res.q <= arm.upper)
+
+
+def test_baxter_7dof_seed_15_no_subnode_below_zero():
+    """Regression: the capsule-sphere ``h`` is not convex in ``q``, and explicit Euler
+    sub-steps overshot on this instance (20 of ~2405 tree sub-nodes down to
+    ``h = -2.6e-4``).  A sub-node where some ``h`` turns negative is no longer accepted:
+    the edge ends before it.  Every sub-node of the tree (not only the path) is checked
+    with the barrier's numpy values, independently of the kernel's own ``h``."""
+    plan = plan_arm(load("baxter-7dof", NO_CLOCK), 15)
+    res = plan.result
+    assert res.success
+    assert res.stats.edges_cut_unsafe >= 1  # the overshooting sub-steps were cut
+    X = np.concatenate(res.tree.edge_states)
+    T = np.concatenate(res.tree.edge_times)
+    H = plan.barrier.values_batch(X, T)
+    assert len(X) > 2000
+    assert H.min() >= 0.0, (H.min(), int((H < 0).sum()))

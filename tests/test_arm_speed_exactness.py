@@ -44,8 +44,14 @@ def _kernel_rows(bar, box, x):
     T, pts, J = np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n_u))
     m_max = bar.n_rows + 2 * n_u
     A, b = np.zeros((m_max, n_u)), np.zeros(m_max)
-    m = kernels._arm_rows(np.asarray(x, float), *tables, box.lo, box.hi, box.k, T, pts, J, A, b)
+    hb = np.zeros(m_max)
+    m = kernels._arm_rows(np.asarray(x, float), *tables, box.lo, box.hi, box.k, T, pts, J, A, b,
+                          hb)
     assert m == m_max
+    # every row's h, active or not, is the barrier's value
+    h = np.concatenate([bar.values_batch(np.asarray(x, float)[None])[0],
+                        box.values_batch(np.asarray(x, float)[None], None)[0]])
+    np.testing.assert_array_less(np.abs(hb - h) / (1.0 + np.abs(h)), TOL)
     return A, b, pts
 
 

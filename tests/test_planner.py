@@ -366,3 +366,30 @@ def test_start_inside_the_planning_margin_with_reject_raises_in_plan_all():
     scn = make("single-robot", {"margin": 0.05}, robot={"start": start})
     with pytest.raises(InputError, match="violates barrier disc0"):
         plan_all(scn, 0)
+
+
+# --------------------------------------------------------------------------- dead ends
+
+
+def test_unicycle_seed_537_dead_ends_are_not_sampled():
+    """Regression: ``unicycle`` seed 537 ran out of its 20000 iterations, 15345 of them
+    empty edges.  The end of an edge cut by an infeasible QP (§7.4) is a dead end: that QP
+    does not depend on the steering parameter, so every edge from it is empty, and with
+    ``fewest_children_tie = "newest"`` the biased picks kept choosing it.  Dead ends are
+    kept in the tree but no longer sampled; measured: seed 537 plans in 201 iterations."""
+    scn = scenario.load("unicycle")
+    (p,) = plan_all(scn, 537)
+    res, tree = p.result, p.result.tree
+    assert res.success, res.stats.stop_reason
+    assert res.stats.empty_edges == 0
+    assert res.stats.iterations <= 2000
+    live = set(tree.live)
+    dead = [v for v in range(len(tree)) if v not in live]
+    assert res.stats.edges_truncated >= 10 and len(dead) == res.stats.edges_truncated
+    assert all(tree.parents[v] in live for v in range(1, len(tree)))
+    lo, hi = input_bounds(p.spec)
+    for v in dead:  # the QP at a dead end is infeasible for any reference
+        A, b = p.barrier.rows(tree.states[v], tree.times[v])
+        for w in (-4.0, 0.0, 4.0):
+            assert SafetyFilter(lo, hi, backend="daqp").solve(
+                np.array([w]), A, b).status is QPStatus.INFEASIBLE

@@ -113,7 +113,8 @@ def _compare(build, seeds=SEEDS, tol=TOL):
             if ea.size:
                 worst = max(worst, float(np.max(np.abs(ea - eb))))
         sa, sb = a.stats, b.stats
-        for key in ("iterations", "edges", "edges_truncated", "empty_edges", "substeps",
+        for key in ("iterations", "edges", "edges_truncated", "empty_edges",
+                    "edges_cut_unsafe", "substeps",
                     "qp_solves", "qp_skipped", "qp_infeasible", "qp_not_converged"):
             assert getattr(sa, key) == getattr(sb, key), (seed, key)
         assert a.success == b.success
@@ -142,6 +143,15 @@ def test_planar_kernel_with_higher_priority_paths(name):
 ])
 def test_arm_kernel_tree_equals_reference(name, iters):
     _compare(_arm(name, iters))
+
+
+def test_arm_kernel_cuts_overshooting_edges_as_the_reference():
+    """baxter-7dof seed 15 (the sub-steps that overshot to h < 0): the kernel and the
+    reference cut the same edges before the same sub-nodes."""
+    build = _arm("baxter-7dof", 200)
+    _compare(build, seeds=[15])
+    pl, x0, goal = build(True)
+    assert pl.plan(x0, goal, np.random.default_rng(15)).stats.edges_cut_unsafe >= 1
 
 
 def test_uncovered_barrier_runs_the_reference():
@@ -252,8 +262,8 @@ def test_pair_closed_form_is_the_minimiser():
 
 @pytest.mark.parametrize("tie", ["newest", "oldest", "random"])
 def test_tree_leaves_are_the_fewest_children(tie):
-    """The planner picks among ``Tree.leaves``: it equals the vertices with the fewest
-    children (``np.flatnonzero(children == min)``) after every edge."""
+    """The planner picks among ``Tree.leaves``: it equals the live vertices with the
+    fewest children (``children == min`` over ``Tree.live``) after every edge."""
     scn = scenario.load("single-robot", {"planner.fewest_children_tie": tie,
                                          "planner.max_iterations": 40})
     robot = scn.robots[0]
@@ -263,8 +273,10 @@ def test_tree_leaves_are_the_fewest_children(tie):
     checked = []
 
     def check(_it, tree):
-        counts = np.asarray(tree.children)
-        assert tree.leaves == np.flatnonzero(counts == counts.min()).tolist()
+        dead = sorted(set(range(len(tree))) - set(tree.live))
+        assert all(tree.children[v] == 0 for v in dead)  # dead ends grow nothing
+        counts = np.asarray(tree.children)[tree.live]
+        assert tree.leaves == np.asarray(tree.live)[counts == counts.min()].tolist()
         checked.append(len(tree))
 
     pl.plan(initial_state(robot), np.array(robot.goal), np.random.default_rng(3), on_edge=check)
