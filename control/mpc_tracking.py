@@ -122,6 +122,20 @@ class BatchedMPCStep:
         self.U0 = np.zeros((R, 2))
         self.fcodes, self.v_out, self.w_out = np.zeros(R, np.int64), np.zeros(R), np.zeros(R)
 
+    def set_reference(self, i: int, tracker: MPCTracker) -> None:
+        """Robot ``i`` follows ``tracker`` (same controller, a new reference: a replan)."""
+        t_, x_, dx_ = tracker.ref.planar_arrays()
+        k_, K = len(t_), self.path_t.shape[1]
+        if k_ > K:  # widen the padded path arrays
+            grow = k_ - K
+            self.path_t = np.pad(self.path_t, ((0, 0), (0, grow)))
+            self.path_x = np.pad(self.path_x, ((0, 0), (0, grow), (0, 0)))
+            self.path_dx = np.pad(self.path_dx, ((0, 0), (0, grow), (0, 0)))
+        self.path_t[i], self.path_x[i], self.path_dx[i] = 0.0, 0.0, 0.0
+        self.path_t[i, :k_], self.path_x[i, :k_], self.path_dx[i, : k_ - 1] = t_, x_, dx_
+        self.path_n[i] = k_
+        self.ctrls[i] = (tracker, self.ctrls[i][1])
+
     def step(self, t: float, poses, centres, radii, fc0, fv, r2, k):
         """``[(v, omega, filter status, MPCResult) or None per robot]`` at time ``t``.
 

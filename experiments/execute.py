@@ -38,6 +38,7 @@ A robot without a plan stays at its start (zero command) and is reported; the ot
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 
@@ -128,19 +129,12 @@ def make_controllers(scn, plans, scene, dt_ctrl):
     ctrls = []
     for i, p in enumerate(plans):
         spec = scene.robots[i]
-        if not p.result.success:
-            tracker = None
-        elif scn.sim.tracker == "mpc":
+        mpc = None
+        if p.result.success and scn.sim.tracker == "mpc":
             mpc = CBFMPC(dt=dt_ctrl, horizon=m.horizon, u_max=mpc_box(p.spec, spec, l, m.u_max),
                          state_lo=lo, state_hi=hi, Q=m.Q, R=m.R, P=m.P, gamma=m.gamma,
                          backend=m.backend)
-            tracker = MPCTracker(PathReference(*_reference_to_goal(p)), mpc, l,
-                                 governed=m.reference_time == "governed")
-        elif p.spec.kind == "unicycle":
-            tracker = UnicycleTracker(PathReference(*_reference_to_goal(p)), dt_ctrl)
-        else:
-            tracker = PointTracker(PathReference(*_reference_to_goal(p)), l, dt_ctrl,
-                                   e_max=scn.sim.governor_e_max)
+        tracker = make_tracker(scn, p, dt_ctrl, mpc) if p.result.success else None
         discs = ConstantVelocityDiscs.from_circles(
             scn.circles(), inflate=p.spec.radius + scn.sim.safety_margin)
         k = scn.planner.k if p.spec.kind != "unicycle" else scn.planner.k1
@@ -148,6 +142,21 @@ def make_controllers(scn, plans, scene, dt_ctrl):
                                     omega_max=spec.max_omega)
         ctrls.append((tracker, filt))
     return ctrls
+
+
+def make_tracker(scn, p, dt_ctrl: float, mpc: CBFMPC | None = None):
+    """The tracker of plan ``p`` (``mpc``: CBF-MPC tracking with that controller), its
+    reference time at the plan's start (a replan starts at the time it was made)."""
+    ref = PathReference(*_reference_to_goal(p))
+    if mpc is not None:
+        tracker = MPCTracker(ref, mpc, scn.sim.lookahead,
+                             governed=scn.sim.mpc.reference_time == "governed")
+    elif p.spec.kind == "unicycle":
+        tracker = UnicycleTracker(ref, dt_ctrl)
+    else:
+        tracker = PointTracker(ref, scn.sim.lookahead, dt_ctrl, e_max=scn.sim.governor_e_max)
+    tracker.clock.tau = float(ref.t[0])
+    return tracker
 
 
 def _reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
@@ -218,6 +227,63 @@ class _RobotDiscs:
         return DiscUnion(parts)
 
 
+class _Replanner:
+    """Bounded waiting (``sim.replan_after_s``, ``sim.stall_distance``, ``sim.max_replans``).
+
+    A robot held in place (by a moving circle that has come over its reference, or by
+    another robot it cannot pass) would wait for ever on a reference that has become
+    unsafe.  A robot still on its way that is within ``stall_distance`` of where it was
+    ``replan_after_s`` ago is planned again from where it
+    stands, at the current time (:func:`experiments.mobile.replan`); its new reference
+    starts then.  Robots that never stall run exactly as without it.
+    """
+
+    def __init__(self, scn, plans, seed: int, dt_ctrl: float):
+        self.scn, self.seed = scn, int(seed)
+        self.window = max(1, round(scn.sim.replan_after_s / dt_ctrl))  # control periods
+        self.dist = scn.sim.stall_distance
+        self.left = [scn.sim.max_replans] * len(plans)
+        self.past = [collections.deque() for _ in plans]  # positions over the last window
+        self.radii = [p.spec.radius for p in plans]
+        self.events: list[dict] = []
+        self.followed = [[p.result.path_x[:, :2]] if p.result.success else [] for p in plans]
+        self.enabled = scn.sim.max_replans > 0
+
+    def stalled(self, pl, waiting) -> list[int]:
+        """Robots in ``waiting`` (called once per control period with the poses ``pl``)
+        that are within the stall distance of where they were one window ago."""
+        out = []
+        for i in waiting:
+            past = self.past[i]
+            x, y = pl[i][0], pl[i][1]
+            past.append((x, y))
+            if len(past) > self.window:
+                x0, y0 = past.popleft()
+                if self.left[i] > 0 and math.hypot(x - x0, y - y0) < self.dist:
+                    out.append(i)
+                    past.clear()  # the new plan gets a whole window to move
+        return out
+
+    def replan(self, i: int, t: float, pl, plans):
+        """A new plan for robot ``i`` from its pose at time ``t``, or ``None`` if none was found."""
+        from experiments.mobile import replan, with_result
+
+        p = plans[i]
+        x0 = list(pl[i]) if p.spec.kind == "unicycle" else list(pl[i][:2])
+        o = [j for j in range(len(plans)) if j != i]
+        attempt = self.scn.sim.max_replans - self.left[i]
+        self.left[i] -= 1
+        res = replan(self.scn, p, x0, t, [pl[j][:2] for j in o], [self.radii[j] for j in o],
+                     self.seed, attempt)
+        self.events.append({"robot": p.spec.name, "t_s": float(t), "success": bool(res.success),
+                            "plan_time_s": res.stats.plan_time_s, "tree_nodes": len(res.tree),
+                            "stop_reason": res.stats.stop_reason})
+        if not res.success:
+            return None
+        self.followed[i].append(res.path_x[:, :2])
+        return with_result(p, res)
+
+
 def execute_mobile(scn, plans, od, opts, log) -> dict:
     """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs."""
     scene = build_scene(scn)
@@ -225,12 +291,16 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
     dt_ctrl = n_phys * scn.sim.physics_dt
     ctrls = make_controllers(scn, plans, scene, dt_ctrl)
+    plans = list(plans)  # a replan replaces its robot's entry here, not the caller's
+    replanner = _Replanner(scn, plans, scn.seed if opts.seed is None else opts.seed, dt_ctrl)
     use_mpc = scn.sim.tracker == "mpc"
     planned = np.array([p.result.success for p in plans])
     if not planned.any():
         raise RunFailed("no robot has a plan to execute")
     t_plan_end = max(p.result.path_t[-1] for p in plans if p.result.success)
-    t_max = t_plan_end + scn.sim.extra_time_s
+    # A robot held near the end still gets one whole stall window (bounded waiting).
+    t_max = t_plan_end + scn.sim.extra_time_s + (scn.sim.replan_after_s
+                                                 if scn.sim.max_replans else 0.0)
     n_steps = int(np.ceil(t_max / dt_ctrl))
     R, M = scene.n_robots, scene.n_obstacles
     T = n_steps + 1
@@ -333,7 +403,9 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
     pl = record(0)
     last = 0
     try:
-        for k in range(1, T):
+        k = 0
+        while k + 1 < T:  # T grows when a replan ends later than the plans did
+            k += 1
             t = scene.data.time
             if use_mpc:
                 poses_arr = np.array(pl).reshape(R, 3)
@@ -405,6 +477,27 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     t_reached_list[i] = scene.data.time
                     if i in waiting:
                         waiting.remove(i)
+            if replanner.enabled:
+                for i in replanner.stalled(pl, waiting):
+                    newp = replanner.replan(i, scene.data.time, pl, plans)
+                    if newp is None:
+                        continue
+                    plans[i] = newp
+                    old_tr, filt = ctrls[i]
+                    ctrls[i] = (make_tracker(scn, newp, dt_ctrl, old_tr.mpc if use_mpc else None),
+                                filt)
+                    if batch is not None:
+                        batch.set_reference(i, ctrls[i][0])
+                    t_end = newp.result.path_t[-1] + scn.sim.extra_time_s + scn.sim.replan_after_s
+                    grow = k + 1 + int(np.ceil((t_end - scene.data.time) / dt_ctrl)) - T
+                    if grow > 0:
+                        T += grow
+                        if xy is not None:
+                            xy = np.concatenate([xy, np.zeros((grow, R, 2))])
+                        if use_mpc:
+                            horizon = np.concatenate([horizon, np.full((grow, *horizon.shape[1:]),
+                                                                       np.nan)])
+                            solve_s = np.concatenate([solve_s, np.full((grow, R), np.nan)])
             if video is not None:
                 r0 = time.perf_counter()
                 extra = _horizons(horizon[k - 1]) if use_mpc else []
@@ -445,7 +538,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         traj["mpc_horizon"] = horizon[:n]
         traj["mpc_solve_time_s"] = solve_s[:n]
     od.write_npz("trajectory.npz", **traj)
-    err_max, err_rms = _tracking_error(plans, traj)
+    err_max, err_rms = _tracking_error(replanner.followed, traj)
     labels, values = {}, {}
     for p in plans:
         labels[p.spec.name] = p.circle_barrier.labels
@@ -471,6 +564,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         "render_time_s": render_s,
         "realtime_factor": sim_time / wall if wall > 0 else None,
         "unstable": unstable,
+        "replans": replanner.events,
     }
     per_robot = []
     for i, p in enumerate(plans):
@@ -481,7 +575,8 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
              # steps with mj_geomDistance <= 0 (touching or penetrating), this robot
              "collision_steps": int(coll_o[i]), "robot_collision_steps": int(coll_r[i]),
              "filter_active_steps": int(filter_active[i]),
-             "filter_brake_steps": int(filter_braked[i])}
+             "filter_brake_steps": int(filter_braked[i]),
+             "replans": sum(e["robot"] == p.spec.name for e in replanner.events)}
         if use_mpc:
             e["mpc"] = {"solve_time_ms": _stats_ms(solve_s[:n, i]),
                         "infeasible": int(infeasible[i]), "not_converged": int(not_conv[i]),
@@ -537,10 +632,12 @@ def distance_to_polyline(points: np.ndarray, poly: np.ndarray, chunk: int = 256)
     return out
 
 
-def _tracking_error(plans, traj) -> tuple[float, float]:
-    """Max and RMS distance of the executed chassis centre from the planned path (geometric)."""
-    e = np.concatenate([distance_to_polyline(traj["robot_xy"][:, i], p.result.path_x[:, :2])
-                        for i, p in enumerate(plans) if p.result.success])
+def _tracking_error(followed, traj) -> tuple[float, float]:
+    """Max and RMS distance of the executed chassis centre from the planned paths it
+    followed (``followed[i]``: robot ``i``'s plan and replans; the nearest counts)."""
+    e = np.concatenate([np.min([distance_to_polyline(traj["robot_xy"][:, i], x) for x in xs],
+                               axis=0)
+                        for i, xs in enumerate(followed) if xs])
     return float(e.max()), float(np.sqrt(np.mean(e ** 2)))
 
 

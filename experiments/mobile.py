@@ -14,7 +14,7 @@ paper draws it at random).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -149,3 +149,37 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         if res.success:
             planned.append((i, res))
     return [plans[i] for i in range(len(scn.robots))]
+
+
+def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, others_r,
+           seed: int, attempt: int) -> PlanResult:
+    """Plan robot ``plan.spec`` again from state ``x0`` at time ``t0`` (bounded waiting).
+
+    The circles keep moving on absolute time; the other robots are discs where they stand
+    now (``others_xy (K, 2)``, radii ``others_r (K,)``), inflated by this robot's radius and
+    the planner margin.  A start inside the planner's margin is allowed: the barrier's
+    condition drives the tree out of it (``unsafe_start = "recover"``).  The generator is
+    drawn from ``seed``, the robot and ``attempt``, so a replan is reproducible.
+    """
+    robot = plan.spec
+    i = scn.robots.index(robot)
+    circles = circle_discs(scn, robot)
+    xy = np.asarray(others_xy, float).reshape(-1, 2)
+    if len(xy):
+        r = np.asarray(others_r, float) + robot.radius + scn.planner.margin
+        discs = ConstantVelocityDiscs(np.vstack([circles.centers, xy]),
+                                      np.vstack([circles.velocities, np.zeros_like(xy)]),
+                                      np.concatenate([circles.radii, r]))
+    else:
+        discs = circles
+    lo, hi = input_bounds(robot)
+    qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=scn.planner.closed_form)
+    planner = SteeringCBFRRT(model_for(scn, robot), barrier_for(scn, robot, discs), qp,
+                             planner_options(scn, robot))
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x5250, i, attempt)))
+    return planner.plan(np.asarray(x0, float), np.array(robot.goal), rng, t_init=float(t0))
+
+
+def with_result(plan: RobotPlan, result: PlanResult) -> RobotPlan:
+    """``plan`` following ``result`` instead (a replan); barriers and rank unchanged."""
+    return replace(plan, result=result)

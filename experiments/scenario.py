@@ -171,6 +171,13 @@ class SimSpec(PhysicsSpec):
     # reference closer to a robot held back by the safety filter; larger keeps robots on
     # their plans' schedule (what prioritised multi-robot plans rely on).
     governor_e_max: Annotated[float, Field(gt=0, le=10.0)] = 0.3
+    # Bounded waiting: a robot that has not reached its goal and moved less than
+    # `stall_distance` [m] in the last `replan_after_s` [s] (held by a moving circle that
+    # covers its reference, or by another robot) is planned again from where it stands,
+    # at the current time, at most `max_replans` times. 0 replans: never.
+    replan_after_s: Annotated[float, Field(gt=0, le=3600.0)] = 2.0
+    stall_distance: Length = 0.1
+    max_replans: Annotated[int, Field(ge=0, le=100)] = 5
     video_width: Annotated[int, Field(ge=64, le=1920)] = 640
     video_height: Annotated[int, Field(ge=64, le=1080)] = 640
     # "plain": PointTracker / UnicycleTracker, safety filter against the circles only (no
