@@ -174,7 +174,9 @@ def test_unstable_simulation_fails_with_exit_1_and_keeps_files(tmp_path, monkeyp
     # the reference ran 0.3 m ahead round a circle and the robot stalled on the filter's
     # boundary; the scenario's governor_e_max = 0.1 keeps it moving
     ("single-robot", 57, {}, True),
-    ("single-robot", 57, {"sim.governor_e_max": 0.3}, False),
+    ("single-robot", 57, {"sim.governor_e_max": 0.3, "sim.max_replans": 0}, False),
+    # ... and bounded waiting plans again from where it stalled
+    ("single-robot", 57, {"sim.governor_e_max": 0.3}, True),
     # the extension to the goal kept the last heading; the robot skirted the goal's rim
     ("unicycle-moving", 5, {}, True),
 ])
