@@ -230,12 +230,15 @@ class _RobotDiscs:
 class _Replanner:
     """Bounded waiting (``sim.replan_after_s``, ``sim.stall_distance``, ``sim.max_replans``).
 
-    A robot held in place (by a moving circle that has come over its reference, or by
-    another robot it cannot pass) would wait for ever on a reference that has become
-    unsafe.  A robot still on its way that is within ``stall_distance`` of where it was
-    ``replan_after_s`` ago is planned again from where it
-    stands, at the current time (:func:`experiments.mobile.replan`); its new reference
-    starts then.  Robots that never stall run exactly as without it.
+    A robot held in place by a moving circle that has come over its reference, or by
+    another robot that is held itself, would wait for ever on a reference that has become
+    unsafe.  A robot still on its way is *stalled* when it is within ``stall_distance`` of
+    where it was ``replan_after_s`` ago.  A stalled robot is planned again from where it
+    stands, at the current time (:func:`experiments.mobile.replan`), when what is nearest
+    to it is a circle, a robot that will not move on (at its goal, or without a plan), or a
+    stalled robot of higher priority (of two robots holding each other the lower-priority
+    one gives way).  One waiting for a robot that is moving past keeps waiting.  Robots
+    that never stall run exactly as without it.
     """
 
     def __init__(self, scn, plans, seed: int, dt_ctrl: float):
@@ -245,23 +248,54 @@ class _Replanner:
         self.left = [scn.sim.max_replans] * len(plans)
         self.past = [collections.deque() for _ in plans]  # positions over the last window
         self.radii = [p.spec.radius for p in plans]
+        self.rank = [p.priority for p in plans]
+        self.circles = [(c.center[0], c.center[1], c.velocity[0], c.velocity[1], c.radius)
+                        for c in scn.circles()]
         self.events: list[dict] = []
         self.followed = [[p.result.path_x[:, :2]] if p.result.success else [] for p in plans]
         self.enabled = scn.sim.max_replans > 0
 
-    def stalled(self, pl, waiting) -> list[int]:
-        """Robots in ``waiting`` (called once per control period with the poses ``pl``)
-        that are within the stall distance of where they were one window ago."""
+    def _is_stalled(self, i: int, pl) -> bool:
+        past = self.past[i]
+        if len(past) < self.window:
+            return False
+        x0, y0 = past[0]
+        return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
+
+    def _nearest(self, i: int, t: float, pl):
+        """``("circle", k)`` or ``("robot", j)``: what is closest to robot ``i``'s chassis."""
+        x, y, r = pl[i][0], pl[i][1], self.radii[i]
+        best, what = math.inf, None
+        for k, (cx, cy, vx, vy, rc) in enumerate(self.circles):
+            d = math.hypot(x - cx - vx * t, y - cy - vy * t) - rc - r
+            if d < best:
+                best, what = d, ("circle", k)
+        for j in range(len(pl)):
+            if j != i:
+                d = math.hypot(x - pl[j][0], y - pl[j][1]) - self.radii[j] - r
+                if d < best:
+                    best, what = d, ("robot", j)
+        return what
+
+    def due(self, t: float, pl, waiting) -> list[int]:
+        """Robots to plan again now (called once per control period with the poses ``pl``)."""
+        for i, past in enumerate(self.past):
+            past.append((pl[i][0], pl[i][1]))
+            if len(past) > self.window:
+                past.popleft()
         out = []
         for i in waiting:
-            past = self.past[i]
-            x, y = pl[i][0], pl[i][1]
-            past.append((x, y))
-            if len(past) > self.window:
-                x0, y0 = past.popleft()
-                if self.left[i] > 0 and math.hypot(x - x0, y - y0) < self.dist:
-                    out.append(i)
-                    past.clear()  # the new plan gets a whole window to move
+            if self.left[i] <= 0 or not self._is_stalled(i, pl):
+                continue
+            what = self._nearest(i, t, pl)
+            if what is not None and what[0] == "robot":
+                j = what[1]
+                if j in waiting and not self._is_stalled(j, pl):
+                    continue  # j is moving past: wait for it
+                if j in waiting and self.rank[j] > self.rank[i] and self.left[j] > 0:
+                    continue  # j, of lower priority, gives way
+            out.append(i)
+            self.past[i].clear()  # the new plan gets a whole window to move
         return out
 
     def replan(self, i: int, t: float, pl, plans):
@@ -478,7 +512,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     if i in waiting:
                         waiting.remove(i)
             if replanner.enabled:
-                for i in replanner.stalled(pl, waiting):
+                for i in replanner.due(scene.data.time, pl, waiting):
                     newp = replanner.replan(i, scene.data.time, pl, plans)
                     if newp is None:
                         continue
