@@ -139,7 +139,7 @@ class CompiledSteer:
             if code == K.EDGE_FALLBACK:
                 self.flush()
                 args = (self.u_ref.copy(), self.A[:m].copy(), self.b[:m].copy())
-                res = qp.solve_undecided(*args) if qp.closed_form else qp.solve(*args)
+                res = qp.solve_undecided(*args)  # rows already scaled by the kernel
                 if not res.status.ok:
                     status = res.status
                     break

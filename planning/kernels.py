@@ -30,12 +30,13 @@ INFEASIBLE = 2  # the rows leave no admissible w
 @njit(cache=True, inline="always")
 def _tighten(a, b, lo, hi):
     """The interval ``[lo, hi]`` after the row ``a w >= b`` (``lo = inf``: no ``w`` left;
-    a row with ``|a| < 1e-12`` holds or fails by its sign alone)."""
-    if a >= 1e-12:
+    only a row with ``a = 0`` holds or fails by the sign of ``b`` alone: ``b / a`` does
+    not depend on the row's scale)."""
+    if a > 0.0:
         q = b / a
         if q > lo:
             lo = q
-    elif a <= -1e-12:
+    elif a < 0.0:
         q = b / a
         if q < hi:
             hi = q
@@ -64,7 +65,7 @@ def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_
         h = (dx * dx + dy * dy) - r2[j]
         a = (2.0 * dx) * ex + (2.0 * dy) * ey
         b = 2.0 * (dx * vx + dy * vy) - k * h
-        if skip and not b - a * w <= feas_tol:
+        if skip and not b - a * w <= feas_tol * abs(a):
             skip = False
         lo, hi = _tighten(a, b, lo, hi)
     if skip:
@@ -256,6 +257,29 @@ def _kkt_feasible_nd(p, cons, nc, n, kkt_tol):
     return True
 
 
+@njit(cache=True, inline="always")
+def _unit_row(A, b, j, n):
+    """Row ``j`` scaled to a unit normal (as :func:`planning.safety_filter._unit_row`):
+    ``|a| = max|a_i| sqrt(sum (a_i / max|a_i|)^2)`` (no under- or overflow); rows with
+    ``a = 0`` or a non-finite ``max|a_i|`` unchanged.  Every tolerance after it is on the
+    normalised row, so a row's scale does not change the decision."""
+    amax = 0.0
+    for i in range(n):
+        x = abs(A[j, i])
+        if x > amax:
+            amax = x
+    if not (amax > 0.0 and amax < math.inf):
+        return
+    sq = 0.0
+    for i in range(n):
+        q = A[j, i] / amax
+        sq += q * q
+    norm = amax * math.sqrt(sq)
+    for i in range(n):
+        A[j, i] = A[j, i] / norm
+    b[j] = b[j] / norm
+
+
 @njit(cache=True)
 def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
     """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
@@ -266,7 +290,8 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
     ``m`` compacted in place; returned), then the skip test, and with ``closed`` the
     projection onto the most violated row and, for at most ``tols[3]`` rows, the
     enumeration of active sets of one or two constraints (rows or box faces).  Anything
-    else: FALLBACK.  ``cons``: ``m + 2 n`` rows of ``n + 2`` (at least 3) columns.
+    else: FALLBACK.  Kept rows are scaled to unit normals in place (:func:`_unit_row`)
+    before any test.  ``cons``: ``m + 2 n`` rows of ``n + 2`` (at least 3) columns.
     ``tols``: FEAS_TOL, PROJ_TOL, KKT_TOL, KKT_2D_MAX_ROWS, POINT_TOL.
     Returns ``(code, m)``; ``out`` holds the answer of CLOSED and INFEASIBLE.
     """
@@ -277,7 +302,7 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
         skip = w_min <= w <= w_max
         if skip:
             for j in range(m):
-                if not b[j] - A[j, 0] * w <= feas_tol:
+                if not b[j] - A[j, 0] * w <= feas_tol * abs(A[j, 0]):
                     skip = False
                     break
         if skip:
@@ -307,6 +332,7 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
                 for i in range(n):
                     A[r, i] = A[j, i]
                 b[r] = b[j]
+            _unit_row(A, b, r, n)
             r += 1
     m = r
     vmax = -math.inf

@@ -48,6 +48,26 @@ KKT_2D_MAX_ROWS = 48  # more rows than this: the reduction and the solver instea
 POINT_TOL = 1e-12  # a 1-D feasible interval [lo, hi] with lo > hi by rounding only is a point
 
 
+def _unit_row(a: list, bj: float) -> tuple[list, float]:
+    """The row ``a u >= b`` scaled to a unit normal, with
+    ``|a| = max|a_i| sqrt(sum (a_i / max|a_i|)^2)`` (no under- or overflow for tiny or huge
+    rows); a row with ``a = 0`` or a non-finite ``max|a_i|`` unchanged.  The operations of
+    :func:`planning.kernels._unit_row`."""
+    amax = 0.0
+    for ai in a:
+        x = abs(ai)
+        if x > amax:
+            amax = x
+    if not (0.0 < amax < math.inf):
+        return a, bj
+    sq = 0.0
+    for ai in a:
+        q = ai / amax
+        sq += q * q
+    norm = amax * math.sqrt(sq)
+    return [ai / norm for ai in a], bj / norm
+
+
 class QPStatus(enum.Enum):
     SOLVED = "solved"
     SKIPPED = "skipped"  # u_ref was feasible: no solve needed
@@ -136,14 +156,18 @@ class _DAQPBackend:
         self.n = n
         self._H = 2.0 * np.eye(n)
         self.eps = eps
+        self.dual_tol = min(eps, 1e-12)  # DAQP's default 1e-12 unless eps is smaller
 
     def solve(self, u_ref, C, lo, lb, ub) -> tuple[np.ndarray, QPStatus]:
         m = len(lo)
         bupper = np.concatenate([ub, np.full(m, 1e30)])
         blower = np.concatenate([lb, lo])
         sense = np.zeros(self.n + m, dtype=np.int32)
+        # DAQP's own default primal tolerance (1e-6) reported rows violated by up to
+        # 1e-6, and instances infeasible by 2e-7, as SOLVED; the rows come normalised.
         x, _, flag, _ = self._daqp.solve(
-            self._H, -2.0 * u_ref, np.ascontiguousarray(C), bupper, blower, sense
+            self._H, -2.0 * u_ref, np.ascontiguousarray(C), bupper, blower, sense,
+            primal_tol=self.eps, dual_tol=self.dual_tol,
         )
         if flag >= 1:
             return np.asarray(x, float), QPStatus.SOLVED
@@ -208,7 +232,9 @@ class SafetyFilter:
         point, here the previous solution when it is still feasible), is dropped.
         """
         norm = np.sqrt(np.einsum("mi,mi->m", A, A))
-        tiny = norm < 1e-12
+        # The rows come scaled to unit normals (_unit_row): only a = 0 rows (or rows
+        # whose squares underflow) have a zero norm here.
+        tiny = ~(norm > 0.0)
         if np.any(tiny & (b > 0)):
             return A[:0], b[:0], True
         keep = ~tiny
@@ -269,8 +295,8 @@ class SafetyFilter:
 
         Each row :math:`a_j w \ge b_j` is a half-line: :math:`w \ge b_j / a_j` for
         :math:`a_j > 0`, :math:`w \le b_j / a_j` for :math:`a_j < 0`; a row with
-        :math:`a_j = 0` (``|a_j| < 1e-12``, as :meth:`reduce`) holds for every ``w`` when
-        :math:`b_j \le 0` and for none otherwise.  With the bounds, the feasible set
+        :math:`a_j = 0` holds for every ``w`` when :math:`b_j \le 0` and for none
+        otherwise.  With the bounds, the feasible set
         is the interval
 
         .. math:: [lo, hi] = [\max(w_{min}, \max_{a_j>0} b_j/a_j),\;
@@ -280,7 +306,8 @@ class SafetyFilter:
         box, as the general path does), and the minimiser of :math:`(w - w_{ref})^2`
         over it is :math:`\mathrm{clip}(w_{ref}, lo, hi)`.  This is the exact solution;
         it differs from a ProxQP answer only by the solver's tolerance.  ``u_ref``
-        that already satisfies every row within ``FEAS_TOL`` is returned unchanged
+        that already satisfies every row within ``FEAS_TOL``
+        (``b_j - a_j w <= FEAS_TOL |a_j|``, the normalised row) is returned unchanged
         (SKIPPED), as in the general path.
         """
         return self._interval_lists(u_ref, float(u_ref[0]), A[:, 0].tolist(), b.tolist())
@@ -289,13 +316,15 @@ class SafetyFilter:
         """:meth:`_solve_interval` on Python floats (``u_ref``: the array to return, or None)."""
         w_min, w_max = self._lo_list[0], self._hi_list[0]
         in_box = w_min <= w <= w_max
-        if in_box and all(bj - aj * w <= FEAS_TOL for aj, bj in zip(a_list, b_list, strict=True)):
+        # Tolerances relative to |a_j| and bounds b_j / a_j: a row's scale does not matter.
+        if in_box and all(bj - aj * w <= FEAS_TOL * abs(aj)
+                          for aj, bj in zip(a_list, b_list, strict=True)):
             return self._interval_outcome(_kernels.SKIPPED, w, 0, u_ref)
         lo, hi = w_min, w_max
         for aj, bj in zip(a_list, b_list, strict=True):
-            if aj >= 1e-12:
+            if aj > 0.0:
                 lo = max(lo, bj / aj)
-            elif aj <= -1e-12:
+            elif aj < 0.0:
                 hi = min(hi, bj / aj)
             elif bj > 0:
                 lo = math.inf  # 0 * w >= b > 0: no w
@@ -337,14 +366,18 @@ class SafetyFilter:
 
     def solve_undecided(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
         """:meth:`solve` for a QP whose exact forms were already tried and did not decide
-        (``closed_form=True``, rows without the never-active ``a = 0, b <= 0`` ones): the
-        compiled edges (:func:`planning.kernels.qp_exact`) hand such QPs here, and
-        :meth:`solve` would go on exactly so (reduction, then the backend)."""
-        if not self.closed_form:
-            raise ValueError("solve_undecided needs closed_form=True (else call solve)")
+        (rows scaled to unit normals, without the never-active ``a = 0, b <= 0`` ones):
+        the compiled edges (:func:`planning.kernels.qp_exact`) hand such QPs here, and
+        :meth:`solve` would go on exactly so (``closed_form=True``: the reduction, then
+        the backend; ``False``: from the skip test on, rows not scaled again)."""
         self.stats.calls += 1
-        return self._solve_arrays(np.asarray(u_ref, float), np.asarray(A, float).reshape(
-            len(b), self.n), np.asarray(b, float), True, None)
+        u_ref = np.asarray(u_ref, float)
+        A = np.asarray(A, float).reshape(len(b), self.n)
+        b = np.asarray(b, float)
+        if not self.closed_form:
+            return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, None, None,
+                               unit=True)
+        return self._solve_arrays(u_ref, A, b, True, None)
 
     def interval_result(self, code: int, w: float, n_rows: int) -> FilterResult:
         """The result (and statistics) of a compiled one-input :meth:`solve`
@@ -354,35 +387,38 @@ class SafetyFilter:
         self.stats.calls += 1
         return self._interval_outcome(code, w, n_rows)
 
-    def _solve(self, u, A, b, u_arr, A_arr, b_arr) -> FilterResult:
+    def _solve(self, u, A, b, u_arr, A_arr, b_arr, unit: bool = False) -> FilterResult:
         """The skip test and the one-row projection with Python floats, then the solver.
 
         At a few rows and inputs a numpy call costs more than the arithmetic, so the two
         exact shortcuts that answer most calls (``u_ref`` feasible; the projection onto
         the most violated row feasible) run on lists; the rest (reduction, solver) on
-        arrays.  Sums run in index order.
+        arrays.  Sums run in index order.  ``unit``: the rows are already unit normals.
         """
         st = self.stats
         lo, hi = self._lo_list, self._hi_list
         in_box = all(l <= x <= h for l, x, h in zip(lo, u, hi, strict=True))
         # A zero row with b <= 0 holds for every u and is never active: left out (the
         # array path below drops it too), e.g. the exactly inactive arm-barrier rows.
+        # The others are scaled to unit normals (_unit_row): every tolerance below is
+        # then independent of a row's scale.
+        scale = (lambda a, bj: (a, bj)) if unit else _unit_row
         if self.n == 2:
             u0, u1 = u
-            rows = [(a, bj) for a, bj in zip(A, b, strict=True)
+            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
                     if bj > 0.0 or a[0] != 0.0 or a[1] != 0.0]
             viol = [bj - (a[0] * u0 + a[1] * u1) for a, bj in rows]
         else:
-            rows = [(a, bj) for a, bj in zip(A, b, strict=True) if bj > 0.0 or any(a)]
+            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
+                    if bj > 0.0 or any(a)]
             viol = []
             for a, bj in rows:
                 s = 0.0
                 for ai, ui in zip(a, u, strict=True):
                     s += ai * ui
                 viol.append(bj - s)
-        if len(rows) < len(b):
-            A, b = [r[0] for r in rows], [r[1] for r in rows]
-            u_arr = A_arr = b_arr = None
+        A, b = [r[0] for r in rows], [r[1] for r in rows]
+        A_arr = b_arr = None
         if any(v != v for v in viol):  # NaN rows: the array path decides, as before
             return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, None)
         if in_box and (not viol or max(viol) <= FEAS_TOL):
@@ -435,9 +471,9 @@ class SafetyFilter:
         return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, p)
 
     def _as_arrays(self, u, A, b, u_arr, A_arr, b_arr):
-        if u_arr is None:
-            return (np.array(u, float), np.array(A, float).reshape(len(b), self.n),
-                    np.array(b, float))
+        if A_arr is None:
+            return (u_arr if u_arr is not None else np.array(u, float),
+                    np.array(A, float).reshape(len(b), self.n), np.array(b, float))
         return u_arr, A_arr, b_arr
 
     def _kkt_2d(self, u, A, b):

@@ -536,3 +536,70 @@ def test_planner_instances_proxsuite_agrees_with_daqp(recorded, name):
             up, sp = prox.solve(u_ref, An, bn, lb, ub)
             if sp is QPStatus.SOLVED:
                 assert np.max(np.abs(up - ud)) <= AGREE, f"{name} call {i}"
+
+
+# --------------------------------------------------------------------------- tolerances
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_daqp_tolerance_is_passed(closed_form):
+    """Regression: DAQP ran at its default primal tolerance 1e-6 (the filter's ``eps`` was
+    stored, never passed).  (a) ``u0 + u1 >= 1`` and ``u0 + u1 <= 1 - 2e-7`` are
+    infeasible by 2e-7 (1.4e-7 on the unit normals): it said SOLVED at (0.5, 0.5);
+    (b) ``u0 >= 5e-7`` from ``u_ref = 0``: it returned ``u_ref``, violating the row."""
+    s = math.sqrt(0.5)
+    A = np.array([[s, s], [-s, -s]])
+    b = np.array([s, -s * (1.0 - 2e-7)])
+    f = SafetyFilter(-np.ones(2), np.ones(2), backend="daqp", closed_form=closed_form)
+    assert f.solve(np.zeros(2), A, b).status is QPStatus.INFEASIBLE
+    u, st = _DAQPBackend(2, 1e-9, 50).solve(np.zeros(2), A, b, -np.ones(2), np.ones(2))
+    assert st is QPStatus.INFEASIBLE
+    res = SafetyFilter(-np.ones(2), np.ones(2), backend="daqp").solve(
+        np.zeros(2), np.array([[1.0, 0.0]]), np.array([5e-7]))
+    assert res.status is QPStatus.SOLVED and res.u[0] >= 5e-7 - 1e-15
+
+
+def _scaled_cases():
+    """(u_min, u_max, u_ref, A, b, row): instances whose row ``row`` has a normal of
+    norm ~0.05 (as arm rows do), violated at ``u_ref``."""
+    rng = np.random.default_rng(11)
+    out = []
+    for n in (1, 2, 3, 7):
+        for _ in range(6):
+            u_ref, A, b, lb, ub = random_instance(rng, n, 4)
+            u_ref = np.clip(u_ref, lb, ub)
+            A[0] *= 0.05 / np.linalg.norm(A[0])
+            b[0] = A[0] @ u_ref + 0.01 * np.linalg.norm(A[0]) * rng.uniform(0.5, 2.0)
+            out.append((lb, ub, u_ref, A, b))
+    return out
+
+
+@pytest.mark.parametrize("backend", ["proxsuite", "daqp"])
+@pytest.mark.parametrize("closed_form", [True, False])
+@pytest.mark.parametrize("scale", [1e-11, 1e6])
+def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
+    """Regression: ``FEAS_TOL`` and the 1e-12 zero-row cut-off were absolute on
+    un-normalised rows.  A row scaled by 1e-11 (norm 5e-13) was taken for a zero row, or
+    skipped as satisfied while violated by O(1e-2) once normalised; scaled by 1e6 its
+    tolerance shrank.  The filter and the compiled exact forms now decide on unit
+    normals (or ``b / a`` in 1-D): the same status and answer (to round-off)."""
+    from tests.test_steer_kernel import _qp_kernel
+
+    for i, (lb, ub, u_ref, A, b) in enumerate(_scaled_cases()):
+        ref = SafetyFilter(lb, ub, backend=backend, closed_form=closed_form).solve(
+            u_ref.copy(), A.copy(), b.copy())
+        A2, b2 = A.copy(), b.copy()
+        A2[0] *= scale
+        b2[0] *= scale
+        got = SafetyFilter(lb, ub, backend=backend, closed_form=closed_form).solve(
+            u_ref.copy(), A2, b2)
+        assert got.status is ref.status, (i, got.status, ref.status)
+        assert ref.status is not QPStatus.SKIPPED, i  # the row is violated at u_ref
+        np.testing.assert_allclose(got.u, ref.u, rtol=0, atol=1e-9, err_msg=str(i))
+        if ref.status is QPStatus.SOLVED:
+            r = kkt_residual(got.u, u_ref, A, b, lb, ub)
+            assert r["primal"] <= 1e-9, (i, r)
+        code, out, _, _ = _qp_kernel(u_ref, A, b, lb, ub, closed_form)
+        code2, out2, _, _ = _qp_kernel(u_ref, A2, b2, lb, ub, closed_form)
+        assert code == code2, i
+        np.testing.assert_allclose(out2, out, rtol=0, atol=1e-12, err_msg=str(i))
