@@ -110,6 +110,13 @@ class Tree:
             self.leaves.append(v)
         return v
 
+    def kill(self, v: int) -> None:
+        """Vertex ``v`` turned out a dead end (an edge from it was infeasible at its first
+        sub-step): no longer sampled."""
+        self.live.remove(v)
+        if v in self.leaves:
+            self.leaves.remove(v)
+
     def fewest_children_live(self) -> list[int]:
         """The live vertices with the fewest children, ascending."""
         least = min(self.children[v] for v in self.live)
@@ -324,6 +331,8 @@ class SteeringCBFRRT:
                 X, T, reached, status = self.reference_steer(xv, tv, steer, goal, stats)
             if len(X) < 2:
                 stats.empty_edges += 1
+                if status is QPStatus.INFEASIBLE and len(tree.live) > 1:
+                    tree.kill(v)  # as a cut edge's end: no steering parameter helps
                 continue
             if not status.ok:
                 stats.edges_truncated += 1
