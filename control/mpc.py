@@ -130,8 +130,11 @@ filter (:class:`planning.safety_filter.SafetyFilter` with
 :class:`planning.barriers.DiscBarrier` at ``(p0, t0)``, each disc at its predicted
 position moving at its predicted first-step velocity, gain ``fallback_k``, plus a
 :class:`~planning.barriers.BoxBarrier` for the state bounds when given) filters
-``uref_0``: ``fallback_used = "safety_filter"``.  If that is infeasible (or does not
-converge) too, the robot brakes, ``u = 0``: ``fallback_used = "brake"``.  The fallback's
+``uref_0``: ``fallback_used = "safety_filter"``.  If that is infeasible too (a robot
+already inside another's disc cannot recover within a step at bounded speed), the input
+that violates its rows least is used: ``fallback_used = "recover"``; braking would
+hold two such robots against each other for ever.  Only if DAQP fails on that as well
+does the robot brake, ``u = 0``: ``fallback_used = "brake"``.  The fallback's
 ``U`` holds ``u0`` over the horizon and ``X_pred`` is its roll-out; the next call starts
 cold (reference linearisation).  The fallback has only the continuous-time guarantee of
 the filter (``h' + k h >= 0`` at ``t0``), not the discrete one above.
@@ -180,7 +183,8 @@ class MPCStatus(enum.StrEnum):
     NOT_CONVERGED = "not_converged"
 
 
-FALLBACKS = ("none", "safety_filter", "brake")
+FALLBACKS = ("none", "safety_filter", "recover", "brake")
+RECOVER_WEIGHT = 1e6  # slack weight of the least-violation fallback (CBFMPC._least_violation)
 
 
 @dataclass
@@ -192,7 +196,7 @@ class MPCResult:
     solve_time_s: float  # wall time of the step: compiled rows, solver, fallback (batched:
     # this robot's share of the compiled call); the disc predictions are not included
     n_constraints: int  # general rows handed to the QP (CBF + state bounds), box excluded
-    fallback_used: str  # "none" | "safety_filter" | "brake"
+    fallback_used: str  # "none" | "safety_filter" | "recover" | "brake"
     solver: str = ""  # "unconstrained" (exact shortcut), "proxsuite", "daqp", "" (none)
     n_discs: int = 0  # discs given
     n_discs_used: int = 0  # discs whose rows were built (not excluded as far)
@@ -225,6 +229,7 @@ class MPCStats:
     infeasible: int = 0
     not_converged: int = 0
     fallback_safety_filter: int = 0
+    fallback_recover: int = 0  # no input kept every row: the least-violating one
     fallback_brake: int = 0
     discs_seen: int = 0
     discs_excluded: int = 0
@@ -471,6 +476,7 @@ class CBFMPC:
 
         self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
         self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
+        self._eps = eps
         self._checker = (
             _DAQPBackend(H, self._lb, self._ub, eps, max_iter) if backend != "daqp" else None
         )
@@ -777,8 +783,39 @@ class CBFMPC:
         if res.status.ok:
             self.stats.fallback_safety_filter += 1
             return np.asarray(res.u, float).copy(), "safety_filter"
+        u = self._least_violation(uref0, A, b)
+        if u is not None:
+            self.stats.fallback_recover += 1
+            return u, "recover"
         self.stats.fallback_brake += 1
         return np.zeros(2), "brake"
+
+    def _least_violation(self, uref0, A, b):
+        """The admissible input that violates the filter's (unit-normal) rows least, in
+        the least-squares sense, nearest ``uref0`` among those: ``min |u - uref0|^2 +
+        RECOVER_WEIGHT |s|^2`` s.t. ``a_j u + s_j >= b_j``, ``s >= 0``, ``|u_i| <= u_max``.
+
+        When no input keeps every row (a robot already inside another's disc, whose
+        barrier cannot recover within one step at bounded speed) braking would hold it
+        there for ever; this moves it out as fast as the bounds allow.  ``None`` when
+        DAQP does not solve it."""
+        import daqp
+
+        norm = np.sqrt(np.einsum("mi,mi->m", A, A))
+        keep = norm > 0.0
+        An, bn = A[keep] / norm[keep, None], b[keep] / norm[keep]
+        m = len(bn)
+        H = np.diag(np.concatenate([np.full(2, 2.0), np.full(m, 2.0 * RECOVER_WEIGHT)]))
+        f = np.concatenate([-2.0 * np.asarray(uref0, float), np.zeros(m)])
+        C = np.hstack([An, np.eye(m)])
+        upper = np.concatenate([self.u_max, np.full(m, 1e30), np.full(m, 1e30)])
+        lower = np.concatenate([-self.u_max, np.zeros(m), bn])
+        x, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(C), upper, lower,
+                                   np.zeros(2 + 2 * m, dtype=np.int32),
+                                   primal_tol=self._eps, dual_tol=self._eps)
+        if flag < 1:
+            return None
+        return np.asarray(x[:2], float).copy()
 
 
 # ---------------------------------------------------------------------- other robots

@@ -28,7 +28,8 @@ Trackers (``sim.tracker``):
   by the near-identity map (``control.lookahead``); then the chassis-centre safety filter
   (circles and the other robots' chassis at constant measured velocity, radii
   ``+ sim.safety_margin``) is the last line of defence.  MPC infeasible / not-converged
-  steps and its fallbacks (``control.mpc``: safety filter, else brake) are counted, every
+  steps and its fallbacks (``control.mpc``: safety filter, else the least-violating input,
+  else brake) are counted, every
   solve is timed.  With constant-velocity prediction every robot's MPC step and chassis
   filter of a control period run through :class:`control.mpc_tracking.BatchedMPCStep`
   (bit for bit the per-robot calls, which ``BATCHED = False`` restores).
@@ -227,6 +228,9 @@ class _RobotDiscs:
         return DiscUnion(parts)
 
 
+NEAR_M = 1.0  # [m] chassis gap within which another robot can be what holds a robot
+
+
 class _Replanner:
     """Bounded waiting (``sim.replan_after_s``, ``sim.stall_distance``, ``sim.max_replans``).
 
@@ -234,11 +238,11 @@ class _Replanner:
     another robot that is held itself, would wait for ever on a reference that has become
     unsafe.  A robot still on its way is *stalled* when it is within ``stall_distance`` of
     where it was ``replan_after_s`` ago.  A stalled robot is planned again from where it
-    stands, at the current time (:func:`experiments.mobile.replan`), when what is nearest
-    to it is a circle, a robot that will not move on (at its goal, or without a plan), or a
-    stalled robot of higher priority (of two robots holding each other the lower-priority
-    one gives way).  One waiting for a robot that is moving past keeps waiting.  Robots
-    that never stall run exactly as without it.
+    stands, at the current time (:func:`experiments.mobile.replan`), unless a robot on its
+    way within ``NEAR_M`` of it is still moving (it is waiting for that one to pass) or is
+    stalled too and goes first (robots holding each other take turns, the lower-priority
+    one first).  Robots at their goal or without a plan never move on, so they are no
+    reason to wait.  Robots that never stall run exactly as without it.
     """
 
     def __init__(self, scn, plans, seed: int, dt_ctrl: float):
@@ -248,9 +252,13 @@ class _Replanner:
         self.left = [scn.sim.max_replans] * len(plans)
         self.past = [collections.deque() for _ in plans]  # positions over the last window
         self.radii = [p.spec.radius for p in plans]
+        # Another robot as a disc for a replan: its radius plus the separation the tracker
+        # keeps from it (CBF-MPC: both look-ahead offsets and the robot margin).
+        sim = scn.sim
+        extra = (2 * sim.lookahead + sim.mpc.robot_margin if sim.tracker == "mpc"
+                 else sim.safety_margin)
+        self.disc_r = [r + extra for r in self.radii]
         self.rank = [p.priority for p in plans]
-        self.circles = [(c.center[0], c.center[1], c.velocity[0], c.velocity[1], c.radius)
-                        for c in scn.circles()]
         self.events: list[dict] = []
         self.followed = [[p.result.path_x[:, :2]] if p.result.success else [] for p in plans]
         self.enabled = scn.sim.max_replans > 0
@@ -262,22 +270,22 @@ class _Replanner:
         x0, y0 = past[0]
         return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
 
-    def _nearest(self, i: int, t: float, pl):
-        """``("circle", k)`` or ``("robot", j)``: what is closest to robot ``i``'s chassis."""
+    def _gives_way_to(self, i: int, pl, waiting) -> bool:
+        """Whether stalled robot ``i`` should keep waiting: a robot near it is moving (it
+        is passing), or a stalled one near it goes first (of robots holding each other,
+        the one that replanned fewer times, then the lower-priority one, replans; so they
+        take turns)."""
         x, y, r = pl[i][0], pl[i][1], self.radii[i]
-        best, what = math.inf, None
-        for k, (cx, cy, vx, vy, rc) in enumerate(self.circles):
-            d = math.hypot(x - cx - vx * t, y - cy - vy * t) - rc - r
-            if d < best:
-                best, what = d, ("circle", k)
-        for j in range(len(pl)):
-            if j != i:
-                d = math.hypot(x - pl[j][0], y - pl[j][1]) - self.radii[j] - r
-                if d < best:
-                    best, what = d, ("robot", j)
-        return what
+        first = (-self.left[i], -self.rank[i])
+        for j in waiting:
+            if j == i or math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] > NEAR_M:
+                continue
+            if not self._is_stalled(j, pl) or (self.left[j] > 0
+                                               and (-self.left[j], -self.rank[j]) < first):
+                return True
+        return False
 
-    def due(self, t: float, pl, waiting) -> list[int]:
+    def due(self, pl, waiting) -> list[int]:
         """Robots to plan again now (called once per control period with the poses ``pl``)."""
         for i, past in enumerate(self.past):
             past.append((pl[i][0], pl[i][1]))
@@ -285,17 +293,10 @@ class _Replanner:
                 past.popleft()
         out = []
         for i in waiting:
-            if self.left[i] <= 0 or not self._is_stalled(i, pl):
-                continue
-            what = self._nearest(i, t, pl)
-            if what is not None and what[0] == "robot":
-                j = what[1]
-                if j in waiting and not self._is_stalled(j, pl):
-                    continue  # j is moving past: wait for it
-                if j in waiting and self.rank[j] > self.rank[i] and self.left[j] > 0:
-                    continue  # j, of lower priority, gives way
-            out.append(i)
-            self.past[i].clear()  # the new plan gets a whole window to move
+            if self.left[i] > 0 and self._is_stalled(i, pl) and not self._gives_way_to(
+                    i, pl, waiting):
+                out.append(i)
+                self.past[i].clear()  # the new plan gets a whole window to move
         return out
 
     def replan(self, i: int, t: float, pl, plans):
@@ -307,7 +308,7 @@ class _Replanner:
         o = [j for j in range(len(plans)) if j != i]
         attempt = self.scn.sim.max_replans - self.left[i]
         self.left[i] -= 1
-        res = replan(self.scn, p, x0, t, [pl[j][:2] for j in o], [self.radii[j] for j in o],
+        res = replan(self.scn, p, x0, t, [pl[j][:2] for j in o], [self.disc_r[j] for j in o],
                      self.seed, attempt)
         self.events.append({"robot": p.spec.name, "t_s": float(t), "success": bool(res.success),
                             "plan_time_s": res.stats.plan_time_s, "tree_nodes": len(res.tree),
@@ -360,6 +361,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
         infeasible = np.zeros(R, int)
         not_conv = np.zeros(R, int)
         fb_filter = np.zeros(R, int)
+        fb_recover = np.zeros(R, int)
         fb_brake = np.zeros(R, int)
         rdiscs = _RobotDiscs(scn, plans)
         # Predicted discs as arrays, filled for every robot by one compiled call per step
@@ -478,6 +480,8 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                         not_conv[i] += 1
                     if res.fallback_used == "safety_filter":
                         fb_filter[i] += 1
+                    elif res.fallback_used == "recover":
+                        fb_recover[i] += 1
                     elif res.fallback_used == "brake":
                         fb_brake[i] += 1
                     if batch is None:
@@ -512,7 +516,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
                     if i in waiting:
                         waiting.remove(i)
             if replanner.enabled:
-                for i in replanner.due(scene.data.time, pl, waiting):
+                for i in replanner.due(pl, waiting):
                     newp = replanner.replan(i, scene.data.time, pl, plans)
                     if newp is None:
                         continue
@@ -615,6 +619,7 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             e["mpc"] = {"solve_time_ms": _stats_ms(solve_s[:n, i]),
                         "infeasible": int(infeasible[i]), "not_converged": int(not_conv[i]),
                         "fallback_safety_filter": int(fb_filter[i]),
+                        "fallback_recover": int(fb_recover[i]),
                         "fallback_brake": int(fb_brake[i]),
                         "stats": ctrls[i][0].mpc.stats.as_dict() if ctrls[i][0] else None}
         per_robot.append(e)
@@ -625,8 +630,9 @@ def execute_mobile(scn, plans, od, opts, log) -> dict:
             "robot_prediction": scn.sim.mpc.robot_prediction,
             "solve_time_ms": _stats_ms(solve_s[:n]),
             "infeasible": int(infeasible.sum()), "not_converged": int(not_conv.sum()),
-            "fallback_safety_filter": int(fb_filter.sum()), "fallback_brake": int(fb_brake.sum()),
-            "fallbacks": int(fb_filter.sum() + fb_brake.sum()),
+            "fallback_safety_filter": int(fb_filter.sum()),
+            "fallback_recover": int(fb_recover.sum()), "fallback_brake": int(fb_brake.sum()),
+            "fallbacks": int(fb_filter.sum() + fb_recover.sum() + fb_brake.sum()),
         }
     mpc_msg = ""
     if use_mpc and summary["mpc"]["solve_time_ms"]:

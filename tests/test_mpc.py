@@ -181,17 +181,22 @@ def test_infeasible_start_inside_margin_falls_back_to_safety_filter():
     assert res2.linearised_about == "reference"
 
 
-def test_infeasible_filter_too_brakes():
+def test_infeasible_filter_too_recovers_at_full_speed():
+    """Inside the disc, with k so large that no bounded input keeps the filter's row, the
+    fallback takes the input that violates it least: straight out at the bound (braking
+    would hold the robot inside)."""
     dt = 0.05
     mpc = CBFMPC(dt=dt, u_max=0.1, gamma=0.5, fallback_k=10.0)
     discs = ConstantVelocityDiscs([[0.0, 0.0]], [[0.0, 0.0]], [1.0])
     p0 = np.array([0.95, 0.0])
     res = mpc.solve(p0, 0.0, *line_reference(p0, [-0.1, 0.0], 0.0, dt), discs)
     assert res.status is MPCStatus.INFEASIBLE
-    assert res.fallback_used == "brake"
-    np.testing.assert_array_equal(res.u0, [0.0, 0.0])
-    np.testing.assert_array_equal(res.X_pred, np.tile(p0, (N + 1, 1)))
-    assert mpc.stats.fallback_brake == 1
+    assert res.fallback_used == "recover"
+    np.testing.assert_allclose(res.u0, [0.1, 0.0], atol=1e-9)
+    assert mpc.stats.fallback_recover == 1 and mpc.stats.fallback_brake == 0
+    # h grows along the roll-out (braking would keep it at h0 < 0)
+    h = [h_values(x, discs, 0.0)[0] for x in res.X_pred]
+    assert h[0] < 0 and all(b > a for a, b in zip(h, h[1:], strict=False))
 
 
 @pytest.mark.parametrize("backend", ["proxsuite", "daqp"])
@@ -207,7 +212,7 @@ def test_infeasible_found_by_solver_not_only_by_box_test(backend):
     p0 = np.zeros(2)
     res = mpc.solve(p0, 0.0, *line_reference(p0, [0.0, 0.0], 0.0, dt), discs)
     assert res.status is MPCStatus.INFEASIBLE
-    assert res.fallback_used in ("safety_filter", "brake")
+    assert res.fallback_used in ("safety_filter", "recover")
     assert mpc.stats.qp_solves == 1
 
 
