@@ -106,7 +106,8 @@ def summary(name, times, cpu, mpcs, extra):
         f"  unconstrained shortcut {tot['shortcut']}, QP solves {tot['qp_solves']}, "
         f"DAQP rescues {tot['daqp_rescues']}, infeasible {tot['infeasible']}, "
         f"not converged {tot['not_converged']}, fallback filter "
-        f"{tot['fallback_safety_filter']}, brake {tot['fallback_brake']}"
+        f"{tot['fallback_safety_filter']}, recover {tot['fallback_recover']}, "
+        f"brake {tot['fallback_brake']}"
     )
     print(f"  discs seen {tot['discs_seen']}, excluded as far {tot['discs_excluded']}")
     for line in extra:
