@@ -170,7 +170,7 @@ import numpy as np
 from control import mpc_kernel as _k
 from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
-from planning.safety_filter import SafetyFilter
+from planning.safety_filter import SafetyFilter, polish  # noqa: F401  (polish: the reference)
 
 _INF_PROX = 1e20
 _INF_DAQP = 1e30
@@ -322,46 +322,6 @@ class _DAQPBackend:
 
 
 _BACKENDS = {"proxsuite": _ProxBackend, "daqp": _DAQPBackend}
-
-
-def polish(H, g, C, lo, up, lb, ub, x, tol):
-    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test
-    (numpy reference of :func:`control.mpc_kernel.polish_active_set`).
-
-    QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
-    ``tol`` of a bound at ``x`` are taken as equalities; the KKT system
-    ``[H A'; A 0] [z; y] = [-g; b]`` is solved; the answer is returned when every row
-    holds to ``tol`` and every multiplier (``y`` signed by the bound it sits on) is
-    ``>= -tol`` (then it is the QP's unique minimiser, ``H`` being positive definite).
-    """
-    n = len(g)
-    A = np.vstack([np.eye(n), C]) if len(C) else np.eye(n)
-    lower = np.concatenate([lb, lo])
-    upper = np.concatenate([ub, up])
-    r = A @ x
-    at_up = r >= upper - tol
-    at_lo = (r <= lower + tol) & ~at_up
-    act = at_up | at_lo
-    k = int(act.sum())
-    if k > n:
-        return None  # degenerate: more tight rows than inputs
-    Aa = A[act]
-    K = np.zeros((n + k, n + k))
-    K[:n, :n] = H
-    K[:n, n:] = Aa.T
-    K[n:, :n] = Aa
-    rhs = np.concatenate([-g, np.where(at_up, upper, lower)[act]])
-    try:
-        sol = np.linalg.solve(K, rhs)
-    except np.linalg.LinAlgError:
-        return None
-    z, y = sol[:n], sol[n:]
-    mu = np.where(at_up[act], y, -y)
-    rz = A @ z
-    if not (np.all(np.isfinite(z)) and np.all(rz <= upper + tol) and np.all(rz >= lower - tol)
-            and np.all(mu >= -tol)):
-        return None
-    return z
 
 
 class CBFMPC:

@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planning.kernels import disc_interval_1d
+from planning.kernels import disc_interval_1d, polish_active_set
 
 INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
 
@@ -275,88 +275,6 @@ def sample_reference(tk, xk, dxk, tau, dt, pts, uref):
     for k in range(uref.shape[0]):
         uref[k, 0] = (pts[k + 1, 0] - pts[k, 0]) / dt
         uref[k, 1] = (pts[k + 1, 1] - pts[k, 1]) / dt
-
-
-@njit(cache=True)
-def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
-    """Compiled :func:`control.mpc.polish` (the numpy reference): writes the exact
-    minimiser on the active set of ``x`` into ``z`` and returns True, or returns False
-    when it fails the KKT test. Gaussian elimination with partial pivoting, in index
-    order, so the answer depends only on the inputs."""
-    n, m = g.shape[0], C.shape[0]
-    nr = n + m
-    rows = np.empty(nr, np.int64)
-    upper_side = np.empty(nr, np.bool_)
-    k = 0
-    for i in range(nr):
-        if i < n:
-            r, lower, upper = x[i], lb[i], ub[i]
-        else:
-            r = 0.0
-            for j in range(n):
-                r += C[i - n, j] * x[j]
-            lower, upper = lo[i - n], up[i - n]
-        if r >= upper - tol or r <= lower + tol:
-            if k == n:
-                return False  # more tight rows than inputs: degenerate
-            rows[k] = i
-            upper_side[k] = r >= upper - tol
-            k += 1
-    d = n + k
-    K = np.zeros((d, d + 1))
-    for i in range(n):
-        for j in range(n):
-            K[i, j] = H[i, j]
-        K[i, d] = -g[i]
-    for a in range(k):
-        i = rows[a]
-        for j in range(n):
-            v = (1.0 if j == i else 0.0) if i < n else C[i - n, j]
-            K[n + a, j] = v
-            K[j, n + a] = v
-        if i < n:
-            K[n + a, d] = ub[i] if upper_side[a] else lb[i]
-        else:
-            K[n + a, d] = up[i - n] if upper_side[a] else lo[i - n]
-    for c in range(d):  # elimination with partial pivoting
-        p = c
-        for r in range(c + 1, d):
-            if abs(K[r, c]) > abs(K[p, c]):
-                p = r
-        if K[p, c] == 0.0:
-            return False
-        if p != c:
-            for j in range(d + 1):
-                K[c, j], K[p, j] = K[p, j], K[c, j]
-        for r in range(c + 1, d):
-            f = K[r, c] / K[c, c]
-            if f != 0.0:
-                for j in range(c, d + 1):
-                    K[r, j] -= f * K[c, j]
-    sol = np.empty(d)
-    for c in range(d - 1, -1, -1):
-        acc = K[c, d]
-        for j in range(c + 1, d):
-            acc -= K[c, j] * sol[j]
-        sol[c] = acc / K[c, c]
-    for a in range(k):
-        mu = sol[n + a] if upper_side[a] else -sol[n + a]
-        if not mu >= -tol:
-            return False
-    for j in range(n):
-        if not math.isfinite(sol[j]):
-            return False
-        if sol[j] > ub[j] + tol or sol[j] < lb[j] - tol:
-            return False
-    for i in range(m):
-        r = 0.0
-        for j in range(n):
-            r += C[i, j] * sol[j]
-        if r > up[i] + tol or r < lo[i] - tol:
-            return False
-    for j in range(n):
-        z[j] = sol[j]
-    return True
 
 
 def warm_up() -> None:

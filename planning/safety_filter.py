@@ -24,6 +24,9 @@ call costs more than the arithmetic).  The planner's compiled edges
 (:mod:`planning.kernels`) repeat these exact forms and call :meth:`SafetyFilter.solve`
 only for the QPs they leave undecided.  The QP objects are built once per row count and
 reused (``update`` + ``solve``).
+Every solver answer is polished: the rows and bounds it holds tight are solved as
+equalities and the result kept when it passes the KKT test (:func:`polish`), so answers
+are exact and do not follow the last bits of ProxQP's iterates (heap alignment).
 Backends: ``proxsuite`` (default, dense ProxQP) and ``daqp`` (dual active set, used
 for cross-checks and to classify ProxQP runs that stop without converging:
 ProxQP 0.8 does not detect primal infeasibility of these small box-constrained
@@ -94,6 +97,7 @@ class FilterStats:
     infeasible: int = 0
     not_converged: int = 0
     closed_form: int = 0  # exact closed-form solutions returned without the solver
+    polish_rejected: int = 0  # no exact active-set answer passed the KKT test
     solve_time_s: float = 0.0
 
     def as_dict(self) -> dict:
@@ -207,6 +211,8 @@ class SafetyFilter:
         self.backend_name = backend
         self._backend = BACKENDS[backend](self.n, eps, max_iter)
         self._checker = _DAQPBackend(self.n, eps, max_iter) if backend != "daqp" else None
+        self._H = 2.0 * np.eye(self.n)
+        self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
         self.stats = FilterStats()
         self._last_u: np.ndarray | None = None
         self.closed_form = closed_form
@@ -669,6 +675,8 @@ class SafetyFilter:
             u2, status2 = self._checker.solve(u_ref, Ar, br, self.u_min, self.u_max)
             if status2 is not QPStatus.NOT_CONVERGED:
                 u, status = u2, status2
+        if status is QPStatus.SOLVED:
+            u = self._polished(u_ref, Ar, br, u)
         st.solve_time_s += time.perf_counter() - t0
         st.solves += 1
         self._last_u = u if status is QPStatus.SOLVED else None
@@ -677,3 +685,63 @@ class SafetyFilter:
         elif status is QPStatus.NOT_CONVERGED:
             st.not_converged += 1
         return FilterResult(u, status, len(br))
+
+    def _polished(self, u_ref, A, b, u):
+        """The solver's answer made exact and reproducible: the rows and bounds it holds
+        tight are solved as equalities (:func:`polish`, compiled), so the answer does not
+        depend on the last bits of the iterates (ProxQP's follow heap alignment).  If that
+        fails the KKT test, DAQP's answer polished the same way; else the solver's own
+        (counted, ``polish_rejected``)."""
+        g = -2.0 * u_ref
+        up = np.full(len(b), 1e20)
+        z = np.empty(self.n)
+        H = self._H
+        if _kernels.polish_active_set(H, g, A, b, up, self.u_min, self.u_max, u, self._polish_tol, z):
+            return z
+        if self._checker is not None:
+            u2, status2 = self._checker.solve(u_ref, A, b, self.u_min, self.u_max)
+            if status2 is QPStatus.SOLVED and _kernels.polish_active_set(
+                    H, g, A, b, up, self.u_min, self.u_max, u2, self._polish_tol, z):
+                return z
+        self.stats.polish_rejected += 1
+        return u
+
+
+def polish(H, g, C, lo, up, lb, ub, x, tol):
+    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test
+    (numpy reference of :func:`planning.kernels.polish_active_set`).
+
+    QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
+    ``tol`` of a bound at ``x`` are taken as equalities; the KKT system
+    ``[H A'; A 0] [z; y] = [-g; b]`` is solved; the answer is returned when every row
+    holds to ``tol`` and every multiplier (``y`` signed by the bound it sits on) is
+    ``>= -tol`` (then it is the QP's unique minimiser, ``H`` being positive definite).
+    """
+    n = len(g)
+    A = np.vstack([np.eye(n), C]) if len(C) else np.eye(n)
+    lower = np.concatenate([lb, lo])
+    upper = np.concatenate([ub, up])
+    r = A @ x
+    at_up = r >= upper - tol
+    at_lo = (r <= lower + tol) & ~at_up
+    act = at_up | at_lo
+    k = int(act.sum())
+    if k > n:
+        return None  # degenerate: more tight rows than inputs
+    Aa = A[act]
+    K = np.zeros((n + k, n + k))
+    K[:n, :n] = H
+    K[:n, n:] = Aa.T
+    K[n:, :n] = Aa
+    rhs = np.concatenate([-g, np.where(at_up, upper, lower)[act]])
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    z, y = sol[:n], sol[n:]
+    mu = np.where(at_up[act], y, -y)
+    rz = A @ z
+    if not (np.all(np.isfinite(z)) and np.all(rz <= upper + tol) and np.all(rz >= lower - tol)
+            and np.all(mu >= -tol)):
+        return None
+    return z

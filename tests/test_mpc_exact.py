@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.mpc import CBFMPC, MPCStatus, _DAQPBackend, _ProxBackend, polish
-from control.mpc_kernel import polish_active_set
+from control.mpc import CBFMPC, MPCStatus, _DAQPBackend, _ProxBackend
+from planning.kernels import polish_active_set
+from planning.safety_filter import polish
 
 N = 3
 n = 2 * N

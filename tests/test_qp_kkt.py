@@ -34,12 +34,12 @@ from planning.compiled_steer import _TOLS
 from planning.safety_filter import QPStatus, SafetyFilter
 
 PRIMAL_TOL = 1e-9  # unit-normal rows and bounds
-# ProxQP (eps_abs 1e-9) stops up to 1.0e-8 from the minimiser, with its active rows up to
-# 1.2e-8 slack (measured on the baxter-4dof instances, closed_form=False); the exact forms
-# and DAQP land on them to round-off.
-ACTIVE_TOL = 1e-7  # a constraint this close to equality may carry a multiplier
-STAT_TOL = 1e-7  # stationarity residual relative to 1 + |2 (u - u_ref)|
-AGREE_TOL = 1e-7  # distance to the least-distance solution
+# Solver answers are polished on their active set (SafetyFilter._polished): ProxQP alone
+# stopped up to 1.0e-8 from the minimiser with active rows 1.2e-8 slack (baxter-4dof,
+# closed_form=False); polished, every answer is exact to round-off.
+ACTIVE_TOL = 1e-9  # a constraint this close to equality may carry a multiplier
+STAT_TOL = 1e-9  # stationarity residual relative to 1 + |2 (u - u_ref)|
+AGREE_TOL = 1e-9  # distance to the least-distance solution
 PER_SCENARIO = 150
 
 
@@ -160,8 +160,9 @@ def test_recorded_answers_satisfy_kkt(recorded, name):
         for backend in ("proxsuite", "daqp"):
             for closed in (True, False):
                 what = f"{name} #{i} {backend} closed_form={closed}"
-                res = SafetyFilter(lb, ub, backend=backend, closed_form=closed).solve(
-                    u_ref.copy(), A.copy(), b.copy())
+                f = SafetyFilter(lb, ub, backend=backend, closed_form=closed)
+                res = f.solve(u_ref.copy(), A.copy(), b.copy())
+                assert f.stats.polish_rejected == 0, f"{what}: kept an unpolished answer"
                 if u_star is None:
                     assert res.status is QPStatus.INFEASIBLE, f"{what}: {res.status}"
                     counts["infeasible"] += 1

@@ -425,7 +425,9 @@ def test_stats_counters_add_up(instances):
         assert st.solves > 0 and st.solve_time_s > 0
         assert counts[QPStatus.SKIPPED] > 0 and counts[QPStatus.INFEASIBLE] >= 12
         assert set(st.as_dict()) == {"calls", "solves", "skipped", "infeasible",
-                                     "not_converged", "closed_form", "solve_time_s"}
+                                     "not_converged", "closed_form", "solve_time_s",
+                                     "polish_rejected"}
+        assert st.polish_rejected == 0  # every solver answer passed the exact KKT polish
 
 
 def test_bad_filter_arguments():
@@ -603,3 +605,31 @@ def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
         code2, out2, _, _ = _qp_kernel(u_ref, A2, b2, lb, ub, closed_form)
         assert code == code2, i
         np.testing.assert_allclose(out2, out, rtol=0, atol=1e-12, err_msg=str(i))
+
+
+def test_solver_answers_do_not_depend_on_the_last_bits_of_the_iterates():
+    """ProxQP's iterates end anywhere within its tolerance, and their last bits follow heap
+    alignment; the polished answer is the exact solve on the active set, so an iterate
+    moved by 1e-10 gives the same bits, and ProxQP and DAQP agree to round-off."""
+    rng = np.random.default_rng(3)
+    solved = 0
+    for u_ref, A, b, lb, ub in random_instances(seed=7, count=200):
+        plain = SafetyFilter(lb, ub).solve(u_ref, A, b)
+        shaken = SafetyFilter(lb, ub)
+        inner = shaken._backend.solve
+
+        def noisy(*args, _inner=inner):
+            x, status = _inner(*args)
+            return x + rng.uniform(-1e-10, 1e-10, x.shape), status
+
+        shaken._backend.solve = noisy
+        other = shaken.solve(u_ref, A, b)
+        daqp = SafetyFilter(lb, ub, backend="daqp").solve(u_ref, A, b)
+        if plain.status is QPStatus.SOLVED and plain.n_rows:
+            np.testing.assert_allclose(plain.u, daqp.u, rtol=0, atol=1e-9)
+            if shaken.stats.polish_rejected == 0:
+                solved += 1
+                assert np.array_equal(plain.u, other.u)
+    # Rejected: degenerate vertices (more tight rows than inputs, which these instances
+    # build on purpose), where the solver's own answer is kept and counted.
+    assert solved >= 100
