@@ -64,9 +64,8 @@ class BatchedMPCStep:
     two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`, then
     :func:`~control.mpc_kernel.command_batch`) around each robot's
     :meth:`~control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
-    the per-robot calls, bit for bit (``tests/test_multi_robot.py``; the closed loop's
-    switch is ``experiments.execute.BATCHED``), with one Python call per step instead of a
-    dozen per robot.  Only for constant-velocity robot prediction
+    the per-robot calls, bit for bit (the closed loop's ``batched=False`` runs those), with
+    one Python call per step instead of a dozen per robot.  Only for constant-velocity robot prediction
     (robots decide simultaneously); ``"horizon"`` prediction decides in priority order and
     takes the per-robot path.
 

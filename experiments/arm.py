@@ -16,15 +16,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.arm_scenario import ArmScenario, robot_model
+from experiments.arm_scenario import ArmScenario
 from experiments.errors import InputError, RunFailed
-from planning.arm_barriers import CapsuleSphereBarrier
+from planning.arm_barriers import BatchedCapsuleKinematics, CapsuleSphereBarrier
 from planning.barriers import BarrierStack, BoxBarrier
 from planning.dynamics import SingleIntegrator
 from planning.geometry import Sphere
 from planning.ik import IKResult, UnreachableTargetError, solve_ee_ik
 from planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
 from planning.safety_filter import SafetyFilter
+from sim.arm_model import robot_model
+from sim.arm_sim import build_arm_scene
 
 
 @dataclass
@@ -69,8 +71,6 @@ def planner_options(scn: ArmScenario) -> PlannerOptions:
 
 def ik_goal(scn: ArmScenario, spheres: list[Sphere]) -> IKResult:
     """Joint-space goal for ``scn.ee_goal`` (mink, from ``ik.seed`` or the start)."""
-    from sim.arm_sim import build_arm_scene
-
     arm = robot_model(scn.robot)
     scene = build_arm_scene(arm, spheres)
     seed = scn.full_q(scn.ik.seed if scn.ik.seed is not None else scn.start)
@@ -159,57 +159,9 @@ def plan_arm(scn: ArmScenario, seed: int) -> ArmPlan:
     )
 
 
-def bench(names, seeds: int = 20) -> list[dict]:
-    """Success rate and plan times over seeds ``0 .. seeds-1`` for each arm scenario.
-
-    Plan time is the planner's own ``plan_time_s`` (wall clock; the IK and the scene
-    build for an ``ee_goal`` are timed separately). Returns one dict per scenario.
-    """
-    import time
-
-    from experiments.scenario import load
-
-    out = []
-    for name in names:
-        scn = load(name)
-        times, cpu, iters, clear, ok, ik_s = [], [], [], [], [], []
-        for s in range(seeds):
-            c0, w0 = time.process_time(), time.perf_counter()
-            plan = plan_arm(scn, s)
-            cpu.append(time.process_time() - c0)
-            st = plan.result.stats
-            ik_s.append(time.perf_counter() - w0 - st.plan_time_s)
-            times.append(st.plan_time_s)
-            iters.append(st.iterations)
-            ok.append(plan.success)
-            if plan.success:
-                clear.append(plan.min_clearance)
-        out.append(dict(
-            scenario=name, seeds=seeds, success_rate=float(np.mean(ok)),
-            plan_s_median=float(np.median(times)), plan_s_max=float(np.max(times)),
-            cpu_s_median=float(np.median(cpu)), other_s_median=float(np.median(ik_s)),
-            iterations_median=float(np.median(iters)),
-            min_clearance=float(min(clear)) if clear else float("nan"),
-        ))
-    return out
-
-
-def main(argv=None) -> int:
-    """``python -m experiments.arm [scenario ...] [--seeds N]``: print success and times."""
-    import argparse
-
-    ap = argparse.ArgumentParser(description=main.__doc__)
-    ap.add_argument("scenarios", nargs="*", default=["two-link-arm", "baxter-4dof", "baxter-7dof"])
-    ap.add_argument("--seeds", type=int, default=20)
-    args = ap.parse_args(argv)
-    print(f"{'scenario':14s} {'succ':>5s} {'med plan s':>10s} {'max plan s':>10s} "
-          f"{'med cpu s':>9s} {'med IK+build s':>14s} {'med iters':>9s} {'min clear m':>11s}")
-    for r in bench(args.scenarios, args.seeds):
-        print(f"{r['scenario']:14s} {r['success_rate']:5.2f} {r['plan_s_median']:10.3f} "
-              f"{r['plan_s_max']:10.3f} {r['cpu_s_median']:9.3f} {r['other_s_median']:14.3f} "
-              f"{r['iterations_median']:9.0f} {r['min_clearance']:11.4f}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def path_segments(plan: ArmPlan, arm) -> np.ndarray:
+    """Capsule axis endpoints along the planned path: ``(K, L, 2, 3)`` (world)."""
+    if not len(plan.path_q):
+        return np.zeros((0, len(arm.capsules), 2, 3))
+    P, _ = BatchedCapsuleKinematics(arm.kinematics()).forward(plan.path_q, jacobians=False)
+    return np.asarray(P)

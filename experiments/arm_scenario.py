@@ -1,30 +1,22 @@
 """Arm scenario files (``type = "arm"``): CBF-RRT in joint space (paper §7-8).
 
-Same conventions as :mod:`experiments.scenario`: TOML validated with pydantic v2
-(unknown keys are errors, strict types, no inf/nan, frozen), every problem reported as
-one line naming the field. Angles in radians, lengths in metres, times in seconds.
-
-Frames of the obstacle spheres: ``frame = "world"`` (the arm model's world frame) or
-``"arm_base"`` (the arm's base frame: body ``left_arm_mount`` = the paper's ``{BL}``
-for Baxter, body ``base`` = the world for the planar arm). :meth:`ArmScenario.spheres`
-returns them in the world frame.
-
-Validation that needs the robot (joint names, limits, capsule clearance of the start
-and the joint-space goal, reach of an ``ee_goal``) loads the arm model once per robot
-(cached).
+Same conventions as :mod:`experiments.schema` (unknown keys are errors, strict types, no
+inf/nan, frozen). Angles in radians, lengths in metres, times in seconds. Obstacle
+spheres are given in ``frame = "world"`` or ``"arm_base"`` (the arm's base body,
+:data:`sim.arm_model.ARM_BASE_BODY`); :meth:`ArmScenario.spheres` returns them in the
+world frame. The schema checks the data; the checks against the robot model (joint
+names and limits, collisions, reach) are :func:`experiments.families.arm.validate`'s.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Annotated, Literal
 
 import numpy as np
-import pinocchio as pin
 from pydantic import Field, model_validator
 
-from experiments.scenario import (
+from experiments.schema import (
     Budget,
     Coord,
     Duration,
@@ -34,11 +26,11 @@ from experiments.scenario import (
     Mix,
     PhysicsSpec,
     ScenarioName,
+    StrictModel,
     Variance,
-    _Model,
 )
-from planning.arm_barriers import capsule_clearances
 from planning.geometry import Sphere
+from sim.arm_model import arm_base_pose, reach_bound, robot_model  # noqa: F401  (re-exported)
 
 Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(min_length=4, max_length=4)]
@@ -47,18 +39,14 @@ Radius = Annotated[float, Field(gt=0, le=1e3)]  # [m]
 JointSpeed = Annotated[float, Field(gt=0, le=1e2)]  # [rad/s]
 Threshold = Annotated[float, Field(gt=0, le=1e3)]  # [m]
 
-ARM_BASE_BODY = {"two-link-arm": "base", "baxter": "left_arm_mount"}
 
-
-
-
-class SphereSpec(_Model):
+class SphereSpec(StrictModel):
     center: Vec3
     radius: Radius
     frame: Literal["world", "arm_base"] = "world"
 
 
-class ArmPlannerSpec(_Model):
+class ArmPlannerSpec(StrictModel):
     """Steering CBF-RRT in joint space (see :class:`planning.rrt.PlannerOptions`)."""
 
     k: Gain = 2.0  # CBF gain: grad_h . u >= -k h (also the joint-limit barriers)
@@ -90,7 +78,7 @@ class ArmPlannerSpec(_Model):
         return self
 
 
-class IKSpec(_Model):
+class IKSpec(StrictModel):
     """Inverse kinematics for ``ee_goal`` (mink, see :mod:`planning.ik`)."""
 
     position_tolerance: Annotated[float, Field(gt=0, le=1.0)] = 1e-3  # [m]
@@ -105,46 +93,7 @@ class ArmSimSpec(PhysicsSpec):
     """MuJoCo execution (closed loop with the position actuators)."""
 
 
-@functools.lru_cache(maxsize=4)
-def robot_model(name: str):
-    """The arm model (cached; the objects are read-only to callers)."""
-    from sim.arm_model import load_arm
-
-    return load_arm(name)
-
-
-@functools.lru_cache(maxsize=4)
-def _kinematics(name: str):
-    return robot_model(name).kinematics()
-
-
-def arm_base_pose(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """World rotation ``(3, 3)`` and position ``(3,)`` of the arm base frame."""
-    arm = robot_model(name)
-    model = arm.pin_model
-    data = model.createData()
-    pin.forwardKinematics(model, data, pin.neutral(model))
-    pin.updateFramePlacements(model, data)
-    fid = model.getFrameId(ARM_BASE_BODY[name], pin.FrameType.BODY)
-    M = data.oMf[fid]
-    return np.array(M.rotation), np.array(M.translation)
-
-
-def reach_bound(name: str) -> tuple[np.ndarray, float]:
-    """The first joint's origin (the shoulder, fixed in the world) and an upper bound of
-    ``|ee - shoulder|``: the sum of distances between successive joint origins and
-    from the last joint to the end effector (each constant: consecutive origins are
-    fixed in one link)."""
-    kin = _kinematics(name)
-    model, data = kin.model, kin.model.createData()
-    pin.forwardKinematics(model, data, pin.neutral(model))
-    origins = [np.array(data.oMi[j].translation) for j in range(1, model.njoints)]
-    ee = kin.ee_position(pin.neutral(model))
-    pts = origins + [ee]
-    return origins[0], float(sum(np.linalg.norm(b - a) for a, b in zip(pts, pts[1:], strict=False)))
-
-
-class ArmScenario(_Model):
+class ArmScenario(StrictModel):
     """A manipulator among static spheres, planned in joint space."""
 
     type: Literal["arm"]
@@ -203,30 +152,13 @@ class ArmScenario(_Model):
     # ------------------------------------------------------------------ checks
     @model_validator(mode="after")
     def _check(self):
-        arm = robot_model(self.robot)
-        names = arm.joint_names
-        active = self.active_names
-        unknown = [n for n in active if n not in names]
-        if unknown:
-            raise ValueError(
-                f"active_joints: unknown joint(s) {unknown}; {self.robot} has {list(names)}"
-            )
-        if len(set(active)) != len(active) or not active:
-            raise ValueError(f"active_joints must be distinct and non-empty: {active}")
-        for n in self.fixed:
-            if n not in names:
-                raise ValueError(f"fixed: unknown joint {n!r}; {self.robot} has {list(names)}")
-            if n in active:
-                raise ValueError(f"fixed: joint {n!r} is also in active_joints")
-        missing = [n for n in names if n not in active and n not in self.fixed]
-        if missing:
-            raise ValueError(f"fixed: no angle for the inactive joint(s) {missing}")
-        lo, hi = arm.lower, arm.upper
-        for n, v in self.fixed.items():
-            j = names.index(n)
-            if not lo[j] <= v <= hi[j]:
-                raise ValueError(f"fixed.{n} = {v} is outside the joint limits [{lo[j]}, {hi[j]}]")
-        dofs = [names.index(n) for n in active]
+        if self.active_joints is not None and (
+                len(set(self.active_joints)) != len(self.active_joints) or not self.active_joints):
+            raise ValueError(f"active_joints must be distinct and non-empty: {self.active_joints}")
+        if self.active_joints is not None:
+            for n in self.fixed:
+                if n in self.active_joints:
+                    raise ValueError(f"fixed: joint {n!r} is also in active_joints")
         if (self.goal is None) == (self.ee_goal is None):
             raise ValueError("give exactly one of goal (joint angles) and ee_goal (position)")
         if self.ee_goal_quat is not None:
@@ -234,42 +166,4 @@ class ArmScenario(_Model):
                 raise ValueError("ee_goal_quat needs ee_goal")
             if math.hypot(*self.ee_goal_quat) < 1e-9:
                 raise ValueError("ee_goal_quat must be a non-zero quaternion (w, x, y, z)")
-        spheres = self.spheres()
-        kin = _kinematics(self.robot)
-        checks = [("start", self.start)]
-        if self.goal is not None:
-            checks.append(("goal", self.goal))
-        if self.ik.seed is not None:
-            checks.append(("ik.seed", self.ik.seed))
-        for what, vals in checks:
-            if len(vals) != len(active):
-                raise ValueError(
-                    f"{what} has {len(vals)} angles but there are {len(active)} active "
-                    f"joints {active}"
-                )
-            for v, j in zip(vals, dofs, strict=True):
-                if not lo[j] <= v <= hi[j]:
-                    raise ValueError(
-                        f"{what}: {names[j]} = {v} is outside the joint limits [{lo[j]}, {hi[j]}]"
-                    )
-            if what == "ik.seed" or not spheres:
-                continue
-            g = capsule_clearances(kin, spheres, self.full_q(vals))
-            j, i = np.unravel_index(int(np.argmin(g)), g.shape)
-            if g[j, i] < 0:
-                raise ValueError(
-                    f"{what} collides: capsule {arm.capsules[j].name} overlaps obstacles[{i}] "
-                    f"(clearance {g[j, i]:.4f} m < 0)"
-                )
-        if self.ee_goal is not None:
-            shoulder, reach = reach_bound(self.robot)
-            dist = float(np.linalg.norm(np.array(self.ee_goal) - shoulder))
-            if dist > reach:
-                raise ValueError(
-                    f"ee_goal {self.ee_goal} is {dist:.3f} m from the shoulder, beyond the "
-                    f"arm's reach ({reach:.3f} m)"
-                )
-            for i, s in enumerate(spheres):
-                if np.linalg.norm(np.array(self.ee_goal) - s.center) < s.radius:
-                    raise ValueError(f"ee_goal {self.ee_goal} lies inside obstacles[{i}]")
         return self

@@ -41,17 +41,13 @@ GL_DISABLED = ("disable", "disabled", "off", "false", "0")
 
 def _cmd_run(args) -> int:
     from experiments import scenario
-    from experiments.run import RunOptions, run_mobile
+    from experiments.run import RunOptions, run
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     opts = RunOptions(seed=args.seed, out=Path(args.out) if args.out else None,
                       plan_only=args.plan_only, video=not args.no_video,
                       recording=not args.no_recording, quiet=args.quiet)
-    if getattr(scn, "type", "mobile") == "arm":
-        from experiments.arm_run import run_arm
-
-        return run_arm(scn, opts)
-    return run_mobile(scn, opts)
+    return run(scn, opts)
 
 
 def _cmd_list(args) -> int:
@@ -65,28 +61,10 @@ def _cmd_list(args) -> int:
     return 0
 
 
-def _cmd_bench(args) -> int:
-    from experiments.bench import run_bench
-
-    return run_bench(args)
-
-
-def _cmd_sweep(args) -> int:
-    from experiments.sweep import run_sweep
-
-    return run_sweep(args)
-
-
 def _cmd_view(args) -> int:
     from experiments.view import cmd_view
 
     return cmd_view(args)
-
-
-def _cmd_campaign(args) -> int:
-    from experiments.campaign import run_campaign
-
-    return run_campaign(args)
 
 
 def _nonneg_int(text: str) -> int:
@@ -97,13 +75,6 @@ def _nonneg_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _pos_int(text: str) -> int:
-    value = _nonneg_int(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("must be >= 1, got 0")
     return value
 
 
@@ -146,69 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     ls = sub.add_parser("list", help="list the bundled scenarios")
     ls.set_defaults(func=_cmd_list)
 
-    b = sub.add_parser("bench", help="benchmark planners over many seeds")
-    b.add_argument("scenarios", nargs="*", default=["single-robot", "unicycle"])
-    b.add_argument("--seeds", type=_pos_int, default=20, help="number of seeds per scenario")
-    b.add_argument("--first-seed", type=_nonneg_int, default=0)
-    b.add_argument("--out", default=None, help="folder for results.json and results.md")
-    b.add_argument("--set", action="append", metavar="KEY=VALUE")
-    b.add_argument("--execute", action="store_true",
-                   help="also execute each seed's plan in MuJoCo (first configuration): "
-                        "reached goal, collisions, clearances, MPC solve times")
-    b.add_argument("--backends", default="proxsuite,closed-form",
-                   help="comma-separated QP configurations to compare")
-    b.add_argument("--baselines", default="", metavar="P1,P2,...",
-                   help="OMPL baselines on the same scenes and seeds: rrt, rrtconnect, "
-                        "kinodynamic, or all (needs pip install .[baselines])")
-    b.add_argument("--qp-instances", action=argparse.BooleanOptionalAction, default=True,
-                   help="re-solve the QP instances of one plan per scenario with every "
-                        "backend (default: on)")
-    b.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
-                   help="box plots (PNG) of plan time and tree size in --out (default: on)")
-    b.set_defaults(func=_cmd_bench)
+    from experiments.bench.cli import add_commands
 
-    sw = sub.add_parser("sweep", help="a parameter grid times seeds, on a process pool or Ray")
-    sw.add_argument("scenario", help="scenario name or path to a .toml file")
-    sw.add_argument("--set", action="append", metavar="KEY=V1[,V2...]",
-                    help="a grid axis (comma-separated values) or a fixed override (repeatable)")
-    sw.add_argument("--seeds", type=_pos_int, default=20, help="seeds per grid point (default 20)")
-    sw.add_argument("--first-seed", type=_nonneg_int, default=0)
-    sw.add_argument("--out", default=None, help="folder (default runs/sweep/<scenario>)")
-    sw.add_argument("--workers", type=_pos_int, default=None,
-                    help="parallel workers (default: os.cpu_count())")
-    sw.add_argument("--ray", default=None, metavar="ADDRESS|local",
-                    help="run the jobs as Ray tasks on a cluster, or on a local instance")
-    sw.add_argument("--execute", action="store_true",
-                    help="also execute each plan in MuJoCo (no video, no recording)")
-    sw.add_argument("--robustness", action="store_true",
-                    help="execute under the default perturbation levels (implies --execute)")
-    sw.add_argument("--levels", default=None, metavar="L1,L2,...",
-                    help="robustness levels, e.g. nominal,mass-1.3,noise-0.05 (implies "
-                         "--robustness)")
-    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    sw.set_defaults(func=_cmd_sweep)
-
-    from experiments.campaign import COMMAND, ROBUSTNESS, SCENARIOS
-
-    c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
-                                        "over many seeds, the robustness levels, one report",
-                       description=f"Regenerates docs/campaign.md: {COMMAND}")
-    c.add_argument("--scenarios", default=",".join(SCENARIOS),
-                   help="comma-separated scenarios (default: %(default)s)")
-    c.add_argument("--robustness-scenarios", default=",".join(ROBUSTNESS),
-                   help="executed under every robustness level, '' for none (default: "
-                        "%(default)s)")
-    c.add_argument("--seeds", type=_pos_int, default=1000, help="seeds per scenario")
-    c.add_argument("--robustness-seeds", type=_pos_int, default=100,
-                   help="seeds per robustness level")
-    c.add_argument("--first-seed", type=_nonneg_int, default=0)
-    c.add_argument("--out", default="runs/campaign", help="folder of the sweeps (resumable)")
-    c.add_argument("--report", default="docs/campaign.md", help="the Markdown report")
-    c.add_argument("--workers", type=_pos_int, default=None,
-                   help="parallel workers (default: os.cpu_count())")
-    c.add_argument("--ray", default=None, metavar="ADDRESS|local", help="run on Ray")
-    c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    c.set_defaults(func=_cmd_campaign)
+    add_commands(sub)  # bench, sweep, campaign
 
     v = sub.add_parser("view", help="open a run's recording.rrd in the Rerun viewer")
     v.add_argument("run_dir", help="a run folder (or a .rrd file)")

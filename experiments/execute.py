@@ -1,40 +1,18 @@
 """Closed-loop execution of mobile plans in MuJoCo, with independent clearance checks.
 
-Every control period each robot's tracker computes ``(v, omega)``, the CBF safety
-filter (same barrier classes as the planner, obstacles at their current positions)
-filters it, and the command goes to the wheels.  After each control period the true
-clearance between every robot's chassis geom and every obstacle / other robot is
-measured with ``mujoco.mj_geomDistance``: this never uses a barrier value.
+Every control period each robot's tracker computes ``(v, omega)``, the chassis-centre
+CBF safety filter (gain ``sim.filter_k``, obstacles at their current positions, radii
+``+ sim.safety_margin``) filters it, and the command goes to the wheels; the loop is
+:func:`sim.loop.run`, the clearances and contacts are MuJoCo's (:class:`sim.monitors.
+MobileMonitor`), never a barrier value.
 
-Trackers (``sim.tracker``):
-
-* ``"plain"``: :class:`~control.tracking.PointTracker` / ``UnicycleTracker``; the safety
-  filter sees the circles only (no robot-robot barriers, paper Figs. 4-6).
-* ``"mpc"`` (single-integrator robots): :class:`control.mpc_tracking.MPCTracker`, one
-  :class:`control.mpc.CBFMPC` per robot on its look-ahead point ``p_l = p + l e(yaw)``.
-  The reference is the planned path (extended to the goal centre) resampled at the
-  control period: ``ref_k = path(tau + k dt)``, ``uref_k = (ref_{k+1} - ref_k) / dt``,
-  ``k = 0..N``, with ``tau`` the simulation time (``mpc.reference_time = "sim"``, the
-  paper's time-indexed sub-nodes) or the governed time of :class:`TimeGovernor`.
-  Discs: the circles at their predicted positions (exact, they move at constant
-  velocity), radius ``r_obs + r + l + mpc.margin``; every other robot's look-ahead point,
-  radius ``r_i + r_j + 2 l + mpc.robot_margin`` (the chassis centre is within ``l`` of
-  the look-ahead point, so these keep the bodies apart), predicted either at constant velocity from
-  its measured look-ahead point velocity (``"constant-velocity"``: all robots decide
-  simultaneously from the state at the start of the step) or along its own latest MPC
-  prediction (``"horizon"``: robots decide in priority order, so a robot sees this step's
-  prediction of the robots before it and last step's, extended by one sample, of the
-  robots after it).  The MPC output, a look-ahead point velocity, becomes ``(v, omega)``
-  by the near-identity map (``control.lookahead``); then the chassis-centre safety filter
-  (circles and the other robots' chassis at constant measured velocity, radii
-  ``+ sim.safety_margin``) is the last line of defence.  MPC infeasible / not-converged
-  steps and its fallbacks (``control.mpc``: safety filter, else the least-violating input,
-  else brake) are counted, every
-  solve is timed.  With constant-velocity prediction every robot's MPC step and chassis
-  filter of a control period run through :class:`control.mpc_tracking.BatchedMPCStep`
-  (bit for bit the per-robot calls, which ``BATCHED = False`` restores).
-
-A robot without a plan stays at its start (zero command) and is reported; the others run.
+Trackers (``sim.tracker``): ``"plain"`` (:class:`~control.tracking.PointTracker`,
+``UnicycleTracker``; the filter sees the circles only) or ``"mpc"`` (single-integrator
+robots: one :class:`control.mpc.CBFMPC` per robot on its look-ahead point, the other
+robots as discs predicted at constant velocity or along their own MPC predictions,
+``sim.mpc.robot_prediction``; then the filter sees the circles and the other robots).
+The MPC formulation is in docs/derivations.md. A robot without a plan stays at its start
+(zero command); the others run and see it.
 """
 
 from __future__ import annotations
@@ -49,36 +27,37 @@ from control import mpc_kernel as _mk
 from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
 from control.mpc_kernel import constant_velocity_predictions
 from control.mpc_tracking import BatchedMPCStep, MPCTracker
-from control.tracking import (
-    PathReference,
-    PointTracker,
-    UnicycleSafetyFilter,
-    UnicycleTracker,
+from control.reference import (
+    distance_to_polyline,
+    extend_to_goal,
+    goal_gap,
+    heading_towards,
+    mean_speed,
 )
-from experiments import colours as _colours
-from experiments.errors import RendererUnavailable, RunFailed
+from control.tracking import PathReference, PointTracker, UnicycleSafetyFilter, UnicycleTracker
+from experiments.artifacts import video as _video
+from experiments.errors import RunFailed
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 from planning.safety_filter import QPStatus
 from sim import clearance_kernel as _ck
+from sim import loop
+from sim.monitors import MobileMonitor
+from sim.scene import DiffDriveSpec, build_mobile_scene
 
-# Video colours: those of plot.png and the recording (experiments.colours).
-ROBOT_RGBA = [_colours.rgba(_colours.robot_hex(i)) for i in range(6)]
-HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
-HEADING_RGBA = (1.0, 1.0, 1.0, 1.0)
-OUTLINE_RGBA = (0.1, 0.1, 0.1, 1.0)
-PATH_TOLERANCE = 0.005  # [m] planned paths drawn simplified (0.3 px at 640 px over 10.8 m)
-# CBF-MPC with constant-velocity prediction: all robots' steps through BatchedMPCStep
-# (False: one MPCTracker.command per robot, the reference it is tested against).
-BATCHED = True
+# Names the benchmarks import from here (their home is experiments.artifacts.video).
+static_overlays, trails, robot_marks = _video.static_overlays, _video.trails, _video.robot_marks
+_static_overlays, _trails = static_overlays, trails  # old names, until bench_sim moves
+# Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
+# camera never sees them, and each costs ~90 us a frame with the software rasteriser.
+UNDER_CHASSIS = ("wheel_visual", "caster_front_visual", "caster_back_visual")
+NEAR_M = 1.0  # [m] chassis gap within which another robot can be what holds a robot
 
 
 def build_scene(scn):
-    from sim.scene import DiffDriveSpec, build_mobile_scene
-
     specs = [DiffDriveSpec(r.name, r.radius, tuple(r.start), r.start_yaw if r.kind == "unicycle"
-                           else _initial_heading(r), rgba=ROBOT_RGBA[i % len(ROBOT_RGBA)],
+                           else initial_heading(r), rgba=_video.robot_rgba(i),
                            max_speed=max(2.1, 1.3 * r.speed) if r.kind == "unicycle" else None)
              for i, r in enumerate(scn.robots)]
     goals = [(r.goal, r.goal_radius) for r in scn.robots]
@@ -86,11 +65,6 @@ def build_scene(scn):
                                physics_dt=scn.sim.physics_dt)
     hide_under_chassis(scene.render_model)
     return scene
-
-
-# Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
-# camera never sees them, and each costs ~90 us a frame with the software rasteriser.
-UNDER_CHASSIS = ("wheel_visual", "caster_front_visual", "caster_back_visual")
 
 
 def hide_under_chassis(model) -> list[int]:
@@ -103,7 +77,7 @@ def hide_under_chassis(model) -> list[int]:
     return ids
 
 
-def _initial_heading(robot) -> float:
+def initial_heading(robot) -> float:
     """Point robots have no heading: the diff-drive robot starts facing its goal."""
     return float(np.arctan2(robot.goal[1] - robot.start[1], robot.goal[0] - robot.start[0]))
 
@@ -138,8 +112,7 @@ def make_controllers(scn, plans, scene, dt_ctrl):
         tracker = make_tracker(scn, p, dt_ctrl, mpc) if p.result.success else None
         discs = ConstantVelocityDiscs.from_circles(
             scn.circles(), inflate=p.spec.radius + scn.sim.safety_margin)
-        k = scn.planner.k if p.spec.kind != "unicycle" else scn.planner.k1
-        filt = UnicycleSafetyFilter(DiscBarrier(discs, k), v_max=spec.max_speed,
+        filt = UnicycleSafetyFilter(DiscBarrier(discs, scn.sim.filter_k), v_max=spec.max_speed,
                                     omega_max=spec.max_omega)
         ctrls.append((tracker, filt))
     return ctrls
@@ -148,7 +121,7 @@ def make_controllers(scn, plans, scene, dt_ctrl):
 def make_tracker(scn, p, dt_ctrl: float, mpc: CBFMPC | None = None):
     """The tracker of plan ``p`` (``mpc``: CBF-MPC tracking with that controller), its
     reference time at the plan's start (a replan starts at the time it was made)."""
-    ref = PathReference(*_reference_to_goal(p))
+    ref = PathReference(*reference_to_goal(p))
     if mpc is not None:
         tracker = MPCTracker(ref, mpc, scn.sim.lookahead,
                              governed=scn.sim.mpc.reference_time == "governed")
@@ -160,32 +133,25 @@ def make_tracker(scn, p, dt_ctrl: float, mpc: CBFMPC | None = None):
     return tracker
 
 
-def _reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
+def reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
     """The planned path, extended by a straight segment from its last sub-node (already in
     the goal region) to the goal centre, at the plan's mean speed: the tracker then settles
-    inside the goal region instead of on its rim."""
+    inside the goal region instead of on its rim. A unicycle's reference heads along the
+    segment (Kanayama's law cannot follow a reference moving sideways to its heading)."""
     t, x = p.result.path_t, p.result.path_x
     goal = np.array(p.spec.goal, float)
-    gap = float(np.linalg.norm(goal - x[-1, :2]))
-    if gap < 1e-9 or len(t) < 2:
+    if goal_gap(x, goal, slice(0, 2)) < 1e-9 or len(t) < 2:
         return t, x
-    speed = max(path_speed(t, x), 1e-3)
-    end = x[-1].copy()
-    end[:2] = goal
-    if len(end) == 3:
-        # A unicycle's reference heads along the segment (turning by less than pi): a
-        # reference moving sideways to its own heading is one Kanayama's law cannot follow.
-        d = goal - x[-1, :2]
-        turn = math.remainder(math.atan2(d[1], d[0]) - x[-1, 2], 2.0 * math.pi)
-        end[2] = x[-1, 2] + turn
-    return np.append(t, t[-1] + gap / speed), np.vstack([x, end])
+    t, x = extend_to_goal(t, x, goal, slice(0, 2), max(mean_speed(t, x), 1e-3))
+    if x.shape[1] == 3:
+        x[-1, 2] = heading_towards(x[-2], goal)
+    return t, x
 
 
-def path_speed(t, x) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1)) / (t[-1] - t[0]))
+_reference_to_goal = reference_to_goal  # old name (tests), until the lead removes it
 
 
-def _stats_ms(times_s: np.ndarray) -> dict | None:
+def stats_ms(times_s: np.ndarray) -> dict | None:
     x = np.asarray(times_s, float)
     x = x[np.isfinite(x)] * 1e3
     if not x.size:
@@ -194,7 +160,7 @@ def _stats_ms(times_s: np.ndarray) -> dict | None:
             "max": float(x.max()), "mean": float(x.mean()), "n": int(x.size)}
 
 
-class _RobotDiscs:
+class RobotDiscs:
     """Other robots as discs for robot ``i``'s MPC (look-ahead points) and filter (chassis)."""
 
     def __init__(self, scn, plans):
@@ -215,7 +181,7 @@ class _RobotDiscs:
         o = self.others[i]
         if not len(o):
             return predicted_discs(lp[o], lpv[o], self.mpc_r[i, o], t0=t)
-        parts, cv = [], []
+        parts = []
         for group, t0, ext in ((fresh, t, 0), (stale, t - dt, 1)):
             js = [j for j in o if group.get(j) is not None]
             if js:
@@ -228,10 +194,7 @@ class _RobotDiscs:
         return DiscUnion(parts)
 
 
-NEAR_M = 1.0  # [m] chassis gap within which another robot can be what holds a robot
-
-
-class _Replanner:
+class Replanner:
     """Bounded waiting (``sim.replan_after_s``, ``sim.stall_distance``, ``sim.max_replans``).
 
     A robot held in place by a moving circle that has come over its reference, or by
@@ -319,360 +282,327 @@ class _Replanner:
         return with_result(p, res)
 
 
-def execute_mobile(scn, plans, od, opts, log) -> dict:
-    """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs."""
-    scene = build_scene(scn)
-    scene.reset()
-    n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
-    dt_ctrl = n_phys * scn.sim.physics_dt
-    ctrls = make_controllers(scn, plans, scene, dt_ctrl)
-    plans = list(plans)  # a replan replaces its robot's entry here, not the caller's
-    replanner = _Replanner(scn, plans, scn.seed if opts.seed is None else opts.seed, dt_ctrl)
-    use_mpc = scn.sim.tracker == "mpc"
-    planned = np.array([p.result.success for p in plans])
-    if not planned.any():
-        raise RunFailed("no robot has a plan to execute")
-    t_plan_end = max(p.result.path_t[-1] for p in plans if p.result.success)
-    # A robot held near the end still gets one whole stall window (bounded waiting).
-    t_max = t_plan_end + scn.sim.extra_time_s + (scn.sim.replan_after_s
-                                                 if scn.sim.max_replans else 0.0)
-    n_steps = int(np.ceil(t_max / dt_ctrl))
-    R, M = scene.n_robots, scene.n_obstacles
-    T = n_steps + 1
-    # Per-step logs as Python lists (cheaper than array writes), arrays after the loop.
-    t_list, pose_list, clr_list, cmd_list = [], [], [], []
-    xy = np.zeros((T, R, 2)) if opts.video else None  # the video trail, during the loop
-    contacts_o = contacts_r = 0
-    # Python lists, not arrays: updated every control period (arrays after the loop).
-    filter_active = [0] * R
-    filter_braked = [0] * R
-    reached_list = [False] * R
-    t_reached_list = [math.nan] * R
-    waiting = [i for i in range(R) if planned[i]]  # planned robots not yet at their goal
-    goals = np.array([r.goal for r in scn.robots])
-    goal_r = np.array([r.goal_radius for r in scn.robots])
-    l = scn.sim.lookahead
-    # Decision order within a step: priority order (matters for "horizon" prediction).
-    order = sorted(range(R), key=lambda i: (plans[i].priority, i))
-    if use_mpc:
-        N = scn.sim.mpc.horizon
-        horizon = np.full((T, R, N + 1, 2), np.nan)
-        solve_s = np.full((T, R), np.nan)
-        infeasible = np.zeros(R, int)
-        not_conv = np.zeros(R, int)
-        fb_filter = np.zeros(R, int)
-        fb_recover = np.zeros(R, int)
-        fb_brake = np.zeros(R, int)
-        rdiscs = _RobotDiscs(scn, plans)
-        # Predicted discs as arrays, filled for every robot by one compiled call per step
-        # (control.mpc_kernel.constant_velocity_predictions): the circles, then the other
-        # robots.  No disc-set objects per step.
-        circ = ConstantVelocityDiscs.from_circles(scn.circles())
-        Mc = len(circ.radii)
-        kdt = dt_ctrl * np.arange(N + 1)
-        others = np.array(rdiscs.others, dtype=np.int64).reshape(R, R - 1)
-        pred_C = np.empty((R, Mc + R - 1, N + 1, 2))
-        pred_fc0, pred_fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
-        lp, lpv = np.empty((R, 2)), np.empty((R, 2))
-        mpc_radii = [np.concatenate([circ.radii + p.spec.radius + l + scn.sim.mpc.margin,
-                                     rdiscs.mpc_r[i, rdiscs.others[i]]])
-                     for i, p in enumerate(plans)]
-        cv_pred = scn.sim.mpc.robot_prediction == "constant-velocity"
-        if not cv_pred:  # "horizon" prediction: disc sets per step (rdiscs.mpc)
-            mpc_circles = [ConstantVelocityDiscs(circ.centers, circ.velocities, r[:Mc])
-                           for r in mpc_radii]
-        # The chassis filters see their circles (make_controllers) and the other robots'
-        # chassis (radii r_i + r_j + sim.safety_margin) at constant measured velocity.
-        filt_circles = [filt.barrier.discs for _, filt in ctrls]
-        for c in filt_circles:  # the same circles as the predictions'
+_Replanner = Replanner  # old name (B's benchmarks), until the lead removes it
+
+
+class MPCSteps:
+    """The CBF-MPC side of a control period for every robot: predicted discs as arrays
+    (one compiled call per step: the circles, then the other robots), the MPC solves
+    (batched, or one ``MPCTracker.command`` per robot), the chassis filter, and the
+    counters and logs of the summary."""
+
+    FALLBACKS = ("safety_filter", "recover", "brake")
+
+    def __init__(self, scn, plans, ctrls, dt_ctrl: float, n_rows: int, batched: bool):
+        R, m = len(plans), scn.sim.mpc
+        self.dt, self.l, self.N = dt_ctrl, scn.sim.lookahead, m.horizon
+        self.horizon = np.full((n_rows, R, m.horizon + 1, 2), np.nan)
+        self.solve_s = np.full((n_rows, R), np.nan)
+        self.infeasible, self.not_conv = np.zeros(R, int), np.zeros(R, int)
+        self.fallback = {f: np.zeros(R, int) for f in self.FALLBACKS}
+        self.rdiscs = rd = RobotDiscs(scn, plans)
+        circ = self.circ = ConstantVelocityDiscs.from_circles(scn.circles())
+        Mc = self.Mc = len(circ.radii)
+        self.kdt = dt_ctrl * np.arange(m.horizon + 1)
+        self.others = np.array(rd.others, dtype=np.int64).reshape(R, R - 1)
+        self.pred_C = np.empty((R, Mc + R - 1, m.horizon + 1, 2))
+        self.pred_fc0, self.pred_fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
+        self.lp, self.lpv = np.empty((R, 2)), np.empty((R, 2))
+        self.mpc_radii = [np.concatenate([circ.radii + p.spec.radius + self.l + m.margin,
+                                          rd.mpc_r[i, rd.others[i]]]) for i, p in enumerate(plans)]
+        self.cv_pred = m.robot_prediction == "constant-velocity"
+        if not self.cv_pred:  # "horizon" prediction: disc sets per step (RobotDiscs.mpc)
+            self.mpc_circles = [ConstantVelocityDiscs(circ.centers, circ.velocities, r[:Mc])
+                                for r in self.mpc_radii]
+        self._filters(ctrls)
+        self.batch = (BatchedMPCStep(ctrls, Mc + R - 1)
+                      if self.cv_pred and batched and all(self.plain_filter) else None)
+        self.radii_arr = np.array(self.mpc_radii)
+        self.stale: dict[int, np.ndarray | None] = {}
+        self.fresh: dict[int, np.ndarray | None] = {}
+
+    def _filters(self, ctrls) -> None:
+        """The chassis filters see their circles (make_controllers) and the other robots'
+        chassis (radii r_i + r_j + sim.safety_margin) at constant measured velocity."""
+        circ, rd = self.circ, self.rdiscs
+        self.filt_circles = [filt.barrier.discs for _, filt in ctrls]
+        for c in self.filt_circles:  # the same circles as the predictions'
             if not (np.array_equal(c.centers, circ.centers)
                     and np.array_equal(c.velocities, circ.velocities)):
                 raise RuntimeError("chassis filter circles differ from the scenario's")
-        filt_r2 = [np.concatenate([filt.barrier.squared_radii,
-                                   rdiscs.filt_r[i, rdiscs.others[i]] ** 2])
-                   for i, (_, filt) in enumerate(ctrls)]
-        k_filt = [filt.barrier.k for _, filt in ctrls]
+        self.filt_r2 = [np.concatenate([filt.barrier.squared_radii, rd.filt_r[i, rd.others[i]] ** 2])
+                        for i, (_, filt) in enumerate(ctrls)]
+        self.k_filt = [filt.barrier.k for _, filt in ctrls]
         # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
         # its `filter` with the barrier swapped in, per robot.
-        plain_filter = [type(filt) is UnicycleSafetyFilter for _, filt in ctrls]
-        batch = (BatchedMPCStep(ctrls, Mc + R - 1)
-                 if cv_pred and BATCHED and all(plain_filter) else None)
-        radii_arr, r2_arr, k_arr = np.array(mpc_radii), np.array(filt_r2), np.array(k_filt)
-        stale: dict[int, np.ndarray | None] = {}
-    else:
-        batch = None
+        self.plain_filter = [type(filt) is UnicycleSafetyFilter for _, filt in ctrls]
+        self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
 
-    video = None
-    render_s = 0.0
+    def predict(self, scene, t: float, pl) -> None:
+        """The discs every robot's MPC and filter see this step (and the batched solves)."""
+        R = len(pl)
+        poses = np.array(pl).reshape(R, 3)
+        constant_velocity_predictions(
+            poses, np.array(scene.robot_velocity_list()).reshape(R, 2), self.l, t, self.kdt,
+            self.circ.centers, self.circ.velocities, self.others, self.pred_C, self.pred_fc0,
+            self.pred_fv, self.lp, self.lpv)
+        self.fresh = {}
+        if self.batch is not None:
+            self.stepped = self.batch.step(t, poses, self.pred_C, self.radii_arr, self.pred_fc0,
+                                           self.pred_fv, self.r2_arr, self.k_arr)
+
+    def command(self, k: int, i: int, t: float, pose, tracker, filt):
+        """Robot ``i``'s filtered ``(v, omega, filter status)`` for control period ``k``."""
+        if self.batch is not None:
+            v, w, status, res = self.stepped[i]
+        else:
+            if self.cv_pred:
+                centres, radii = self.pred_C[i], self.mpc_radii[i]
+            else:
+                discs = DiscUnion([self.mpc_circles[i], self.rdiscs.mpc(
+                    i, t, self.dt, self.lp, self.lpv, self.fresh, self.stale)])
+                centres, radii = tracker.mpc.predicted_centres(discs, t)
+            v, w, res = tracker.command(t, pose, centres, radii)
+        self._count(k, i, res)
+        if self.batch is None:
+            v, w, status = self._filter(i, t, pose, v, w, filt)
+        return v, w, status
+
+    def _count(self, k: int, i: int, res) -> None:
+        self.solve_s[k - 1, i] = res.solve_time_s
+        self.horizon[k - 1, i] = res.X_pred
+        self.fresh[i] = res.X_pred
+        if res.status is MPCStatus.INFEASIBLE:
+            self.infeasible[i] += 1
+        elif res.status is MPCStatus.NOT_CONVERGED:
+            self.not_conv[i] += 1
+        if res.fallback_used in self.fallback:
+            self.fallback[res.fallback_used][i] += 1
+
+    def _filter(self, i: int, t: float, pose, v: float, w: float, filt):
+        if self.plain_filter[i]:
+            return filt.filter_discs(t, pose, v, w, self.pred_fc0[i], self.pred_fv[i],
+                                     self.filt_r2[i], self.k_filt[i])
+        o, Mc = self.rdiscs.others[i], self.Mc
+        filt.barrier = DiscBarrier(DiscUnion([self.filt_circles[i], ConstantVelocityDiscs(
+            self.pred_fc0[i, Mc:], self.pred_fv[i, Mc:], self.rdiscs.filt_r[i, o])]),
+            self.k_filt[i])
+        return filt.filter(t, pose, v, w)
+
+    def end_step(self) -> None:
+        self.stale = self.fresh
+
+    def grow(self, rows: int) -> None:
+        self.horizon = np.concatenate([self.horizon, np.full((rows, *self.horizon.shape[1:]),
+                                                             np.nan)])
+        self.solve_s = np.concatenate([self.solve_s, np.full((rows, self.solve_s.shape[1]),
+                                                             np.nan)])
+
+    def robot_summary(self, i: int, n: int, tracker) -> dict:
+        return {"solve_time_ms": stats_ms(self.solve_s[:n, i]),
+                "infeasible": int(self.infeasible[i]), "not_converged": int(self.not_conv[i]),
+                **{f"fallback_{f}": int(self.fallback[f][i]) for f in self.FALLBACKS},
+                "stats": tracker.mpc.stats.as_dict() if tracker else None}
+
+    def summary(self, n: int, robot_prediction: str) -> dict:
+        fb = {f"fallback_{f}": int(self.fallback[f].sum()) for f in self.FALLBACKS}
+        return {"horizon": self.N, "dt_s": self.dt, "robot_prediction": robot_prediction,
+                "solve_time_ms": stats_ms(self.solve_s[:n]),
+                "infeasible": int(self.infeasible.sum()), "not_converged": int(self.not_conv.sum()),
+                **fb, "fallbacks": sum(fb.values())}
+
+
+class MobileControl:
+    """Every robot's tracker and safety filter, the goal checks and bounded waiting: the
+    :class:`sim.loop.Controller` of a mobile run."""
+
+    def __init__(self, scn, plans, scene, monitor, seed: int, perturbation=None,
+                 batched: bool = True):
+        self.scn, self.scene, self.monitor = scn, scene, monitor
+        self.n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
+        self.dt = self.n_phys * scn.sim.physics_dt
+        ctrls = make_controllers(scn, plans, scene, self.dt)
+        self.ctrls = perturbation.controllers(ctrls) if perturbation is not None else ctrls
+        self.plans = list(plans)  # a replan replaces its robot's entry here, not the caller's
+        self.replanner = Replanner(scn, self.plans, seed, self.dt)
+        self.planned = np.array([p.result.success for p in plans])
+        if not self.planned.any():
+            raise RunFailed("no robot has a plan to execute")
+        t_plan_end = max(p.result.path_t[-1] for p in plans if p.result.success)
+        # A robot held near the end still gets one whole stall window (bounded waiting).
+        t_max = t_plan_end + scn.sim.extra_time_s + (scn.sim.replan_after_s
+                                                     if scn.sim.max_replans else 0.0)
+        self.n_steps = int(np.ceil(t_max / self.dt))
+        R = self.R = scene.n_robots
+        self.cmd: list = []
+        self.filter_active, self.filter_braked = [0] * R, [0] * R
+        self.reached, self.t_reached = [False] * R, [math.nan] * R
+        self.waiting = [i for i in range(R) if self.planned[i]]  # planned, not at the goal
+        self.goals = [(float(r.goal[0]), float(r.goal[1]), float(r.goal_radius))
+                      for r in scn.robots]
+        # Decision order within a step: priority order (matters for "horizon" prediction).
+        self.order = sorted(range(R), key=lambda i: (self.plans[i].priority, i))
+        self.mpc = (MPCSteps(scn, self.plans, self.ctrls, self.dt, self.n_steps + 1, batched)
+                    if scn.sim.tracker == "mpc" else None)
+
+    def advance(self) -> str | None:
+        self.scene.step(self.n_phys)
+        return self.scene.check_unstable(after_step=True)
+
+    def command(self, k: int) -> None:
+        scene, pl, mpc = self.scene, self.monitor.pose, self.mpc
+        t = scene.data.time
+        if mpc is not None:
+            mpc.predict(scene, t, pl)
+        row = [(0.0, 0.0)] * self.R
+        self.cmd.append(row)
+        for i in self.order:
+            tracker, filt = self.ctrls[i]
+            if tracker is None:  # no plan: stays at its start
+                row[i] = scene.set_unicycle_command(i, 0.0, 0.0)
+                continue
+            if mpc is not None:
+                v, w, status = mpc.command(k, i, t, pl[i], tracker, filt)
+            else:
+                v, w = tracker.command(t, pl[i])
+                v, w, status = filt.filter(t, pl[i], v, w)
+            if status is QPStatus.SOLVED:
+                self.filter_active[i] += 1
+            elif not status.ok:
+                self.filter_braked[i] += 1
+            row[i] = scene.set_unicycle_command(i, v, w)
+        if mpc is not None:
+            mpc.end_step()
+
+    def after_step(self, k: int) -> bool:
+        pl, t = self.monitor.pose, self.scene.data.time
+        for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, self.goals, strict=True)):
+            if not self.reached[i] and math.hypot(x - gx, y - gy) <= gr:
+                self.reached[i] = True
+                self.t_reached[i] = t
+                if i in self.waiting:
+                    self.waiting.remove(i)
+        if self.replanner.enabled:
+            for i in self.replanner.due(pl, self.waiting):
+                newp = self.replanner.replan(i, t, pl, self.plans)
+                if newp is not None:
+                    self._follow(k, i, newp)
+        return not self.waiting
+
+    def _follow(self, k: int, i: int, newp) -> None:
+        """Robot ``i`` follows the replan ``newp`` from now on; the run grows to its end."""
+        scn = self.scn
+        self.plans[i] = newp
+        old, filt = self.ctrls[i]
+        self.ctrls[i] = (make_tracker(scn, newp, self.dt, old.mpc if self.mpc else None), filt)
+        if self.mpc is not None and self.mpc.batch is not None:
+            self.mpc.batch.set_reference(i, self.ctrls[i][0])
+        t_end = newp.result.path_t[-1] + scn.sim.extra_time_s + scn.sim.replan_after_s
+        grow = k + 1 + int(np.ceil((t_end - self.scene.data.time) / self.dt)) - (self.n_steps + 1)
+        if grow > 0:
+            self.n_steps += grow
+            if self.mpc is not None:
+                self.mpc.grow(grow)
+
+    def commands(self, n: int) -> np.ndarray:
+        """The wheel commands ``(n, R, 2)`` (the last row, after the final step, zero)."""
+        cmd = np.zeros((n, self.R, 2))
+        if n > 1:
+            cmd[: n - 1] = np.array(self.cmd[: n - 1], float).reshape(n - 1, self.R, 2)
+        return cmd
+
+
+class VideoFrames:
+    """Frames of a mobile run (a :mod:`sim.loop` observer): the plans, the trails so far,
+    the MPC predictions and every robot's outline and heading."""
+
+    def __init__(self, video, control: MobileControl, plans):
+        self.video, self.control = video, control
+        self.static = static_overlays(plans)
+        self.radii = [r.radius for r in control.scn.robots]
+        self.xy = np.zeros((control.n_steps + 1, control.R, 2))
+
+    def __call__(self, k: int) -> None:
+        pl = self.control.monitor.pose
+        if k >= len(self.xy):
+            self.xy = np.concatenate([self.xy, np.zeros((k + 1 - len(self.xy), *self.xy.shape[1:]))])
+        self.xy[k] = [p[:2] for p in pl]
+        if k == 0:
+            return
+        mpc = self.control.mpc
+        extra = _video.horizons(mpc.horizon[k - 1]) if mpc is not None else []
+        self.video.capture(self.control.scene.render_data(),
+                           self.static + trails(self.xy[: k + 1]) + extra
+                           + robot_marks(pl, self.radii))
+
+
+def execute_mobile(scn, plans, od, opts, log, perturbation=None, batched: bool = True) -> dict:
+    """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs.
+
+    ``perturbation`` (:class:`experiments.robustness.Perturbation`): what the plan did
+    not know (the scenario, the scene's physics, the filters); ``batched=False`` runs the
+    constant-velocity CBF-MPC one robot at a time (the reference of the batched step).
+    """
+    if perturbation is not None:
+        scn = perturbation.scenario(scn)
+    scene = build_scene(scn)
+    if perturbation is not None:
+        perturbation.scene(scene)
+    scene.reset()
+    monitor = MobileMonitor(scene)
+    control = MobileControl(scn, plans, scene, monitor, scn.seed if opts.seed is None
+                            else opts.seed, perturbation, batched)
+    video = frames = None
     if opts.video:
-        video = _open_video(od, scene, scn, plans)
-        static = _static_overlays(plans)
-        robot_r = [r.radius for r in scn.robots]
-
-    screen = scene.contact_screen_m
-    goal_list = [(float(g[0]), float(g[1]), float(r_)) for g, r_ in zip(goals, goal_r, strict=True)]
-
-    def record(k):
-        """Log the state after step k (Python floats: this runs every control period)."""
-        nonlocal contacts_o, contacts_r
-        pl = scene.robot_pose_list()
-        t_list.append(scene.data.time)
-        pose_list.append(pl)
-        if video is not None:  # the trail drawn into the frames
-            xy[k] = [p[:2] for p in pl]
-        # The scene rests with positions and contacts of the current state (MobileScene.step).
-        to_obst, to_robot = scene.min_clearances()
-        clr_list.append(to_obst + to_robot)
-        # Contacts need a chassis within the screen distance of something (see
-        # MobileScene.contact_screen_m); otherwise there is none to count.
-        if min(to_obst + to_robot) <= screen:
-            co, cr = scene.count_robot_contacts()
-            contacts_o += co > 0
-            contacts_r += cr > 0
-        return pl
-
+        video = _video.open_video(od.path("video.mp4"), scene.render_model,
+                                  width=scn.sim.video_width, height=scn.sim.video_height,
+                                  clock=True)
+        frames = VideoFrames(video, control, plans)
     _fk.warm_up()  # JIT compilation (or the cache load) stays out of the timed loop
     _mk.warm_up()
     _ck.warm_up()
-    wall0 = time.perf_counter()
-    unstable = None
-    pl = record(0)
-    last = 0
     try:
-        k = 0
-        while k + 1 < T:  # T grows when a replan ends later than the plans did
-            k += 1
-            t = scene.data.time
-            if use_mpc:
-                poses_arr = np.array(pl).reshape(R, 3)
-                constant_velocity_predictions(
-                    poses_arr, np.array(scene.robot_velocity_list()).reshape(R, 2),
-                    l, t, kdt, circ.centers, circ.velocities, others, pred_C, pred_fc0, pred_fv,
-                    lp, lpv)
-                fresh: dict[int, np.ndarray | None] = {}
-                if batch is not None:
-                    stepped = batch.step(t, poses_arr, pred_C, radii_arr, pred_fc0, pred_fv,
-                                         r2_arr, k_arr)
-            cmd_row = [(0.0, 0.0)] * R
-            cmd_list.append(cmd_row)
-            for i in order:
-                tracker, filt = ctrls[i]
-                if tracker is None:  # no plan: stays at its start
-                    cmd_row[i] = scene.set_unicycle_command(i, 0.0, 0.0)
-                    continue
-                if use_mpc:
-                    if batch is not None:
-                        v, w, status, res = stepped[i]
-                    else:
-                        if cv_pred:
-                            centres, radii = pred_C[i], mpc_radii[i]
-                        else:
-                            discs = DiscUnion([mpc_circles[i],
-                                               rdiscs.mpc(i, t, dt_ctrl, lp, lpv, fresh, stale)])
-                            centres, radii = tracker.mpc.predicted_centres(discs, t)
-                        v, w, res = tracker.command(t, pl[i], centres, radii)
-                    solve_s[k - 1, i] = res.solve_time_s
-                    horizon[k - 1, i] = res.X_pred
-                    fresh[i] = res.X_pred
-                    if res.status is MPCStatus.INFEASIBLE:
-                        infeasible[i] += 1
-                    elif res.status is MPCStatus.NOT_CONVERGED:
-                        not_conv[i] += 1
-                    if res.fallback_used == "safety_filter":
-                        fb_filter[i] += 1
-                    elif res.fallback_used == "recover":
-                        fb_recover[i] += 1
-                    elif res.fallback_used == "brake":
-                        fb_brake[i] += 1
-                    if batch is None:
-                        if plain_filter[i]:
-                            v, w, status = filt.filter_discs(t, pl[i], v, w, pred_fc0[i],
-                                                             pred_fv[i], filt_r2[i], k_filt[i])
-                        else:
-                            o = rdiscs.others[i]
-                            filt.barrier = DiscBarrier(DiscUnion([filt_circles[i], ConstantVelocityDiscs(
-                                pred_fc0[i, Mc:], pred_fv[i, Mc:], rdiscs.filt_r[i, o])]), k_filt[i])
-                            v, w, status = filt.filter(t, pl[i], v, w)
-                else:
-                    v, w = tracker.command(t, pl[i])
-                    v, w, status = filt.filter(t, pl[i], v, w)
-                if status is QPStatus.SOLVED:
-                    filter_active[i] += 1
-                elif not status.ok:
-                    filter_braked[i] += 1
-                cmd_row[i] = scene.set_unicycle_command(i, v, w)
-            if use_mpc:
-                stale = fresh
-            scene.step(n_phys)
-            unstable = scene.check_unstable(after_step=True)
-            if unstable:  # MuJoCo has reset the state: not logged
-                break
-            pl = record(k)
-            last = k
-            for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, goal_list, strict=True)):
-                if not reached_list[i] and math.hypot(x - gx, y - gy) <= gr:
-                    reached_list[i] = True
-                    t_reached_list[i] = scene.data.time
-                    if i in waiting:
-                        waiting.remove(i)
-            if replanner.enabled:
-                for i in replanner.due(pl, waiting):
-                    newp = replanner.replan(i, scene.data.time, pl, plans)
-                    if newp is None:
-                        continue
-                    plans[i] = newp
-                    old_tr, filt = ctrls[i]
-                    ctrls[i] = (make_tracker(scn, newp, dt_ctrl, old_tr.mpc if use_mpc else None),
-                                filt)
-                    if batch is not None:
-                        batch.set_reference(i, ctrls[i][0])
-                    t_end = newp.result.path_t[-1] + scn.sim.extra_time_s + scn.sim.replan_after_s
-                    grow = k + 1 + int(np.ceil((t_end - scene.data.time) / dt_ctrl)) - T
-                    if grow > 0:
-                        T += grow
-                        if xy is not None:
-                            xy = np.concatenate([xy, np.zeros((grow, R, 2))])
-                        if use_mpc:
-                            horizon = np.concatenate([horizon, np.full((grow, *horizon.shape[1:]),
-                                                                       np.nan)])
-                            solve_s = np.concatenate([solve_s, np.full((grow, R), np.nan)])
-            if video is not None:
-                r0 = time.perf_counter()
-                extra = _horizons(horizon[k - 1]) if use_mpc else []
-                video.capture(scene.render_data(), static + _trails(xy[: k + 1]) + extra
-                              + robot_marks(pl, robot_r))
-                render_s += time.perf_counter() - r0
-            if not waiting:
-                break
-    except BaseException:
+        res = loop.run(control.advance, control, [monitor], [frames] if frames else [])
+    except BaseException as err:
         if video is not None:
-            video.__exit__(*__import__("sys").exc_info())
+            video.__exit__(type(err), err, err.__traceback__)
         raise
-    wall = time.perf_counter() - wall0 - render_s
+    render_s = res.observer_time_s
     if video is not None:
         r0 = time.perf_counter()
         video.__exit__(None, None, None)
         render_s += time.perf_counter() - r0
-    n = last + 1
-    reached, t_reached = np.array(reached_list, bool), np.array(t_reached_list, float)
-    t_log = np.array(t_list[:n])
-    poses_log = np.array(pose_list[:n], float).reshape(n, R, 3)
-    xy, yaw = poses_log[:, :, :2], poses_log[:, :, 2]
-    clr = np.array(clr_list[:n], float).reshape(n, 2 * R)
-    clr_o, clr_r = clr[:, :R], clr[:, R:]
-    cmd = np.zeros((n, R, 2))
-    if n > 1:
-        cmd[: n - 1] = np.array(cmd_list[: n - 1], float).reshape(n - 1, R, 2)
-    obs = scene.obstacle_xy_at(t_log)
-    traj = {
-        "t": t_log[:n], "robot_xy": xy[:n], "robot_yaw": yaw[:n],
-        "robot_radius": np.array([r.radius for r in scn.robots]),
-        "robot_names": np.array([r.name for r in scn.robots]),
-        "obstacle_xy": obs[:n], "obstacle_radius": np.array([o.radius for o in scn.obstacles]),
-        "command": cmd[:n], "clearance_obstacles": clr_o[:n], "clearance_robots": clr_r[:n],
-    }
-    if use_mpc:
-        # Row k: the prediction made at t[k] (the last row, after the final step, is NaN).
-        traj["mpc_horizon"] = horizon[:n]
-        traj["mpc_solve_time_s"] = solve_s[:n]
+    traj = _trajectory(scn, scene, control, res)
     od.write_npz("trajectory.npz", **traj)
-    err_max, err_rms = _tracking_error(replanner.followed, traj)
-    labels, values = {}, {}
-    for p in plans:
-        labels[p.spec.name] = p.circle_barrier.labels
-    for i, p in enumerate(plans):
-        X = np.column_stack([xy[:n, i], yaw[:n, i]]) if p.spec.kind == "unicycle" else xy[:n, i]
-        values[p.spec.name] = p.circle_barrier.values_batch(X, t_log[:n])
-    sim_time = float(t_log[n - 1])
-    coll_o = (clr_o[:n] <= 0).sum(axis=0)
-    coll_r = (clr_r[:n] <= 0).sum(axis=0)
-    summary = {
-        "executed": True,
-        "tracker": scn.sim.tracker,
-        "reached_goal": bool(reached.all()),
-        "robots_planned": int(planned.sum()),
-        "robots_reached_goal": int(reached.sum()),
-        "min_clearance_m": float(np.min(clr_o[:n])) if M else None,
-        "min_robot_clearance_m": float(np.min(clr_r[:n])) if R > 1 else None,
-        "collisions": int(contacts_o),
-        "robot_collisions": int(contacts_r),
-        "tracking_error_m": {"max": err_max, "rms": err_rms},
-        "sim_time_s": sim_time,
-        "wall_time_s": wall,
-        "render_time_s": render_s,
-        "realtime_factor": sim_time / wall if wall > 0 else None,
-        "unstable": unstable,
-        "replans": replanner.events,
-    }
-    per_robot = []
-    for i, p in enumerate(plans):
-        e = {"name": p.spec.name, "priority": p.priority, "reached_goal": bool(reached[i]),
-             "time_to_goal_s": None if np.isnan(t_reached[i]) else float(t_reached[i]),
-             "min_clearance_m": float(np.min(clr_o[:n, i])) if M else None,
-             "min_robot_clearance_m": float(np.min(clr_r[:n, i])) if R > 1 else None,
-             # steps with mj_geomDistance <= 0 (touching or penetrating), this robot
-             "collision_steps": int(coll_o[i]), "robot_collision_steps": int(coll_r[i]),
-             "filter_active_steps": int(filter_active[i]),
-             "filter_brake_steps": int(filter_braked[i]),
-             "replans": sum(e["robot"] == p.spec.name for e in replanner.events)}
-        if use_mpc:
-            e["mpc"] = {"solve_time_ms": _stats_ms(solve_s[:n, i]),
-                        "infeasible": int(infeasible[i]), "not_converged": int(not_conv[i]),
-                        "fallback_safety_filter": int(fb_filter[i]),
-                        "fallback_recover": int(fb_recover[i]),
-                        "fallback_brake": int(fb_brake[i]),
-                        "stats": ctrls[i][0].mpc.stats.as_dict() if ctrls[i][0] else None}
-        per_robot.append(e)
-    summary["robots_exec"] = per_robot
-    if use_mpc:
-        summary["mpc"] = {
-            "horizon": scn.sim.mpc.horizon, "dt_s": dt_ctrl,
-            "robot_prediction": scn.sim.mpc.robot_prediction,
-            "solve_time_ms": _stats_ms(solve_s[:n]),
-            "infeasible": int(infeasible.sum()), "not_converged": int(not_conv.sum()),
-            "fallback_safety_filter": int(fb_filter.sum()),
-            "fallback_recover": int(fb_recover.sum()), "fallback_brake": int(fb_brake.sum()),
-            "fallbacks": int(fb_filter.sum() + fb_recover.sum() + fb_brake.sum()),
-        }
-    mpc_msg = ""
-    if use_mpc and summary["mpc"]["solve_time_ms"]:
-        ms = summary["mpc"]["solve_time_ms"]
-        mpc_msg = (f", MPC median {ms['median']:.3f} ms p99 {ms['p99']:.3f} ms, "
-                   f"{summary['mpc']['infeasible']} infeasible, "
-                   f"{summary['mpc']['fallbacks']} fallbacks")
-    rc = summary["min_robot_clearance_m"]
-    log(opts, f"executed {sim_time:.1f} s in MuJoCo ({summary['realtime_factor']:.0f}x real time"
-              f"), reached goal: {summary['reached_goal']} ({int(reached.sum())}/{R}), min "
-              f"clearance {summary['min_clearance_m'] if M else float('nan'):.3f} m"
-              + (f", robot-robot {rc:.3f} m" if rc is not None else "")
-              + f", {summary['collisions']} collision steps"
-              + (f", {summary['robot_collisions']} robot-robot" if R > 1 else "") + mpc_msg)
-    result = {"summary": summary, "trajectory": traj, "barrier_labels": labels,
-              "barrier_values": values}
-    if unstable:
+    result = _result(scn, plans, control, monitor, res, traj, render_s)
+    _log_summary(opts, log, result["summary"], control.R, scene.n_obstacles)
+    if res.unstable:
         # Written files stay: the caller publishes them, then we report the failure.
-        summary["reached_goal"] = False
-        log(opts, f"simulation unstable: {unstable}")
+        result["summary"]["reached_goal"] = False
+        log(opts, f"simulation unstable: {res.unstable}")
     return result
 
 
-def distance_to_polyline(points: np.ndarray, poly: np.ndarray, chunk: int = 256) -> np.ndarray:
-    """Euclidean distance of each point ``(T, 2)`` to the polyline ``(K, 2)``."""
-    a, b = poly[:-1], poly[1:]
-    if len(a) == 0:
-        return np.linalg.norm(points - poly[0], axis=1)
-    ab = b - a
-    L2 = np.maximum(np.einsum("ki,ki->k", ab, ab), 1e-18)
-    out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        P = points[s : s + chunk, None, :]
-        u = np.clip(np.einsum("tki,ki->tk", P - a, ab) / L2, 0.0, 1.0)
-        d = P - (a + u[..., None] * ab)
-        out[s : s + chunk] = np.sqrt(np.einsum("tki,tki->tk", d, d).min(axis=1))
-    return out
+def _trajectory(scn, scene, control: MobileControl, res) -> dict:
+    n = res.steps + 1
+    tr = res.trajectory
+    traj = {
+        "t": tr["t"], "robot_xy": tr["robot_xy"], "robot_yaw": tr["robot_yaw"],
+        "robot_radius": np.array([r.radius for r in scn.robots]),
+        "robot_names": np.array([r.name for r in scn.robots]),
+        "obstacle_xy": scene.obstacle_xy_at(tr["t"]),
+        "obstacle_radius": np.array([o.radius for o in scn.obstacles]),
+        "command": control.commands(n), "clearance_obstacles": tr["clearance_obstacles"],
+        "clearance_robots": tr["clearance_robots"],
+    }
+    if control.mpc is not None:
+        # Row k: the prediction made at t[k] (the last row, after the final step, is NaN).
+        traj["mpc_horizon"] = control.mpc.horizon[:n]
+        traj["mpc_solve_time_s"] = control.mpc.solve_s[:n]
+    return traj
 
 
-def _tracking_error(followed, traj) -> tuple[float, float]:
+def tracking_error(followed, traj) -> tuple[float, float]:
     """Max and RMS distance of the executed chassis centre from the planned paths it
     followed (``followed[i]``: robot ``i``'s plan and replans; the nearest counts)."""
     e = np.concatenate([np.min([distance_to_polyline(traj["robot_xy"][:, i], x) for x in xs],
@@ -681,72 +611,78 @@ def _tracking_error(followed, traj) -> tuple[float, float]:
     return float(e.max()), float(np.sqrt(np.mean(e ** 2)))
 
 
-def _open_video(od, scene, scn, plans):
-    from sim.video import RenderingUnavailable, VideoWriter, ensure_gl
-
-    try:
-        ensure_gl()
-        video = VideoWriter(od.path("video.mp4"), scene.render_model, width=scn.sim.video_width,
-                            height=scn.sim.video_height, clock=True)
-        video.__enter__()
-    except RenderingUnavailable as err:
-        raise RendererUnavailable(f"no OpenGL backend for the video ({err}); "
-                                  "use --no-video or set MUJOCO_GL") from None
-    return video
-
-
-def _static_overlays(plans, trees: bool | None = None):
-    """Planned paths (robot colours) and, by default for one robot only, the tree edges
-    (four trees hide the paths), each edge as at most 3 segments, the paths simplified to
-    within ``PATH_TOLERANCE``: a line costs ~15 us a frame (sim.video)."""
-    from sim.video import Polyline, Segments
-
-    trees = len(plans) == 1 if trees is None else trees
-    out = []
+def _barrier_logs(plans, traj) -> tuple[dict, dict]:
+    """Every robot's circle barriers along its executed motion (the recording's)."""
+    labels = {p.spec.name: p.circle_barrier.labels for p in plans}
+    values = {}
+    xy, yaw, t = traj["robot_xy"], traj["robot_yaw"], traj["t"]
     for i, p in enumerate(plans):
-        edges = p.result.tree.edge_states
-        if edges and trees:
-            pts = [e[np.unique(np.linspace(0, len(e) - 1, 4).round().astype(int)), :2]
-                   for e in edges]
-            starts = np.concatenate([q[:-1] for q in pts])
-            ends = np.concatenate([q[1:] for q in pts])
-            out.append(Segments(starts, ends, rgba=_colours.rgba(_colours.TREE_HEX, 0.6),
-                                width=1.0, max_segments=300))
-        if p.result.success:
-            out.append(Polyline(p.result.path_x[:, :2], rgba=ROBOT_RGBA[i % len(ROBOT_RGBA)],
-                                width=3.0, z=0.012, max_segments=100, tolerance=PATH_TOLERANCE))
-    return out
+        X = np.column_stack([xy[:, i], yaw[:, i]]) if p.spec.kind == "unicycle" else xy[:, i]
+        values[p.spec.name] = p.circle_barrier.values_batch(X, t)
+    return labels, values
 
 
-def _trails(xy_so_far):
-    """Executed trails in plot.png's executed colours (red for a lone robot)."""
-    from sim.video import Polyline
+def _result(scn, plans, control: MobileControl, monitor, res, traj, render_s) -> dict:
+    n, R, M = res.steps + 1, control.R, len(scn.obstacles)
+    clr_o, clr_r = traj["clearance_obstacles"], traj["clearance_robots"]
+    err_max, err_rms = tracking_error(control.replanner.followed, traj)
+    sim_time, wall = float(traj["t"][n - 1]), res.wall_time_s
+    reached = np.array(control.reached, bool)
+    summary = {
+        "executed": True,
+        "tracker": scn.sim.tracker,
+        "reached_goal": bool(reached.all()),
+        "robots_planned": int(control.planned.sum()),
+        "robots_reached_goal": int(reached.sum()),
+        "min_clearance_m": float(np.min(clr_o)) if M else None,
+        "min_robot_clearance_m": float(np.min(clr_r)) if R > 1 else None,
+        "collisions": int(monitor.contact_steps_obstacles),
+        "robot_collisions": int(monitor.contact_steps_robots),
+        "tracking_error_m": {"max": err_max, "rms": err_rms},
+        "sim_time_s": sim_time,
+        "wall_time_s": wall,
+        "render_time_s": render_s,
+        "realtime_factor": sim_time / wall if wall > 0 else None,
+        "unstable": res.unstable,
+        "replans": control.replanner.events,
+        "robots_exec": [_robot_result(i, p, control, traj, n, M) for i, p in enumerate(plans)],
+    }
+    if control.mpc is not None:
+        summary["mpc"] = control.mpc.summary(n, scn.sim.mpc.robot_prediction)
+    labels, values = _barrier_logs(plans, traj)
+    return {"summary": summary, "trajectory": traj, "barrier_labels": labels,
+            "barrier_values": values}
 
-    n = xy_so_far.shape[1]
-    return [Polyline(xy_so_far[:, i], rgba=_colours.rgba(_colours.executed_hex(i, n)),
-                     width=2.0, z=0.015, max_segments=60 if n == 1 else 40) for i in range(n)]
+
+def _robot_result(i: int, p, control: MobileControl, traj, n: int, M: int) -> dict:
+    clr_o, clr_r = traj["clearance_obstacles"][:, i], traj["clearance_robots"][:, i]
+    t_reached = control.t_reached[i]
+    e = {"name": p.spec.name, "priority": p.priority, "reached_goal": bool(control.reached[i]),
+         "time_to_goal_s": None if np.isnan(t_reached) else float(t_reached),
+         "min_clearance_m": float(np.min(clr_o)) if M else None,
+         "min_robot_clearance_m": float(np.min(clr_r)) if control.R > 1 else None,
+         # steps with mj_geomDistance <= 0 (touching or penetrating), this robot
+         "collision_steps": int((clr_o <= 0).sum()), "robot_collision_steps": int((clr_r <= 0).sum()),
+         "filter_active_steps": int(control.filter_active[i]),
+         "filter_brake_steps": int(control.filter_braked[i]),
+         "replans": sum(ev["robot"] == p.spec.name for ev in control.replanner.events)}
+    if control.mpc is not None:
+        e["mpc"] = control.mpc.robot_summary(i, n, control.ctrls[i][0])
+    return e
 
 
-def _horizons(X):
-    """Every robot's current MPC prediction ``(R, N+1, 2)`` (NaN rows: none)."""
-    from sim.video import Polyline
-
-    return [Polyline(X[i], rgba=HORIZON_RGBA, width=4.0, z=0.02)
-            for i in range(len(X)) if np.all(np.isfinite(X[i]))]
-
-
-def robot_marks(poses, radii, width: float = 3.0):
-    """Per robot a white mark from its centre to its rim along its heading and a dark
-    outline (8 segments) round its chassis, drawn above it (the chassis top is at 1.05
-    radius: assets/diffdrive)."""
-    from sim.video import Polyline
-
-    out = []
-    ring = np.linspace(0.0, 2.0 * np.pi, 9)
-    for (x, y, yaw), r in zip(poses, radii, strict=True):
-        z = 1.2 * r + 0.01
-        out.append(Polyline(np.column_stack([x + r * np.cos(ring), y + r * np.sin(ring),
-                                             np.full(9, z)]), rgba=OUTLINE_RGBA, width=1.5))
-        out.append(Polyline(np.array([[x, y, z], [x + r * math.cos(yaw), y + r * math.sin(yaw), z]]),
-                            rgba=HEADING_RGBA, width=width))
-    return out
+def _log_summary(opts, log, summary: dict, R: int, M: int) -> None:
+    mpc_msg = ""
+    if summary.get("mpc") and summary["mpc"]["solve_time_ms"]:
+        ms = summary["mpc"]["solve_time_ms"]
+        mpc_msg = (f", MPC median {ms['median']:.3f} ms p99 {ms['p99']:.3f} ms, "
+                   f"{summary['mpc']['infeasible']} infeasible, "
+                   f"{summary['mpc']['fallbacks']} fallbacks")
+    rc = summary["min_robot_clearance_m"]
+    log(opts, f"executed {summary['sim_time_s']:.1f} s in MuJoCo ({summary['realtime_factor']:.0f}x "
+              f"real time), reached goal: {summary['reached_goal']} "
+              f"({summary['robots_reached_goal']}/{R}), min clearance "
+              f"{summary['min_clearance_m'] if M else float('nan'):.3f} m"
+              + (f", robot-robot {rc:.3f} m" if rc is not None else "")
+              + f", {summary['collisions']} collision steps"
+              + (f", {summary['robot_collisions']} robot-robot" if R > 1 else "") + mpc_msg)

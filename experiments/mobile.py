@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from experiments.errors import InputError
-from experiments.scenario import MobileScenario, RobotSpec
+from experiments.schema import MobileScenario, RobotSpec
 from planning.barriers import (
     Barrier,
     BarrierStack,

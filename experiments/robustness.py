@@ -26,11 +26,9 @@ perturbation of the world (or of what the controller sees):
 Levels combine with ``+`` (``mass-1.3+noise-0.05``); ``nominal`` is no perturbation.
 Randomness (noise, directions) comes from generators seeded by the job's seed.
 
-The perturbations are applied by wrapping :mod:`experiments.execute`, not by editing it:
-while a perturbed job executes, ``execute.build_scene`` and ``execute.make_controllers``
-are replaced by wrappers (:func:`perturbed_execution`) that modify the compiled model and
-wrap each safety filter; the originals are restored on exit.  Jobs run one at a time per
-process, so the swap is safe in the sweep's workers.
+A level is a :class:`Perturbation` passed to
+:func:`experiments.execute.execute_mobile`: it changes the scenario to execute, the
+compiled scene's physics and the safety filters, nothing else.
 """
 
 from __future__ import annotations
@@ -38,9 +36,14 @@ from __future__ import annotations
 import math
 from contextlib import contextmanager
 
+import mujoco
 import numpy as np
 
+from experiments import execute
 from experiments.errors import InputError
+from experiments.schema import ObstacleSpec
+from planning.barriers import DiscBarrier
+from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 KINDS = {
     "mass": "robot mass and inertia x F",
@@ -120,8 +123,6 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 def moved_obstacles(scn, speed: float, seed: int):
     """The scenario with every obstacle moving at ``speed`` (see the module docstring)."""
-    from experiments.scenario import ObstacleSpec
-
     rng = _rng(seed, 1)
     obstacles = []
     for o in scn.obstacles:
@@ -136,8 +137,6 @@ def moved_obstacles(scn, speed: float, seed: int):
 
 def perturb_model(scene, pert: dict) -> None:
     """Scale masses, wheel friction and servo gains of every robot in a compiled scene."""
-    import mujoco
-
     m = scene.model
     for i in range(scene.n_robots):
         frame = m.body(f"robot{i}/").id
@@ -177,9 +176,6 @@ class NoisyFilter:
         return self.inner.last
 
     def _noisy(self, b):
-        from planning.barriers import DiscBarrier
-        from planning.obstacles import ConstantVelocityDiscs, DiscUnion
-
         nom = self.nominal
         if not len(nom.radii):
             return b
@@ -201,31 +197,51 @@ class NoisyFilter:
             self.inner.barrier = b
 
 
+class Perturbation:
+    """One robustness level for one job (its randomness drawn from the job's ``seed``)."""
+
+    def __init__(self, pert: dict, seed: int):
+        self.pert, self.seed = dict(pert), int(seed)
+        self.physical = {k: v for k, v in pert.items() if k in ("mass", "friction", "gain")}
+        self.sigma = float(pert.get("noise", 0.0))
+
+    def scenario(self, scn):
+        """The scenario executed (the obstacles' true motion)."""
+        return moved_obstacles(scn, self.pert["speed"], self.seed) if "speed" in self.pert else scn
+
+    def scene(self, scene) -> None:
+        """Perturb the compiled scene's physics in place."""
+        if self.physical:
+            perturb_model(scene, self.physical)
+
+    def controllers(self, ctrls: list) -> list:
+        """The ``(tracker, filter)`` pairs, each filter seeing noisy obstacle positions."""
+        if self.sigma <= 0:
+            return ctrls
+        rng = _rng(self.seed, 2)
+        return [(tracker, NoisyFilter(filt, self.sigma, rng)) for tracker, filt in ctrls]
+
+
 @contextmanager
 def perturbed_execution(scn, seed: int, pert: dict):
-    """Yield the scenario to execute; meanwhile ``execute`` builds perturbed scenes/filters."""
-    from experiments import execute
+    """Yield the scenario to execute; meanwhile ``execute`` builds perturbed scenes/filters.
 
-    exec_scn = moved_obstacles(scn, pert["speed"], seed) if "speed" in pert else scn
+    Kept for callers that do not pass a :class:`Perturbation` to ``execute_mobile`` yet;
+    it swaps ``execute.build_scene`` and ``execute.make_controllers`` while it is open.
+    """
+    p = Perturbation(pert, seed)
     orig_build, orig_ctrls = execute.build_scene, execute.make_controllers
-    physical = {k: v for k, v in pert.items() if k in ("mass", "friction", "gain")}
-    sigma = float(pert.get("noise", 0.0))
 
     def build_scene(s):
         scene = orig_build(s)
-        if physical:
-            perturb_model(scene, physical)
+        p.scene(scene)
         return scene
 
     def make_controllers(*args, **kwargs):
-        ctrls = orig_ctrls(*args, **kwargs)
-        if sigma > 0:
-            rng = _rng(seed, 2)
-            ctrls = [(tracker, NoisyFilter(filt, sigma, rng)) for tracker, filt in ctrls]
-        return ctrls
+        return p.controllers(orig_ctrls(*args, **kwargs))
 
     execute.build_scene, execute.make_controllers = build_scene, make_controllers
     try:
-        yield exec_scn
+        yield p.scenario(scn)
     finally:
         execute.build_scene, execute.make_controllers = orig_build, orig_ctrls

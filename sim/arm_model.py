@@ -8,6 +8,7 @@ capsule geoms, so no length or radius is written twice.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,3 +145,42 @@ def load_arm(name: str) -> ArmModel:
         capsule_geom_ids=tuple(ids),
         ee_site=EE_SITE if has_ee else None,
     )
+
+
+# The arm's base frame per robot (the obstacles' ``frame = "arm_base"``): body
+# ``left_arm_mount`` is the paper's {BL} for Baxter; the planar arm's base is the world.
+ARM_BASE_BODY = {"two-link-arm": "base", "baxter": "left_arm_mount"}
+
+
+@functools.lru_cache(maxsize=4)
+def robot_model(name: str) -> ArmModel:
+    """The arm model, loaded once per process (read-only to callers)."""
+    return load_arm(name)
+
+
+@functools.lru_cache(maxsize=4)
+def robot_kinematics(name: str) -> ArmKinematics:
+    return robot_model(name).kinematics()
+
+
+def arm_base_pose(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """World rotation ``(3, 3)`` and position ``(3,)`` of the arm base frame."""
+    model = robot_model(name).pin_model
+    data = model.createData()
+    pin.forwardKinematics(model, data, pin.neutral(model))
+    pin.updateFramePlacements(model, data)
+    M = data.oMf[model.getFrameId(ARM_BASE_BODY[name], pin.FrameType.BODY)]
+    return np.array(M.rotation), np.array(M.translation)
+
+
+def reach_bound(name: str) -> tuple[np.ndarray, float]:
+    """The first joint's origin (the shoulder, fixed in the world) and an upper bound of
+    ``|ee - shoulder|``: the sum of distances between successive joint origins and
+    from the last joint to the end effector (each constant: consecutive origins are
+    fixed in one link)."""
+    kin = robot_kinematics(name)
+    model, data = kin.model, kin.model.createData()
+    pin.forwardKinematics(model, data, pin.neutral(model))
+    origins = [np.array(data.oMi[j].translation) for j in range(1, model.njoints)]
+    pts = origins + [kin.ee_position(pin.neutral(model))]
+    return origins[0], float(sum(np.linalg.norm(b - a) for a, b in zip(pts, pts[1:], strict=False)))

@@ -22,7 +22,6 @@ planner and the IK use the default ``visual=False`` scene.
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -34,9 +33,10 @@ import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
 from planning.geometry import Sphere  # noqa: E402
+from sim import loop  # noqa: E402
+from sim.monitors import ArmMonitor, link_clearances  # noqa: E402, F401  (re-exported)
 
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 0.6)
-_DIST_MAX = 10.0  # [m] mj_geomDistance search radius (clearances beyond it read as 10)
 CAMERA = "workspace"
 _FOVY = 45.0  # [deg] MuJoCo's default camera field of view
 # Viewing direction (from the target towards the camera), per robot: the planar arm
@@ -151,19 +151,6 @@ def _add_visuals(scene, arm, spheres, view_points) -> None:
     scene.visual.quality.offsamples = 0
 
 
-def link_clearances(scene: ArmScene, data: mujoco.MjData) -> np.ndarray:
-    """Signed distance of every capsule geom to every obstacle geom: ``(L, S)`` [m]."""
-    m = scene.mj_model
-    ft = np.empty(6)
-    caps = [m.geom(g).id for g in scene.capsule_geoms]
-    obs = [m.geom(g).id for g in scene.obstacle_geoms]
-    out = np.full((len(caps), len(obs)), _DIST_MAX)
-    for a, ga in enumerate(caps):
-        for b, gb in enumerate(obs):
-            out[a, b] = mujoco.mj_geomDistance(m, data, ga, gb, _DIST_MAX, ft)
-    return out
-
-
 def execute_arm(arm, spheres: Sequence[Sphere], path_t, path_q, physics_dt: float,
                 control_dt: float, settle_s: float = 1.0, scene: ArmScene | None = None,
                 on_step: Callable[[mujoco.MjData], None] | None = None) -> dict:
@@ -193,70 +180,55 @@ def execute_arm(arm, spheres: Sequence[Sphere], path_t, path_q, physics_dt: floa
     m = scene.mj_model
     m.opt.timestep = float(physics_dt)
     d = mujoco.MjData(m)
-    path_t = np.asarray(path_t, float)
-    path_q = np.asarray(path_q, float)
-    qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in scene.joint_names])
-    act = []
-    for n in scene.joint_names:
-        a = [i for i in range(m.nu) if m.actuator_trnid[i, 0] == m.joint(n).id]
-        act.append(a[0])
-    act = np.array(act)
-    d.qpos[qadr] = path_q[0]
-    d.ctrl[act] = path_q[0]
-    mujoco.mj_forward(m, d)
-    cap_list = [m.geom(g).id for g in scene.capsule_geoms]
-    cap_ids = set(cap_list)
-    obs_ids = {m.geom(g).id for g in scene.obstacle_geoms}
-    ee_id = m.site(scene.ee_site).id
-    half = m.geom_size[cap_list, 1]
-    n_sub = max(1, int(round(control_dt / physics_dt)))
-    t_end = path_t[-1] - path_t[0] + settle_s
-    n_ctrl = int(np.ceil(t_end / (n_sub * physics_dt))) + 1
-    T, Qs, Qr, Cl, Nc, Sg, Ee = [], [], [], [], [], [], []
-    cb_s = 0.0
-    wall0 = time.perf_counter()
-    if on_step is not None:
-        c0 = time.perf_counter()
-        on_step(d)
-        cb_s += time.perf_counter() - c0
-    for c in range(n_ctrl):
-        t = c * n_sub * physics_dt
-        qref = np.array([np.interp(path_t[0] + t, path_t, path_q[:, j])
-                         for j in range(path_q.shape[1])])
-        T.append(d.time)
-        Qs.append(d.qpos[qadr].copy())
-        Qr.append(qref)
-        Cl.append(link_clearances(scene, d).min(axis=1) if scene.obstacle_geoms else
-                  np.full(len(scene.capsule_geoms), np.inf))
-        axis = d.geom_xmat[cap_list].reshape(-1, 3, 3)[:, :, 2] * half[:, None]
-        centre = d.geom_xpos[cap_list]
-        Sg.append(np.stack([centre + axis, centre - axis], axis=1))
-        Ee.append(d.site_xpos[ee_id].copy())
-        nc = 0
-        for i in range(d.ncon):
-            g1, g2 = d.contact[i].geom1, d.contact[i].geom2
-            if (g1 in cap_ids and g2 in obs_ids) or (g2 in cap_ids and g1 in obs_ids):
-                nc += 1
-        Nc.append(nc)
-        if c == n_ctrl - 1:
-            break  # the last sample is the final state: no step after it
-        d.ctrl[act] = qref
-        for _ in range(n_sub):
-            mujoco.mj_step(m, d)
-        if not np.all(np.isfinite(d.qpos)):
-            raise RuntimeError(f"simulation became unstable at t = {d.time:.3f} s")
-        if on_step is not None:
-            c0 = time.perf_counter()
-            on_step(d)
-            cb_s += time.perf_counter() - c0
-    return {
-        "t": np.array(T),
-        "qpos": np.array(Qs),
-        "qref": np.array(Qr),
-        "link_clearance": np.array(Cl),
-        "contacts": np.array(Nc, dtype=int),
-        "segments": np.array(Sg),
-        "ee": np.array(Ee),
-        "wall_time_s": time.perf_counter() - wall0 - cb_s,
-        "callback_time_s": cb_s,
-    }
+    servo = JointServo(scene, d, path_t, path_q, physics_dt, control_dt, settle_s)
+    monitor = ArmMonitor(scene, d, servo.qadr, servo.reference)
+    res = loop.run(servo.advance, servo, [monitor],
+                   [lambda k: on_step(d)] if on_step is not None else [])
+    if res.unstable:
+        raise RuntimeError(res.unstable)
+    return {**res.trajectory, "wall_time_s": res.wall_time_s,
+            "callback_time_s": res.observer_time_s}
+
+
+class JointServo:
+    """The position servos' targets: the path interpolated at each control step, held
+    after its end, for ``settle_s`` more (a :class:`sim.loop.Controller`)."""
+
+    def __init__(self, scene: ArmScene, d: mujoco.MjData, path_t, path_q, physics_dt: float,
+                 control_dt: float, settle_s: float):
+        m = scene.mj_model
+        self.m, self.d = m, d
+        self.path_t = np.asarray(path_t, float)
+        self.path_q = np.asarray(path_q, float)
+        self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in scene.joint_names])
+        self.act = np.array([[i for i in range(m.nu) if m.actuator_trnid[i, 0] == m.joint(n).id][0]
+                             for n in scene.joint_names])
+        self.physics_dt = physics_dt
+        self.n_sub = max(1, int(round(control_dt / physics_dt)))
+        t_end = self.path_t[-1] - self.path_t[0] + settle_s
+        self.n_steps = int(np.ceil(t_end / (self.n_sub * physics_dt)))
+        self._refs: dict[int, np.ndarray] = {}
+        d.qpos[self.qadr] = self.path_q[0]
+        d.ctrl[self.act] = self.path_q[0]
+        mujoco.mj_forward(m, d)
+
+    def reference(self, c: int) -> np.ndarray:
+        """The servo targets of control step ``c`` (the path at ``c`` control periods)."""
+        if c not in self._refs:
+            t = c * self.n_sub * self.physics_dt
+            self._refs = {c: np.array([np.interp(self.path_t[0] + t, self.path_t, self.path_q[:, j])
+                                       for j in range(self.path_q.shape[1])])}
+        return self._refs[c]
+
+    def command(self, k: int) -> None:
+        self.d.ctrl[self.act] = self.reference(k - 1)
+
+    def advance(self) -> str | None:
+        for _ in range(self.n_sub):
+            mujoco.mj_step(self.m, self.d)
+        if not np.all(np.isfinite(self.d.qpos)):
+            return f"simulation became unstable at t = {self.d.time:.3f} s"
+        return None
+
+    def after_step(self, k: int) -> bool:
+        return False

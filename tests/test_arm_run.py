@@ -1,4 +1,4 @@
-"""``cbfrrt run <arm scenario>`` end to end (experiments/arm_run.py).
+"""``cbfrrt run <arm scenario>`` end to end (experiments/families/arm.py).
 
 Checked through ``experiments.cli.main`` into temporary folders:
 - two-link-arm and baxter-4dof run, execute and write every file (exit 0), with the

@@ -16,7 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from experiments import scenario  # noqa: E402
 from experiments.cli import main  # noqa: E402
-from experiments.execute import build_scene, distance_to_polyline, execute_mobile  # noqa: E402
+from control.reference import distance_to_polyline  # noqa: E402
+from experiments.execute import build_scene, execute_mobile  # noqa: E402
 from experiments.mobile import plan_all  # noqa: E402
 from experiments.outputs import OutputDir  # noqa: E402
 from experiments.run import RunOptions  # noqa: E402
@@ -190,13 +191,13 @@ def test_campaign_misses_reach_the_goal(name, seed, overrides, reaches, tmp_path
 def test_unicycle_goal_extension_heads_along_the_segment():
     from types import SimpleNamespace
 
-    from experiments.execute import _reference_to_goal
+    from experiments.execute import reference_to_goal
 
     t = np.array([0.0, 1.0])
     x = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])  # heading ~ pi, goal straight ahead (+x)
     p = SimpleNamespace(result=SimpleNamespace(path_t=t, path_x=x),
                         spec=SimpleNamespace(goal=[1.0, 1.0]))
-    t2, x2 = _reference_to_goal(p)
+    t2, x2 = reference_to_goal(p)
     assert len(t2) == 3 and np.allclose(x2[-1, :2], [1.0, 1.0])
     assert abs(x2[-1, 2] - x2[-2, 2]) <= np.pi
     assert np.isclose(np.cos(x2[-1, 2]), 0.0, atol=1e-12) and np.sin(x2[-1, 2]) > 0

@@ -139,21 +139,18 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
     ("four-robots-moving", 1, {"sim.mpc.backend": "daqp"}),
     ("four-robots-mpc", 4, {"sim.mpc.backend": "daqp", "sim.mpc.reference_time": "governed"}),
 ])
-def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, overrides, tmp_path,
-                                                            monkeypatch):
+def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, overrides, tmp_path):
     """BatchedMPCStep (two compiled calls per step for all robots) gives the per-robot path's
     run bit for bit: trajectory, commands, MPC predictions, statistics.  DAQP throughout:
     ProxSuite's last bits vary with heap alignment (README, Reproducibility)."""
-    import experiments.execute as ex
-
     scn = scenario.load(name, overrides)
     plans = plan_all(scn, seed, priority_order(scn, seed))
     runs = []
     for batched in (True, False):
-        monkeypatch.setattr(ex, "BATCHED", batched)
         out = tmp_path / f"{batched}"
         out.mkdir()
-        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None))
+        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
+                                   batched=batched))
     a, b = runs
     for key in ("robot_xy", "robot_yaw", "command", "mpc_horizon", "clearance_robots"):
         np.testing.assert_array_equal(a["trajectory"][key], b["trajectory"][key], err_msg=key)

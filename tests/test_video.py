@@ -85,7 +85,7 @@ def test_long_polyline_is_subsampled_keeping_the_ends():
 
 
 def test_simplified_polyline_stays_within_tolerance_and_keeps_the_ends():
-    from experiments.execute import distance_to_polyline
+    from control.reference import distance_to_polyline
     from sim.video import simplify
 
     t = np.linspace(0, 6, 2001)
@@ -146,7 +146,7 @@ def _mobile_scenarios():
     from experiments import scenario
 
     return [n for n in scenario.available()
-            if getattr(scenario.load(n), "type", "mobile") == "mobile"]
+            if scenario.load(n).type == "mobile"]
 
 
 @pytest.mark.parametrize("name", _mobile_scenarios())
@@ -166,8 +166,9 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     plot.png colour covers a disc >= 8 px across, the heading mark is white on the side
     the robot faces (not behind), and the clock is stamped in the top-left corner only."""
     from experiments import scenario
-    from experiments.colours import rgb8, robot_hex
-    from experiments.execute import build_scene, robot_marks
+    from experiments.artifacts.colours import rgb8, robot_hex
+    from experiments.artifacts.video import robot_marks
+    from experiments.execute import build_scene
     from sim.video import clock_text, stamp_text
 
     scn = scenario.load("four-robots-moving")

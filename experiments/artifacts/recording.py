@@ -38,7 +38,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from experiments.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, rgb8, robot_hex
+from experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, rgb8, robot_hex
 
 PLAN_COLOUR = rgb8(robot_hex(0))
 TREE_COLOUR = rgb8(TREE_HEX)
@@ -291,10 +291,36 @@ class Recorder:
         else:
             side = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="robots")
             root = rrb.Horizontal(world, side, column_shares=[3, 2])
-        return _blueprint(root, self.timeline())
+        return blueprint_layout(root, self.timeline())
 
 
-def _blueprint(root, timeline: str) -> rrb.Blueprint:
+def blueprint_layout(root, timeline: str) -> rrb.Blueprint:
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"),
                          rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed", timeline=timeline))
+
+
+def record_mobile(path, scn, plans, seed: int, executed: dict | None) -> None:
+    """The recording of a mobile run: circles, starts and goals, trees, plans and the
+    executed motion with its barrier values."""
+    rec = Recorder(path, f"{scn.name} seed {seed}", recording_id=f"{scn.name}-seed-{seed}")
+    try:
+        circles = scn.circles()
+        if circles:
+            ends = [p.result.path_t[-1] for p in plans if p.result.success]
+            rec.obstacles(np.array([c.center for c in circles]),
+                          np.array([c.radius for c in circles]),
+                          velocities=np.array([c.velocity for c in circles]),
+                          path_times=np.arange(0.0, max(ends, default=0.0) + 0.05, 0.05))
+        for p in plans:
+            rec.start_goal(p.spec.name, p.x_init, np.array(p.spec.goal), p.spec.goal_radius)
+            rec.tree(p.spec.name, p.result.tree)
+            if p.result.success:
+                r = p.result
+                rec.plan(p.spec.name, r.path_t, r.path_x, len(r.tree),
+                         p.barrier.labels, p.barrier.values_batch(r.path_x, r.path_t))
+        if executed is not None:
+            rec.execution([p.spec.name for p in plans], executed["trajectory"],
+                          executed["barrier_labels"], executed["barrier_values"])
+    finally:
+        rec.close()

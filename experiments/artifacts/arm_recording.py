@@ -28,17 +28,21 @@ their reference, barrier values, MuJoCo clearance per link, on ``sim_time``) and
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from experiments.recording import (
+from experiments.arm import path_segments
+from experiments.artifacts.arm_plots import cspace_obstacles
+from experiments.artifacts.recording import (
     EXEC_COLOUR,
     OBST_COLOUR,
     PLAN_COLOUR,
     TREE_COLOUR,
     Recorder,
-    _blueprint,
+    blueprint_layout,
 )
 
 LINK_COLOUR = [60, 110, 220]
@@ -46,14 +50,14 @@ EXEC_LINK_COLOUR = [230, 120, 30]
 CSPACE_RECORD_GRID = 100
 
 
-def _entity(label: str) -> str:
-    from experiments.arm_run import entity_name
-
-    return entity_name(label)
+def entity_name(label: str) -> str:
+    """A barrier label as a Rerun entity path: ``link|sphere0`` -> ``link/sphere0``."""
+    return re.sub(r"[^A-Za-z0-9_/\-]", "_", label.replace("|", "/").replace(">=", "_ge_")
+                  .replace("<=", "_le_"))
 
 
 class ArmRecorder(Recorder):
-    """:class:`experiments.recording.Recorder` with 3-D arm entities (module docstring)."""
+    """:class:`experiments.artifacts.recording.Recorder` with 3-D arm entities (module docstring)."""
 
     FLIP_Y = ("cspace",)
     has_cspace = False
@@ -81,8 +85,6 @@ class ArmRecorder(Recorder):
         )
 
     def cspace(self, plan, grid: int = CSPACE_RECORD_GRID) -> None:
-        from experiments.arm_plots import cspace_obstacles
-
         dofs = plan.active_dofs
         a, b, mask = cspace_obstacles(plan, grid)
         A, B = np.meshgrid(a, b)
@@ -116,8 +118,6 @@ class ArmRecorder(Recorder):
                                         colors=np.tile(np.asarray(colour, np.uint8), (len(t), 1))))
 
     def record(self, plan, arm, traj: dict | None, cspace: bool = False) -> None:
-        from experiments.arm_run import path_segments
-
         scn = plan.scenario
         spheres = plan.spheres
         self.obstacles3d(np.array([s.center for s in spheres], float).reshape(-1, 3),
@@ -132,7 +132,7 @@ class ArmRecorder(Recorder):
             ee = np.array([kin.ee_position(q) for q in plan.path_q])
             self.rec.log("world/arm/ee_plan", rr.LineStrips3D([ee], colors=PLAN_COLOUR,
                                                               radii=0.005), static=True)
-            labels = [_entity(lb) for lb in plan.labels]
+            labels = [entity_name(lb) for lb in plan.labels]
             self.scalars("barriers/plan", "path_time", plan.path_t, labels, plan.values)
             self.scalars("joints/plan", "path_time", plan.path_t, names, plan.path_q)
         if cspace:
@@ -150,7 +150,7 @@ class ArmRecorder(Recorder):
                          traj["link_clearance"])
             X = traj["qpos"][:, plan.active_dofs]
             self.scalars("barriers/executed", "sim_time", t,
-                         [_entity(lb) for lb in plan.labels], plan.barrier.values_batch(X, t))
+                         [entity_name(lb) for lb in plan.labels], plan.barrier.values_batch(X, t))
             ee = traj["ee_xyz"]
             stride = max(1, len(t) // 60)
             for k in range(0, len(t), stride):
@@ -193,7 +193,19 @@ class ArmRecorder(Recorder):
         else:
             root = rrb.Horizontal(left, tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs),
                                   column_shares=[3, 2])
-        return _blueprint(root, self.timeline())
+        return blueprint_layout(root, self.timeline())
 
 
 __all__ = ["ArmRecorder", "TREE_COLOUR"]
+
+
+def record_arm(path, plan, arm, executed: dict | None) -> None:
+    """The recording of an arm run (the C-space view for the planar arm)."""
+    scn = plan.scenario
+    rec = ArmRecorder(path, f"{scn.name} seed {plan.seed}",
+                      recording_id=f"{scn.name}-seed-{plan.seed}")
+    try:
+        rec.record(plan, arm, executed["trajectory"] if executed else None,
+                   cspace=arm.name == "two-link-arm")
+    finally:
+        rec.close()

@@ -1,0 +1,1 @@
+"""What a run writes besides its arrays: recordings, figures and video overlays."""

@@ -1,0 +1,378 @@
+"""Arms among spheres: the joint-space plan (:func:`experiments.arm.plan_arm`), executed
+with the arm's position servos (:func:`sim.arm_sim.execute_arm`).
+
+The servos lag a moving reference: for ``tau = kp (q_ref - q) - kv q' - damping q'`` a
+ramp of speed ``v`` is followed with a steady lag of ``v (kv + damping) / kp``. The
+reference is therefore the planned path on a slower clock, ``t_exec = s * t_plan``, with
+the smallest ``s >= 1`` that keeps every joint's steady lag within
+:data:`TRACKING_LAG_RAD`; the geometric path is unchanged. The path is extended to the goal
+centre when that straight segment is collision-free (:func:`reference_to_goal`). The video
+plays the execution back ``s`` times faster, on the plan's clock.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
+from experiments.arm import ArmPlan, path_segments, plan_arm
+from experiments.arm_scenario import ArmScenario
+from experiments.artifacts.video import open_video
+from experiments.errors import RunFailed
+from experiments.families.base import Family, RunOptions, log, planner_stats
+from planning.arm_barriers import capsule_clearances
+from sim.arm_model import reach_bound, robot_kinematics, robot_model
+from sim.arm_sim import CAMERA, build_arm_scene, execute_arm
+from sim.video import Polyline
+
+TRACKING_LAG_RAD = 0.05  # steady servo lag allowed per joint when choosing the time scale
+SETTLE_S = 1.0  # simulated time after the reference ends [s]
+VIDEO_WIDTH, VIDEO_HEIGHT, VIDEO_FPS = 480, 360, 30.0
+
+
+# ---------------------------------------------------------------------------- checks
+def validate(scn: ArmScenario) -> None:
+    """The scenario against its robot model: joint names and limits, the start's and the
+    goal's clearance, the reach of an ``ee_goal`` (raises ValueError)."""
+    arm = robot_model(scn.robot)
+    names, active = arm.joint_names, scn.active_names
+    unknown = [n for n in active if n not in names]
+    if unknown:
+        raise ValueError(f"active_joints: unknown joint(s) {unknown}; {scn.robot} has {list(names)}")
+    for n in scn.fixed:
+        if n not in names:
+            raise ValueError(f"fixed: unknown joint {n!r}; {scn.robot} has {list(names)}")
+        if n in active:
+            raise ValueError(f"fixed: joint {n!r} is also in active_joints")
+    missing = [n for n in names if n not in active and n not in scn.fixed]
+    if missing:
+        raise ValueError(f"fixed: no angle for the inactive joint(s) {missing}")
+    lo, hi = arm.lower, arm.upper
+    for n, v in scn.fixed.items():
+        j = names.index(n)
+        if not lo[j] <= v <= hi[j]:
+            raise ValueError(f"fixed.{n} = {v} is outside the joint limits [{lo[j]}, {hi[j]}]")
+    spheres = scn.spheres()
+    checks = [("start", scn.start)] + ([("goal", scn.goal)] if scn.goal is not None else [])
+    checks += [("ik.seed", scn.ik.seed)] if scn.ik.seed is not None else []
+    for what, vals in checks:
+        _check_angles(scn, arm, what, vals)
+        if what != "ik.seed" and spheres:
+            _check_clearance(scn, arm, what, vals, spheres)
+    if scn.ee_goal is not None:
+        _check_ee_goal(scn, spheres)
+
+
+def _check_angles(scn, arm, what: str, vals) -> None:
+    active, names = scn.active_names, arm.joint_names
+    if len(vals) != len(active):
+        raise ValueError(f"{what} has {len(vals)} angles but there are {len(active)} active "
+                         f"joints {active}")
+    for v, j in zip(vals, [names.index(n) for n in active], strict=True):
+        if not arm.lower[j] <= v <= arm.upper[j]:
+            raise ValueError(f"{what}: {names[j]} = {v} is outside the joint limits "
+                             f"[{arm.lower[j]}, {arm.upper[j]}]")
+
+
+def _check_clearance(scn, arm, what: str, vals, spheres) -> None:
+    g = capsule_clearances(robot_kinematics(scn.robot), spheres, scn.full_q(vals))
+    j, i = np.unravel_index(int(np.argmin(g)), g.shape)
+    if g[j, i] < 0:
+        raise ValueError(f"{what} collides: capsule {arm.capsules[j].name} overlaps "
+                         f"obstacles[{i}] (clearance {g[j, i]:.4f} m < 0)")
+
+
+def _check_ee_goal(scn, spheres) -> None:
+    shoulder, reach = reach_bound(scn.robot)
+    dist = float(np.linalg.norm(np.array(scn.ee_goal) - shoulder))
+    if dist > reach:
+        raise ValueError(f"ee_goal {scn.ee_goal} is {dist:.3f} m from the shoulder, beyond the "
+                         f"arm's reach ({reach:.3f} m)")
+    for i, s in enumerate(spheres):
+        if np.linalg.norm(np.array(scn.ee_goal) - s.center) < s.radius:
+            raise ValueError(f"ee_goal {scn.ee_goal} lies inside obstacles[{i}]")
+
+
+# ---------------------------------------------------------------------------- figures
+def servo_lag_constants(arm) -> np.ndarray:
+    """``(kv + damping) / kp`` [s] of each joint's position actuator (arm's q order)."""
+    m = arm.mj_model
+    out = np.zeros(arm.nq)
+    for j, name in enumerate(arm.joint_names):
+        jid = m.joint(name).id
+        acts = [a for a in range(m.nu) if m.actuator_trnid[a, 0] == jid]
+        if not acts:
+            raise ValueError(f"{arm.name}: joint {name} has no actuator")
+        a = acts[0]
+        kp, kv = float(m.actuator_gainprm[a, 0]), -float(m.actuator_biasprm[a, 2])
+        out[j] = (kv + float(m.dof_damping[m.jnt_dofadr[jid]])) / kp
+    return out
+
+
+def time_scale(arm, path_t: np.ndarray, path_q: np.ndarray,
+               lag: float = TRACKING_LAG_RAD) -> float:
+    """Smallest ``s >= 1`` with ``max |dq_j/dt| * lag_constant_j / s <= lag`` (module doc)."""
+    if len(path_t) < 2:
+        return 1.0
+    dt = np.diff(path_t)
+    ok = dt > 0
+    speed = np.abs(np.diff(path_q, axis=0)[ok] / dt[ok, None]).max(axis=0)
+    return float(max(1.0, np.max(speed * servo_lag_constants(arm)) / lag))
+
+
+def reference_to_goal(plan, step: float = 0.01):
+    """The planned path, extended by a straight joint-space segment from its last
+    sub-node (inside the goal ball) to the goal centre at the planner's speed, when the
+    capsule clearance stays positive along it (sampled every ``step`` rad); else the
+    path as planned. Returns ``(t, q, extended)``."""
+    t, q = plan.path_t, plan.path_q
+    dofs = plan.active_dofs
+    goal = plan.q_goal[dofs]
+    gap = goal_gap(q, goal, dofs)
+    if gap < 1e-9 or len(t) < 1:
+        return t, q, False
+    s = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap / step)) + 1))
+    X = q[-1, dofs] + s[:, None] * (goal - q[-1, dofs])
+    if plan.spheres and plan.capsule_barrier.clearance_batch(X).min() <= 0:
+        return t, q, False
+    return (*extend_to_goal(t, q, goal, dofs, plan.scenario.planner.speed), True)
+
+
+def plan_summary(plan) -> dict:
+    r = plan.result
+    scn = plan.scenario
+    out = {
+        "scenario": scn.name,
+        "seed": plan.seed,
+        "robot": scn.robot,
+        "success": r.success,
+        **planner_stats(r),
+        "joint_names": list(scn.joint_names),
+        "active_joints": scn.active_names,
+        "q_start": plan.q_start,
+        "q_goal": plan.q_goal,
+        "goal_radius": scn.goal_radius,
+        "path_nodes": len(r.path_t),
+        "path_duration_s": float(r.path_t[-1] - r.path_t[0]) if r.success else None,
+        "path_length": path_length(plan.path_q) if r.success else None,
+        "path_length_unit": "rad",
+        "min_barrier": None,
+        "min_barrier_label": None,
+        "min_capsule_barrier": None,
+        "min_capsule_barrier_label": None,
+        "active_barriers": [],
+        "min_capsule_clearance_m": plan.min_clearance if r.success else None,
+    }
+    if r.success and plan.active.any():
+        v = np.where(plan.active, plan.values, np.inf)
+        j = int(np.argmin(v.min(axis=0)))
+        out["min_barrier"] = float(v.min())
+        out["min_barrier_label"] = plan.labels[j]
+        caps = plan.capsule_barrier.n_rows
+        vc = v[:, :caps]
+        if np.isfinite(vc).any():
+            out["min_capsule_barrier"] = float(vc.min())
+            out["min_capsule_barrier_label"] = plan.labels[int(np.argmin(vc.min(axis=0)))]
+        out["active_barriers"] = [plan.labels[j] for j in range(caps) if plan.active[:, j].any()]
+    if plan.ik is not None:
+        ik = plan.ik
+        out["ik"] = {"position_error": ik.position_error,
+                     "orientation_error": ik.orientation_error, "converged": ik.converged,
+                     "iterations": ik.iterations, "min_clearance_m": ik.min_clearance,
+                     "ee_goal": list(scn.ee_goal)}
+    return out
+
+
+# ---------------------------------------------------------------------------- execution
+def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
+    """Time-scale the plan, run it with the position servos, write ``trajectory.npz``
+    (and ``video.mp4``); returns the summary additions and the trajectory."""
+    scn = plan.scenario
+    path_t, path_q, extended = reference_to_goal(plan)
+    scale = time_scale(arm, path_t, path_q)
+    ref_t = path_t[0] + scale * (path_t - path_t[0])
+    segs = path_segments(plan, arm)
+    view = np.concatenate([segs.reshape(-1, 3)] + [
+        s.center + s.radius * np.array([[1.0, 1, 1], [-1, -1, -1]]) for s in plan.spheres])
+    scene = build_arm_scene(arm, plan.spheres, visual=opts.video, view_points=view)
+    log(opts, f"executing in MuJoCo: reference slowed {scale:.1f}x (servo lag <= "
+              f"{TRACKING_LAG_RAD} rad), {ref_t[-1] - ref_t[0] + SETTLE_S:.1f} s simulated")
+    video = open_video(od.path("video.mp4"), scene.mj_model, width=VIDEO_WIDTH,
+                       height=VIDEO_HEIGHT, fps=VIDEO_FPS, camera=CAMERA) if opts.video else None
+    try:
+        ex = execute_arm(arm, plan.spheres, ref_t, path_q, scn.sim.physics_dt,
+                         scn.sim.control_dt, settle_s=SETTLE_S, scene=scene,
+                         on_step=_frames(video, plan, arm, scale) if video else None)
+    except BaseException as err:
+        if video is not None:
+            video.__exit__(type(err), err, err.__traceback__)
+        if isinstance(err, RuntimeError):
+            raise RunFailed(f"{scn.name}: {err}") from None
+        raise
+    render_s = ex["callback_time_s"]
+    if video is not None:
+        r0 = time.perf_counter()
+        video.__exit__(None, None, None)
+        render_s += time.perf_counter() - r0
+    traj = _trajectory(plan, arm, ex, scale)
+    od.write_npz("trajectory.npz", **traj)
+    summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s)
+    if video is not None:
+        summary["video"] = {"frames": video.frames_written, "fps": VIDEO_FPS,
+                            "width": VIDEO_WIDTH, "height": VIDEO_HEIGHT, "camera": CAMERA,
+                            "speedup": scale}
+    log(opts, f"executed {summary['sim_time_s']:.1f} s in MuJoCo ({summary['realtime_factor']:.0f}x "
+              f"real time), reached goal: {summary['reached_goal']} (final error "
+              f"{summary['final_joint_error_rad']:.3f} rad), min clearance "
+              f"{ex['link_clearance'].min():.3f} m, {summary['collisions']} contact steps, "
+              f"tracking error max {summary['tracking_error_rad']['max']:.3f} rad, path "
+              f"deviation max {summary['path_deviation_rad']['max']:.3f} rad")
+    return {"summary": summary, "trajectory": traj}
+
+
+def _frames(video, plan: ArmPlan, arm, scale: float):
+    """The observer that writes the frames due (the video runs on the plan's clock)."""
+    kin = arm.kinematics()
+    ee_path = np.array([kin.ee_position(q) for q in plan.path_q])
+    overlays = [Polyline(ee_path, rgba=(0.1, 0.8, 0.25, 1.0), width=3.0, max_segments=300)]
+
+    def on_step(d):
+        due = video.frames_due(d.time / scale)
+        if due:
+            video.add_frame(d, overlays, repeat=due)
+
+    return on_step
+
+
+def _trajectory(plan: ArmPlan, arm, ex: dict, scale: float) -> dict:
+    spheres = plan.spheres
+    return {
+        "t": ex["t"],
+        "qpos": ex["qpos"],
+        "qref": ex["qref"],
+        "obstacle_xyz": np.array([s.center for s in spheres], float).reshape(-1, 3),
+        "obstacle_radius": np.array([s.radius for s in spheres], float),
+        "link_clearance": ex["link_clearance"],
+        "link_names": np.array([c.name for c in arm.capsules]),
+        "contacts": ex["contacts"],
+        "link_segments": ex["segments"],
+        "ee_xyz": ex["ee"],
+        "joint_names": np.array(plan.scenario.joint_names),
+        "time_scale": np.array(scale),
+    }
+
+
+def _execution_summary(plan: ArmPlan, arm, ex: dict, path_q, scale: float, extended: bool,
+                       render_s: float) -> dict:
+    dofs, scn = plan.active_dofs, plan.scenario
+    err = ex["qpos"] - ex["qref"]
+    err_n = np.linalg.norm(err[:, dofs], axis=1)
+    dev = distance_to_polyline(ex["qpos"][:, dofs], path_q[:, dofs])
+    final_err = float(np.linalg.norm(ex["qpos"][-1, dofs] - plan.q_goal[dofs]))
+    clr, contacts, t = ex["link_clearance"], ex["contacts"], ex["t"]
+    sim_time, wall = float(t[-1] - t[0]), ex["wall_time_s"]
+    summary = {
+        "executed": True,
+        "reached_goal": bool(final_err <= scn.goal_radius),
+        "final_joint_error_rad": final_err,
+        "min_clearance_m": float(clr.min()) if plan.spheres else None,
+        "min_clearance_link": (str(arm.capsules[int(np.argmin(clr.min(axis=0)))].name)
+                               if plan.spheres else None),
+        "collisions": int((contacts > 0).sum()),
+        "contacts_total": int(contacts.sum()),
+        "tracking_error_rad": {"max": float(err_n.max()), "rms": float(np.sqrt(np.mean(
+            err_n ** 2))), "max_per_joint": np.abs(err).max(axis=0)},
+        "path_deviation_rad": {"max": float(dev.max()), "rms": float(np.sqrt(np.mean(
+            dev ** 2)))},
+        "time_scale": scale,
+        "reference_extended_to_goal": extended,
+        "tracking_lag_bound_rad": TRACKING_LAG_RAD,
+        "sim_time_s": sim_time,
+        "wall_time_s": wall,
+        "render_time_s": render_s,
+        "realtime_factor": sim_time / wall if wall > 0 else None,
+    }
+    return summary
+
+
+# ---------------------------------------------------------------------------- family
+class ArmFamily(Family):
+    type = "arm"
+    schema = ArmScenario
+
+    def validate(self, scn: ArmScenario) -> None:
+        validate(scn)
+
+    def plan(self, scn: ArmScenario, seed: int, opts: RunOptions) -> ArmPlan:
+        """Raises InputError (exit 2) for an unreachable or colliding IK goal, RunFailed
+        (exit 1) when the IK does not converge."""
+        arm = robot_model(scn.robot)
+        if scn.ee_goal is not None:
+            log(opts, f"{scn.name}: solving IK for the end-effector goal {list(scn.ee_goal)}")
+        plan = plan_arm(scn, seed)
+        if plan.ik is not None:
+            log(opts, f"IK: converged in {plan.ik.iterations} iterations, position error "
+                      f"{plan.ik.position_error * 1e3:.2f} mm, clearance "
+                      f"{plan.ik.min_clearance:.3f} m")
+        st = plan.result.stats
+        log(opts, f"{arm.name}: {'path found' if plan.success else 'NO PATH'} in "
+                  f"{st.plan_time_s * 1e3:.0f} ms, {len(plan.result.tree)} vertices, "
+                  f"{st.qp_solves} QP solves ({st.stop_reason})")
+        if plan.success:
+            s = plan_summary(plan)
+            log(opts, f"path: {len(plan.path_t)} sub-nodes, {s['path_length']:.2f} rad, "
+                      f"min capsule clearance {plan.min_clearance:.3f} m, min active barrier "
+                      f"{s['min_barrier']:.4g} ({s['min_barrier_label']})")
+        return plan
+
+    def summary(self, plan: ArmPlan) -> dict:
+        return plan_summary(plan)
+
+    def executable(self, plan: ArmPlan) -> bool:
+        return plan.success
+
+    def execute(self, plan: ArmPlan, od, opts: RunOptions) -> dict:
+        return execute(plan, robot_model(plan.scenario.robot), od, opts)
+
+    def add_execution(self, summary: dict, plan: ArmPlan, executed: dict) -> None:
+        ex = executed["summary"]
+        summary.update(ex)
+        summary["success"] = bool(ex["reached_goal"] and ex["collisions"] == 0)
+
+    def write_plan_files(self, od, plan: ArmPlan) -> None:
+        scn, r = plan.scenario, plan.result
+        od.write_npz(
+            "path.npz",
+            robot0=(np.column_stack([plan.path_t, plan.path_q]) if r.success
+                    else np.zeros((0, 1 + len(scn.joint_names)))),
+            obstacle_xyz=np.array([s.center for s in plan.spheres], float).reshape(-1, 3),
+            obstacle_radius=np.array([s.radius for s in plan.spheres], float),
+            joint_names=np.array(scn.joint_names),
+            active_joints=np.array(scn.active_names),
+            q_start=plan.q_start,
+            q_goal=plan.q_goal,
+            barrier_labels=np.array(plan.labels),
+            barrier_values=plan.values,
+            barrier_active=plan.active,
+            capsule_clearance=plan.clearance,
+        )
+        od.write_npz("tree.npz", **{f"robot0_{k}": v for k, v in r.tree.as_arrays().items()})
+
+    def plot(self, path, plan: ArmPlan, executed: dict | None, title: str) -> None:
+        from experiments.artifacts.arm_plots import plot_arm  # matplotlib: only when drawing
+
+        plot_arm(path, plan, executed["trajectory"] if executed else None, title=title)
+
+    def record(self, path, plan: ArmPlan, executed: dict | None) -> None:
+        from experiments.artifacts.arm_recording import record_arm  # rerun: only when recording
+
+        record_arm(path, plan, robot_model(plan.scenario.robot), executed)
+
+    def failure(self, plan: ArmPlan, summary: dict) -> str | None:
+        if not plan.success:
+            return f"no path within the budget ({plan.result.stats.stop_reason})"
+        if not summary["success"]:
+            return "the executed motion did not reach the goal without contact"
+        return None
