@@ -16,8 +16,8 @@ import pytest
 
 pytest.importorskip("ompl", reason="the OMPL baselines need pip install .[baselines]")
 
-from experiments import baselines as bl  # noqa: E402
-from experiments.bench import compare_qp_instances, record_qp_instances  # noqa: E402
+from experiments.bench import baselines as bl  # noqa: E402
+from experiments.bench.qp import compare_qp_instances, record_qp_instances  # noqa: E402
 from experiments.cli import main  # noqa: E402
 from experiments.mobile import circle_discs  # noqa: E402
 from experiments.scenario import load  # noqa: E402
@@ -104,7 +104,7 @@ def test_not_applicable_reasons():
 
 def test_bench_with_baselines_writes_files(tmp_path, capsys):
     out = tmp_path / "bench"
-    rc = main(["bench", "single-robot", "two-link-arm", "--seeds", "3", "--out", str(out),
+    rc = main(["bench", "planner", "single-robot", "two-link-arm", "--seeds", "3", "--out", str(out),
                "--backends", "closed-form", "--baselines", "rrt,rrtconnect",
                "--set", "planner.max_iterations=300"])
     cap = capsys.readouterr()
@@ -133,7 +133,7 @@ def test_bench_with_baselines_writes_files(tmp_path, capsys):
 
 def test_bench_unknown_baseline_is_bad_input(tmp_path, capsys):
     out = tmp_path / "out"
-    rc = main(["bench", "single-robot", "--seeds", "1", "--baselines", "prm",
+    rc = main(["bench", "planner", "single-robot", "--seeds", "1", "--baselines", "prm",
                "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "unknown planner 'prm'" in err and len(err.strip().split("\n")) == 1

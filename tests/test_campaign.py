@@ -8,7 +8,7 @@ import json
 import pytest
 
 from experiments import cli
-from experiments.campaign import REPORT_TAG
+from experiments.bench.campaign import REPORT_TAG
 
 
 def test_campaign_report_resume_and_refusal(tmp_path, capsys):

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import robustness, scenario, sweep
+from experiments import robustness, scenario
+from experiments.bench import sweep
 from experiments.cli import main
 from experiments.errors import InputError
 

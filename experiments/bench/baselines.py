@@ -465,7 +465,7 @@ def plan(scn, planner: str, seed: int, time_limit: float | None = None) -> Basel
 
 
 def record(scn, planner: str, seed: int, time_limit: float | None = None) -> dict:
-    """One bench record (the keys of :func:`experiments.bench.mobile_record` that apply)."""
+    """One bench record (the keys of :func:`experiments.bench.planner.mobile_record` that apply)."""
     r = plan(scn, planner, seed, time_limit)
     return {
         "seed": int(seed),

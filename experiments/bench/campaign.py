@@ -2,7 +2,7 @@
 MuJoCo over many seeds plus the robustness levels, each as a resumable sweep, summarised
 in one Markdown report (``docs/campaign.md``).
 
-Each scenario is a :mod:`experiments.sweep` folder ``OUT/<scenario>`` (robustness:
+Each scenario is a :mod:`experiments.bench.sweep` folder ``OUT/<scenario>`` (robustness:
 ``OUT/<scenario>-robustness``), so an interrupted campaign resumes where it stopped and
 a larger ``--seeds`` only runs the new seeds. Success is planned, reached every goal and
 no contact; clearances are MuJoCo's (``mj_geomDistance``), never the planner's barrier.
@@ -53,7 +53,7 @@ def _check_report(path: Path) -> None:
 
 
 def run_campaign(args) -> int:
-    from experiments.sweep import run_sweep
+    from experiments.bench.sweep import run_sweep
 
     names = _names(args.scenarios)
     robust = _names(args.robustness_scenarios, mobile_only=True)
@@ -106,7 +106,7 @@ HEAD = ("| scenario | runs | success | 95% CI | runs with contact | min clearanc
 
 
 def format_report(results: dict, args, wall_s: float) -> str:
-    from experiments.bench import machine_info
+    from experiments.bench.report import machine_info
 
     m = machine_info()
     lines = [REPORT_TAG, "", "# Safety campaign", "",

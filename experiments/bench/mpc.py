@@ -1,34 +1,18 @@
-"""Timing of the CBF-MPC (control/mpc.py) in closed loop: ``python -m experiments.bench_mpc``.
-
-Two runs of the point-robot model ``p_{k+1} = p_k + dt u_k`` (dt = 0.02 s, N = 3,
-``|u_i| <= 5``, state in ``[-2, 8]^2``, gamma = 0.1, the paper's Part I numbers):
-
-1. one robot among the 8 circles of ``experiments/scenarios/single-robot.toml``
-   (radii grown by the robot's 0.1 m);
-2. four robots crossing the middle among the same circles, each MPC seeing the other
-   three as discs of radius 0.2 m by constant-velocity prediction (their last applied
-   input, :func:`control.mpc.predicted_discs`).
-
-The reference of each robot is a time-stamped straight line from its start to its
-goal at 0.5 m/s (clamped at the goal).  The lines are offset a little from the circle
-centres: a point robot heading exactly at a centre stalls in front of it (the CBF has
-no tangential component to work with), which is a property of the method, not of the
-timing.  Printed per run: solve time per robot-step (median, p99, max, in ms, as
-measured inside ``CBFMPC.solve``: rows, exclusion, solve, fallback; and the calling
-thread's CPU time for the same call, which a loaded machine does not inflate), how the steps were
-solved, fallbacks, the minimum barrier value and clearance, and whether the goals were
-reached.  Nothing is written.
+"""``cbfrrt bench mpc``: CBF-MPC (control/mpc.py) solve times in closed loop on the point
+robot ``p_{k+1} = p_k + dt u_k`` (the paper's Part I numbers), one robot and then four
+crossing among the circles of ``single-robot``; prints times, solve paths, fallbacks, the
+smallest barrier value and clearance. What it measures: docs/performance.md.
 """
 
 from __future__ import annotations
 
-import argparse
 import platform
 import time
 
 import numpy as np
 
 from control.mpc import CBFMPC, predicted_discs
+from experiments.bench.report import check_outputs, publish_text, tee_stdout
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 DT = 0.02
@@ -179,19 +163,17 @@ def run_four(steps: int):
     )
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=1500, help="control steps per run (dt 0.02 s)")
-    args = ap.parse_args(argv)
-    print(
-        f"CBF-MPC benchmark: N={N}, dt={DT} s, gamma={GAMMA}, u_max={U_MAX}, "
-        f"python {platform.python_version()}, {platform.machine()}"
-    )
-    t0 = time.perf_counter()
-    run_single(args.steps)
-    run_four(args.steps)
-    print(f"\n(total wall time {time.perf_counter() - t0:.1f} s)")
-
-
-if __name__ == "__main__":
-    main()
+def run(args) -> int:
+    """``cbfrrt bench mpc [--steps N]``: both runs, printed (and kept with ``--out``)."""
+    check_outputs(args)
+    with tee_stdout() as printed:
+        print(
+            f"CBF-MPC benchmark: N={N}, dt={DT} s, gamma={GAMMA}, u_max={U_MAX}, "
+            f"python {platform.python_version()}, {platform.machine()}"
+        )
+        t0 = time.perf_counter()
+        run_single(args.steps)
+        run_four(args.steps)
+        print(f"\n(total wall time {time.perf_counter() - t0:.1f} s)")
+    publish_text(args, printed.copy.getvalue())
+    return 0

@@ -1,19 +1,11 @@
-"""Four-robot closed-loop benchmark over many seeds: ``python -m experiments.bench_multi``.
-
-For each seed of each scenario (default ``four-robots-mpc`` and ``four-robots-moving``):
-prioritised planning (the scenario's ``planner.priority_order``), then the MuJoCo closed
-loop without video or recording.  Printed per scenario: success (every robot planned,
-reached its goal, no robot-obstacle and no robot-robot contact), collisions, the smallest
-clearances (``mj_geomDistance``), MPC solve time per robot-step pooled over all seeds
-(median, p99, max; wall time measured inside ``CBFMPC.solve``), MPC infeasible steps and
-fallbacks, and the real-time factor of the closed loop (simulated time over wall time,
-planning excluded).  Nothing is written unless ``--json`` is given.
+"""``cbfrrt bench multi``: multi-robot scenarios planned (priorities) and executed in
+MuJoCo over many seeds, without video; prints success, contacts, the smallest clearances
+(``mj_geomDistance``), MPC solve times and fallbacks, the real-time factor. What it
+measures: docs/performance.md.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -21,16 +13,19 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.bench.report import check_outputs, publish_text, tee_stdout
 
-def one(args):
-    name, seed = args
+
+def one(task):
+    """Plan and execute ``(scenario, seed, overrides)``; the run's figures."""
+    name, seed, overrides = task
     from experiments import scenario
     from experiments.execute import execute_mobile
     from experiments.mobile import plan_all, priority_order
     from experiments.outputs import OutputDir
     from experiments.run import RunOptions
 
-    scn = scenario.load(name)
+    scn = scenario.load(name, overrides)
     t0 = time.perf_counter()
     plans = plan_all(scn, seed, priority_order(scn, seed))
     plan_s = time.perf_counter() - t0
@@ -99,28 +94,26 @@ def report(name, rows) -> dict:
     return out
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scenarios", nargs="*", default=["four-robots-mpc", "four-robots-moving"])
-    ap.add_argument("--seeds", type=int, default=100)
-    ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes")
-    ap.add_argument("--json", default=None, help="write the per-scenario figures here")
-    args = ap.parse_args(argv)
-    results = []
+def run(args) -> int:
+    """``cbfrrt bench multi [SCENARIO ...]``: every scenario over ``--seeds`` seeds."""
+    from experiments import scenario
+
+    overrides = scenario.parse_overrides(args.set)
     for name in args.scenarios:
-        t0 = time.perf_counter()
-        tasks = [(name, s) for s in range(args.first_seed, args.first_seed + args.seeds)]
-        if args.jobs > 1:
-            with ProcessPoolExecutor(args.jobs) as ex:
-                rows = list(ex.map(one, tasks))
-        else:
-            rows = [one(t) for t in tasks]
-        results.append(report(name, rows))
-        print(f"(wall time {time.perf_counter() - t0:.0f} s, {args.jobs} worker(s))")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
-
-
-if __name__ == "__main__":
-    main()
+        scenario.load(name, overrides)  # bad input: exit 2 before the first run
+    check_outputs(args)
+    results = []
+    with tee_stdout() as printed:
+        for name in args.scenarios:
+            t0 = time.perf_counter()
+            tasks = [(name, s, overrides)
+                     for s in range(args.first_seed, args.first_seed + args.seeds)]
+            if args.jobs > 1:
+                with ProcessPoolExecutor(args.jobs) as ex:
+                    rows = list(ex.map(one, tasks))
+            else:
+                rows = [one(t) for t in tasks]
+            results.append(report(name, rows))
+            print(f"(wall time {time.perf_counter() - t0:.0f} s, {args.jobs} worker(s))")
+    publish_text(args, printed.copy.getvalue(), results)
+    return 0

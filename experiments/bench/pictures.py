@@ -1,6 +1,7 @@
-"""Regenerate the README's pictures of the outputs (``docs/outputs/*.png``).
+"""``cbfrrt bench pictures``: regenerate the README's pictures of the outputs
+(``docs/outputs/*.png``).
 
-``python -m experiments.docs_outputs`` runs ``four-robots-moving`` and ``two-link-arm``
+It runs ``four-robots-moving`` and ``two-link-arm``
 (seed 0, video on) in a temporary folder and writes, for each, the figure
 (``plot.png``), one video frame and a screenshot of the Rerun viewer opened on the
 recording with its layout (``rerun --screenshot-to``).  The screenshots need a display:
@@ -13,7 +14,6 @@ with a 256-colour palette to keep them small.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import shutil
@@ -23,7 +23,6 @@ import tempfile
 import time
 from pathlib import Path
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "outputs"
 RUNS = {"mobile": ("four-robots-moving", 15.0), "arm": ("two-link-arm", 8.0)}  # video still at [s]
 
 
@@ -96,28 +95,22 @@ def _screenshot(rrd: Path, out: Path, env) -> bool:
     return True
 
 
-def main(argv=None) -> int:
+def run(args) -> int:
+    """Run both scenarios into a temporary folder; the pictures into ``args.out``."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from PIL import Image
 
-    from experiments.cli import main as cbfrrt
-
-    ap = argparse.ArgumentParser(prog="python -m experiments.docs_outputs")
-    ap.add_argument("--out", type=Path, default=DOCS)
-    args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp, _display() as env:
         for kind, (name, t_still) in RUNS.items():
-            run = Path(tmp) / name
-            code = cbfrrt(["run", name, "--seed", "0", "--out", str(run), "-q"])
+            folder = Path(tmp) / name
+            code = subprocess.run([sys.executable, "-m", "experiments.cli", "run", name,
+                                   "--seed", "0", "--out", str(folder), "-q"]).returncode
             if code != 0:
                 print(f"cbfrrt run {name} exited with {code}", file=sys.stderr)
                 return code
-            _save(Image.open(run / "plot.png"), args.out / f"{kind}-plot.png", 720)
-            _save(_video_frame(run / "video.mp4", t_still), args.out / f"{kind}-video.png", 640)
-            _screenshot(run / "recording.rrd", args.out / f"{kind}-rerun.png", env)
+            _save(Image.open(folder / "plot.png"), out / f"{kind}-plot.png", 720)
+            _save(_video_frame(folder / "video.mp4", t_still), out / f"{kind}-video.png", 640)
+            _screenshot(folder / "recording.rrd", out / f"{kind}-rerun.png", env)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

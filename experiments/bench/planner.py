@@ -1,75 +1,46 @@
-"""``cbfrrt bench``: plan scenarios over many seeds with several QP configurations.
+"""``cbfrrt bench planner``: CBF-RRT in several QP configurations (and OMPL baselines)
+over many seeds, plan only, seeds interleaved so that machine load affects every planner
+alike; success with its Wilson interval, plan-time median and p90, tree size, QP share,
+time per sub-step, the ratios to the baselines, optionally the executed figures.
 
-For every scenario and every QP configuration the planner runs (plan only, no
-execution) on seeds ``first_seed .. first_seed + seeds - 1``.  Configurations:
-
-* ``proxsuite``: the scenario's planner with ``qp_backend = "proxsuite"``,
-  ``closed_form = false`` (the baseline of the time ratios);
-* ``closed-form``: ``qp_backend = "proxsuite"``, ``closed_form = true`` (exact
-  closed-form answers where they apply, ProxQP for the rest);
-* ``daqp``: ``qp_backend = "daqp"``, ``closed_form = false``.
-
-A configuration's keys override ``--set`` for the same key.  Seeds are interleaved
-(seed 0 with every configuration, then seed 1, ...) so that a change in machine load
-during the run affects all configurations alike; the time ratios compare medians
-measured in the same run on the same machine.
-
-Statistics per scenario and configuration: success rate with a 95% Wilson interval;
-median and 90th percentile (linear interpolation) of the plan time over *all* seeds
-(a failed plan costs its whole budget); median tree size and QP solves; QP time share
-``sum(qp_time_s) / sum(plan_time_s)``; median plan time / the baseline's median.
-
-Scenario families: mobile (:func:`mobile_record`) and arm (:func:`arm_record`, the
-joint-space CBF-RRT of :func:`experiments.arm.plan_arm`); another family needs a record
-function of its own and an entry in :data:`RECORDERS`.
-
-Baselines (``--baselines rrt,rrtconnect,kinodynamic``, :mod:`experiments.baselines`): OMPL
-planners on the same scenes and seeds, interleaved with the configurations (seed 0 of
-every planner, then seed 1, ...), with the same statistics and the ratio ``ours /
-baseline`` of the median plan times and tree sizes, where ``ours`` is CBF-RRT in the
-reference configuration.  A baseline that does not apply to a scenario (moving obstacles,
-several robots, the wrong robot kind) is reported as skipped with the reason.
-
-QP instances (on unless ``--no-qp-instances``): every call of ``SafetyFilter.solve``
-during one CBF-RRT plan per scenario (first seed, reference configuration) is recorded
-(``u_ref, A, b`` and the input box; the planner only calls it when ``u_ref`` violates a
-row or the box), and each instance is solved again by ProxSuite, DAQP (both on the full
-row set scaled to unit normals) and by the filter's exact closed forms where they apply
-(one active row, one input, or the two-input active sets): agreement with DAQP and time
-per solve.
-
-Per CBF-RRT configuration the table gives the median over seeds of plan time / sub-steps
-(all sub-steps of all edges, microseconds) and, in brackets, of the time inside the
-compiled edge calls / sub-steps (without the Python loop around them and the QPs they
-hand back).  "Compiled kernels": the edge kernels' compile
-or cache-load time in the bench process (taken before the first plan), and the first
-``cbfrrt run single-robot --plan-only`` in a fresh process with an empty numba cache, then
-with the cache it wrote (:func:`first_run_costs`).
-
-Plots (``--plots``, the default, with ``--out``): box plots of plan time and tree size per
-scenario and planner (``plan_time.png``, ``tree_size.png``).
+What each figure means: docs/performance.md ("How the benchmarks measure").
+Scenario families: mobile (:func:`mobile_record`) and arm (:func:`arm_record`); another
+family needs a record function and an entry in :data:`RECORDERS`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import os
-import platform
 import statistics
 import sys
-import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from experiments.bench.kernels import (
+    first_run_costs,
+    format_kernels,
+    kernel_load_s,
+    substep_microbench,
+)
+from experiments.bench.qp import REFERENCE, compare_qp_instances, format_qp, record_qp_instances
+from experiments.bench.report import (
+    check_report,
+    demote,
+    fmt,
+    machine_info,
+    md_table,
+    update_report,
+)
 from experiments.errors import EXIT_OK, InputError
 from experiments.outputs import atomic_output_dir, check_destination, versions
 from experiments.stats import wilson_interval
 
 CONFIGS: dict[str, dict] = {
-    "proxsuite": {"planner.qp_backend": "proxsuite", "planner.closed_form": False},
+    "proxsuite": REFERENCE,
     "closed-form": {"planner.qp_backend": "proxsuite", "planner.closed_form": True},
     "daqp": {"planner.qp_backend": "daqp", "planner.closed_form": False},
 }
@@ -214,25 +185,14 @@ def format_execution(results: dict) -> str:
     rows = []
     for name, s in results.get("execution", {}).items():
         rows.append([name, s["n"], f"{s['reached_goal']}/{s['n']}", s["runs_with_collision"],
-                     _fmt(s["min_clearance_m"], ".3f"), _fmt(s["min_robot_clearance_m"], ".3f"),
-                     _fmt(s["realtime_factor_median"], ".0f"), _fmt(s["mpc_solve_ms_median"], ".3f"),
-                     _fmt(s["mpc_solve_ms_p99_max"], ".3f")])
-    return _md_table(head, rows)
+                     fmt(s["min_clearance_m"], ".3f"), fmt(s["min_robot_clearance_m"], ".3f"),
+                     fmt(s["realtime_factor_median"], ".0f"), fmt(s["mpc_solve_ms_median"], ".3f"),
+                     fmt(s["mpc_solve_ms_p99_max"], ".3f")])
+    return md_table(head, rows)
 
 
 RECORDERS: dict[str, Callable[[object, int], dict]] = {"mobile": mobile_record,
                                                         "arm": arm_record}
-
-
-def cbf_plan(scn, seed: int):
-    """One CBF-RRT plan of ``scn`` (any family), for the QP recording."""
-    if getattr(scn, "type", "mobile") == "arm":
-        from experiments.arm import plan_arm
-
-        return plan_arm(scn, seed)
-    from experiments import mobile
-
-    return mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
 
 
 def seed_records(scn, seeds: Iterable[int], progress=None) -> list[dict]:
@@ -287,280 +247,7 @@ def summarize(records: list[dict]) -> dict:
             if any(r.get("substeps") and r.get("kernel_time_s") for r in records) else None),
     }
 
-
-def machine_info() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = os.cpu_count()
-    return {"cpu_model": model, "cpu_count": os.cpu_count(), "cpu_usable": usable,
-            "platform": platform.platform()}
-
-
-# --------------------------------------------------------------------------- kernels
-
-FIRST_RUN = ["run", "single-robot", "--plan-only", "--no-video", "--no-recording", "-q"]
-
-
-def kernel_load_s() -> float:
-    """Seconds to compile, or load from numba's cache, the planner's edge kernels in this
-    process (:func:`planning.compiled_steer.warm_up`), before any timed plan."""
-    from planning import compiled_steer
-
-    t0 = time.perf_counter()
-    compiled_steer.warm_up()
-    return time.perf_counter() - t0
-
-
-def substep_microbench(edges: int = 300, repeats: int = 5) -> dict:
-    """Microseconds per sub-step of the single-integrator edge kernel alone on
-    ``single-robot`` (8 circles and 4 bounds: 12 rows): ``edges`` edges of the scenario's
-    ``n_sub`` from random safe states along random headings, each call timed; per edge the
-    fastest of ``repeats`` passes (the VM is shared), then the median over edges."""
-    from experiments import mobile, scenario
-    from planning.compiled_steer import compile_steer
-    from planning.safety_filter import SafetyFilter
-
-    scn = scenario.load("single-robot")
-    robot = scn.robots[0]
-    bar = mobile.barrier_for(scn, robot, mobile.circle_discs(scn, robot))
-    lo, hi = mobile.input_bounds(robot)
-    qp = SafetyFilter(lo, hi, closed_form=True)
-    opt = mobile.planner_options(scn, robot)
-    ker = compile_steer(mobile.model_for(scn, robot), bar, qp, opt.n_sub)
-    rng = np.random.default_rng(0)
-    goal = np.array(robot.goal, float)
-    (x_lo, x_hi, y_lo, y_hi) = scn.bounds
-    starts = []
-    while len(starts) < edges:
-        x = rng.uniform([x_lo, y_lo], [x_hi, y_hi])
-        if bar.values(x, 0.0).min() >= 0:
-            th = rng.uniform(-np.pi, np.pi)
-            starts.append((x, np.array([np.cos(th), np.sin(th)])))
-    best = np.full(edges, np.inf)
-    steps = np.zeros(edges)
-    for _ in range(repeats):
-        for i, (x, steer) in enumerate(starts):
-            t0 = time.perf_counter()
-            X, _, _ = ker.steer(x, 0.0, steer, goal, opt.goal_radius ** 2, opt.n_sub, opt.dt)
-            best[i] = min(best[i], time.perf_counter() - t0)
-            steps[i] = len(X) - 1
-    ok = steps > 0
-    return {"rows": bar.n_rows, "edges": int(ok.sum()), "n_sub": opt.n_sub,
-            "us_per_substep_median": float(np.median(1e6 * best[ok] / steps[ok]))}
-
-
-def first_run_costs() -> dict:
-    """What a fresh install pays once: ``cbfrrt run single-robot --plan-only`` (no video,
-    no recording) in a new process with an empty numba cache (``NUMBA_CACHE_DIR``; every
-    kernel it uses compiles and is cached), then again with that cache (loaded); wall time
-    of each process, and inside each the edge kernels' warm-up alone."""
-    import subprocess
-    import tempfile
-
-    code = ("import sys, time; t0 = time.perf_counter(); "
-            "from planning import compiled_steer; t1 = time.perf_counter(); "
-            "compiled_steer.warm_up(); t2 = time.perf_counter(); "
-            "from experiments.cli import main; rc = main(sys.argv[1:]); "
-            "print(f'{t2 - t1} {time.perf_counter() - t0}'); raise SystemExit(rc)")
-    out: dict = {"command": "cbfrrt " + " ".join(FIRST_RUN)}
-    with tempfile.TemporaryDirectory() as tmp:
-        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
-        for key in ("fresh", "cached"):
-            t0 = time.perf_counter()
-            p = subprocess.run([sys.executable, "-c", code, *FIRST_RUN, "--out",
-                                str(Path(tmp) / key)], env=env, capture_output=True, text=True)
-            wall = time.perf_counter() - t0
-            if p.returncode != 0 or not p.stdout.split():
-                out[key] = {"error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
-                continue
-            kernels, inner = (float(v) for v in p.stdout.split()[-2:])
-            out[key] = {"process_wall_s": wall, "run_s": inner, "edge_kernels_s": kernels}
-    return out
-
-
-def format_kernels(results: dict) -> str:
-    k = results["kernels"]
-    lines = [f"- edge kernels in this process before the first plan (compile, or load from "
-             f"numba's cache): {k['load_s']:.2f} s"]
-    if k.get("substep"):
-        m = k["substep"]
-        lines.append(f"- single-integrator sub-step, `single-robot` ({m['rows']} rows), kernel "
-                     f"call with its Python wrapper, {m['edges']} edges of up to {m['n_sub']} "
-                     f"sub-steps, fastest of 5 passes per edge: median "
-                     f"{m['us_per_substep_median']:.2f} us per sub-step")
-    for key, what in (("fresh", "fresh install, empty numba cache"),
-                      ("cached", "second run, cache written by the first")):
-        r = k["first_run"].get(key, {})
-        if "error" in r:
-            lines.append(f"- `{k['first_run']['command']}`, {what}: failed ({r['error']})")
-        elif r:
-            lines.append(f"- `{k['first_run']['command']}`, {what}: {r['process_wall_s']:.1f} s "
-                         f"process wall time, of which edge kernels {r['edge_kernels_s']:.2f} s")
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- QP instances
-
-MAX_QP_INSTANCES = 3000  # per scenario; more are subsampled evenly (stated in the report)
-
-
-@contextlib.contextmanager
-def recording_qp():
-    """Record ``(u_ref, A, b, u_min, u_max)`` of every QP the planner needs inside: the
-    planner runs its numpy reference (``compiled=False``, which asks
-    ``SafetyFilter.solve`` at every sub-step; the compiled edges answer most QPs
-    themselves) and the calls whose ``u_ref`` satisfies every row and the box (returned
-    unchanged, no QP) are left out."""
-    from planning import rrt
-    from planning import safety_filter as sf
-
-    original, compile_steer = sf.SafetyFilter.solve, rrt.compile_steer
-    recorded: list[tuple] = []
-
-    def solve(self, u_ref, A, b):
-        inst = (np.array(u_ref, float).reshape(-1), np.array(A, float).reshape(len(b), self.n),
-                np.array(b, float).reshape(-1), self.u_min.copy(), self.u_max.copy())
-        res = original(self, u_ref, A, b)
-        if not (res.status is sf.QPStatus.SKIPPED and np.array_equal(res.u, inst[0])):
-            recorded.append(inst)
-        return res
-
-    sf.SafetyFilter.solve = solve
-    rrt.compile_steer = lambda *args, **kwargs: None
-    try:
-        yield recorded
-    finally:
-        sf.SafetyFilter.solve, rrt.compile_steer = original, compile_steer
-
-
-def record_qp_instances(scn, seed: int) -> list[tuple]:
-    """Every filter call of one CBF-RRT plan of ``scn`` with ``seed``."""
-    with recording_qp() as rec:
-        cbf_plan(scn, seed)
-    return rec
-
-
-def _timed(f, *a):
-    t0 = time.perf_counter()
-    out = f(*a)
-    return out, time.perf_counter() - t0
-
-
-def compare_qp_instances(instances: list[tuple], max_instances: int = MAX_QP_INSTANCES) -> dict:
-    """Solve each recorded instance with ProxSuite, DAQP and the closed form; compare to DAQP.
-
-    ProxSuite and DAQP get the full row set, rows scaled to unit normals and rows with a
-    zero normal dropped (the feasible set is unchanged; the filter does the same), with
-    the filter's settings (``eps = 1e-9``, ProxQP ``max_iter = 50``).  The closed form is
-    :class:`~planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
-    hint; it *applies* when it answers without a solver call (the one-active-row
-    projection, the exact interval for one input, the active-set enumeration for two).
-    Disagreement: ``max |u - u_daqp|`` (infinity norm) over the instances both solvers
-    report solved.
-    """
-    from planning.safety_filter import BACKENDS, QPStatus, SafetyFilter
-
-    total = len(instances)
-    if total > max_instances:
-        idx = np.linspace(0, total - 1, max_instances).round().astype(int)
-        instances = [instances[i] for i in idx]
-    solvers: dict[tuple, dict] = {}
-    filters: dict[tuple, SafetyFilter] = {}
-    times = {"proxsuite": [], "daqp": [], "closed-form": []}
-    diffs = {"proxsuite": [], "closed-form": []}
-    status_counts = {"proxsuite": {}, "daqp": {}}
-    trivial = degenerate = 0
-    rows = []
-    for u_ref, A, b, lb, ub in instances:
-        n = len(u_ref)
-        norm = np.sqrt(np.einsum("mi,mi->m", A, A)) if len(b) else np.zeros(0)
-        keep = norm > 1e-12
-        if np.any(~keep & (b > 0)):
-            degenerate += 1  # a zero row with b > 0: infeasible without a solve
-            continue
-        An = A[keep] / norm[keep, None]
-        bn = b[keep] / norm[keep]
-        if np.all(An @ u_ref >= bn) and np.all((u_ref >= lb) & (u_ref <= ub)):
-            trivial += 1
-            continue
-        key = (n, tuple(lb), tuple(ub))
-        if key not in solvers:
-            solvers[key] = {name: BACKENDS[name](n, 1e-9, 50) for name in ("proxsuite", "daqp")}
-            filters[key] = SafetyFilter(lb, ub, backend="daqp", closed_form=True)
-        rows.append(len(bn))
-        (u_d, st_d), t_d = _timed(solvers[key]["daqp"].solve, u_ref, An, bn, lb, ub)
-        (u_p, st_p), t_p = _timed(solvers[key]["proxsuite"].solve, u_ref, An, bn, lb, ub)
-        times["daqp"].append(t_d)
-        times["proxsuite"].append(t_p)
-        for name, st in (("daqp", st_d), ("proxsuite", st_p)):
-            status_counts[name][st.value] = status_counts[name].get(st.value, 0) + 1
-        if st_d is QPStatus.SOLVED and st_p is QPStatus.SOLVED:
-            diffs["proxsuite"].append(float(np.max(np.abs(u_p - u_d))))
-        f = filters[key]
-        f._last_u = None  # no warm hint: each instance on its own
-        before = (f.stats.closed_form, f.stats.solves)
-        res, t_c = _timed(f.solve, u_ref, A, b)
-        if f.stats.closed_form > before[0] and f.stats.solves == before[1]:
-            times["closed-form"].append(t_c)
-            if st_d is QPStatus.SOLVED and res.status is QPStatus.SOLVED:
-                diffs["closed-form"].append(float(np.max(np.abs(res.u - u_d))))
-
-    def med(x):
-        return float(np.median(x)) if x else None
-
-    solved = len(rows)
-    return {
-        "recorded": total,
-        "compared": len(instances),
-        "subsampled": total > max_instances,
-        "trivial": trivial,
-        "degenerate": degenerate,
-        "solved_instances": solved,
-        "rows_median": med(rows),
-        "rows_max": int(max(rows)) if rows else None,
-        "n_inputs": int(len(instances[0][0])) if instances else None,
-        "status": status_counts,
-        "backends": {
-            name: {
-                "instances": len(times[name]),
-                "median_time_s": med(times[name]),
-                "p90_time_s": float(np.percentile(times[name], 90)) if times[name] else None,
-                "max_abs_diff_vs_daqp": (0.0 if name == "daqp" and times[name]
-                                         else (max(diffs[name]) if diffs.get(name) else None)),
-                "compared_with_daqp": (len(times[name]) if name == "daqp"
-                                       else len(diffs[name])),
-            }
-            for name in ("proxsuite", "daqp", "closed-form")
-        },
-    }
-
-
 # --------------------------------------------------------------------------- report
-
-
-def _fmt(x, spec: str) -> str:
-    return "-" if x is None else format(x, spec)
-
-
-def _md_table(head: list[str], rows: list[list]) -> str:
-    widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
-
-    def line(cells):
-        return "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
-
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(head), sep] + [line(r) for r in rows])
-
 
 def _entries(results: dict, name: str):
     """(label, kind, summary) of every planner run on scenario ``name``."""
@@ -586,16 +273,16 @@ def format_table(results: dict) -> str:
             rows.append([
                 name, label, f"{s['successes']}/{s['n']} ({100 * s['success_rate']:.0f}%)",
                 f"[{100 * lo:.0f}%, {100 * hi:.0f}%]",
-                _fmt(s["plan_time_median_s"], ".3f"), _fmt(s["plan_time_p90_s"], ".3f"),
-                _fmt(s["tree_nodes_median"], ".0f"), _fmt(s.get("path_length_median"), ".2f"),
-                _fmt(s["qp_solves_median"], ".0f") if kind == "config" else "-",
-                _fmt(s["qp_time_share"], ".1%") if kind == "config" else "-",
-                (f"{_fmt(s.get('us_per_substep_median'), '.2f')} "
-                 f"({_fmt(s.get('kernel_us_per_substep_median'), '.2f')})"
+                fmt(s["plan_time_median_s"], ".3f"), fmt(s["plan_time_p90_s"], ".3f"),
+                fmt(s["tree_nodes_median"], ".0f"), fmt(s.get("path_length_median"), ".2f"),
+                fmt(s["qp_solves_median"], ".0f") if kind == "config" else "-",
+                fmt(s["qp_time_share"], ".1%") if kind == "config" else "-",
+                (f"{fmt(s.get('us_per_substep_median'), '.2f')} "
+                 f"({fmt(s.get('kernel_us_per_substep_median'), '.2f')})"
                  if kind == "config" else "-"),
-                _fmt(ratio, ".2f"),
+                fmt(ratio, ".2f"),
             ])
-    return _md_table(head, rows)
+    return md_table(head, rows)
 
 
 def ratio_rows(results: dict) -> list[dict]:
@@ -641,38 +328,15 @@ def format_ratios(results: dict) -> str:
                         + [""] * (len(head) - 3))
             continue
         rows.append([r["scenario"], r["baseline"]]
-                    + [_fmt(r["plan_time_ratio_by_config"][c], ".2f") for c in cfgs]
-                    + [_fmt(r["tree_nodes_ratio"], ".2f"), _fmt(r["path_length_ratio"], ".2f"),
+                    + [fmt(r["plan_time_ratio_by_config"][c], ".2f") for c in cfgs]
+                    + [fmt(r["tree_nodes_ratio"], ".2f"), fmt(r["path_length_ratio"], ".2f"),
                        f"{100 * r['success_ours']:.0f}% / {100 * r['success_baseline']:.0f}%"])
-    return _md_table(head, rows)
+    return md_table(head, rows)
 
 
-def format_qp(results: dict) -> str:
-    head = ["scenario", "backend", "instances", "median time / solve [us]", "p90 [us]",
-            "max abs(u - u_daqp)"]
-    rows = []
-    for name, q in results.get("qp_instances", {}).items():
-        for backend, b in q["backends"].items():
-            rows.append([name, backend, b["instances"],
-                         _fmt(None if b["median_time_s"] is None else 1e6 * b["median_time_s"],
-                              ".1f"),
-                         _fmt(None if b["p90_time_s"] is None else 1e6 * b["p90_time_s"], ".1f"),
-                         _fmt(b["max_abs_diff_vs_daqp"], ".1e")])
-    notes = []
-    for name, q in results.get("qp_instances", {}).items():
-        notes.append(
-            f"- {name}: {q['recorded']} filter calls recorded (seed {q['seed']}, "
-            f"{q['config']}), {q['compared']} compared"
-            + (" (evenly subsampled)" if q["subsampled"] else "")
-            + f", {q['solved_instances']} need a solve (n_u = {q['n_inputs']}, median "
-            f"{_fmt(q['rows_median'], '.0f')} rows, max {q['rows_max']}); statuses: "
-            + "; ".join(f"{k} " + ", ".join(f"{s} {c}" for s, c in v.items())
-                        for k, v in q["status"].items()))
-    return "\n".join([_md_table(head, rows), ""] + notes)
-
-
-def format_report(results: dict) -> str:
-    from experiments.baselines import GUARANTEES, LABELS
+def format_report(results: dict, image_dir: str | None = None) -> str:
+    """The Markdown report; plots linked from ``image_dir`` (default: beside it)."""
+    from experiments.bench.baselines import GUARANTEES, LABELS
 
     m, v = results["machine"], results["versions"]
     seeds = results["seeds"]
@@ -711,7 +375,8 @@ def format_report(results: dict) -> str:
     if results.get("qp_instances"):
         lines += ["## QP backends on the recorded instances", "", format_qp(results), ""]
     if results.get("plots"):
-        lines += ["## Plots", ""] + [f"![{p}]({p})" for p in results["plots"]] + [""]
+        lines += ["## Plots", ""] + [f"![{p}]({image_dir}/{p})" if image_dir else f"![{p}]({p})"
+                                    for p in results["plots"]] + [""]
     return "\n".join(lines)
 
 
@@ -772,23 +437,39 @@ def parse_configs(text: str) -> list[str]:
     return names
 
 
-def run_bench(args) -> int:
-    from tqdm import tqdm
+@dataclass
+class Setup:
+    """Everything ``run_bench`` measures, validated before the first plan."""
 
-    from experiments import baselines as bl
+    names: list[str]
+    configs: list[str]
+    planners: list[str]
+    scns: dict  # (scenario name, configuration) -> loaded scenario
+    baseline: str
+    skipped: dict  # scenario -> baseline planner -> reason it does not apply, or None
+    seeds: range
+    overrides: dict
+    execute: bool
+    qp_check: bool
+
+    def runs(self, name: str) -> list[str]:
+        """The baseline planners that apply to scenario ``name``."""
+        return [p for p in self.planners if self.skipped[name][p] is None]
+
+
+def load_setup(args) -> Setup:
+    """Parse and load every scenario and configuration (bad input: exit 2, before work)."""
     from experiments import scenario
+    from experiments.bench import baselines as bl
 
     configs = parse_configs(args.backends)
     planners = bl.parse_planners(getattr(args, "baselines", None))
     if planners and not bl.ompl_available():
         raise InputError("--baselines needs the ompl package: pip install .[baselines]")
-    qp_check = getattr(args, "qp_instances", True)
-    plots = getattr(args, "plots", True)
     overrides = scenario.parse_overrides(args.set)
     names = list(dict.fromkeys(args.scenarios))
     if not names:
         raise InputError("no scenario given")
-    # Validate everything before the first plan.
     scns = {}
     for name in names:
         for cfg in configs:
@@ -800,75 +481,113 @@ def run_bench(args) -> int:
             scns[name, cfg] = scn
     if args.out:
         check_destination(args.out, "bench")
+    check_report(getattr(args, "report", None))
     baseline = BASELINE if BASELINE in configs else configs[0]
     skipped = {n: {p: bl.not_applicable(scns[n, baseline], p) for p in planners} for n in names}
-    runs = {n: [p for p in planners if skipped[n][p] is None] for n in names}
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
-    records: dict[str, dict[str, list]] = {n: {c: [] for c in configs} for n in names}
-    base_records: dict[str, dict[str, list]] = {n: {p: [] for p in runs[n]} for n in names}
-    execute = bool(getattr(args, "execute", False))
+    return Setup(names, configs, planners, scns, baseline, skipped,
+                 range(args.first_seed, args.first_seed + args.seeds), overrides,
+                 bool(getattr(args, "execute", False)), getattr(args, "qp_instances", True))
+
+
+def measure(setup: Setup) -> dict:
+    """Plan (and execute) every scenario, seed and planner, seeds interleaved; the records."""
+    from tqdm import tqdm
+
+    from experiments.bench import baselines as bl
+
+    names, configs = setup.names, setup.configs
+    records = {n: {c: [] for c in configs} for n in names}
+    base_records = {n: {p: [] for p in setup.runs(n)} for n in names}
     exec_records: dict[str, list] = {n: [] for n in names}
-    total = sum(len(configs) + len(runs[n]) + execute for n in names) * args.seeds
     qp_results = {}
-    kernels = {"load_s": kernel_load_s(), "first_run": first_run_costs(),
-               "substep": substep_microbench()}
-    with tqdm(total=total + (len(names) if qp_check else 0), file=sys.stderr, unit="plan",
-              desc="bench", dynamic_ncols=True) as bar:
+    total = sum(len(configs) + len(setup.runs(n)) + setup.execute for n in names)
+    total = total * len(setup.seeds) + (len(names) if setup.qp_check else 0)
+    with tqdm(total=total, file=sys.stderr, unit="plan", desc="bench",
+              dynamic_ncols=True) as bar:
         for name in names:
-            for seed in seeds:
+            ref = setup.scns[name, setup.baseline]
+            for seed in setup.seeds:
                 for cfg in configs:
                     bar.set_postfix_str(f"{name} {cfg} seed {seed}", refresh=False)
-                    records[name][cfg] += seed_records(scns[name, cfg], [seed], bar)
-                if execute:
+                    records[name][cfg] += seed_records(setup.scns[name, cfg], [seed], bar)
+                if setup.execute:
                     bar.set_postfix_str(f"{name} execute seed {seed}", refresh=False)
-                    exec_records[name].append(execute_record(scns[name, baseline], seed))
+                    exec_records[name].append(execute_record(ref, seed))
                     bar.update(1)
-                for p in runs[name]:
+                for p in setup.runs(name):
                     bar.set_postfix_str(f"{name} {bl.LABELS[p]} seed {seed}", refresh=False)
-                    base_records[name][p].append(bl.record(scns[name, baseline], p, seed))
+                    base_records[name][p].append(bl.record(ref, p, seed))
                     bar.update(1)
-            if qp_check:
+            if setup.qp_check:
                 bar.set_postfix_str(f"{name} QP instances", refresh=False)
-                inst = record_qp_instances(scns[name, baseline], args.first_seed)
-                qp_results[name] = {"seed": args.first_seed, "config": baseline,
-                                    **compare_qp_instances(inst)}
+                first = setup.seeds.start
+                qp_results[name] = {"seed": first, "config": setup.baseline,
+                                    **compare_qp_instances(record_qp_instances(ref, first))}
                 bar.update(1)
+    return {"records": records, "baselines": base_records, "execution": exec_records,
+            "qp": qp_results}
+
+
+def _baseline_entries(setup: Setup, base_records: dict) -> dict:
+    from experiments.bench import baselines as bl
+
+    if not setup.planners:
+        return {}
+    out = {}
+    for n in setup.names:
+        out[n] = {}
+        for p in setup.planners:
+            if setup.skipped[n][p] is None:
+                out[n][p] = {"label": bl.LABELS[p], "guarantee": bl.GUARANTEES[p],
+                             "summary": summarize(base_records[n][p]),
+                             "records": base_records[n][p]}
+            else:
+                out[n][p] = {"label": bl.LABELS[p], "skipped": setup.skipped[n][p],
+                             "fits_kind": bl.fits_kind(setup.scns[n, setup.baseline], p)}
+    return out
+
+
+def collect(setup: Setup, measured: dict, kernels: dict) -> dict:
+    """The results (``results.json``): summaries, records, ratios, machine and versions."""
+    from experiments.bench import baselines as bl
+
+    records = measured["records"]
     results = {
         "scenarios": {
             n: {c: {"summary": summarize(records[n][c]), "records": records[n][c]}
-                for c in configs}
-            for n in names
+                for c in setup.configs}
+            for n in setup.names
         },
-        "configs": configs,
-        "baseline": baseline,
-        "planners": planners,
-        "baselines": {
-            n: {p: ({"label": bl.LABELS[p], "guarantee": bl.GUARANTEES[p],
-                     "summary": summarize(base_records[n][p]), "records": base_records[n][p]}
-                    if skipped[n][p] is None else
-                    {"label": bl.LABELS[p], "skipped": skipped[n][p],
-                     "fits_kind": bl.fits_kind(scns[n, baseline], p)})
-                for p in planners}
-            for n in names
-        } if planners else {},
-        "seeds": {"first": args.first_seed, "count": args.seeds},
-        "overrides": overrides,
+        "configs": setup.configs,
+        "baseline": setup.baseline,
+        "planners": setup.planners,
+        "baselines": _baseline_entries(setup, measured["baselines"]),
+        "seeds": {"first": setup.seeds.start, "count": len(setup.seeds)},
+        "overrides": setup.overrides,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": machine_info(),
         "kernels": kernels,
-        "versions": {**versions(), **({"ompl": bl.ompl_version()} if planners else {})},
+        "versions": {**versions(), **({"ompl": bl.ompl_version()} if setup.planners else {})},
     }
     results["ratios"] = ratio_rows(results)
-    if execute:
-        results["execution"] = {n: summarize_execution(exec_records[n]) for n in names
-                                if summarize_execution(exec_records[n])}
-        results["execution_records"] = exec_records
-    if qp_check:
-        results["qp_instances"] = qp_results
+    if setup.execute:
+        ex = measured["execution"]
+        results["execution"] = {n: summarize_execution(ex[n]) for n in setup.names
+                                if summarize_execution(ex[n])}
+        results["execution_records"] = ex
+    if setup.qp_check:
+        results["qp_instances"] = measured["qp"]
+    return results
+
+
+def publish(results: dict, args) -> None:
+    """Print the report; with ``--out`` write the folder, with ``--report`` its section."""
+    report_path = getattr(args, "report", None)
+    image_dir = None
     if args.out:
         out = Path(args.out)
         with atomic_output_dir(out, "bench") as od:
-            if plots:
+            if getattr(args, "plots", True):
                 results["plots"] = write_plots(results, od.staging)
                 for f in results["plots"]:
                     od.path(f)
@@ -878,6 +597,17 @@ def run_bench(args) -> int:
         written = ", ".join(["results.json", "results.md"] + results.get("plots", []))
         print(report, flush=True)
         print(f"wrote {out}/ ({written})", file=sys.stderr)
+        if report_path:
+            image_dir = os.path.relpath(out, Path(report_path).parent)
     else:
         print(format_report(results), flush=True)
+    update_report(report_path, args.command_line, demote(format_report(results, image_dir)))
+
+
+def run_bench(args) -> int:
+    """``cbfrrt bench planner``: see the module docstring."""
+    setup = load_setup(args)
+    kernels = {"load_s": kernel_load_s(), "first_run": first_run_costs(),
+               "substep": substep_microbench()}
+    publish(collect(setup, measure(setup), kernels), args)
     return EXIT_OK

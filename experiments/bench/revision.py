@@ -1,31 +1,8 @@
-"""Planner speed, before and after the exact fast paths, measured in one run.
-
-    python experiments/bench_planner.py                      # unicycle, unicycle-moving, single-robot
-    python experiments/bench_planner.py --scenarios unicycle --seeds 5
-    python experiments/bench_planner.py --baseline none      # current code only
-
-Configurations (each plans the scenario's first robot as ``cbfrrt run --plan-only``
-does: same options, same seeded generator):
-
-* ``before``      the ``planning`` package of ``--baseline REV`` (default: the commit
-  before the fast paths), extracted with ``git archive`` and put first on the path
-  of a worker process; scenario settings (``closed_form`` as in the file);
-* ``after``       the working tree, scenario settings;
-* ``after+cf``    the working tree with ``planner.closed_form = true``;
-* ``ref``         (``--with-reference``) the working tree with ``compiled = False`` (the
-  numpy reference of the compiled edges).
-
-Seeds are split into chunks and the configurations take turns chunk by chunk, so
-that a busy machine slows them alike.  Trees are compared vertex by vertex:
-``identical`` = same vertices, parents and edge polylines, bit for bit; where a
-run stopped on its time budget the shorter tree is compared with the prefix of
-the longer one (the tree grows in the same order).
-
-ProxQP (0.8) is not bit-reproducible across processes: the same inputs can give
-answers that differ in the last digits (~1e-12) depending on the process's heap
-history, and RRT trees amplify that.  To see that the fast paths themselves are
-exact, compare with the deterministic DAQP backend:
-``--set planner.qp_backend='"daqp"'`` (all "before"/"after" trees identical).
+"""``cbfrrt bench revision``: the planner of a git revision (``--baseline REV``, its
+``planning/`` in a worker process) against the working tree, seeds in chunks taking
+turns; plan times and trees compared vertex by vertex (``identical``: same vertices,
+parents and edges, bit for bit, up to the shorter tree). What it measures:
+docs/performance.md.
 """
 
 from __future__ import annotations
@@ -43,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "31fe678"  # last commit before the fast paths (planning/*.py)
+from experiments.bench.report import check_outputs, publish_text, tee_stdout
+
+ROOT = Path(__file__).resolve().parents[2]
 SEEDS = {"unicycle": 20, "unicycle-moving": 20, "single-robot": 100}
 
 
@@ -65,7 +43,7 @@ def _worker(args) -> int:
     from planning.rrt import SteeringCBFRRT
     from planning.safety_filter import SafetyFilter
 
-    over = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set or [])}
+    over = scenario.parse_overrides(args.set)
     if args.closed_form:
         over["planner.closed_form"] = True
     scn = scenario.load(args.scenario, over)
@@ -111,7 +89,7 @@ def _baseline_tree(rev: str, into: Path) -> Path:
 
 def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
     out = tmp / f"{scenario}-{cfg['name']}-{tag}.npz"
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--scenario", scenario,
+    cmd = [sys.executable, "-m", "experiments.bench.revision", "--scenario", scenario,
            "--seeds", ",".join(map(str, seeds)), "--trees", str(out)]
     if cfg["closed_form"]:
         cmd.append("--closed-form")
@@ -121,7 +99,9 @@ def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
         cmd += ["--set", item]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([*cfg["path"], str(ROOT), env.get("PYTHONPATH", "")])
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
+    # run from tmp: the first entry of the worker's path is its working folder, and the
+    # revision's planning/ must come before the working tree's
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tmp)
     if p.returncode:
         raise RuntimeError(f"{cfg['name']} {scenario}: worker failed\n{p.stderr[-2000:]}")
     rows = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
@@ -146,29 +126,21 @@ def _compare(t1: dict, t2: dict) -> tuple[bool, float]:
     return same, diff
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--scenario", help=argparse.SUPPRESS)
-    ap.add_argument("--trees", help=argparse.SUPPRESS)
-    ap.add_argument("--closed-form", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--no-batch", dest="batch", action="store_false", help=argparse.SUPPRESS)
-    ap.add_argument("--scenarios", nargs="+", default=list(SEEDS))
-    ap.add_argument("--seeds", default=None,
-                    help="seeds per scenario (default: 20 unicycle, 100 single-robot)")
-    ap.add_argument("--baseline", default=DEFAULT_BASELINE,
-                    help="git revision for 'before' ('none': skip)")
-    ap.add_argument("--with-reference", action="store_true",
-                    help="also run compiled=False (the numpy reference; slow)")
-    ap.add_argument("--chunk", type=int, default=5, help="seeds per turn")
-    ap.add_argument("--set", action="append", metavar="KEY=JSON",
-                    help="scenario override for every configuration, "
-                         "e.g. --set planner.qp_backend='\"daqp\"'")
-    args = ap.parse_args(argv)
-    if args.worker:
-        return _worker(args)
+def worker_main(argv=None) -> int:
+    """The worker process: ``python -m experiments.bench.revision --scenario S --seeds
+    1,2 --trees FILE [--closed-form] [--no-batch] [--set K=V ...]``."""
+    ap = argparse.ArgumentParser(prog="experiments.bench.revision (worker)")
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--seeds", required=True)
+    ap.add_argument("--trees", required=True)
+    ap.add_argument("--closed-form", action="store_true")
+    ap.add_argument("--no-batch", dest="batch", action="store_false")
+    ap.add_argument("--set", action="append")
+    return _worker(ap.parse_args(argv))
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench_planner_"))
+
+def configurations(args, tmp: Path) -> list[dict]:
+    """before (the revision, unless ``--baseline none``), after, after+cf, and ref."""
     cfgs = []
     if args.baseline != "none":
         (tmp / "baseline").mkdir()
@@ -178,48 +150,67 @@ def main(argv=None) -> int:
     cfgs.append({"name": "after+cf", "path": [], "closed_form": True, "batch": True})
     if args.with_reference:
         cfgs.append({"name": "ref", "path": [], "closed_form": False, "batch": False})
-
     for c in cfgs:
         c["set"] = args.set or []
-    print(f"machine: {os.cpu_count()} CPUs; python {sys.version.split()[0]}; "
-          f"baseline {args.baseline}; overrides {args.set or []}")
-    for scenario in args.scenarios:
-        n = int(args.seeds) if args.seeds else SEEDS.get(scenario, 20)
-        seeds = list(range(n))
-        rows = {c["name"]: [] for c in cfgs}
-        trees = {c["name"]: {} for c in cfgs}
-        for i in range(0, n, args.chunk):
-            chunk = seeds[i : i + args.chunk]
-            for c in cfgs:
-                r, t = _run_chunk(c, scenario, chunk, tmp, str(i))
-                rows[c["name"]] += r
-                trees[c["name"]].update(t)
-        print(f"\n== {scenario}: {n} seeds")
-        print(f"{'config':10s} {'median s':>9s} {'mean s':>8s} {'max s':>7s} {'success':>8s} "
-              f"{'budget':>6s} {'vertices':>9s} {'ms/vertex':>9s} {'us/substep':>10s}")
-        for c in cfgs:
-            rr = rows[c["name"]]
-            tt = np.array([r["time_s"] for r in rr])
-            ver = np.array([r["vertices"] for r in rr])
-            print(f"{c['name']:10s} {np.median(tt):9.3f} {tt.mean():8.3f} {tt.max():7.2f} "
-                  f"{sum(r['success'] for r in rr):4d}/{len(rr):<3d} "
-                  f"{sum(r['budget_hit'] for r in rr):6d} {np.median(ver):9.0f} "
-                  f"{1e3 * tt.sum() / ver.sum():9.3f} "
-                  f"{1e6 * tt.sum() / max(1, sum(r['substeps'] for r in rr)):10.3f}")
-        ref = "before" if "before" in trees else "after"
-        for c in cfgs:
-            if c["name"] == ref:
-                continue
-            same, diffs = 0, []
-            for s in seeds:
-                ok, d = _compare(trees[ref][s], trees[c["name"]][s])
-                same += ok
-                diffs.append(d)
-            print(f"trees {c['name']:9s} vs {ref}: identical on {same}/{n} seeds; "
-                  f"max |dx| over the first 50 vertices {max(diffs):.2e}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    return cfgs
+
+
+def print_scenario(scenario: str, seeds: list[int], cfgs, rows, trees) -> None:
+    n = len(seeds)
+    print(f"\n== {scenario}: {n} seeds")
+    print(f"{'config':10s} {'median s':>9s} {'mean s':>8s} {'max s':>7s} {'success':>8s} "
+          f"{'budget':>6s} {'vertices':>9s} {'ms/vertex':>9s} {'us/substep':>10s}")
+    for c in cfgs:
+        rr = rows[c["name"]]
+        tt = np.array([r["time_s"] for r in rr])
+        ver = np.array([r["vertices"] for r in rr])
+        print(f"{c['name']:10s} {np.median(tt):9.3f} {tt.mean():8.3f} {tt.max():7.2f} "
+              f"{sum(r['success'] for r in rr):4d}/{len(rr):<3d} "
+              f"{sum(r['budget_hit'] for r in rr):6d} {np.median(ver):9.0f} "
+              f"{1e3 * tt.sum() / ver.sum():9.3f} "
+              f"{1e6 * tt.sum() / max(1, sum(r['substeps'] for r in rr)):10.3f}")
+    ref = "before" if "before" in trees else "after"
+    for c in cfgs:
+        if c["name"] == ref:
+            continue
+        same, diffs = 0, []
+        for s in seeds:
+            ok, d = _compare(trees[ref][s], trees[c["name"]][s])
+            same += ok
+            diffs.append(d)
+        print(f"trees {c['name']:9s} vs {ref}: identical on {same}/{n} seeds; "
+              f"max |dx| over the first 50 vertices {max(diffs):.2e}")
+
+
+def run(args) -> int:
+    """``cbfrrt bench revision [SCENARIO ...]``: see the module docstring."""
+    from experiments import scenario as scenarios
+
+    for name in args.scenarios:
+        scenarios.load(name, scenarios.parse_overrides(args.set))
+    check_outputs(args)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_revision_"))
+    try:
+        with tee_stdout() as printed:
+            cfgs = configurations(args, tmp)
+            print(f"machine: {os.cpu_count()} CPUs; python {sys.version.split()[0]}; "
+                  f"baseline {args.baseline}; overrides {args.set or []}")
+            for scenario in args.scenarios:
+                n = args.seeds or SEEDS.get(scenario, 20)
+                seeds = list(range(args.first_seed, args.first_seed + n))
+                rows = {c["name"]: [] for c in cfgs}
+                trees = {c["name"]: {} for c in cfgs}
+                for i in range(0, n, args.chunk):
+                    for c in cfgs:
+                        r, t = _run_chunk(c, scenario, seeds[i : i + args.chunk], tmp, str(i))
+                        rows[c["name"]] += r
+                        trees[c["name"]].update(t)
+                print_scenario(scenario, seeds, cfgs, rows, trees)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    publish_text(args, printed.copy.getvalue())
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(worker_main())

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import scenario
+from experiments.bench.report import fmt, machine_info, md_table
 from experiments.errors import EXIT_FAILED, EXIT_OK, InputError
 from experiments.outputs import (
     incremental_output_dir,
@@ -317,7 +318,7 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["experiments.sweep", "experiments.mobile",
+        ctx.set_forkserver_preload(["experiments.bench.sweep", "experiments.mobile",
                                     "experiments.execute"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
     try:
@@ -466,10 +467,6 @@ def summarize(records: list[dict]) -> dict:
 # --------------------------------------------------------------------------- report
 
 
-def _fmt(x, spec: str) -> str:
-    return "-" if x is None else format(x, spec)
-
-
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
@@ -493,22 +490,16 @@ def format_table(results: dict) -> str:
         row += [str(s["n"]),
                 f"{s['successes']}/{s['n']} ({_pct(s['success_rate'])})",
                 f"[{_pct(lo)}, {_pct(hi)}]",
-                _fmt(s["plan_time_median_s"], ".3f"), _fmt(s["plan_time_p90_s"], ".3f"),
-                _fmt(s["tree_nodes_median"], ".0f"), _fmt(s["qp_time_share"], ".1%")]
+                fmt(s["plan_time_median_s"], ".3f"), fmt(s["plan_time_p90_s"], ".3f"),
+                fmt(s["tree_nodes_median"], ".0f"), fmt(s["qp_time_share"], ".1%")]
         if executed:
             row += [_pct(s.get("reached_goal_rate")), _pct(s.get("collision_free_rate")),
                     str(s.get("runs_with_collision", "-")),
                     str(s.get("collision_steps_total", "-")),
-                    _fmt(s.get("min_clearance_m"), ".3f")]
+                    fmt(s.get("min_clearance_m"), ".3f")]
         row += [str(s["errors"])]
         rows.append(row)
-    widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
-
-    def line(cells):
-        return "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
-
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(head), sep] + [line(r) for r in rows])
+    return md_table(head, rows)
 
 
 def format_report(results: dict) -> str:
@@ -591,7 +582,6 @@ def run_sweep(args) -> int:
 def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust, ident) -> int:
     from tqdm import tqdm
 
-    from experiments.bench import machine_info
     from experiments.outputs import versions
 
     jobs_dir = out / "jobs"

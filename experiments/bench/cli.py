@@ -1,0 +1,322 @@
+"""The parsers of ``cbfrrt bench <subcommand>``, ``cbfrrt sweep`` and ``cbfrrt campaign``.
+
+Every bench subcommand takes the shared options of :func:`shared_options` (``--seeds``,
+``--first-seed``, ``--out``, ``--set``, ``--jobs``, ``--report``); one that does not apply
+to a subcommand is refused with the reason (exit 2). ``cbfrrt bench SCENARIO ...``, the
+form from before the subcommands, runs ``cbfrrt bench planner SCENARIO ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+SHARED = ("seeds", "first_seed", "out", "set", "jobs", "report")
+SERIAL = "the runs are timed one at a time: parallel jobs would compete for the cores"
+
+
+def nonneg_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds); anything else is a usage error (exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def pos_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = nonneg_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be >= 1, got 0")
+    return value
+
+
+@dataclass
+class Sub:
+    """One bench subcommand: its help, its own arguments, the shared options' defaults and
+    the shared options that do not apply to it (with the reason)."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: str  # "module:function", imported when the subcommand runs
+    defaults: dict = field(default_factory=dict)
+    not_for: dict = field(default_factory=dict)
+    notes: dict = field(default_factory=dict)  # help of a shared option that means more here
+
+
+def shared_options(defaults: dict, not_for: dict, notes: dict) -> argparse.ArgumentParser:
+    """The options every bench subcommand shares, as an argparse parent (built per
+    subcommand so that each shows its own defaults)."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("shared options")
+
+    def helped(dest: str, text: str) -> str:
+        if dest in not_for:
+            return f"not for this subcommand: {not_for[dest]}"
+        return notes.get(dest, text).format(default=defaults.get(dest))
+
+    g.add_argument("--seeds", type=pos_int, default=None,
+                   help=helped("seeds", "seeds per scenario (default {default})"))
+    g.add_argument("--first-seed", type=nonneg_int, default=None,
+                   help=helped("first_seed", "first seed (default {default})"))
+    g.add_argument("--out", default=None,
+                   help=helped("out", "folder for results.json and results.md (an earlier "
+                                      "bench output is replaced, nothing else)"))
+    g.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help=helped("set", "override a scenario field, e.g. --set planner.k=2 "
+                                      "(repeatable)"))
+    g.add_argument("--jobs", type=pos_int, default=None,
+                   help=helped("jobs", "worker processes (default {default})"))
+    g.add_argument("--report", default=None, metavar="FILE.md",
+                   help=helped("report", "also rewrite this command's section of a Markdown "
+                                         "file, e.g. docs/performance.md"))
+    return p
+
+
+# --------------------------------------------------------------------------- subcommands
+
+
+def _planner_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", nargs="*", default=["single-robot", "unicycle"],
+                   help="scenario names or .toml files (default: single-robot unicycle)")
+    p.add_argument("--execute", action="store_true",
+                   help="also execute each seed's plan in MuJoCo (first configuration): "
+                        "reached goal, collisions, clearances, MPC solve times")
+    p.add_argument("--backends", default="proxsuite,closed-form",
+                   help="comma-separated QP configurations to compare")
+    p.add_argument("--baselines", default="", metavar="P1,P2,...",
+                   help="OMPL baselines on the same scenes and seeds: rrt, rrtconnect, "
+                        "kinodynamic, or all (needs pip install .[baselines])")
+    p.add_argument("--qp-instances", action=argparse.BooleanOptionalAction, default=True,
+                   help="re-solve the QP instances of one plan per scenario with every "
+                        "backend (default: on)")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="box plots (PNG) of plan time and tree size in --out (default: on)")
+
+
+def _qp_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", nargs="*", default=["single-robot", "unicycle"],
+                   help="scenario names or .toml files (default: single-robot unicycle)")
+    p.add_argument("--max-instances", type=pos_int, default=3000,
+                   help="instances compared per scenario; more are subsampled evenly")
+
+
+def _mpc_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=pos_int, default=1500,
+                   help="control steps per run (dt 0.02 s; default 1500)")
+
+
+def _multi_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", nargs="*", default=["four-robots-mpc", "four-robots-moving"],
+                   help="scenarios (default: four-robots-mpc four-robots-moving)")
+
+
+def _loop_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", default="single-robot",
+                   help="scenario name or .toml file (default: single-robot)")
+    p.add_argument("--repeats", type=int, default=3, choices=range(1, 21), metavar="R",
+                   help="runs of each seed's closed loop, replay and rendering (1-20, "
+                        "default 3)")
+
+
+def _arm_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", nargs="*", default=["two-link-arm", "baxter-4dof", "baxter-7dof"],
+                   help="arm scenarios (default: two-link-arm baxter-4dof baxter-7dof)")
+
+
+def _revision_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", nargs="*", default=["unicycle", "unicycle-moving", "single-robot"],
+                   help="scenarios (default: unicycle unicycle-moving single-robot; the first "
+                        "robot of each is planned)")
+    p.add_argument("--baseline", default="31fe678",
+                   help="git revision whose planning/ is 'before' ('none': skip; default "
+                        "31fe678, the last commit before the fast paths)")
+    p.add_argument("--with-reference", action="store_true",
+                   help="also run compiled=False (the numpy reference; slow)")
+    p.add_argument("--chunk", type=pos_int, default=5, help="seeds per turn (default 5)")
+
+
+def _no_args(p: argparse.ArgumentParser) -> None:
+    pass
+
+
+NO_SEEDS = "it has no random seeds"
+SUBCOMMANDS: dict[str, Sub] = {
+    "planner": Sub("CBF-RRT (QP configurations, OMPL baselines) over many seeds, plan only",
+                   _planner_args, "experiments.bench.planner:run_bench",
+                   {"seeds": 20, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
+    "qp": Sub("the QP backends on the recorded QPs of CBF-RRT plans", _qp_args,
+              "experiments.bench.qp:run_qp", {"seeds": 1, "first_seed": 0, "jobs": 1},
+              {"jobs": SERIAL}),
+    "mpc": Sub("CBF-MPC solve times in closed loop on a point-robot model", _mpc_args,
+               "experiments.bench.mpc:run", {"jobs": 1},
+               {"seeds": NO_SEEDS, "first_seed": NO_SEEDS, "jobs": SERIAL,
+                "set": "it uses no scenario file"}),
+    "multi": Sub("multi-robot scenarios planned and executed over many seeds", _multi_args,
+                 "experiments.bench.multi:run", {"seeds": 100, "first_seed": 0, "jobs": 1}),
+    "loop": Sub("closed-loop speed without rendering, the physics alone, video frame rate",
+                _loop_args, "experiments.bench.loop:run",
+                {"seeds": 5, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
+    "arm": Sub("arm scenarios: success, plan times, IK time, clearance", _arm_args,
+               "experiments.bench.arm:run", {"seeds": 20, "first_seed": 0, "jobs": 1},
+               {"jobs": SERIAL}),
+    "revision": Sub("the planner of a git revision against the working tree: times and "
+                    "trees", _revision_args, "experiments.bench.revision:run",
+                    {"first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
+    "pictures": Sub("regenerate the README's pictures of the outputs (docs/outputs/)",
+                    _no_args, "experiments.bench.pictures:run",
+                    {"jobs": 1, "out": "docs/outputs"},
+                    {k: "it runs seed 0 of two fixed scenarios" for k in
+                     ("seeds", "first_seed", "set", "report", "jobs")},
+                    {"out": "folder of the pictures, PNG files replaced one by one "
+                            "(default {default})"}),
+}
+SUBCOMMANDS["revision"].defaults["seeds"] = None  # per scenario: revision.SEEDS
+
+
+def bench_parser(parser_class=argparse.ArgumentParser):
+    """The parser of ``cbfrrt bench``'s own arguments; also the subparsers by name."""
+    ap = parser_class(prog="cbfrrt bench", description="Benchmarks. Each subcommand "
+                      "prints what it measured; --out keeps it, --report rewrites its "
+                      "section of a Markdown file (docs/performance.md). `cbfrrt bench "
+                      "SCENARIO ...` is `cbfrrt bench planner SCENARIO ...`.",
+                      epilog="exit codes: as for cbfrrt (cbfrrt --help); 2 for bad input, "
+                             "before any work")
+    sub = ap.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
+    subs = {}
+    for name, spec in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=spec.help, description=spec.help,
+                           parents=[shared_options(spec.defaults, spec.not_for, spec.notes)])
+        spec.add_arguments(p)
+        subs[name] = p
+    return ap, subs
+
+
+def resolve_shared(args, subs) -> None:
+    """Fill in the subcommand's defaults; refuse a shared option that does not apply."""
+    spec = SUBCOMMANDS[args.subcommand]
+    for dest in SHARED:
+        value = getattr(args, dest)
+        if dest in spec.not_for and value is not None and not (dest == "jobs" and value == 1):
+            flag = "--" + dest.replace("_", "-")
+            subs[args.subcommand].error(f"{flag} does not apply: {spec.not_for[dest]}")
+        if value is None:
+            setattr(args, dest, spec.defaults.get(dest))
+
+
+def command_line(argv: list[str]) -> str:
+    """``cbfrrt bench ...`` as typed, without ``--out`` and ``--report`` (the key of the
+    command's section in a report)."""
+    kept, skip = [], False
+    for tok in argv:
+        if skip:
+            skip = False
+            continue
+        if tok in ("--out", "--report"):
+            skip = True
+            continue
+        if tok.startswith(("--out=", "--report=")):
+            continue
+        kept.append(tok)
+    return "cbfrrt bench " + shlex.join(kept)
+
+
+class ParseBench(argparse.Action):
+    """Parses everything after ``bench`` with :func:`bench_parser` into the namespace."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        argv = list(values)
+        legacy = bool(argv) and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help")
+        if legacy:
+            argv = ["planner", *argv]
+        ap, subs = bench_parser(type(parser))
+        args = ap.parse_args(argv)
+        resolve_shared(args, subs)
+        args.command_line = command_line(argv)
+        vars(namespace).update(vars(args))
+        namespace.func = run_bench_command
+
+
+def run_bench_command(args) -> int:
+    import importlib
+
+    module, func = SUBCOMMANDS[args.subcommand].run.split(":")
+    return getattr(importlib.import_module(module), func)(args)
+
+
+# --------------------------------------------------------------------------- top level
+
+
+def _run_sweep(args) -> int:
+    from experiments.bench.sweep import run_sweep
+
+    return run_sweep(args)
+
+
+def _run_campaign(args) -> int:
+    from experiments.bench.campaign import run_campaign
+
+    return run_campaign(args)
+
+
+def add_commands(sub) -> None:
+    """``bench``, ``sweep`` and ``campaign`` on the ``cbfrrt`` subparsers ``sub``."""
+    b = sub.add_parser("bench", help="benchmarks: " + ", ".join(SUBCOMMANDS)
+                       + " (cbfrrt bench --help)", add_help=False, prefix_chars="\0")
+    # bench reads its own arguments (bench_parser), so that the form from before the
+    # subcommands, `cbfrrt bench SCENARIO ...`, still reaches `bench planner`
+    b.add_argument("argv", nargs="*", action=ParseBench, help=argparse.SUPPRESS)
+    _add_sweep(sub)
+    _add_campaign(sub)
+
+
+def _add_sweep(sub) -> None:
+    sw = sub.add_parser("sweep", help="a parameter grid times seeds, on a process pool or Ray")
+    sw.add_argument("scenario", help="scenario name or path to a .toml file")
+    sw.add_argument("--set", action="append", metavar="KEY=V1[,V2...]",
+                    help="a grid axis (comma-separated values) or a fixed override (repeatable)")
+    sw.add_argument("--seeds", type=pos_int, default=20, help="seeds per grid point (default 20)")
+    sw.add_argument("--first-seed", type=nonneg_int, default=0)
+    sw.add_argument("--out", default=None, help="folder (default runs/sweep/<scenario>)")
+    sw.add_argument("--jobs", "--workers", dest="workers", type=pos_int, default=None,
+                    help="parallel workers (default: os.cpu_count())")
+    sw.add_argument("--ray", default=None, metavar="ADDRESS|local",
+                    help="run the jobs as Ray tasks on a cluster, or on a local instance")
+    sw.add_argument("--execute", action="store_true",
+                    help="also execute each plan in MuJoCo (no video, no recording)")
+    sw.add_argument("--robustness", action="store_true",
+                    help="execute under the default perturbation levels (implies --execute)")
+    sw.add_argument("--levels", default=None, metavar="L1,L2,...",
+                    help="robustness levels, e.g. nominal,mass-1.3,noise-0.05 (implies "
+                         "--robustness)")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_run_sweep)
+
+
+def _add_campaign(sub) -> None:
+    from experiments.bench.campaign import COMMAND, ROBUSTNESS, SCENARIOS
+
+    c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
+                                        "over many seeds, the robustness levels, one report",
+                       description=f"Regenerates docs/campaign.md: {COMMAND}")
+    c.add_argument("--scenarios", default=",".join(SCENARIOS),
+                   help="comma-separated scenarios (default: %(default)s)")
+    c.add_argument("--robustness-scenarios", default=",".join(ROBUSTNESS),
+                   help="executed under every robustness level, '' for none (default: "
+                        "%(default)s)")
+    c.add_argument("--seeds", type=pos_int, default=1000, help="seeds per scenario")
+    c.add_argument("--robustness-seeds", type=pos_int, default=100,
+                   help="seeds per robustness level")
+    c.add_argument("--first-seed", type=nonneg_int, default=0)
+    c.add_argument("--out", default="runs/campaign", help="folder of the sweeps (resumable)")
+    c.add_argument("--report", default="docs/campaign.md", help="the Markdown report")
+    c.add_argument("--jobs", "--workers", dest="workers", type=pos_int, default=None,
+                   help="parallel workers (default: os.cpu_count())")
+    c.add_argument("--ray", default=None, metavar="ADDRESS|local", help="run on Ray")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    c.set_defaults(func=_run_campaign)
