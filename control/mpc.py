@@ -1,160 +1,19 @@
-r"""CBF-MPC for the point robot ``p_{k+1} = p_k + dt u_k`` (paper eq. 13, Part I).
+"""CBF-MPC for the point robot ``p_{k+1} = p_k + dt u_k`` (paper eq. 13, Part I).
 
 Pure computation: no I/O, no drawing, no MuJoCo.  Units: metres, seconds, m/s.
 
-Problem solved at every control step
-====================================
+Each step solves a QP in the ``2N`` inputs alone (states condensed): tracking cost, input
+and state bounds, and discrete-time CBF rows for the moving discs that can matter within
+the horizon, linearised about the previous solution shifted by one step.  Feasible
+answers keep ``h(x_k) >= (1 - gamma)^k h(p_0)`` over the predicted horizon.  When the
+unconstrained minimiser is feasible no solver runs; otherwise ProxQP (DAQP when it does
+not converge), the answer polished on its active set (exact, the same bit for bit).  An
+infeasible step falls back to the first-order safety filter, then to the least-violating
+input, then to braking; every path is counted in :attr:`CBFMPC.stats`.  Other robots
+enter as discs (:func:`predicted_discs`, :func:`horizon_discs`).
 
-Given the current position ``p0`` at time ``t0``, a reference ``xref_0..xref_N`` (points
-at ``t0 + k dt``) and ``uref_0..uref_{N-1}``, and moving discs ``c_j(t)`` of radii ``R_j``
-(already including the robot's radius):
-
-.. math::
-    \min_{U}\; \sum_{k=1}^{N-1} \|x_k - x^{ref}_k\|_Q^2 + \|x_N - x^{ref}_N\|_P^2
-              + \sum_{k=0}^{N-1} \|u_k - u^{ref}_k\|_R^2
-
-    x_k = p_0 + dt \sum_{i<k} u_i, \qquad |u_{k,i}| \le u_{max,i}, \qquad
-    lo \le x_k \le hi \;(k = 1..N),
-
-    \ell_{j,k+1}(x_{k+1}) \ge (1-\gamma)\, \ell_{j,k}(x_k) \quad (k = 0..N-1, \text{every disc } j).
-
-(The ``k = 0`` state term of eq. 13 is a constant, ``x_0 = p_0``, and is left out;
-``xref_0`` is accepted for the paper's indexing and ignored.)
-
-Decision variables: only the ``2N`` inputs; the states are condensed,
-``X = 1 \otimes p_0 + S U`` with ``S = dt\,(L \otimes I_2)``, ``L`` the lower-triangular
-matrix of ones.  This is the faster choice here: the QP has 6 variables (N = 3) instead
-of 12 plus 6 equality rows, its Hessian ``H = 2 (S^T \bar Q S + \bar R)`` does not depend
-on the data (built and factorised once; the unconstrained minimiser is one
-matrix-vector product), and per call only ``g``, the CBF rows and the bounds change.
-
-Discrete-time CBF (Zeng, Zhang, Sreenath 2021) and what is linearised about what
----------------------------------------------------------------------------------
-With ``h_j(x, t) = |x - c_j(t)|^2 - R_j^2`` the DCBF condition is
-``h(x_{k+1}, t_{k+1}) >= (1 - gamma) h(x_k, t_k)``, with the disc at its predicted
-position ``c_j(t_k)`` (from ``discs.state_batch``).  It is not convex in ``U``, so both
-sides use the same linearisations
-
-.. math::  \ell_{j,k}(x) = h_j(y_{j,k}, t_k) + 2 (y_{j,k} - c_j(t_k))^\top (x - y_{j,k})
-           = h_j(x, t_k) - |x - y_{j,k}|^2 \le h_j(x, t_k),
-
-about the points ``y_{j,k}``:
-
-* ``k = 0``: ``y_0 = p_0``; as ``x_0 = p_0`` is known, ``\ell_0(x_0) = h(p_0, t_0)`` exactly;
-* ``k >= 1``: ``y_k = \bar x_k``, the previous solution's inputs shifted by one step (the
-  last one repeated) and rolled out from the current ``p_0``.  When the previous call was
-  not the step before (first call, after a fallback, after :meth:`reset`, or ``t0`` not
-  ``t_prev + dt``) the reference inputs (clipped to the bounds) rolled out from ``p_0``
-  are used instead.  Both trajectories stay in the set reachable from ``p_0``, which the
-  exclusion test below relies on.  A point ``\bar x_k`` that lies inside disc ``j`` is
-  first moved radially onto that disc's boundary (linearising at an interior point
-  gives a needlessly conservative half-plane, and none at the centre).
-
-What is guaranteed.  ``h`` is convex, so ``\ell \le h`` everywhere.  By induction over the
-constraints, any feasible ``U`` has ``\ell_{j,k}(x_k) \ge (1-\gamma)^k h_j(p_0, t_0)`` and
-therefore
-
-.. math::  h_j(x_k, t_k) \ge (1 - \gamma)^k\, h_j(p_0, t_0), \qquad k = 1..N,
-
-for every disc (excluded discs included, see below) and every predicted state: if the
-start is safe, the whole predicted horizon is safe at the sample times, for the discs'
-predicted positions.  In particular the applied step satisfies the exact DCBF condition
-``h(x_1, t_1) >= (1 - gamma) h(p_0, t_0)`` (the ``k = 0`` row linearises only the
-``k + 1`` side, an under-approximation).  For ``k >= 1`` the exact pairwise condition
-``h(x_{k+1}) >= (1-gamma) h(x_k)`` is *not* claimed (``\ell_k(x_k)`` under-estimates
-``h(x_k)``), only the decay bound above.  In closed loop (the robot executes ``u_0``
-exactly and the discs move as predicted) ``h(p(t_k)) >= (1-\gamma)^k h(p(0)) >= 0`` at every
-control step.  Between samples the straight segment can dip by at most
-``|dt u_0|^2 / 4`` below ``min(h_k, h_{k+1})`` for a static disc.  Not claimed: recursive
-feasibility (an infeasible step goes to the fallback), safety against discs that do
-not move as predicted (other robots under constant-velocity prediction).  All
-statements hold up to the solver tolerance ``eps`` on the unit-normalised rows.
-
-Discs left out ("cannot matter within the horizon")
----------------------------------------------------
-A reach-only test (distance minus radius beyond ``N dt u_max sqrt 2`` plus the disc's
-motion) is *not* enough for a DCBF: the decay condition limits the approach speed
-(``-Δh <= gamma h``) and binds far outside reach when ``gamma`` is small.  Disc ``j`` is
-left out when, for every ``k = 0..N-1``,
-
-.. math::
-    |p_0 - c_j(t_k)| - k s \;\ge\; D^*_k = \frac{w_k + \sqrt{(1-\gamma) w_k^2
-    + \gamma^2 R_j^2 + \gamma e_{k+1}^2}}{\gamma},
-
-with ``s = dt |u_max|_2`` (the longest step, ``dt u_max sqrt 2`` for equal bounds),
-``w_k = s + |c_j(t_{k+1}) - c_j(t_k)|`` (robot step plus disc motion) and
-``e_{k+1} = 2 (k+1) s`` (the largest linearisation error ``|x_{k+1} - y_{k+1}|`` inside
-the reachable box).  In the brief's form: distance minus radius exceeds the reach
-``k s`` plus the stated margin ``D^*_k - R_j`` (which contains the disc motion).
-Then every row of disc ``j`` holds for *every* admissible input (proof: with
-``D_k = |x_k - c_k| >= |p_0 - c_k| - k s`` and ``D_{k+1} >= D_k - w_k``,
-``\ell_{k+1}(x_{k+1}) - (1-\gamma)\ell_k(x_k) \ge \gamma D_k^2 - 2 w_k D_k + w_k^2 - \gamma R^2
-- e_{k+1}^2``, whose larger root is ``D^*_k``), so leaving it out changes nothing, the
-guarantee above included.  After that, any remaining row whose minimum over the input
-box already satisfies it is dropped too (exact), and a row whose maximum over the box
-violates it proves infeasibility without a solve.  The same exact tests reduce the
-state-bound rows.
-
-Solving
--------
-Everything before the solver (cost term, disc exclusion, rows, their reduction, the
-shortcut below) is one compiled call, :func:`control.mpc_kernel.mpc_prepare`, tested
-against the numpy methods :meth:`CBFMPC.far_mask`, :meth:`CBFMPC.linearised_rows` and
-:meth:`CBFMPC.disc_rows`.  If the unconstrained minimiser satisfies every kept row and
-the bounds it is the solution (exact: the QP is strictly convex), and no solver runs.  Otherwise one dense
-ProxQP object per row count is kept and reused (``update`` + ``solve``), without a warm
-start (warm-started, ProxQP reported SOLVED at non-optimal points with a negative
-multiplier in 4 of ~8,600 steps).  ProxQP does not detect infeasibility of
-these small problems (it runs to its iteration limit), so ``max_iter`` (default 30) caps
-both its outer and inner loops (solved steps need at most ~25 outer iterations here;
-uncapped inner loops took up to 27 000 iterations, 0.6 s, on a nearly infeasible step),
-and a run that stops without converging is re-solved by DAQP, which classifies it
-(solved / infeasible).  ProxQP also checks the duality gap (``eps``): without it, it
-can stop with a multiplier on a row that is not tight, ~1e-6 away from the optimum.
-``backend="daqp"`` uses DAQP throughout (cross-checks), at primal and dual tolerance
-``eps``.  Rows are unit-normalised.
-
-Every SOLVED answer of either solver is then made exact and reproducible by
-:func:`polish`: the rows (and bounds) the solver's answer holds tight are solved as
-equalities (the KKT system of that active set), and the result is kept when it passes
-the KKT test (feasible, multipliers >= 0); otherwise DAQP's answer is polished the same
-way, and the solver's own answer is kept only when neither passes (counted,
-``polish_rejected``).  So the same step gives the same input bit for bit, whatever the
-last bits of ProxQP's iterates (which follow heap alignment).
-
-Statuses and fallback (always counted in :attr:`CBFMPC.stats`, never silent)
-----------------------------------------------------------------------------
-``status`` is ``solved``, ``infeasible`` (exact box test or DAQP) or ``not_converged``
-(neither solver converged).  On anything but ``solved`` the first-order CBF safety
-filter (:class:`planning.safety_filter.SafetyFilter` with
-:class:`planning.barriers.DiscBarrier` at ``(p0, t0)``, each disc at its predicted
-position moving at its predicted first-step velocity, gain ``fallback_k``, plus a
-:class:`~planning.barriers.BoxBarrier` for the state bounds when given) filters
-``uref_0``: ``fallback_used = "safety_filter"``.  If that is infeasible too (a robot
-already inside another's disc cannot recover within a step at bounded speed), the input
-that violates its rows least is used: ``fallback_used = "recover"``; braking would
-hold two such robots against each other for ever.  Only if DAQP fails on that as well
-does the robot brake, ``u = 0``: ``fallback_used = "brake"``.  The fallback's
-``U`` holds ``u0`` over the horizon and ``X_pred`` is its roll-out; the next call starts
-cold (reference linearisation).  The fallback has only the continuous-time guarantee of
-the filter (``h' + k h >= 0`` at ``t0``), not the discrete one above.
-
-Other robots
-------------
-They enter as discs of radius ``r_i + r_j``, in one of two ways:
-
-* constant-velocity prediction from their current positions and velocities,
-  :func:`predicted_discs` (a :class:`~planning.obstacles.ConstantVelocityDiscs`);
-* their own MPC predictions ``X_pred`` (time-stamped), :func:`horizon_discs` (a
-  :class:`~planning.obstacles.PathDiscs`, extended at the last velocity to cover this
-  robot's horizon).
-
-Combine them with the circles by :class:`~planning.obstacles.DiscUnion`.  The guarantee
-above then holds relative to the prediction only: the other robot's actual step differs
-from it (by ``dt |u_new - u_old|`` for constant velocity), and two robots that both
-avoid each other this way can dip slightly into the sum of their radii when they press
-against each other (``tests/test_mpc.py`` and ``experiments/bench_mpc.py`` report it;
-a margin of ~2 cm on the robot-robot radii removed it in the four-robot benchmark).
+The problem, the guarantee and its proof, the disc exclusion test: docs/derivations.md
+("CBF-MPC"); the measurements behind the solver settings: docs/performance.md.
 """
 
 from __future__ import annotations

@@ -82,7 +82,7 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
-from planning.arm_kinematics import ArmKinematics, _find_frame
+from planning.arm_kinematics import ArmKinematics, find_frame
 from planning.barriers import Barrier
 from planning.geometry import Sphere
 
@@ -158,7 +158,7 @@ class BatchedCapsuleKinematics:
         self._slot_of_col = slot_of_col
         slots, local = [], []
         for cap in kin.capsules:
-            frame = _find_frame(model, cap.body)
+            frame = find_frame(model, cap.body)
             jid = int(frame.parentJoint)
             if jid == 0:
                 raise ValueError(f"capsule {cap.name!r} is not moved by any joint")
@@ -174,6 +174,19 @@ class BatchedCapsuleKinematics:
             for jj in model.supports[sl + 1]:
                 if jj > 0:
                     self._support[r, model.joints[jj].idx_v] = 1.0
+
+    def kernel_tables(self, cols: np.ndarray) -> tuple:
+        """The arrays the compiled arm rows read, for the planned joint columns ``cols``:
+        joint parents, joint ``q`` indices, the axis-aligned placements ``M'_j``, each
+        capsule point's joint slot and local position, the joint slot of each planned
+        column and the support mask (point, column)."""
+        return (
+            np.array(self._parent_slot, np.int64), np.asarray(self._qidx, np.int64),
+            np.ascontiguousarray(self._M, float), np.asarray(self._pt_slot, np.int64),
+            np.ascontiguousarray(self._local[:, :3, 0], float),
+            np.asarray(self._slot_of_col[cols], np.int64),
+            np.ascontiguousarray(self._support[:, cols], float),
+        )
 
     def transforms(self, Q: np.ndarray) -> np.ndarray:
         """World poses of the (axis-aligned) joint frames: ``(K, nJ, 4, 4)``."""
@@ -329,15 +342,9 @@ class CapsuleSphereBarrier(Barrier):
         ``M'_j``, each capsule point's joint slot and local position, the joint slot of
         each planned column, the support mask (point, column), sphere centres,
         activation thresholds and radius sums squared, and the gain ``k``."""
-        bk = self.batched
         cols = np.asarray(self.active_dofs, np.int64)
         return (
-            self.q_fixed.copy(), cols, np.array(bk._parent_slot, np.int64),
-            np.asarray(bk._qidx, np.int64), np.ascontiguousarray(bk._M, float),
-            np.asarray(bk._pt_slot, np.int64),
-            np.ascontiguousarray(bk._local[:, :3, 0], float),
-            np.asarray(bk._slot_of_col[cols], np.int64),
-            np.ascontiguousarray(bk._support[:, cols], float),
+            self.q_fixed.copy(), cols, *self.batched.kernel_tables(cols),
             np.ascontiguousarray(self.centers, float).reshape(-1, 3),
             np.ascontiguousarray(self._act1, float), np.ascontiguousarray(self._act2, float),
             np.ascontiguousarray(self._rsum2, float), self.k,

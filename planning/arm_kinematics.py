@@ -66,7 +66,7 @@ _SKEW = np.array(
 )
 
 
-def _find_frame(model: pin.Model, name: str) -> pin.Frame | None:
+def find_frame(model: pin.Model, name: str) -> pin.Frame | None:
     """The BODY frame called ``name`` if there is one, else any frame of that name."""
     fid = model.getFrameId(name, pin.FrameType.BODY)
     if fid >= model.nframes and model.existFrame(name):
@@ -117,13 +117,13 @@ class ArmKinematics:
         joints: list[int] = []
         local: list[np.ndarray] = []
         for cap in self.capsules:
-            frame = _find_frame(pin_model, cap.body)
+            frame = find_frame(pin_model, cap.body)
             if frame is None:
                 raise ValueError(f"capsule {cap.name!r}: model has no frame {cap.body!r}")
             for p in (cap.p0_local, cap.p1_local):
                 joints.append(int(frame.parentJoint))
                 local.append(frame.placement.act(np.asarray(p, dtype=float)))
-        frame = _find_frame(pin_model, ee_frame)
+        frame = find_frame(pin_model, ee_frame)
         self.has_ee = frame is not None
         if frame is not None:
             joints.append(int(frame.parentJoint))

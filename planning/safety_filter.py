@@ -122,7 +122,7 @@ class _ProxQPBackend:
         qp.settings.max_iter_in = self.max_iter
         # Without the duality-gap test ProxQP 0.8 reports SOLVED with active rows still
         # slack, and a warm start returns the previous x after 0 iterations whenever it is
-        # primal feasible (found by tests/test_safety_filter.py).
+        # primal feasible (tests/test_safety_filter.py checks both).
         qp.settings.check_duality_gap = True
         qp.settings.eps_duality_gap_abs = self.eps
         qp.settings.eps_duality_gap_rel = 0.0
@@ -140,7 +140,7 @@ class _ProxQPBackend:
             qp.solve()
             # No warm start: WARM_START_WITH_PREVIOUS_RESULT (which must only be set after
             # the first solve: proxsuite 0.8 segfaults otherwise) starts from the answer of
-            # a different problem and was measured to stop at non-optimal points here.
+            # a different problem and can stop at non-optimal points.
             self._qps[m] = qp
         else:
             qp.update(g=g, C=C, l=lo, u=up, l_box=lb, u_box=ub, update_preconditioner=False)
@@ -425,7 +425,7 @@ class SafetyFilter:
                 viol.append(bj - s)
         A, b = [r[0] for r in rows], [r[1] for r in rows]
         A_arr = b_arr = None
-        if any(v != v for v in viol):  # NaN rows: the array path decides, as before
+        if any(v != v for v in viol):  # NaN rows: the array path decides
             return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, None)
         if in_box and (not viol or max(viol) <= FEAS_TOL):
             st.skipped += 1

@@ -23,7 +23,7 @@ import pytest
 
 from planning import kernels
 from planning.arm_barriers import INACTIVE_B, CapsuleSphereBarrier
-from planning.arm_kinematics import _find_frame
+from planning.arm_kinematics import find_frame
 from planning.barriers import BoxBarrier
 from planning.geometry import Sphere
 from sim.arm_model import load_arm
@@ -119,7 +119,7 @@ def test_kernel_kinematics_match_pinocchio_and_mujoco(arms, name):
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
         for i, cap in enumerate(arm.capsules):
-            frame = _find_frame(pm, cap.body)
+            frame = find_frame(pm, cap.body)
             oMi = pd.oMi[frame.parentJoint]
             for e, p_local in enumerate((cap.p0_local, cap.p1_local)):
                 ref = oMi.act(frame.placement.act(p_local))
