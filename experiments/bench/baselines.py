@@ -1,69 +1,8 @@
-"""OMPL baselines on the scenes CBF-RRT plans: geometric RRT / RRT-Connect, kinodynamic RRT.
-
-Planners (the ``ompl`` package on PyPI, 2.0.1, nanobind bindings; ``pip install .[baselines]``):
-
-* ``rrt`` / ``rrtconnect`` -- ``ompl.geometric.RRT`` / ``RRTConnect`` with OMPL's default
-  range (``0.2 *`` the state space's maximum extent) and goal bias (0.05).
-
-  - *Point robot* (a mobile scenario with one ``single-integrator`` robot): state space
-    ``RealVectorStateSpace(2)`` with the scenario ``bounds``; a state is valid when the
-    robot centre is outside every circle inflated by ``robot.radius + planner.margin``
-    (:func:`experiments.mobile.circle_discs`, the geometry the CBFs use) and inside the
-    bounds (the box CBF of the planner).
-  - *Arms* (``type = "arm"``): ``RealVectorStateSpace(n)`` over the active joints with the
-    joint limits as bounds; a state is valid when every capsule-sphere surface clearance
-    of :class:`planning.arm_barriers.CapsuleSphereBarrier` (the barrier the planner uses,
-    the same capsules, spheres and ``planner.margin``) is ``>= planner.margin``, i.e.
-    ``h >= 0`` for every pair.  The same analytic geometry, not MuJoCo collision checks.
-    The goal is the joint-space ball of ``goal_radius`` around the scenario's goal (or
-    the same IK solution as :func:`experiments.arm.plan_arm` for an ``ee_goal``).
-
-  Motions are checked by OMPL's discrete motion validator, at the state space's
-  resolution: the longest valid segment is the length of one CBF-RRT sub-step
-  (``v_ref * edge_duration / n_sub`` for the point robot, ``speed * edge_duration /
-  n_sub`` in joint space for the arms), the spacing at which CBF-RRT evaluates its own
-  edges.  Between two checked states a geometric path is *not* verified.
-
-  **What a geometric path guarantees**: its checked states are collision-free; it is a
-  polyline with corners, not a trajectory: nothing says the robot can follow it (speed,
-  turn-rate, input bounds, time).  A point robot with ``|u_i| <= u_max`` can follow it
-  exactly only by stopping at every corner.
-
-* ``kinodynamic`` -- ``ompl.control.RRT`` (``ompl.control.SST`` has no Python constructor
-  in ompl 2.0.1) on ``SE2StateSpace`` (the scenario bounds on x, y) with the control
-  ``omega in [-omega_max, omega_max]`` at the robot's constant speed ``v``; the state
-  propagator integrates the exact arc of the unicycle model of the planner
-  (:class:`planning.dynamics.ConstantSpeedUnicycle`: ``x' = v cos th, y' = v sin th,
-  th' = omega``); propagation step ``edge_duration / n_sub`` (CBF-RRT's sub-step),
-  control durations between ``max(1, n_sub // 10)`` and ``n_sub`` steps (at most one
-  CBF-RRT edge).  Validity: the same inflated circles and bounds, checked at every
-  propagation step; the goal region is the disc of ``goal_radius`` around the goal
-  position (any heading), as CBF-RRT's goal test.  A start inside an inflated circle
-  (``unsafe_start = "recover"``, the ``unicycle`` scenario) would be rejected by OMPL;
-  the validity checker lets a state lie inside *that* circle no deeper than the start
-  (so the planner can leave it) -- the counterpart of the recovering exponential CBF.
-
-  **What it guarantees**: the path is dynamically feasible for the unicycle model (a
-  piecewise-constant ``omega`` sequence, exact integration) and its states are
-  collision-free at the propagation step.
-
-* CBF-RRT (for comparison): every edge is a closed-loop rollout of the model under the
-  CBF-QP filter, so each edge is dynamically feasible for the model by construction and
-  every sub-node satisfies the barrier constraints (``h >= 0`` with a safe start).
-
-Moving obstacles: the OMPL planners here plan in space, not in space-time; scenarios with
-a moving circle are *skipped* (:func:`not_applicable` says why) rather than planned
-against a frozen snapshot.  Multi-robot scenarios are skipped as well (CBF-RRT plans them
-with prioritised, time-stamped paths).
-
-Seeds: OMPL draws from one global seed generator; :func:`plan` calls
-``ompl.util.RNG.setSeed(seed + 1)`` (OMPL rejects 0) before it allocates the planner, so
-a (scenario, planner, seed) triple is reproducible in one process (verified in the
-tests).  Plan time: wall clock around ``SimpleSetup.solve`` with the time limit of the
-CBF-RRT budget (``max_time_s``); OMPL has no iteration limit here.  Path length: the
-*unsimplified* path, as the planner returned it (CBF-RRT's path is not smoothed either),
-Euclidean in the plane (mobile) or in joint space (arms).  Tree size: the number of
-vertices in the planner data (both trees for RRT-Connect).
+"""OMPL baselines on the scenes CBF-RRT plans: geometric RRT / RRT-Connect (point robot,
+arms) and the control RRT (unicycle), with the planner's own geometry for validity, the
+same time budget and seeded from the bench seed. Scenarios they do not fit (moving
+circles, several robots) are skipped with the reason (:func:`not_applicable`). What each
+planner's path guarantees and how it is checked: docs/performance.md ("OMPL baselines").
 """
 
 from __future__ import annotations
@@ -421,6 +360,15 @@ def _kinodynamic(scn, seed, time_limit):
     ss.setGoal(goal)
     pl = oc.RRT(si)
     status, dt, exact = _solve_timed(ss, pl, time_limit)
+    return _kinodynamic_result(scn, robot, scene, ss, pl, (status, dt, exact), dt_step)
+
+
+def _kinodynamic_result(scn, robot, scene, ss, pl, solved, dt_step: float):
+    """The control RRT's answer: its path at every propagation step, checked."""
+    import ompl.base as ob
+
+    status, dt, exact = solved
+    si = ss.getSpaceInformation()
     path = np.zeros((0, 3))
     info = {"propagation_step_s": dt_step, "goal_bias": pl.getGoalBias()}
     if exact:

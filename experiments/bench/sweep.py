@@ -579,6 +579,31 @@ def run_sweep(args) -> int:
         return _sweep_in(out, args, specs, grid, axes, fixed, levels, execute, robust, ident)
 
 
+def _resume(specs: list[dict], jobs_dir: Path) -> tuple[dict, list[dict]]:
+    """The records of the jobs finished earlier, and the jobs still to run (once each)."""
+    records: dict[str, dict] = {}
+    todo = []
+    for s in specs:
+        rec = load_finished(jobs_dir, s["key"])
+        if rec is not None:
+            records[s["key"]] = rec
+        else:
+            todo.append(s)
+    return records, list({s["key"]: s for s in todo}.values())
+
+
+def _points(specs: list[dict], records: dict, grid: list[dict], levels) -> list[dict]:
+    """One summary per grid point and robustness level."""
+    points = []
+    for params in grid:
+        for name, pert in levels:
+            recs = [records[s["key"]] for s in specs
+                    if s["params"] == params and s["level"] == name]
+            points.append({"params": params, "level": name, "perturbation": pert,
+                           "summary": summarize(recs), "jobs": [r["key"] for r in recs]})
+    return points
+
+
 def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust, ident) -> int:
     from tqdm import tqdm
 
@@ -589,15 +614,7 @@ def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust
     remove_stale_temporaries(out)
     remove_stale_temporaries(jobs_dir)
 
-    records: dict[str, dict] = {}
-    todo = []
-    for s in specs:
-        rec = load_finished(jobs_dir, s["key"])
-        if rec is not None:
-            records[s["key"]] = rec
-        else:
-            todo.append(s)
-    todo = list({s["key"]: s for s in todo}.values())
+    records, todo = _resume(specs, jobs_dir)
     workers = args.workers or os.cpu_count() or 1
     executor = (f"Ray ({args.ray})" if args.ray else
                 f"local process pool ({min(workers, len(todo))} workers)" if todo else
@@ -623,13 +640,6 @@ def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust
                 run_local(todo, min(workers, len(todo)), on_done)
     wall = time.perf_counter() - t0
 
-    points = []
-    for params in grid:
-        for name, pert in levels:
-            recs = [records[s["key"]] for s in specs
-                    if s["params"] == params and s["level"] == name]
-            points.append({"params": params, "level": name, "perturbation": pert,
-                           "summary": summarize(recs), "jobs": [r["key"] for r in recs]})
     results = {
         "scenario": ident,
         "axes": [k for k, _ in axes],
@@ -638,7 +648,7 @@ def _sweep_in(out: Path, args, specs, grid, axes, fixed, levels, execute, robust
         "seeds": {"first": args.first_seed, "count": args.seeds},
         "execute": execute,
         "robustness": [n for n, _ in levels] if robust else None,
-        "points": points,
+        "points": _points(specs, records, grid, levels),
         "run": {"jobs": len(specs), "ran": len(todo), "skipped": len(specs) - len(todo),
                 "errors": errors, "executor": executor, "wall_time_s": wall},
         "machine": machine_info(),
