@@ -11,7 +11,7 @@ Trackers (``sim.tracker``): ``"plain"`` (:class:`~control.tracking.PointTracker`
 robots: one :class:`control.mpc.CBFMPC` per robot on its look-ahead point, the other
 robots as discs predicted at constant velocity or along their own MPC predictions,
 ``sim.mpc.robot_prediction``; then the filter sees the circles and the other robots).
-The MPC formulation is in docs/derivations.md. A robot without a plan stays at its start
+The MPC is :class:`MPCSteps` (and docs/derivations.md). A robot without a plan stays at its start
 (zero command); the others run and see it.
 """
 
@@ -21,6 +21,7 @@ import collections
 import math
 import time
 
+import mujoco
 import numpy as np
 
 from control import mpc_kernel as _mk
@@ -37,6 +38,7 @@ from control.reference import (
 from control.tracking import PathReference, PointTracker, UnicycleSafetyFilter, UnicycleTracker
 from experiments.artifacts import video as _video
 from experiments.errors import RunFailed
+from experiments.mobile import replan, with_result
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
@@ -69,8 +71,6 @@ def build_scene(scn):
 
 def hide_under_chassis(model) -> list[int]:
     """Make those geoms transparent (MuJoCo skips alpha-0 geoms); returns their ids."""
-    import mujoco
-
     ids = [i for i in range(model.ngeom)
            if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").endswith(UNDER_CHASSIS)]
     model.geom_rgba[ids, 3] = 0.0
@@ -264,8 +264,6 @@ class Replanner:
 
     def replan(self, i: int, t: float, pl, plans):
         """A new plan for robot ``i`` from its pose at time ``t``, or ``None`` if none was found."""
-        from experiments.mobile import replan, with_result
-
         p = plans[i]
         x0 = list(pl[i]) if p.spec.kind == "unicycle" else list(pl[i][:2])
         o = [j for j in range(len(plans)) if j != i]
@@ -289,7 +287,19 @@ class MPCSteps:
     """The CBF-MPC side of a control period for every robot: predicted discs as arrays
     (one compiled call per step: the circles, then the other robots), the MPC solves
     (batched, or one ``MPCTracker.command`` per robot), the chassis filter, and the
-    counters and logs of the summary."""
+    counters and logs of the summary.
+
+    Each MPC moves its robot's look-ahead point ``p_l = p + l e(yaw)`` along the plan
+    (extended to the goal centre) sampled at the control period, ``ref_k = path(tau + k
+    dt)``, ``tau`` the simulation time (``mpc.reference_time = "sim"``) or the governed
+    time. Discs: the circles at their predicted positions, radius ``r_obs + r + l +
+    mpc.margin``; every other robot's look-ahead point, radius ``r_i + r_j + 2 l +
+    mpc.robot_margin`` (the chassis centre is within ``l`` of it), predicted at constant
+    velocity (robots decide simultaneously) or along its latest MPC prediction
+    (``"horizon"``: robots decide in priority order, seeing this step's prediction of the
+    robots before them and last step's, extended by one sample, of the others). The MPC
+    output becomes ``(v, omega)`` by the near-identity map, then the chassis filter.
+    """
 
     FALLBACKS = ("safety_filter", "recover", "brake")
 

@@ -1,25 +1,11 @@
 """Output folders: checked before any work, written to a hidden staging folder, published
 atomically, and never put where they would replace something the user did not ask to lose.
 
-Rules (README, "Outputs"):
-
-- ``--out`` may name a folder that does not exist, an empty folder, or an earlier cbfrrt
-  output *of the same kind* (``run``, ``bench`` or ``sweep``) that holds only the files
-  cbfrrt wrote there. Anything else (a file, a link, a device, the current folder or one
-  of its parents, a mount point, a folder with other files) is an :class:`InputError`
-  (exit 2), raised before any work starts.
-- Every output carries a marker, :data:`MARKER`, naming its kind and its files.
-- A run or bench output is written to ``.NAME.cbfrrt-staging-PID-XXXXXXXX`` beside the
-  destination and published under an exclusive lock on the parent folder, by one atomic
-  exchange (``renameat2(RENAME_EXCHANGE)``; two renames under the lock where the file
-  system lacks it). Concurrent publishers to one destination serialise: the last one wins,
-  each result is whole.
-- A staging folder holds a lock file for as long as its process lives; staging folders
-  whose owner is gone (killed, even with ``kill -9``) are removed by the next output in
-  that folder.
-- A write that fails (disk full, file-size limit, read-only file system) is
-  :class:`OutputWriteError` (exit 1); the staging folder is removed and the earlier output
-  is kept.
+The rules are the README's ("Outputs"): what ``--out`` may name (else
+:class:`InputError`, exit 2, before any work), the marker :data:`MARKER` of every output,
+publishing by one atomic exchange under a lock on the parent folder, stale staging
+folders removed, and a failed write as :class:`OutputWriteError` (exit 1) that keeps the
+earlier output.
 """
 
 from __future__ import annotations

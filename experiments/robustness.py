@@ -1,34 +1,12 @@
-"""Robustness campaign: execute plans under perturbations the planner does not know.
+"""Robustness levels: perturbations of the world (or of what the controller sees) that
+the planner does not know, for ``cbfrrt sweep SCENARIO --robustness``.
 
-``cbfrrt sweep SCENARIO --robustness [--seeds N] [--levels L1,L2,...]`` plans every seed
-with the nominal scenario, then executes the plan in MuJoCo once per *level*, each a
-perturbation of the world (or of what the controller sees):
-
-``mass-F``
-    every robot body's mass and inertia times ``F`` (``model.body_mass``,
-    ``model.body_inertia``; ``mj_setConst`` after);
-``friction-F``
-    the wheels' sliding friction times ``F`` (``model.geom_friction[:, 0]`` of the wheel
-    geoms, which win the contact with the floor by priority);
-``gain-F``
-    the wheel velocity servos' command gain times ``F`` (``model.actuator_gainprm[:, 0]``;
-    ``biasprm`` keeps ``-kv``, so a wheel settles at ``F`` times the commanded speed, the
-    force limit unchanged): a miscalibrated motor;
-``noise-S``
-    Gaussian noise of standard deviation ``S`` [m] on each obstacle centre the execution
-    safety filter sees, drawn anew every control period (the MPC, if any, and the
-    clearance checks see the true positions);
-``speed-S``
-    every obstacle moves at ``S`` [m/s]: a moving one along its own direction, a static one
-    in a direction drawn from the seed.  The plan was made for the nominal motion; the
-    safety filter (and the MuJoCo scene) see the true one.
-
-Levels combine with ``+`` (``mass-1.3+noise-0.05``); ``nominal`` is no perturbation.
-Randomness (noise, directions) comes from generators seeded by the job's seed.
-
-A level is a :class:`Perturbation` passed to
-:func:`experiments.execute.execute_mobile`: it changes the scenario to execute, the
-compiled scene's physics and the safety filters, nothing else.
+A level is ``KIND-VALUE`` (:data:`KINDS`; the README's robustness table says what each
+changes), levels combine with ``+`` (``mass-1.3+noise-0.05``), ``nominal`` is none. A
+level becomes a :class:`Perturbation` passed to
+:func:`experiments.execute.execute_mobile`: it changes the scenario executed, the compiled
+scene's physics and the safety filters, nothing else; its randomness comes from the job's
+seed.
 """
 
 from __future__ import annotations
@@ -122,7 +100,8 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 
 def moved_obstacles(scn, speed: float, seed: int):
-    """The scenario with every obstacle moving at ``speed`` (see the module docstring)."""
+    """The scenario with every obstacle moving at ``speed``: a moving one along its own
+    direction, a static one in a direction drawn from ``seed``."""
     rng = _rng(seed, 1)
     obstacles = []
     for o in scn.obstacles:
@@ -136,7 +115,10 @@ def moved_obstacles(scn, speed: float, seed: int):
 
 
 def perturb_model(scene, pert: dict) -> None:
-    """Scale masses, wheel friction and servo gains of every robot in a compiled scene."""
+    """Scale masses and inertias, the wheels' sliding friction (their geoms win the floor
+    contact by priority) and the wheel servos' command gain (``biasprm`` keeps ``-kv``, so
+    a wheel settles at the factor times the commanded speed) of every robot in a
+    compiled scene."""
     m = scene.model
     for i in range(scene.n_robots):
         frame = m.body(f"robot{i}/").id
@@ -155,7 +137,8 @@ def perturb_model(scene, pert: dict) -> None:
 
 
 class NoisyFilter:
-    """A safety filter whose obstacle circles are seen with Gaussian position noise."""
+    """A safety filter whose obstacle circles are seen with Gaussian position noise, drawn
+    anew at every call (the MPC, if any, and the clearance checks see the true ones)."""
 
     def __init__(self, inner, sigma: float, rng: np.random.Generator):
         self.inner = inner

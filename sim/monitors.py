@@ -6,7 +6,6 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-
 DIST_MAX = 10.0  # [m] mj_geomDistance search radius (clearances beyond it read as 10)
 
 

@@ -333,13 +333,21 @@ def build_mobile_scene(
     _add_scene_defaults(root)
     _add_environment(root, (xmin, xmax, ymin, ymax))
 
+    _add_bodies(root, robots, obstacles, goals, obstacle_height)
+    xml, assets = root.to_xml_string(), root.get_assets()
+    render_model = mujoco.MjModel.from_xml_string(xml, assets)
+    return MobileScene(physics_model(xml, assets), robots, obstacles, (xmin, xmax, ymin, ymax),
+                       goals, render_model=render_model)
+
+
+def _add_bodies(root, robots, obstacles, goals, obstacle_height: float) -> None:
+    """Goal discs (visual only), one mocap cylinder per obstacle, the robots' free bodies."""
     for k, (xy, radius) in enumerate(goals):
         root.worldbody.add(
             "geom", name=f"goal{k}", dclass="visual", type="cylinder",
             size=[radius, _GOAL_THICKNESS / 2.0], pos=[xy[0], xy[1], _GOAL_THICKNESS / 2.0],
             rgba=list(_GOAL_RGBA),
         )  # fmt: skip
-
     for j, circle in enumerate(obstacles):
         body = root.worldbody.add(
             "body", name=f"obstacle{j}", mocap=True, pos=[*circle.center_at(0.0), 0.0]
@@ -350,17 +358,11 @@ def build_mobile_scene(
         # and every extra geom costs kinematics in every physics step.
         body.add("geom", name=f"obstacle{j}", dclass="collision", type="cylinder", size=size,
                  pos=pos, group=_GROUP_VISUAL, rgba=list(_OBSTACLE_RGBA))  # fmt: skip
-
     for i, spec in enumerate(robots):
         frame = root.worldbody.attach(_robot_mjcf(spec, i))
         frame.pos = [spec.start_xy[0], spec.start_xy[1], 0.0]
         frame.quat = _yaw_quat(spec.start_yaw)
         frame.add("freejoint")
-
-    xml, assets = root.to_xml_string(), root.get_assets()
-    render_model = mujoco.MjModel.from_xml_string(xml, assets)
-    return MobileScene(physics_model(xml, assets), robots, obstacles, (xmin, xmax, ymin, ymax),
-                       goals, render_model=render_model)
 
 
 def physics_model(xml: str, assets: dict | None = None) -> mujoco.MjModel:
@@ -403,8 +405,15 @@ class MobileScene:
         self.obstacles = tuple(obstacles)
         self.bounds = tuple(bounds)
         self.goals = tuple(goals)
-        m = model
+        self._index_robots(model)
+        self._index_obstacles(model)
+        self._index_pairs(model)
+        xmin, xmax, ymin, ymax = self.bounds
+        self._distmax = 10.0 * (math.hypot(xmax - xmin, ymax - ymin) + 1.0)
+        self.reset()
 
+    def _index_robots(self, m: mujoco.MjModel) -> None:
+        """Addresses of every robot's free joint, wheel actuators and collision geoms."""
         self._qadr = np.empty(self.n_robots, dtype=int)
         self._vadr = np.empty(self.n_robots, dtype=int)
         self._act = np.empty((self.n_robots, 2), dtype=int)
@@ -423,6 +432,8 @@ class MobileScene:
             collides = (m.geom_contype[in_robot] | m.geom_conaffinity[in_robot]) != 0
             self._geom_robot[in_robot[collides]] = i
 
+    def _index_obstacles(self, m: mujoco.MjModel) -> None:
+        """The obstacles' geoms and mocap bodies (moved every physics step)."""
         self.obstacle_geom_ids = np.array(
             [m.geom(f"obstacle{j}").id for j in range(self.n_obstacles)], dtype=int
         )
@@ -439,6 +450,8 @@ class MobileScene:
         self._tmp = np.empty_like(self._c0)
         self._dt = float(m.opt.timestep)
 
+    def _index_pairs(self, m: mujoco.MjModel) -> None:
+        """Geom pairs, buffers and live views of the per-step queries."""
         # Geom pairs of the clearance queries, and contact pair kinds (1 robot-obstacle,
         # 2 robot-robot, 0 anything else) for the contact count.
         R = self.n_robots
@@ -473,10 +486,6 @@ class MobileScene:
         # Live views into data (valid for its lifetime): the per-step stability check.
         self._warnings = self.data.warning.number
         self._qpos, self._qvel, self._qacc = self.data.qpos, self.data.qvel, self.data.qacc
-
-        xmin, xmax, ymin, ymax = self.bounds
-        self._distmax = 10.0 * (math.hypot(xmax - xmin, ymax - ymin) + 1.0)
-        self.reset()
 
     # ------------------------------------------------------------------ sizes and time
     @property

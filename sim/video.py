@@ -375,8 +375,8 @@ class VideoWriter:
                 self._tmp, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
                 pixelformat="yuv420p", quality=self.quality, macro_block_size=2,
                 ffmpeg_log_level="error",
-                # one encoder thread: the encoder runs beside the control loop on this
-                # machine's two vCPUs (measured: the loop 25-27x -> 31-33x real time)
+                # one encoder thread: the encoder runs beside the control loop and leaves
+                # it a core of a two-core machine
                 ffmpeg_params=["-preset", "fast", "-threads", "1"],
             )  # fmt: skip
         except BaseException:

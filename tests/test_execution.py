@@ -14,9 +14,9 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from control.reference import distance_to_polyline  # noqa: E402
 from experiments import scenario  # noqa: E402
 from experiments.cli import main  # noqa: E402
-from control.reference import distance_to_polyline  # noqa: E402
 from experiments.execute import build_scene, execute_mobile  # noqa: E402
 from experiments.mobile import plan_all  # noqa: E402
 from experiments.outputs import OutputDir  # noqa: E402
@@ -201,3 +201,31 @@ def test_unicycle_goal_extension_heads_along_the_segment():
     assert len(t2) == 3 and np.allclose(x2[-1, :2], [1.0, 1.0])
     assert abs(x2[-1, 2] - x2[-2, 2]) <= np.pi
     assert np.isclose(np.cos(x2[-1, 2]), 0.0, atol=1e-12) and np.sin(x2[-1, 2]) > 0
+
+
+def test_perturbation_is_passed_in_and_leaves_the_module_alone(tmp_path):
+    """A robustness level given to execute_mobile changes the run exactly as the old
+    context manager did, and execute's functions stay as they are."""
+    from experiments import execute, robustness
+
+    scn = scenario.load("single-robot")
+    plans = plan_all(scn, 0)
+    pert = {"noise": 0.05, "mass": 1.3}
+    before = (execute.build_scene, execute.make_controllers)
+    runs = {}
+    for name in ("nominal", "passed", "legacy"):
+        out = tmp_path / name
+        out.mkdir()
+        if name == "legacy":
+            with robustness.perturbed_execution(scn, 0, pert) as s:
+                res = execute_mobile(s, plans, OutputDir(out), QUIET, lambda *a: None)
+        else:
+            p = robustness.Perturbation(pert, 0) if name == "passed" else None
+            assert (execute.build_scene, execute.make_controllers) == before
+            res = execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
+                                 perturbation=p)
+        runs[name] = res["trajectory"]["robot_xy"]
+    assert (execute.build_scene, execute.make_controllers) == before
+    np.testing.assert_array_equal(runs["passed"], runs["legacy"])
+    n = min(len(runs["passed"]), len(runs["nominal"]))
+    assert not np.array_equal(runs["passed"][:n], runs["nominal"][:n])

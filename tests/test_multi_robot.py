@@ -15,7 +15,7 @@ from experiments.errors import EXIT_FAILED  # noqa: E402
 from experiments.execute import execute_mobile  # noqa: E402
 from experiments.mobile import plan_all, priority_order  # noqa: E402
 from experiments.outputs import OutputDir  # noqa: E402
-from experiments.run import RunOptions, run_mobile  # noqa: E402
+from experiments.run import RunOptions, run  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 
@@ -116,8 +116,8 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
         scenario.load("four-robots-mpc").robots[3].model_dump(),
     ]})
     out = tmp_path / "run"
-    code = run_mobile(scn, RunOptions(seed=0, out=out, video=False, recording=False,
-                                      quiet=True))
+    code = run(scn, RunOptions(seed=0, out=out, video=False, recording=False,
+                               quiet=True))
     assert code == EXIT_FAILED
     s = json.loads((out / "summary.json").read_text())
     assert s["robots_without_plan"] == ["robot2"]

@@ -150,8 +150,8 @@ def _legend_clear_of_axes(fig) -> None:
 def test_mobile_figure_legends_are_off_the_map_and_time_panels_show_barrier_and_clearance(
         four_robots, tmp_path):
     from experiments import scenario
-    from experiments.mobile import plan_all
     from experiments.artifacts.plots import plot_mobile
+    from experiments.mobile import plan_all
 
     scn = scenario.load("four-robots-moving")
     plans = plan_all(scn, 0)

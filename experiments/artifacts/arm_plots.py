@@ -25,14 +25,14 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from sim.arm_model import robot_model  # noqa: E402
+
 CSPACE_GRID = 200
 
 
 def cspace_obstacles(plan, n: int = CSPACE_GRID):
     """Grid axes and the collision mask ``(n, n)`` (``[i, j]``: theta2[i], theta1[j])
     over the joint limits of a 2-joint arm, from the capsule-sphere clearance."""
-    from experiments.arm_scenario import robot_model
-
     arm = robot_model(plan.scenario.robot)
     dofs = plan.active_dofs
     lo, hi = arm.lower[dofs], arm.upper[dofs]

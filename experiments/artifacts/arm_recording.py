@@ -1,29 +1,9 @@
 """Rerun recordings of arm runs (3-D world in metres, angles in radians).
 
-Entity layout:
-
-* ``world/obstacles``: the spheres (``Ellipsoids3D``), static;
-* ``world/arm/links``: the collision capsules' axes as ``LineStrips3D`` with the capsule
-  radii, on ``path_time`` along the planned path and on ``sim_time`` when executed;
-* ``world/arm/ee_plan``: the planned end-effector path (static);
-  ``world/arm/ee_trail`` the executed one (``sim_time``);
-* ``barriers/plan/<capsule>/<sphere>`` and ``barriers/plan/<joint>_ge_lo`` ...: every
-  barrier value along the planned path (``path_time``); ``barriers/executed/...`` the
-  same functions of the executed joint angles (``sim_time``);
-* ``joints/plan/<joint>`` (``path_time``), ``joints/executed/<joint>`` and
-  ``joints/reference/<joint>`` (``sim_time``);
-* ``clearance/<capsule>``: MuJoCo ``mj_geomDistance`` clearance (``sim_time``);
-* 2-link arm: ``cspace/obstacles`` (colliding grid cells, ``Points2D``), ``cspace/tree/
-  edge_<i>`` (``LineStrips2D``, each at its ``iteration``, and at 0 on the time
-  timelines), ``cspace/plan``, ``cspace/start``, ``cspace/goal``, ``cspace/configuration``
-  (the planned joint angles on ``path_time``, the executed ones on ``sim_time``); ``cspace``
-  carries a static y-up transform.
-
-Layout (:meth:`ArmRecorder.blueprint`): the 3-D workspace view (and, for the planar arm,
-the C-space view under it) on the left; on the right two tabs, "executed" (joints with
-their reference, barrier values, MuJoCo clearance per link, on ``sim_time``) and "plan"
-(joints and barrier values along the plan, ``path_time``).  The time panel opens on
-``sim_time`` (``path_time`` without execution).
+Entities (listed by :class:`ArmRecorder`): the spheres and the capsule axes under
+``world/``, barrier values, joint angles and MuJoCo clearances on ``path_time`` and
+``sim_time``, and for the planar arm the configuration space under ``cspace/``.
+:meth:`ArmRecorder.blueprint` is the viewer layout.
 """
 
 from __future__ import annotations
@@ -57,7 +37,33 @@ def entity_name(label: str) -> str:
 
 
 class ArmRecorder(Recorder):
-    """:class:`experiments.artifacts.recording.Recorder` with 3-D arm entities (module docstring)."""
+    """:class:`experiments.artifacts.recording.Recorder` with 3-D arm entities.
+
+    Entity layout:
+
+    * ``world/obstacles``: the spheres (``Ellipsoids3D``), static;
+    * ``world/arm/links``: the collision capsules' axes as ``LineStrips3D`` with the capsule
+      radii, on ``path_time`` along the planned path and on ``sim_time`` when executed;
+    * ``world/arm/ee_plan``: the planned end-effector path (static);
+      ``world/arm/ee_trail`` the executed one (``sim_time``);
+    * ``barriers/plan/<capsule>/<sphere>`` and ``barriers/plan/<joint>_ge_lo`` ...: every
+      barrier value along the planned path (``path_time``); ``barriers/executed/...`` the
+      same functions of the executed joint angles (``sim_time``);
+    * ``joints/plan/<joint>`` (``path_time``), ``joints/executed/<joint>`` and
+      ``joints/reference/<joint>`` (``sim_time``);
+    * ``clearance/<capsule>``: MuJoCo ``mj_geomDistance`` clearance (``sim_time``);
+    * 2-link arm: ``cspace/obstacles`` (colliding grid cells, ``Points2D``), ``cspace/tree/
+      edge_<i>`` (``LineStrips2D``, each at its ``iteration``, and at 0 on the time
+      timelines), ``cspace/plan``, ``cspace/start``, ``cspace/goal``, ``cspace/configuration``
+      (the planned joint angles on ``path_time``, the executed ones on ``sim_time``); ``cspace``
+      carries a static y-up transform.
+
+    Layout (:meth:`ArmRecorder.blueprint`): the 3-D workspace view (and, for the planar arm,
+    the C-space view under it) on the left; on the right two tabs, "executed" (joints with
+    their reference, barrier values, MuJoCo clearance per link, on ``sim_time``) and "plan"
+    (joints and barrier values along the plan, ``path_time``).  The time panel opens on
+    ``sim_time`` (``path_time`` without execution).
+    """
 
     FLIP_Y = ("cspace",)
     has_cspace = False

@@ -1,33 +1,11 @@
-"""Rerun recordings (``.rrd``) of plans and executions, each with its viewer layout.
+"""Rerun recordings (``.rrd``) of mobile plans and executions, each with its viewer layout.
 
-Entity layout (2-D world in metres; ``world`` carries a static y-up transform, so the
-2-D view shows the map the way ``plot.png`` does):
-
-* ``world/obstacles``: circles (points with radii) at t = 0, then, when executed, where
-  they are at each step on ``sim_time`` and ``path_time`` (their motion depends on time
-  alone);
-* ``world/<robot>/tree/edge_<i>``: tree edges, each appearing at its ``iteration``;
-* ``world/<robot>/plan``: the planned path; ``world/<robot>/goal``, ``.../start``;
-  ``world/<robot>/plan_pose``: the robot's planned position on ``path_time``;
-* ``barriers/<robot>/plan/<label>``: barrier values along the planned path (``path_time``);
-  ``barriers/<robot>/executed/<label>`` along the executed motion (``sim_time``);
-* ``world/<robot>/pose``, ``world/<robot>/heading`` (an arrow, centre to rim),
-  ``world/<robot>/trail``, ``command/<robot>/{v,omega}``,
-  ``clearance/<robot>/{obstacles,robots}`` on ``sim_time`` (from MuJoCo geometry);
-* with CBF-MPC tracking, ``world/<robot>/mpc_horizon``: the predicted look-ahead point
-  positions ``x_0..x_N`` made at each control step (``sim_time``; at most
-  ``horizon_frames`` steps, evenly subsampled) and ``mpc/<robot>/solve_time_ms``.
-
-Timelines: ``iteration`` (the trees grow), ``path_time`` (the plans' clock), ``sim_time``
-(MuJoCo).  What does not change with a timeline (the final trees, the plans, obstacles at
-t = 0) is also stamped at 0 on the others, so every timeline shows the whole map.
-
-Layout (:meth:`Recorder.blueprint`, sent on :meth:`Recorder.close`): the 2-D world view on
-the left; on the right one tab per executed robot (its barrier values, MuJoCo clearance,
-commands and MPC solve times on ``sim_time``) and a tab "plans (path_time)" (every
-robot's barrier values along its plan).  The time panel opens on ``sim_time``
-(``path_time`` without execution); the blueprint, selection and time panels start
-collapsed (the time panel as its compact bar).
+Entities (listed by :class:`Recorder`): the 2-D world under ``world/`` (a
+static y-up transform, so it reads like ``plot.png``), barrier values under
+``barriers/``, commands, clearances and MPC solve times on three timelines:
+``iteration`` (the trees grow), ``path_time`` (the plans' clock) and ``sim_time``
+(MuJoCo). What does not change with a timeline is also stamped at 0 on the others, so
+every timeline shows the whole map. :meth:`Recorder.blueprint` is the viewer layout.
 """
 
 from __future__ import annotations
@@ -49,7 +27,37 @@ FLOOR_BACKGROUND = [238, 238, 238]  # the 2-D views on a light ground, as plot.p
 
 
 class Recorder:
-    """A Rerun file sink; ``close()`` sends the layout and flushes it to ``path``."""
+    """A Rerun file sink; ``close()`` sends the layout and flushes it to ``path``.
+
+    Entity layout (2-D world in metres; ``world`` carries a static y-up transform, so the
+    2-D view shows the map the way ``plot.png`` does):
+
+    * ``world/obstacles``: circles (points with radii) at t = 0, then, when executed, where
+      they are at each step on ``sim_time`` and ``path_time`` (their motion depends on time
+      alone);
+    * ``world/<robot>/tree/edge_<i>``: tree edges, each appearing at its ``iteration``;
+    * ``world/<robot>/plan``: the planned path; ``world/<robot>/goal``, ``.../start``;
+      ``world/<robot>/plan_pose``: the robot's planned position on ``path_time``;
+    * ``barriers/<robot>/plan/<label>``: barrier values along the planned path (``path_time``);
+      ``barriers/<robot>/executed/<label>`` along the executed motion (``sim_time``);
+    * ``world/<robot>/pose``, ``world/<robot>/heading`` (an arrow, centre to rim),
+      ``world/<robot>/trail``, ``command/<robot>/{v,omega}``,
+      ``clearance/<robot>/{obstacles,robots}`` on ``sim_time`` (from MuJoCo geometry);
+    * with CBF-MPC tracking, ``world/<robot>/mpc_horizon``: the predicted look-ahead point
+      positions ``x_0..x_N`` made at each control step (``sim_time``; at most
+      ``horizon_frames`` steps, evenly subsampled) and ``mpc/<robot>/solve_time_ms``.
+
+    Timelines: ``iteration`` (the trees grow), ``path_time`` (the plans' clock), ``sim_time``
+    (MuJoCo).  What does not change with a timeline (the final trees, the plans, obstacles at
+    t = 0) is also stamped at 0 on the others, so every timeline shows the whole map.
+
+    Layout (:meth:`Recorder.blueprint`, sent on :meth:`Recorder.close`): the 2-D world view on
+    the left; on the right one tab per executed robot (its barrier values, MuJoCo clearance,
+    commands and MPC solve times on ``sim_time``) and a tab "plans (path_time)" (every
+    robot's barrier values along its plan).  The time panel opens on ``sim_time``
+    (``path_time`` without execution); the blueprint, selection and time panels start
+    collapsed (the time panel as its compact bar).
+    """
 
     FLIP_Y: tuple[str, ...] = ("world",)  # 2-D roots shown y up
 
@@ -169,47 +177,13 @@ class Recorder:
         if self._n_robots is None:
             self.set_robot_count(len(robots))
         t = traj["t"]
-        stride = max(1, len(t) // trail_frames)
-        idx = [rr.TimeColumn("sim_time", duration=t)]
         self.has_robot_clearance = traj["clearance_robots"].shape[1] > 1
         for i, name in enumerate(robots):
-            colour, trail_colour = self._colours(name)
             self.executed.add(name)
-            xy = traj["robot_xy"][:, i]
-            self.rec.send_columns(
-                f"world/{name}/pose", indexes=idx,
-                columns=rr.Points2D.columns(positions=xy,
-                                            radii=np.full(len(t), traj["robot_radius"][i]),
-                                            colors=np.tile(np.array(colour, np.uint8),
-                                                           (len(t), 1))),
-            )
-            yaw = traj["robot_yaw"][:, i]
-            rad = traj["robot_radius"][i]
-            self.rec.send_columns(
-                f"world/{name}/heading", indexes=idx,
-                columns=rr.Arrows2D.columns(
-                    origins=xy, vectors=rad * np.column_stack([np.cos(yaw), np.sin(yaw)]),
-                    radii=np.full(len(t), 0.25 * rad),
-                    colors=np.tile(np.array([255, 255, 255], np.uint8), (len(t), 1))),
-            )
-            for k, key in enumerate(("v", "omega")):
-                self.rec.send_columns(f"command/{name}/{key}", indexes=idx,
-                                      columns=rr.Scalars.columns(scalars=traj["command"][:, i, k]))
-            clr = traj["clearance_obstacles"][:, i]
-            self.rec.send_columns(f"clearance/{name}/obstacles", indexes=idx,
-                                  columns=rr.Scalars.columns(scalars=clr))
-            if self.has_robot_clearance:
-                clr = traj["clearance_robots"][:, i]
-                self.rec.send_columns(f"clearance/{name}/robots", indexes=idx,
-                                      columns=rr.Scalars.columns(scalars=clr))
+            self._executed_robot(i, name, traj, max(1, len(t) // trail_frames))
             if name in barrier_values:
                 self.scalars(f"barriers/{name}/executed", "sim_time", t, labels[name],
                              barrier_values[name])
-            for k in range(0, len(t), stride):
-                self.rec.set_time("sim_time", duration=float(t[k]))
-                self.rec.log(f"world/{name}/trail",
-                             rr.LineStrips2D([xy[: k + 1 : stride]], colors=trail_colour,
-                                             radii=0.015))
         if "mpc_horizon" in traj:
             self.mpc_horizons(robots, t, traj["mpc_horizon"], traj.get("mpc_solve_time_s"),
                               horizon_frames)
@@ -218,13 +192,45 @@ class Recorder:
             # An obstacle's position is a function of time alone (c + v t), the same on the
             # plans' clock: logged on both, the obstacles move when path_time is scrubbed too.
             self.rec.send_columns(
-                "world/obstacles", indexes=idx + [rr.TimeColumn("path_time", duration=t)],
+                "world/obstacles", indexes=[rr.TimeColumn("sim_time", duration=t),
+                                            rr.TimeColumn("path_time", duration=t)],
                 columns=rr.Points2D.columns(
                     positions=obs.reshape(-1, 2),
                     radii=np.tile(traj["obstacle_radius"], len(t)),
                 ).partition(lengths=[obs.shape[1]] * len(t)),
             )
         self.rec.reset_time()
+
+    def _executed_robot(self, i: int, name: str, traj: dict, stride: int) -> None:
+        """Robot ``i``'s pose, heading, commands, clearances and trail on ``sim_time``."""
+        t = traj["t"]
+        idx = [rr.TimeColumn("sim_time", duration=t)]
+        colour, trail_colour = self._colours(name)
+        xy, yaw, rad = traj["robot_xy"][:, i], traj["robot_yaw"][:, i], traj["robot_radius"][i]
+        self.rec.send_columns(
+            f"world/{name}/pose", indexes=idx,
+            columns=rr.Points2D.columns(positions=xy, radii=np.full(len(t), rad),
+                                        colors=np.tile(np.array(colour, np.uint8), (len(t), 1))),
+        )
+        self.rec.send_columns(
+            f"world/{name}/heading", indexes=idx,
+            columns=rr.Arrows2D.columns(
+                origins=xy, vectors=rad * np.column_stack([np.cos(yaw), np.sin(yaw)]),
+                radii=np.full(len(t), 0.25 * rad),
+                colors=np.tile(np.array([255, 255, 255], np.uint8), (len(t), 1))),
+        )
+        for k, key in enumerate(("v", "omega")):
+            self.rec.send_columns(f"command/{name}/{key}", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=traj["command"][:, i, k]))
+        self.rec.send_columns(f"clearance/{name}/obstacles", indexes=idx,
+                              columns=rr.Scalars.columns(scalars=traj["clearance_obstacles"][:, i]))
+        if self.has_robot_clearance:
+            self.rec.send_columns(f"clearance/{name}/robots", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=traj["clearance_robots"][:, i]))
+        for k in range(0, len(t), stride):
+            self.rec.set_time("sim_time", duration=float(t[k]))
+            self.rec.log(f"world/{name}/trail",
+                         rr.LineStrips2D([xy[: k + 1 : stride]], colors=trail_colour, radii=0.015))
 
     def mpc_horizons(self, robots: list[str], t: np.ndarray, horizon: np.ndarray,
                      solve_s: np.ndarray | None, max_frames: int) -> None:

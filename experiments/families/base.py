@@ -60,7 +60,7 @@ class Family(ABC):
     type: str  # the scenario files' ``type``
     schema: type  # the pydantic model of its scenario files
 
-    def validate(self, scn) -> None:
+    def validate(self, scn) -> None:  # noqa: B027  (a family may have nothing to check)
         """Checks that need the robot model; a problem raises ValueError (one line)."""
 
     @abstractmethod
