@@ -81,8 +81,12 @@ def _worker(args) -> int:
 
 def _baseline_tree(rev: str, into: Path) -> Path:
     """``planning/`` of commit ``rev`` under ``into`` (a directory to put first on sys.path)."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "planning"],
-                             check=True, capture_output=True).stdout
+    from experiments.errors import InputError
+
+    p = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "planning"], capture_output=True)
+    if p.returncode:
+        raise InputError(f"--baseline {rev}: no planning/ at that git revision of {ROOT}")
+    archive = p.stdout
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     return into
 
