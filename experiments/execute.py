@@ -1,18 +1,11 @@
-"""Closed-loop execution of mobile plans in MuJoCo, with independent clearance checks.
+"""Closed-loop execution of mobile plans in MuJoCo (:func:`sim.loop.run`), with
+clearances and contacts measured by MuJoCo (:class:`sim.monitors.MobileMonitor`).
 
-Every control period each robot's tracker computes ``(v, omega)``, the chassis-centre
-CBF safety filter (gain ``sim.filter_k``, obstacles at their current positions, radii
-``+ sim.safety_margin``) filters it, and the command goes to the wheels; the loop is
-:func:`sim.loop.run`, the clearances and contacts are MuJoCo's (:class:`sim.monitors.
-MobileMonitor`), never a barrier value.
-
-Trackers (``sim.tracker``): ``"plain"`` (:class:`~control.tracking.PointTracker`,
-``UnicycleTracker``; the filter sees the circles only) or ``"mpc"`` (single-integrator
-robots: one :class:`control.mpc.CBFMPC` per robot on its look-ahead point, the other
-robots as discs predicted at constant velocity or along their own MPC predictions,
-``sim.mpc.robot_prediction``; then the filter sees the circles and the other robots).
-The MPC is :class:`MPCSteps` (and docs/derivations.md). A robot without a plan stays at its start
-(zero command); the others run and see it.
+Every control period each robot's tracker (``sim.tracker``: ``"plain"``, or ``"mpc"``,
+CBF-MPC on the look-ahead point, :class:`MPCSteps`) computes ``(v, omega)`` and the
+chassis-centre CBF safety filter (gain ``sim.filter_k``, radii ``+ sim.safety_margin``;
+the circles, and with CBF-MPC the other robots) filters it. A robot without a plan
+stays at its start; the others run and see it.
 """
 
 from __future__ import annotations

@@ -1,22 +1,11 @@
 """MuJoCo scene for an arm among sphere obstacles, and closed-loop execution of a path.
 
-The scene is composed with ``dm_control.mjcf``: the arm's MJCF file is attached (name
-prefix ``<model name>/``) to an empty world that also holds one mocap body per
-obstacle with a sphere geom (MuJoCo default ``contype = conaffinity = 1``, so it touches
-the arm's collision capsules, ``contype 2 / conaffinity 1``). Mocap bodies, not static
-world geoms, so that mink's collision-pair filter does not take the obstacles for the
-base link's parent.
-
-:func:`execute_arm` tracks a joint-space path with the arm's position actuators (the
-reference is the path interpolated at each control step) and records the joint angles,
-the per-link clearance from ``mujoco.mj_geomDistance`` (capsule geom vs each obstacle
-geom) and the number of arm-obstacle contacts.
-
-``build_arm_scene(..., visual=True)`` adds what a video needs and nothing that moves or
-collides: a gradient skybox, a visual-only checker floor (``contype = conaffinity =
-0``) below everything, and a fixed camera ``"workspace"`` that frames the points given
-in ``view_points`` (default: the arm at its ``home`` pose and the obstacles). The
-planner and the IK use the default ``visual=False`` scene.
+The arm's MJCF file is attached (``dm_control.mjcf``, prefix ``<model name>/``) to a
+world with one mocap body per obstacle sphere (mocap, so that mink's collision-pair
+filter does not take the obstacles for the base link's parent). :func:`execute_arm`
+runs the position servos on the path in :func:`sim.loop.run`, logged by
+:class:`sim.monitors.ArmMonitor`. ``build_arm_scene(..., visual=True)`` adds a skybox, a
+visual-only floor and the camera ``"workspace"``, nothing that moves or collides.
 """
 
 from __future__ import annotations
