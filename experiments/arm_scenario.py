@@ -30,7 +30,7 @@ from experiments.schema import (
     Variance,
 )
 from planning.geometry import Sphere
-from sim.arm_model import arm_base_pose, reach_bound, robot_model  # noqa: F401  (re-exported)
+from sim.arm_model import arm_base_pose, robot_model
 
 Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(min_length=4, max_length=4)]

@@ -41,9 +41,6 @@ from sim import loop
 from sim.monitors import MobileMonitor
 from sim.scene import DiffDriveSpec, build_mobile_scene
 
-# Names the benchmarks import from here (their home is experiments.artifacts.video).
-static_overlays, trails, robot_marks = _video.static_overlays, _video.trails, _video.robot_marks
-_static_overlays, _trails = static_overlays, trails  # old names, until bench_sim moves
 # Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
 # camera never sees them, and each costs ~90 us a frame with the software rasteriser.
 UNDER_CHASSIS = ("wheel_visual", "caster_front_visual", "caster_back_visual")
@@ -139,9 +136,6 @@ def reference_to_goal(p) -> tuple[np.ndarray, np.ndarray]:
     if x.shape[1] == 3:
         x[-1, 2] = heading_towards(x[-2], goal)
     return t, x
-
-
-_reference_to_goal = reference_to_goal  # old name (tests), until the lead removes it
 
 
 def stats_ms(times_s: np.ndarray) -> dict | None:
@@ -271,9 +265,6 @@ class Replanner:
             return None
         self.followed[i].append(res.path_x[:, :2])
         return with_result(p, res)
-
-
-_Replanner = Replanner  # old name (B's benchmarks), until the lead removes it
 
 
 class MPCSteps:
@@ -521,7 +512,7 @@ class VideoFrames:
 
     def __init__(self, video, control: MobileControl, plans):
         self.video, self.control = video, control
-        self.static = static_overlays(plans)
+        self.static = _video.static_overlays(plans)
         self.radii = [r.radius for r in control.scn.robots]
         self.xy = np.zeros((control.n_steps + 1, control.R, 2))
 
@@ -535,8 +526,8 @@ class VideoFrames:
         mpc = self.control.mpc
         extra = _video.horizons(mpc.horizon[k - 1]) if mpc is not None else []
         self.video.capture(self.control.scene.render_data(),
-                           self.static + trails(self.xy[: k + 1]) + extra
-                           + robot_marks(pl, self.radii))
+                           self.static + _video.trails(self.xy[: k + 1]) + extra
+                           + _video.robot_marks(pl, self.radii))
 
 
 def execute_mobile(scn, plans, od, opts, log, perturbation=None, batched: bool = True) -> dict:

@@ -12,12 +12,10 @@ seed.
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
 
 import mujoco
 import numpy as np
 
-from experiments import execute
 from experiments.errors import InputError
 from experiments.schema import ObstacleSpec
 from planning.barriers import DiscBarrier
@@ -204,27 +202,3 @@ class Perturbation:
         rng = _rng(self.seed, 2)
         return [(tracker, NoisyFilter(filt, self.sigma, rng)) for tracker, filt in ctrls]
 
-
-@contextmanager
-def perturbed_execution(scn, seed: int, pert: dict):
-    """Yield the scenario to execute; meanwhile ``execute`` builds perturbed scenes/filters.
-
-    Kept for callers that do not pass a :class:`Perturbation` to ``execute_mobile`` yet;
-    it swaps ``execute.build_scene`` and ``execute.make_controllers`` while it is open.
-    """
-    p = Perturbation(pert, seed)
-    orig_build, orig_ctrls = execute.build_scene, execute.make_controllers
-
-    def build_scene(s):
-        scene = orig_build(s)
-        p.scene(scene)
-        return scene
-
-    def make_controllers(*args, **kwargs):
-        return p.controllers(orig_ctrls(*args, **kwargs))
-
-    execute.build_scene, execute.make_controllers = build_scene, make_controllers
-    try:
-        yield p.scenario(scn)
-    finally:
-        execute.build_scene, execute.make_controllers = orig_build, orig_ctrls

@@ -7,8 +7,7 @@ import time
 
 from experiments import families
 from experiments.errors import EXIT_FAILED, EXIT_OK
-from experiments.families.base import RunOptions, default_out, log, planner_stats  # noqa: F401
-from experiments.families.mobile import robot_plan_summary  # noqa: F401  (bench code)
+from experiments.families.base import RunOptions, default_out, log
 from experiments.outputs import (
     atomic_output_dir,
     check_destination,
@@ -49,5 +48,3 @@ def run(scn, opts: RunOptions) -> int:
         return EXIT_FAILED
     return EXIT_OK
 
-
-run_mobile = run_arm = run  # old names, until the lead removes them

@@ -16,16 +16,6 @@ from pydantic import ValidationError
 
 from experiments import families
 from experiments.errors import InputError
-from experiments.schema import (  # noqa: F401  (the schema's names, importable from here)
-    MobileScenario,
-    MPCSpec,
-    ObstacleSpec,
-    PhysicsSpec,
-    PlannerSpec,
-    RobotSpec,
-    SimSpec,
-    StrictModel,
-)
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 MAX_DEPTH = 16  # nesting of arrays and tables in a scenario file or an override
@@ -69,7 +59,7 @@ def available() -> list[str]:
 def parse(data: dict, source: str = "<scenario>"):
     """Validate a scenario dict (already parsed TOML): the schema of its family (by
     ``type``, default ``"mobile"``), then the family's checks against its robot model."""
-    family = families.for_type(data.get("type", "mobile"))
+    family = families.for_type(data.get("type", families.DEFAULT_TYPE))
     try:
         scn = family.schema.model_validate(data)
         family.validate(scn)

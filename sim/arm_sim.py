@@ -23,7 +23,7 @@ from dm_control import mjcf  # noqa: E402
 
 from planning.geometry import Sphere  # noqa: E402
 from sim import loop  # noqa: E402
-from sim.monitors import ArmMonitor, link_clearances  # noqa: E402, F401  (re-exported)
+from sim.monitors import ArmMonitor  # noqa: E402
 
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 0.6)
 CAMERA = "workspace"

@@ -21,12 +21,13 @@ import numpy as np
 import pytest
 
 from experiments.arm import plan_arm
-from experiments.arm_scenario import ArmScenario, robot_model
+from experiments.arm_scenario import ArmScenario
 from experiments.errors import InputError, RunFailed
 from experiments.scenario import SCENARIO_DIR, load, parse
 from planning.arm_barriers import capsule_clearances, min_capsule_clearance
 from planning.geometry import Sphere
 from planning.ik import UnreachableTargetError, solve_ee_ik
+from sim.arm_model import robot_model
 from sim.arm_sim import build_arm_scene
 
 ARM_SCENARIOS = ["two-link-arm", "baxter-4dof", "baxter-7dof"]
@@ -240,7 +241,7 @@ def test_mujoco_geom_distance_agrees_with_capsule_clearance(plans, name):
     """MuJoCo's mj_geomDistance (capsule geom vs sphere geom) = the barrier's geometry."""
     import mujoco
 
-    from sim.arm_sim import link_clearances
+    from sim.monitors import link_clearances
 
     plan = plans[name][0]
     arm = robot_model(plan.scenario.robot)

@@ -82,8 +82,8 @@ def test_unicycle_arc_is_exact():
 
 
 def test_geometric_arm_valid_path():
-    from experiments.arm_scenario import robot_model
     from planning.arm_barriers import min_capsule_clearance
+    from sim.arm_model import robot_model
 
     scn = load("two-link-arm")
     r = bl.plan(scn, "rrtconnect", 0)

@@ -17,8 +17,8 @@ def parse(*argv):
 
 
 def test_shared_options_on_every_subcommand():
-    for name, spec in bench_cli.SUBCOMMANDS.items():
-        _, subs = bench_cli.bench_parser()
+    _, subs = bench_cli.bench_parser()
+    for name in bench_cli.SUBCOMMANDS:
         text = subs[name].format_help()
         for flag in ("--seeds", "--first-seed", "--out", "--set", "--jobs", "--report"):
             assert flag + " " in text, (name, flag)

@@ -18,9 +18,9 @@ from control.reference import distance_to_polyline  # noqa: E402
 from experiments import scenario  # noqa: E402
 from experiments.cli import main  # noqa: E402
 from experiments.execute import build_scene, execute_mobile  # noqa: E402
+from experiments.families.base import RunOptions  # noqa: E402
 from experiments.mobile import plan_all  # noqa: E402
 from experiments.outputs import OutputDir  # noqa: E402
-from experiments.run import RunOptions  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 
@@ -204,28 +204,29 @@ def test_unicycle_goal_extension_heads_along_the_segment():
 
 
 def test_perturbation_is_passed_in_and_leaves_the_module_alone(tmp_path):
-    """A robustness level given to execute_mobile changes the run exactly as the old
-    context manager did, and execute's functions stay as they are."""
+    """A robustness level given to execute_mobile changes the run (against the nominal
+    run, and to the recorded figures of this level and seed), and execute's functions
+    stay as they are."""
     from experiments import execute, robustness
 
     scn = scenario.load("single-robot")
     plans = plan_all(scn, 0)
-    pert = {"noise": 0.05, "mass": 1.3}
     before = (execute.build_scene, execute.make_controllers)
     runs = {}
-    for name in ("nominal", "passed", "legacy"):
+    for name, p in (("nominal", None),
+                    ("perturbed", robustness.Perturbation({"noise": 0.05, "mass": 1.3}, 0))):
         out = tmp_path / name
         out.mkdir()
-        if name == "legacy":
-            with robustness.perturbed_execution(scn, 0, pert) as s:
-                res = execute_mobile(s, plans, OutputDir(out), QUIET, lambda *a: None)
-        else:
-            p = robustness.Perturbation(pert, 0) if name == "passed" else None
-            assert (execute.build_scene, execute.make_controllers) == before
-            res = execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
-                                 perturbation=p)
-        runs[name] = res["trajectory"]["robot_xy"]
-    assert (execute.build_scene, execute.make_controllers) == before
-    np.testing.assert_array_equal(runs["passed"], runs["legacy"])
-    n = min(len(runs["passed"]), len(runs["nominal"]))
-    assert not np.array_equal(runs["passed"][:n], runs["nominal"][:n])
+        res = execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None, perturbation=p)
+        assert (execute.build_scene, execute.make_controllers) == before
+        runs[name] = res
+    xy = runs["perturbed"]["trajectory"]["robot_xy"]
+    s = runs["perturbed"]["summary"]
+    # recorded: single-robot, seed 0, noise-0.05+mass-1.3 (nominal: 1406 steps, 26 active)
+    assert xy.shape == (1484, 1, 2)
+    np.testing.assert_allclose(xy[-1, 0], [7.069462702247559, 6.711830589064741], atol=1e-9)
+    assert abs(s["min_clearance_m"] - 0.052425693917917196) < 1e-9
+    assert s["robots_exec"][0]["filter_active_steps"] == 171
+    nominal = runs["nominal"]["trajectory"]["robot_xy"]
+    n = min(len(xy), len(nominal))
+    assert not np.array_equal(xy[:n], nominal[:n])

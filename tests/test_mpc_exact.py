@@ -117,8 +117,8 @@ def test_closed_loop_mpc_answers_are_exact(monkeypatch):
     """Every accepted QP answer of a four-robot CBF-MPC run passes the KKT test."""
     from experiments import mobile, scenario
     from experiments.execute import execute_mobile
+    from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
-    from experiments.run import RunOptions
 
     seen, rejected = [], []
     orig = CBFMPC._exact

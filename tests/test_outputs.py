@@ -18,7 +18,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from experiments import cli, outputs, scenario, sweep
+from experiments import cli, outputs, scenario, schema
+from experiments.bench import sweep
 from experiments.errors import InputError, OutputWriteError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -448,7 +449,7 @@ def test_every_physical_quantity_is_bounded():
     from experiments.arm_scenario import ArmScenario
 
     missing = []
-    for model in (scenario.MobileScenario, ArmScenario):
+    for model in (schema.MobileScenario, ArmScenario):
         for name, f in _number_fields(model):
             if name.split(".")[-1] in UNBOUNDED_OK:
                 continue
@@ -586,7 +587,7 @@ def test_usage_errors_are_one_line(argv, capsys):
 def test_largest_video_the_schema_allows_fits_the_framebuffer():
     from sim import scene as sim_scene
 
-    fields = scenario.SimSpec.model_fields
+    fields = schema.SimSpec.model_fields
     w = _bounds(fields["video_width"])[1]
     h = _bounds(fields["video_height"])[1]
     assert w <= sim_scene.OFFSCREEN_SIZE[0] and h <= sim_scene.OFFSCREEN_SIZE[1]

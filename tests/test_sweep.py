@@ -198,43 +198,43 @@ def test_levels_parse():
             robustness.parse_levels(bad)
 
 
-def test_perturbations_change_the_model_and_restore_execute():
+def test_perturbations_change_the_model():
     from experiments import execute
 
     scn = scenario.load("single-robot")
     nominal = execute.build_scene(scn).model
-    build0, ctrls0 = execute.build_scene, execute.make_controllers
-    with robustness.perturbed_execution(scn, 0, {"mass": 1.3, "friction": 0.7,
-                                                 "gain": 1.2, "noise": 0.05}) as s:
-        assert s is scn
-        m = execute.build_scene(scn).model
-        base = m.body("robot0/").id
-        robot = np.flatnonzero(m.body_rootid == base)
-        np.testing.assert_allclose(m.body_mass[robot], 1.3 * nominal.body_mass[robot])
-        np.testing.assert_allclose(m.body_inertia[robot], 1.3 * nominal.body_inertia[robot])
-        g = m.geom("robot0/left_wheel").id
-        assert math.isclose(m.geom_friction[g, 0], 0.7 * nominal.geom_friction[g, 0])
-        a = m.actuator("robot0/right_wheel").id
-        assert math.isclose(m.actuator_gainprm[a, 0], 1.2 * nominal.actuator_gainprm[a, 0])
-        assert m.actuator_biasprm[a, 2] == nominal.actuator_biasprm[a, 2]
-        obstacles = np.flatnonzero(m.body_rootid != base)
-        np.testing.assert_array_equal(m.body_mass[obstacles], nominal.body_mass[obstacles])
-    assert (execute.build_scene, execute.make_controllers) == (build0, ctrls0)
+    level = robustness.Perturbation({"mass": 1.3, "friction": 0.7, "gain": 1.2,
+                                     "noise": 0.05}, 0)
+    assert level.scenario(scn) is scn
+    scene = execute.build_scene(scn)
+    level.scene(scene)
+    m = scene.model
+    base = m.body("robot0/").id
+    robot = np.flatnonzero(m.body_rootid == base)
+    np.testing.assert_allclose(m.body_mass[robot], 1.3 * nominal.body_mass[robot])
+    np.testing.assert_allclose(m.body_inertia[robot], 1.3 * nominal.body_inertia[robot])
+    g = m.geom("robot0/left_wheel").id
+    assert math.isclose(m.geom_friction[g, 0], 0.7 * nominal.geom_friction[g, 0])
+    a = m.actuator("robot0/right_wheel").id
+    assert math.isclose(m.actuator_gainprm[a, 0], 1.2 * nominal.actuator_gainprm[a, 0])
+    assert m.actuator_biasprm[a, 2] == nominal.actuator_biasprm[a, 2]
+    obstacles = np.flatnonzero(m.body_rootid != base)
+    np.testing.assert_array_equal(m.body_mass[obstacles], nominal.body_mass[obstacles])
 
 
 def test_noise_level_runs_with_the_mpc_tracker(tmp_path):
     """Sensing noise wraps the chassis filters (NoisyFilter): the CBF-MPC loop then takes the
     per-robot path and calls them with the circles and the other robots swapped in."""
     from experiments import execute
+    from experiments.families.base import RunOptions
     from experiments.mobile import plan_all
     from experiments.outputs import OutputDir
-    from experiments.run import RunOptions
 
     scn = scenario.load("four-robots-mpc")
     plans = plan_all(scn, 0)
     opts = RunOptions(video=False, recording=False, quiet=True)
-    with robustness.perturbed_execution(scn, 0, {"noise": 0.05}) as s:
-        res = execute.execute_mobile(s, plans, OutputDir(tmp_path), opts, lambda *a: None)
+    res = execute.execute_mobile(scn, plans, OutputDir(tmp_path), opts, lambda *a: None,
+                                 perturbation=robustness.Perturbation({"noise": 0.05}, 0))
     summ = res["summary"]
     assert summ["executed"] and summ["robots_planned"] == 4
     assert summ["collisions"] == 0 and summ["robot_collisions"] == 0

@@ -47,12 +47,12 @@ def bench(names, seeds: int = 20, first_seed: int = 0, overrides: dict | None = 
 
 def run(args) -> int:
     """``cbfrrt bench arm [SCENARIO ...]``: one line per scenario."""
-    from experiments import scenario
+    from experiments import families, scenario
     from experiments.errors import InputError
 
     overrides = scenario.parse_overrides(args.set)
     for name in args.scenarios:
-        if getattr(scenario.load(name, overrides), "type", "mobile") != "arm":
+        if not families.family_for(scenario.load(name, overrides)).joint_space:
             raise InputError(f"{name}: not an arm scenario (cbfrrt bench arm plans arms)")
     check_outputs(args)
     rows = bench(args.scenarios, args.seeds, args.first_seed, overrides)

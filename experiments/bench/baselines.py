@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from experiments import families
 from experiments.errors import InputError
 
 PLANNERS = ("rrt", "rrtconnect", "kinodynamic")
@@ -78,14 +79,15 @@ class BaselineResult:
 # --------------------------------------------------------------------------- applicability
 
 
-def _kind(scn) -> str:
-    return getattr(scn, "type", "mobile")
+def _joint_space(scn) -> bool:
+    """An arm planned in joint space (else robots of some ``kind`` in the plane)."""
+    return families.family_for(scn).joint_space
 
 
 def fits_kind(scn, planner: str) -> bool:
     """Whether ``planner`` is a baseline for this robot kind at all (geometric: point robot
     and arms; kinodynamic: unicycle), whatever else makes it skip the scenario."""
-    if _kind(scn) == "arm":
+    if _joint_space(scn):
         return planner != "kinodynamic"
     kinds = {r.kind for r in scn.robots}
     return ("unicycle" in kinds) if planner == "kinodynamic" else ("single-integrator" in kinds)
@@ -95,7 +97,7 @@ def not_applicable(scn, planner: str) -> str | None:
     """``None`` if ``planner`` runs on ``scn``, else the reason it is skipped."""
     if planner not in PLANNERS:
         raise InputError(f"unknown baseline {planner!r}; choose from {', '.join(PLANNERS)}")
-    if _kind(scn) == "arm":
+    if _joint_space(scn):
         if planner == "kinodynamic":
             return "kinodynamic baseline is for the unicycle only"
         return None
@@ -235,7 +237,7 @@ class ArmProblem:
 
     def __init__(self, scn):
         from experiments.arm import build_barrier, ik_goal
-        from experiments.arm_scenario import robot_model
+        from sim.arm_model import robot_model
 
         arm = robot_model(scn.robot)
         self.dofs = scn.active_dofs
@@ -402,7 +404,7 @@ def plan(scn, planner: str, seed: int, time_limit: float | None = None) -> Basel
     if reason is not None:
         raise InputError(f"{scn.name}: baseline {planner} does not apply: {reason}")
     _require_ompl()
-    if _kind(scn) == "arm":
+    if _joint_space(scn):
         limit = float(scn.planner.max_time_s) if time_limit is None else float(time_limit)
         return _arm_geometric(scn, planner, seed, limit)
     robot = scn.robots[0]
@@ -413,7 +415,7 @@ def plan(scn, planner: str, seed: int, time_limit: float | None = None) -> Basel
 
 
 def record(scn, planner: str, seed: int, time_limit: float | None = None) -> dict:
-    """One bench record (the keys of :func:`experiments.bench.planner.mobile_record` that apply)."""
+    """One bench record (the keys of :func:`experiments.bench.planner.plan_record` that apply)."""
     r = plan(scn, planner, seed, time_limit)
     return {
         "seed": int(seed),

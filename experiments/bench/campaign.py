@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import scenario
+from experiments import families, scenario
 from experiments.errors import EXIT_FAILED, EXIT_OK, InputError
 from experiments.outputs import incremental_output_dir, write_text_atomic
 
@@ -32,7 +32,7 @@ def _names(text: str, mobile_only: bool = False) -> list[str]:
     """The scenarios named, each loaded (unknown or malformed: exit 2 before any job)."""
     names = [n.strip() for n in text.split(",") if n.strip()]
     for n in names:
-        if scenario.load(n).type != "mobile" and mobile_only:
+        if not families.family_for(scenario.load(n)).perturbable and mobile_only:
             raise InputError(f"--robustness-scenarios: {n} is not a mobile scenario "
                              "(the robustness levels perturb mobile robots)")
     return list(dict.fromkeys(names))

@@ -25,8 +25,8 @@ def closed_loop(scn, plans, repeats: int):
     through a fresh scene; real-time factors, the largest position difference to the
     first of each repeat that moved differently, the last execution and its scene."""
     from experiments.execute import build_scene, execute_mobile
+    from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
-    from experiments.run import RunOptions
 
     opts = RunOptions(video=False, recording=False, quiet=True)
     runs, replays, first_xy, differ = [], [], None, []
@@ -61,7 +61,7 @@ def replay(scn, scene, res) -> float:
 
 def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
     """Frames per second of step + render with the video's overlays, one per repeat."""
-    from experiments.execute import robot_marks, static_overlays, trails
+    from experiments.artifacts.video import robot_marks, static_overlays, trails
     from sim.video import FrameRenderer, clock_text
 
     overlays = static_overlays(plans)

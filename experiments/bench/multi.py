@@ -21,9 +21,9 @@ def one(task):
     name, seed, overrides = task
     from experiments import scenario
     from experiments.execute import execute_mobile
+    from experiments.families.base import RunOptions
     from experiments.mobile import plan_all, priority_order
     from experiments.outputs import OutputDir
-    from experiments.run import RunOptions
 
     scn = scenario.load(name, overrides)
     t0 = time.perf_counter()

@@ -4,8 +4,7 @@ alike; success with its Wilson interval, plan-time median and p90, tree size, QP
 time per sub-step, the ratios to the baselines, optionally the executed figures.
 
 What each figure means: docs/performance.md ("How the benchmarks measure").
-Scenario families: mobile (:func:`mobile_record`) and arm (:func:`arm_record`); another
-family needs a record function and an entry in :data:`RECORDERS`.
+Every robot family plans through :mod:`experiments.families` (its ``plan_figures``).
 """
 
 from __future__ import annotations
@@ -14,12 +13,13 @@ import datetime
 import os
 import statistics
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from experiments import families
 from experiments.bench.kernels import (
     first_run_costs,
     format_kernels,
@@ -36,7 +36,8 @@ from experiments.bench.report import (
     update_report,
 )
 from experiments.errors import EXIT_OK, InputError
-from experiments.outputs import atomic_output_dir, check_destination, versions
+from experiments.families.base import RunOptions
+from experiments.outputs import OutputDir, atomic_output_dir, check_destination, versions
 from experiments.stats import wilson_interval
 
 CONFIGS: dict[str, dict] = {
@@ -50,68 +51,15 @@ BASELINE = "proxsuite"
 # --------------------------------------------------------------------------- per-seed records
 
 
-def mobile_record(scn, seed: int) -> dict:
-    """Plan every robot of a mobile scenario once; one flat record (sums over robots)."""
-    from experiments import mobile
-    from experiments.run import robot_plan_summary
-
-    order = mobile.priority_order(scn, seed) if hasattr(mobile, "priority_order") else None
-    plans = mobile.plan_all(scn, seed, order)
-    robots = [robot_plan_summary(p) for p in plans]
-    success = all(r["plan_success"] for r in robots)
-    return {
-        "seed": seed,
-        "success": success,
-        "plan_time_s": sum(r["plan_time_s"] for r in robots),
-        "tree_nodes": sum(r["tree_nodes"] for r in robots),
-        "iterations": sum(r["iterations"] for r in robots),
-        "qp_solves": sum(r["qp_solves"] for r in robots),
-        "qp_time_s": sum(r["qp_time_s"] for r in robots),
-        "qp_infeasible": sum(r["qp_infeasible"] for r in robots),
-        "qp_not_converged": sum(r["qp_not_converged"] for r in robots),
-        "edges_truncated": sum(r["edges_truncated"] for r in robots),
-        "substeps": sum(int(p.result.stats.substeps) for p in plans),
-        "kernel_time_s": sum(p.result.stats.kernel_time_s for p in plans),
-        "path_length": sum(r["path_length"] for r in robots) if success else None,
-        "min_barrier": min(r["min_barrier"] for r in robots) if success else None,
-        "start_safe": all(r["start_safe"] for r in robots),
-        "stop_reasons": [r["stop_reason"] for r in robots],
-    }
-
-
-def arm_record(scn, seed: int) -> dict:
-    """Plan an arm scenario once (:func:`experiments.arm.plan_arm`); path length in joint space."""
-    from experiments.arm import plan_arm
-
-    plan = plan_arm(scn, seed)
-    r, st = plan.result, plan.result.stats
-    X = r.path_x
-    length = float(np.linalg.norm(np.diff(X, axis=0), axis=1).sum()) if r.success else None
-    return {
-        "seed": seed,
-        "success": r.success,
-        "plan_time_s": st.plan_time_s,
-        "tree_nodes": len(r.tree),
-        "iterations": st.iterations,
-        "qp_solves": st.qp_solves,
-        "qp_time_s": st.qp_time_s,
-        "qp_infeasible": st.qp_infeasible,
-        "qp_not_converged": st.qp_not_converged,
-        "edges_truncated": st.edges_truncated,
-        "substeps": int(st.substeps),
-        "kernel_time_s": st.kernel_time_s,
-        "path_length": length,
-        "min_barrier": float(plan.values.min()) if r.success and plan.values.size else None,
-        "min_clearance": plan.min_clearance if r.success else None,
-        "start_safe": True,
-        "stop_reasons": [st.stop_reason],
-    }
-
-
-def _quiet_opts():
-    from experiments.run import RunOptions
-
+def quiet_opts() -> RunOptions:
     return RunOptions(video=False, recording=False, quiet=True)
+
+
+def plan_record(scn, seed: int) -> dict:
+    """Plan a scenario once (every robot of a mobile one, in priority order); one flat
+    record (:meth:`experiments.families.base.Family.plan_figures`, sums over robots)."""
+    family = families.family_for(scn)
+    return {"seed": seed, **family.plan_figures(family.plan(scn, seed, quiet_opts()))}
 
 
 def execute_record(scn, seed: int) -> dict:
@@ -121,41 +69,20 @@ def execute_record(scn, seed: int) -> dict:
     """
     import tempfile
 
-    from experiments.outputs import OutputDir
-
+    family = families.family_for(scn)
+    plan = family.plan(scn, seed, quiet_opts())
+    if not family.executable(plan):
+        return {"executed": False}
     with tempfile.TemporaryDirectory() as tmp:
-        od = OutputDir(Path(tmp))
-        if getattr(scn, "type", "mobile") == "arm":
-            from experiments.arm import plan_arm
-            from experiments.arm_run import execute
-            from sim.arm_model import load_arm
-
-            plan = plan_arm(scn, seed)
-            if not plan.result.success:
-                return {"executed": False}
-            ex = execute(plan, load_arm(scn.robot), od, _quiet_opts())["summary"]
-            mpc = None
-            robot_clear = None
-            robot_coll = 0
-        else:
-            from experiments import mobile
-            from experiments.execute import execute_mobile
-
-            plans = mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
-            if not any(p.result.success for p in plans):
-                return {"executed": False}
-            ex = execute_mobile(scn, plans, od, _quiet_opts(), lambda *a: None)["summary"]
-            mpc = (ex.get("mpc") or {}).get("solve_time_ms") or None
-            robot_clear = ex.get("min_robot_clearance_m")
-            robot_coll = ex.get("robot_collisions", 0)
+        ex = family.execute(plan, OutputDir(Path(tmp)), quiet_opts())["summary"]
     return {
         "executed": True,
         "reached_goal": bool(ex.get("reached_goal")),
-        "collisions": int(ex.get("collisions") or 0) + int(robot_coll or 0),
+        "collisions": int(ex.get("collisions") or 0) + int(ex.get("robot_collisions") or 0),
         "min_clearance_m": ex.get("min_clearance_m"),
-        "min_robot_clearance_m": robot_clear,
+        "min_robot_clearance_m": ex.get("min_robot_clearance_m"),
         "realtime_factor": ex.get("realtime_factor"),
-        "mpc_solve_ms": mpc,
+        "mpc_solve_ms": (ex.get("mpc") or {}).get("solve_time_ms") or None,
     }
 
 
@@ -191,20 +118,11 @@ def format_execution(results: dict) -> str:
     return md_table(head, rows)
 
 
-RECORDERS: dict[str, Callable[[object, int], dict]] = {"mobile": mobile_record,
-                                                        "arm": arm_record}
-
-
 def seed_records(scn, seeds: Iterable[int], progress=None) -> list[dict]:
-    """One record per seed (see :func:`mobile_record`), ticking ``progress`` per plan."""
-    kind = getattr(scn, "type", "mobile")
-    if kind not in RECORDERS:
-        raise InputError(f"{scn.name}: bench supports {', '.join(sorted(RECORDERS))} "
-                         f"scenarios only, not {kind!r}")
-    record = RECORDERS[kind]
+    """One record per seed (see :func:`plan_record`), ticking ``progress`` per plan."""
     out = []
     for seed in seeds:
-        out.append(record(scn, int(seed)))
+        out.append(plan_record(scn, int(seed)))
         if progress is not None:
             progress.update(1)
     return out
@@ -473,12 +391,7 @@ def load_setup(args) -> Setup:
     scns = {}
     for name in names:
         for cfg in configs:
-            scn = scenario.load(name, {**overrides, **CONFIGS[cfg]})
-            kind = getattr(scn, "type", "mobile")
-            if kind not in RECORDERS:
-                raise InputError(f"{name}: bench supports {', '.join(sorted(RECORDERS))} "
-                                 f"scenarios only, not {kind!r}")
-            scns[name, cfg] = scn
+            scns[name, cfg] = scenario.load(name, {**overrides, **CONFIGS[cfg]})
     if args.out:
         check_destination(args.out, "bench")
     check_report(getattr(args, "report", None))

@@ -9,18 +9,14 @@ import time
 
 import numpy as np
 
+from experiments import families
 from experiments.bench.report import fmt, md_table
+from experiments.families.base import RunOptions
 
 
 def cbf_plan(scn, seed: int):
     """One CBF-RRT plan of ``scn`` (any family), for the QP recording."""
-    if getattr(scn, "type", "mobile") == "arm":
-        from experiments.arm import plan_arm
-
-        return plan_arm(scn, seed)
-    from experiments import mobile
-
-    return mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
+    return families.family_for(scn).plan(scn, seed, RunOptions(quiet=True))
 
 
 REFERENCE = {"planner.qp_backend": "proxsuite", "planner.closed_form": False}  # the recording

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import scenario
+from experiments import families, scenario
 from experiments.bench.report import fmt, machine_info, md_table
 from experiments.errors import EXIT_FAILED, EXIT_OK, InputError
 from experiments.outputs import (
@@ -161,95 +161,45 @@ def run_job(spec: dict) -> dict:
 
 
 def _job_body(spec: dict) -> dict:
-    from experiments import mobile, scenario
-    from experiments.run import robot_plan_summary
+    from experiments.families.base import RunOptions
 
     scn = scenario.load(spec["scenario"]["path"], spec["overrides"])
     seed = int(spec["seed"])
-    if scn.type == "arm":
-        return _arm_job(scn, seed, spec["execute"])
-    plans = mobile.plan_all(scn, seed, mobile.priority_order(scn, seed))
-    robots = [robot_plan_summary(p) for p in plans]
-    ok = all(r["plan_success"] for r in robots)
+    family = families.family_for(scn)
+    opts = RunOptions(seed=seed, plan_only=False, video=False, recording=False, quiet=True)
+    plan = family.plan(scn, seed, opts)
+    figures = family.plan_figures(plan)
+    ok = bool(figures["success"])
     out = {
         "success": ok,
         "plan_success": ok,
-        "plan_time_s": sum(r["plan_time_s"] for r in robots),
-        "tree_nodes": sum(r["tree_nodes"] for r in robots),
-        "qp_solves": sum(r["qp_solves"] for r in robots),
-        "qp_time_s": sum(r["qp_time_s"] for r in robots),
-        "qp_infeasible": sum(r["qp_infeasible"] for r in robots),
-        "path_length": sum(r["path_length"] for r in robots) if ok else None,
-        "min_barrier": min(r["min_barrier"] for r in robots) if ok else None,
-        "stop_reasons": [r["stop_reason"] for r in robots],
+        "plan_time_s": figures["plan_time_s"],
+        **{k: int(figures[k]) for k in ("tree_nodes", "qp_solves")},
+        "qp_time_s": figures["qp_time_s"],
+        "qp_infeasible": int(figures["qp_infeasible"]),
+        **{k: figures[k] for k in ("path_length", "min_barrier", "stop_reasons")},
     }
-    if spec["execute"] and any(r["plan_success"] for r in robots):
-        ex = _execute(scn, plans, seed, spec.get("perturbation"))
+    if spec["execute"] and family.executable(plan):
+        ex = _execute(family, plan, opts, spec.get("perturbation"))
         out.update(ex)
         out["executed"] = True
         out["success"] = bool(ok and ex["reached_goal"] and ex["collisions"] == 0
-                              and not ex.get("robot_collisions"))
+                              and not ex["robot_collisions"] and not ex["unstable"])
     return out
 
 
-def _arm_job(scn, seed: int, execute: bool) -> dict:
-    """Plan (and execute, no video) an arm scenario: the same record keys as a mobile job."""
-    from experiments.arm import plan_arm
-
-    plan = plan_arm(scn, seed)
-    r, st = plan.result, plan.result.stats
-    ok = bool(r.success)
-    X = r.path_x
-    out = {
-        "success": ok,
-        "plan_success": ok,
-        "plan_time_s": st.plan_time_s,
-        "tree_nodes": len(r.tree),
-        "qp_solves": int(st.qp_solves),
-        "qp_time_s": st.qp_time_s,
-        "qp_infeasible": int(st.qp_infeasible),
-        "path_length": float(np.linalg.norm(np.diff(X, axis=0), axis=1).sum()) if ok else None,
-        "min_barrier": float(plan.values.min()) if ok and plan.values.size else None,
-        "stop_reasons": [st.stop_reason],
-    }
-    if execute and ok:
-        from experiments.arm_run import execute as execute_arm
-        from experiments.arm_scenario import robot_model
-        from experiments.errors import RunFailed
-        from experiments.outputs import OutputDir
-        from experiments.run import RunOptions
-
-        opts = RunOptions(seed=seed, video=False, recording=False, quiet=True)
-        with tempfile.TemporaryDirectory(prefix="cbfrrt-sweep-") as tmp:
-            try:
-                ex = execute_arm(plan, robot_model(scn.robot), OutputDir(Path(tmp)), opts)
-                s, unstable = ex["summary"], None
-            except RunFailed as err:  # MuJoCo reported an unstable simulation
-                s, unstable = {"reached_goal": False, "collisions": 0}, str(err)
-        out.update({"executed": True, "reached_goal": bool(s["reached_goal"]),
-                    "collisions": int(s["collisions"]), "robot_collisions": 0,
-                    "min_clearance_m": s.get("min_clearance_m"),
-                    "sim_time_s": s.get("sim_time_s"), "unstable": unstable})
-        out["success"] = bool(s["reached_goal"] and s["collisions"] == 0 and not unstable)
-    return out
-
-
-def _execute(scn, plans, seed: int, perturbation: dict | None) -> dict:
-    from experiments.execute import execute_mobile
+def _execute(family, plan, opts, perturbation: dict | None) -> dict:
+    """Execute one plan (no video, no recording), with the robustness level if any."""
+    from experiments.errors import RunFailed
     from experiments.outputs import OutputDir
-    from experiments.run import RunOptions
+    from experiments.robustness import Perturbation
 
-    opts = RunOptions(seed=seed, plan_only=False, video=False, recording=False, quiet=True)
+    level = Perturbation(perturbation, opts.seed) if perturbation else None
     with tempfile.TemporaryDirectory(prefix="cbfrrt-sweep-") as tmp:
-        od = OutputDir(Path(tmp))
-        if perturbation:
-            from experiments.robustness import perturbed_execution
-
-            with perturbed_execution(scn, seed, perturbation) as exec_scn:
-                res = execute_mobile(exec_scn, plans, od, opts, lambda *_: None)
-        else:
-            res = execute_mobile(scn, plans, od, opts, lambda *_: None)
-    s = res["summary"]
+        try:
+            s = family.execute(plan, OutputDir(Path(tmp)), opts, level)["summary"]
+        except RunFailed as err:  # an arm's simulation that MuJoCo reported unstable
+            s = {"reached_goal": False, "collisions": 0, "unstable": str(err)}
     mpc = s.get("mpc") or {}
     return {
         "mpc_infeasible": int(mpc.get("infeasible") or 0),
@@ -561,16 +511,14 @@ def run_sweep(args) -> int:
     execute = bool(args.execute)
     robust = bool(args.robustness or args.levels)
     if robust:
-        from experiments.robustness import DEFAULT_LEVELS, parse_levels
+        from experiments.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
 
-        if scn.type != "mobile":
+        if not families.family_for(scn).perturbable:
             raise InputError(f"{args.scenario}: robustness levels apply to mobile scenarios "
                              f"only, not {scn.type!r}")
         levels = parse_levels(args.levels) if args.levels else list(DEFAULT_LEVELS)
         execute = True
         for _, pert in levels:
-            from experiments.robustness import check_perturbation
-
             check_perturbation(scn, pert)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     specs = build_specs(ident, grid, fixed, seeds, execute, levels)

@@ -301,6 +301,7 @@ def _execution_summary(plan: ArmPlan, arm, ex: dict, path_q, scale: float, exten
 class ArmFamily(Family):
     type = "arm"
     schema = ArmScenario
+    joint_space = True
 
     def validate(self, scn: ArmScenario) -> None:
         validate(scn)
@@ -333,7 +334,31 @@ class ArmFamily(Family):
     def executable(self, plan: ArmPlan) -> bool:
         return plan.success
 
-    def execute(self, plan: ArmPlan, od, opts: RunOptions) -> dict:
+    def plan_figures(self, plan: ArmPlan) -> dict:
+        r, st = plan.result, plan.result.stats
+        return {
+            "success": r.success,
+            "plan_time_s": st.plan_time_s,
+            "tree_nodes": len(r.tree),
+            "iterations": st.iterations,
+            "qp_solves": st.qp_solves,
+            "qp_time_s": st.qp_time_s,
+            "qp_infeasible": st.qp_infeasible,
+            "qp_not_converged": st.qp_not_converged,
+            "edges_truncated": st.edges_truncated,
+            "substeps": int(st.substeps),
+            "kernel_time_s": st.kernel_time_s,
+            "path_length": (float(np.linalg.norm(np.diff(r.path_x, axis=0), axis=1).sum())
+                            if r.success else None),
+            "min_barrier": float(plan.values.min()) if r.success and plan.values.size else None,
+            "min_clearance": plan.min_clearance if r.success else None,
+            "start_safe": True,
+            "stop_reasons": [st.stop_reason],
+        }
+
+    def execute(self, plan: ArmPlan, od, opts: RunOptions, perturbation=None) -> dict:
+        if perturbation is not None:
+            raise ValueError("robustness levels perturb mobile robots, not arms")
         return execute(plan, robot_model(plan.scenario.robot), od, opts)
 
     def add_execution(self, summary: dict, plan: ArmPlan, executed: dict) -> None:

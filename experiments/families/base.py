@@ -59,6 +59,8 @@ class Family(ABC):
 
     type: str  # the scenario files' ``type``
     schema: type  # the pydantic model of its scenario files
+    joint_space: bool = False  # plans one arm in joint space (else robots in the plane)
+    perturbable: bool = False  # takes robustness levels (:class:`experiments.robustness.Perturbation`)
 
     def validate(self, scn) -> None:  # noqa: B027  (a family may have nothing to check)
         """Checks that need the robot model; a problem raises ValueError (one line)."""
@@ -76,8 +78,13 @@ class Family(ABC):
         """Whether there is anything to execute."""
 
     @abstractmethod
-    def execute(self, plan, od, opts: RunOptions) -> dict:
-        """Run the plan in MuJoCo; writes ``trajectory.npz`` (and the video) into ``od``."""
+    def plan_figures(self, plan) -> dict:
+        """One flat record of the plan for the benchmarks (sums over robots)."""
+
+    @abstractmethod
+    def execute(self, plan, od, opts: RunOptions, perturbation=None) -> dict:
+        """Run the plan in MuJoCo; writes ``trajectory.npz`` (and the video) into ``od``.
+        ``perturbation``: a robustness level, for a ``perturbable`` family only."""
 
     @abstractmethod
     def add_execution(self, summary: dict, plan, executed: dict) -> None:

@@ -48,6 +48,7 @@ def robot_plan_summary(p: RobotPlan) -> dict:
 class MobileFamily(Family):
     type = "mobile"
     schema = MobileScenario
+    perturbable = True
 
     def plan(self, scn, seed: int, opts: RunOptions) -> MobilePlans:
         order = priority_order(scn, seed)
@@ -86,8 +87,30 @@ class MobileFamily(Family):
         # Robots without a plan stay at their starts; the others run (and see them).
         return any(p.result.success for p in plan.robots)
 
-    def execute(self, plan: MobilePlans, od, opts: RunOptions) -> dict:
-        return execute_mobile(plan.scenario, plan.robots, od, opts, log)
+    def plan_figures(self, plan: MobilePlans) -> dict:
+        plans = plan.robots
+        robots = [robot_plan_summary(p) for p in plans]
+        success = all(r["plan_success"] for r in robots)
+        return {
+            "success": success,
+            "plan_time_s": sum(r["plan_time_s"] for r in robots),
+            "tree_nodes": sum(r["tree_nodes"] for r in robots),
+            "iterations": sum(r["iterations"] for r in robots),
+            "qp_solves": sum(r["qp_solves"] for r in robots),
+            "qp_time_s": sum(r["qp_time_s"] for r in robots),
+            "qp_infeasible": sum(r["qp_infeasible"] for r in robots),
+            "qp_not_converged": sum(r["qp_not_converged"] for r in robots),
+            "edges_truncated": sum(r["edges_truncated"] for r in robots),
+            "substeps": sum(int(p.result.stats.substeps) for p in plans),
+            "kernel_time_s": sum(p.result.stats.kernel_time_s for p in plans),
+            "path_length": sum(r["path_length"] for r in robots) if success else None,
+            "min_barrier": min(r["min_barrier"] for r in robots) if success else None,
+            "start_safe": all(r["start_safe"] for r in robots),
+            "stop_reasons": [r["stop_reason"] for r in robots],
+        }
+
+    def execute(self, plan: MobilePlans, od, opts: RunOptions, perturbation=None) -> dict:
+        return execute_mobile(plan.scenario, plan.robots, od, opts, log, perturbation)
 
     def add_execution(self, summary: dict, plan: MobilePlans, executed: dict) -> None:
         ex = executed["summary"]
