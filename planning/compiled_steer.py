@@ -45,7 +45,8 @@ from planning.safety_filter import (
     QPStatus,
 )
 
-_TOLS = np.array([FEAS_TOL, PROJ_TOL, KKT_TOL, float(KKT_2D_MAX_ROWS), POINT_TOL])
+# The tolerances the compiled QP reads, in the order of planning.kernels.qp_exact
+KERNEL_TOLS = np.array([FEAS_TOL, PROJ_TOL, KKT_TOL, float(KKT_2D_MAX_ROWS), POINT_TOL])
 
 
 def _parts(barrier):
@@ -111,7 +112,7 @@ class CompiledSteer:
         self.fn = K.edge_planar if kind in ("si", "unicycle") else K.edge_arm
 
     def _call(self, k, n_sub, dt, t0, steer, goal, r_goal2, use_given):
-        tail = (self.qp.u_min, self.qp.u_max, self.qp.closed_form, _TOLS, self.u_given,
+        tail = (self.qp.u_min, self.qp.u_max, self.qp.closed_form, KERNEL_TOLS, self.u_given,
                 use_given)
         bufs = (self.A, self.b, self.u_ref, self.cons, self.viol, self.out, self.last_u,
                 self.counters, self.hb, self.hp)

@@ -30,7 +30,7 @@ from experiments import scenario
 from experiments.arm import plan_arm
 from experiments.mobile import plan_all
 from planning import kernels, rrt
-from planning.compiled_steer import _TOLS
+from planning.compiled_steer import KERNEL_TOLS
 from planning.safety_filter import QPStatus, SafetyFilter
 
 PRIMAL_TOL = 1e-9  # unit-normal rows and bounds
@@ -142,7 +142,7 @@ def _kernel_answer(u_ref, A, b, lb, ub, closed):
     A2[:m], b2[:m] = A, b
     cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
     out = np.zeros(n)
-    code, _ = kernels.qp_exact(np.array(u_ref, float), A2, b2, m, lb, ub, closed, _TOLS, cons,
+    code, _ = kernels.qp_exact(np.array(u_ref, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
                                np.zeros(max(m, 1)), out)
     return code, out
 

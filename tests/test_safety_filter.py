@@ -585,7 +585,7 @@ def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
     skipped as satisfied while violated by O(1e-2) once normalised; scaled by 1e6 its
     tolerance shrank.  The filter and the compiled exact forms now decide on unit
     normals (or ``b / a`` in 1-D): the same status and answer (to round-off)."""
-    from tests.test_steer_kernel import _qp_kernel
+    from tests.test_steer_kernel import qp_kernel
 
     for i, (lb, ub, u_ref, A, b) in enumerate(_scaled_cases()):
         ref = SafetyFilter(lb, ub, backend=backend, closed_form=closed_form).solve(
@@ -601,8 +601,8 @@ def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
         if ref.status is QPStatus.SOLVED:
             r = kkt_residual(got.u, u_ref, A, b, lb, ub)
             assert r["primal"] <= 1e-9, (i, r)
-        code, out, _, _ = _qp_kernel(u_ref, A, b, lb, ub, closed_form)
-        code2, out2, _, _ = _qp_kernel(u_ref, A2, b2, lb, ub, closed_form)
+        code, out, _, _ = qp_kernel(u_ref, A, b, lb, ub, closed_form)
+        code2, out2, _, _ = qp_kernel(u_ref, A2, b2, lb, ub, closed_form)
         assert code == code2, i
         np.testing.assert_allclose(out2, out, rtol=0, atol=1e-12, err_msg=str(i))
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from planning.dynamics import ConstantSpeedUnicycle, wrap_angle
-from planning.safety_filter import QPStatus, SafetyFilter, _DAQPBackend, _ProxQPBackend
+from planning.safety_filter import BACKENDS, QPStatus, SafetyFilter
 
 # --------------------------------------------------------------------------- dynamics
 
@@ -76,7 +76,7 @@ def test_interval_solution_matches_solvers():
     """
     rng = np.random.default_rng(6)
     lo, hi = np.array([-4.0]), np.array([4.0])
-    daqp = _DAQPBackend(1, 1e-9, 50)
+    daqp = BACKENDS["daqp"](1, 1e-9, 50)
     exact = SafetyFilter(lo, hi, closed_form=True)
     general = SafetyFilter(lo, hi, closed_form=False)
     n_inf = n_solved = n_prox_close = 0
@@ -105,7 +105,7 @@ def test_interval_solution_matches_solvers():
         assert abs(r.u[0] - u_d[0]) <= 1e-8, (i, r.u, u_d)
         assert lo[0] <= r.u[0] <= hi[0]
         assert np.all(A[:, 0] * r.u[0] >= b - 1e-9 * (1 + np.abs(b)))
-        u_p, st_p = _ProxQPBackend(1, 1e-9, 1000).solve(w_ref, An, bn, lo, hi)
+        u_p, st_p = BACKENDS["proxsuite"](1, 1e-9, 1000).solve(w_ref, An, bn, lo, hi)
         for u in (u_p, g.u):
             if abs(r.u[0] - u[0]) <= 1e-8:
                 n_prox_close += 1

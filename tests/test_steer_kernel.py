@@ -33,7 +33,7 @@ from experiments.mobile import (
 )
 from planning import kernels
 from planning.barriers import BarrierStack, DiscBarrier
-from planning.compiled_steer import _TOLS
+from planning.compiled_steer import KERNEL_TOLS
 from planning.dynamics import SingleIntegrator
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 from planning.rrt import SteeringCBFRRT
@@ -185,13 +185,13 @@ def test_path_state_is_numpy_interp():
         assert got == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
 
 
-def _qp_kernel(u, A, b, lb, ub, closed):
+def qp_kernel(u, A, b, lb, ub, closed):
     n, m = len(u), len(b)
     A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
     A2[:m], b2[:m] = A, b
     cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
     out = np.zeros(n)
-    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, _TOLS, cons,
+    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
                                 np.zeros(max(m, 1)), out)
     return code, out, A2[:m2], b2[:m2]
 
@@ -215,7 +215,7 @@ def test_qp_exact_decides_as_the_filter(closed):
             u_ref = np.clip(u_ref, lb, ub)  # references on the box faces
         f = SafetyFilter(lb, ub, closed_form=closed, backend="daqp")
         res = f.solve(u_ref.copy(), A.copy(), b.copy())
-        code, out, Ar, br = _qp_kernel(u_ref, A, b, lb, ub, closed)
+        code, out, Ar, br = qp_kernel(u_ref, A, b, lb, ub, closed)
         seen[code] += 1
         st = f.stats
         if code == kernels.QP_SKIP:

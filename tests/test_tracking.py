@@ -10,7 +10,7 @@ import pytest
 from control.tracking import PathReference, UnicycleSafetyFilter
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs
-from planning.safety_filter import QPStatus, _DAQPBackend
+from planning.safety_filter import BACKENDS, QPStatus
 
 
 def test_path_reference_lists_are_bitwise_the_arrays():
@@ -49,7 +49,7 @@ def test_unicycle_filter_is_the_two_input_qp(moving):
         A = np.column_stack([A_pt @ [math.cos(pose[2]), math.sin(pose[2])], np.zeros(len(b))])
         lb, ub = np.array([-v_max, -w_max]), np.array([v_max, w_max])
         norm = np.linalg.norm(A, axis=1)
-        u, flag = _DAQPBackend(2, 1e-10, 500).solve(
+        u, flag = BACKENDS["daqp"](2, 1e-10, 500).solve(
             np.array([v_ref, w_ref]), A / norm[:, None], b / norm, lb, ub)
         if flag is QPStatus.INFEASIBLE:
             n_infeasible += 1
