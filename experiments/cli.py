@@ -9,6 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from experiments.bench.cli import add_commands, nonneg_int
 from experiments.errors import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -68,17 +69,6 @@ def _cmd_view(args) -> int:
     return cmd_view(args)
 
 
-def _nonneg_int(text: str) -> int:
-    """argparse type: an integer >= 0 (seeds); anything else is a usage error (exit 2)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
 def _version() -> str:
     from importlib import metadata
 
@@ -105,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="plan (and execute) a scenario, write results")
     r.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
                    help=f"scenario name or path to a .toml file (default: {DEFAULT_SCENARIO})")
-    r.add_argument("--seed", type=_nonneg_int, default=None, help="random seed (default: the file's)")
+    r.add_argument("--seed", type=nonneg_int, default=None, help="random seed (default: the file's)")
     r.add_argument("--out", default=None, help="output folder (default: runs/<scenario>/seed-<N>)")
     r.add_argument("--plan-only", action="store_true", help="plan, do not execute in MuJoCo")
     r.add_argument("--no-video", action="store_true", help="do not render video.mp4")
@@ -117,8 +107,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     ls = sub.add_parser("list", help="list the bundled scenarios")
     ls.set_defaults(func=_cmd_list)
-
-    from experiments.bench.cli import add_commands
 
     add_commands(sub)  # bench, sweep, campaign
 
