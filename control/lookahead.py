@@ -1,25 +1,8 @@
 """Unicycle kinematics: the near-identity (look-ahead point) map and the diff-drive wheel map.
 
-Pure computation: no MuJoCo, no I/O.  Units are metres, seconds and radians; poses are
-``(x, y, yaw)`` in the world frame, ``yaw`` measured from the world x axis.
-
-Unicycle model::
-
-    x' = v cos(yaw),   y' = v sin(yaw),   yaw' = omega.
-
-Near-identity map.  The point at distance ``l > 0`` ahead of the axle centre,
-
-    p = (x + l cos yaw, y + l sin yaw),
-
-has velocity ``p' = R(yaw) diag(1, l) (v, omega)`` with ``R`` the planar rotation, and that
-matrix is invertible for ``l != 0``.  So a controller written for the single integrator
-``p' = u`` (as the paper's planner and CBF-MPC assume, eq. (6)) drives the unicycle through
-
-    v     =  cos(yaw) u1 + sin(yaw) u2,
-    omega = (-sin(yaw) u1 + cos(yaw) u2) / l,
-
-and then ``p' = u`` holds exactly.  A robot of radius ``r`` whose look-ahead point avoids a
-disc of radius ``r_obs + r + l`` keeps its body out of the disc ``r_obs + r``.
+Pure computation: no MuJoCo, no I/O. Units are metres, seconds and radians; poses are
+``(x, y, yaw)`` in the world frame, ``yaw`` from the world x axis. The map, its inverse and
+the clearance it keeps: docs/derivations.md ("Look-ahead point").
 """
 
 from __future__ import annotations

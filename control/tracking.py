@@ -1,22 +1,12 @@
-r"""Tracking a time-stamped plan with a differential-drive robot, behind a CBF safety filter.
+"""Tracking a time-stamped plan with a differential-drive robot, behind a CBF safety filter.
 
-Two reference trackers produce a unicycle command :math:`(v, \omega)_{ref}`:
-
-* :class:`PointTracker` for single-integrator plans: the look-ahead point
-  :math:`p_l = p + l\,e(\psi)` follows the planned position with feed-forward,
-  :math:`\dot p_l = \dot p_{ref}(t) + k_p (p_{ref}(t) - p_l)`, mapped to
-  :math:`(v, \omega)` by the near-identity map (``control.lookahead``);
-* :class:`UnicycleTracker` for unicycle plans, in :math:`(v, \omega)` directly
-  (Kanayama et al. 1990): with the pose error :math:`(e_x, e_y, e_\psi)` in the robot
-  frame, :math:`v = v_r \cos e_\psi + k_x e_x`,
-  :math:`\omega = \omega_r + v_r (k_y e_y + k_\psi \sin e_\psi)`.
-
-The last line of defence is :class:`UnicycleSafetyFilter`: the planner's disc barrier on
-the chassis centre itself (not on the look-ahead point, so the look-ahead offset adds no
-margin and the planned clearances stay executable), whose velocity
-:math:`\dot p = v\,e(\psi)` is linear in ``v``.  The QP is the planner's
-:class:`~planning.safety_filter.SafetyFilter` over :math:`(v, \omega)` with the robot's
-speed and turn-rate bounds.
+:class:`PointTracker` (single-integrator plans) steers the look-ahead point with
+feed-forward through the near-identity map (:mod:`control.lookahead`);
+:class:`UnicycleTracker` (unicycle plans) is Kanayama et al.'s (1990) pose-error law in
+``(v, omega)``. :class:`UnicycleSafetyFilter`, the last line of defence, applies the
+planner's disc barrier to the chassis centre, with the planner's
+:class:`~planning.safety_filter.SafetyFilter` over ``(v, omega)``. The control laws and
+why the filter acts on the centre: docs/derivations.md ("Tracking").
 """
 
 from __future__ import annotations

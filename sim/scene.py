@@ -1,17 +1,11 @@
 """MuJoCo testbed for planar mobile robots among moving circular obstacles.
 
-The scene is assembled with ``dm_control.mjcf`` from parts and compiled once:
-
-* one differential-drive robot per :class:`DiffDriveSpec`, loaded from
-  ``assets/diffdrive/diffdrive.xml``, scaled to the spec's radius and attached with the name
-  prefix ``robot{i}/`` on a free joint;
-* one mocap body per :class:`planning.geometry.Circle`, carrying one cylinder geom (it
-  collides and is drawn) of the circle's radius, moved to ``circle.center_at(data.time)``
-  before every physics step;
-* non-colliding translucent goal discs, a floor plane, a light and an orthographic top-down
-  camera ``top`` framing the workspace bounds.
-
-Units are metres, seconds and radians; poses are ``(x, y, yaw)`` in the world frame.
+Assembled with ``dm_control.mjcf`` and compiled once: one differential-drive robot per
+:class:`DiffDriveSpec` (``assets/diffdrive``, scaled to its radius, prefix ``robot{i}/``,
+free joint), one mocap cylinder per :class:`planning.geometry.Circle` (moved to
+``circle.center_at(data.time)`` before every physics step), goal discs that do not collide,
+a floor, a light and the top-down orthographic camera ``top``. Units: metres, seconds,
+radians; poses are ``(x, y, yaw)`` in the world frame.
 """
 
 from __future__ import annotations

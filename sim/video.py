@@ -1,18 +1,12 @@
 """Off-screen rendering of a scene with line overlays, and atomic H.264 video writing.
 
-MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported, so this
-module calls :func:`ensure_gl` before importing it (``egl`` unless the variable is already
-set).  If ``mujoco`` was imported earlier with another backend, the renderer falls back to
-binding the EGL or OSMesa context explicitly; when nothing works the caller gets
-:class:`RenderingUnavailable` with each backend's error.
-
-Overlays (planned path, tree edges, executed trail) are extra ``mjvGeom`` lines appended to
-the renderer's scene after ``update_scene``, so the robots and obstacles hide them correctly.
-A line costs about 15 us per frame with the software rasteriser (mostly per draw call, not
-per pixel), so long polylines are subsampled to ``max_segments``.
-
-Text (the clock of :class:`VideoWriter` with ``clock=True``) is stamped into the finished
-frame, white on a darkened box in the top-left corner (Pillow's bundled font).
+:func:`ensure_gl` sets ``MUJOCO_GL`` (``egl`` unless set) before ``mujoco`` is imported;
+if it was imported earlier with another backend the renderer binds an EGL or OSMesa
+context itself, and when nothing works raises :class:`RenderingUnavailable` with each
+backend's error. Overlays (plans, tree edges, trails) are ``mjvGeom`` lines added after
+``update_scene``, so robots and obstacles hide them; long polylines are subsampled to
+``max_segments`` (each line is a draw call). The clock (``clock=True``) is stamped into the
+finished frame, top left.
 """
 
 from __future__ import annotations
