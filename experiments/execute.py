@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from control import mpc_kernel as _mk
+from control.lookahead_filter import LookaheadSafetyFilter
 from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
 from control.mpc_kernel import constant_velocity_predictions
 from control.mpc_tracking import BatchedMPCStep, MPCTracker
@@ -100,10 +101,15 @@ def make_controllers(scn, plans, scene, dt_ctrl):
                          state_lo=lo, state_hi=hi, Q=m.Q, R=m.R, P=m.P, gamma=m.gamma,
                          backend=m.backend)
         tracker = make_tracker(scn, p, dt_ctrl, mpc) if p.result.success else None
-        discs = ConstantVelocityDiscs.from_circles(
-            scn.circles(), inflate=p.spec.radius + scn.sim.safety_margin)
-        filt = UnicycleSafetyFilter(DiscBarrier(discs, scn.sim.filter_k), v_max=spec.max_speed,
-                                    omega_max=spec.max_omega)
+        r = p.spec.radius + scn.sim.safety_margin
+        if scn.sim.filter_point == "lookahead":
+            discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r + l)
+            filt = LookaheadSafetyFilter(DiscBarrier(discs, scn.sim.filter_k), l,
+                                         v_max=spec.max_speed, omega_max=spec.max_omega)
+        else:
+            discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r)
+            filt = UnicycleSafetyFilter(DiscBarrier(discs, scn.sim.filter_k),
+                                        v_max=spec.max_speed, omega_max=spec.max_omega)
         ctrls.append((tracker, filt))
     return ctrls
 
