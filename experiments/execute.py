@@ -198,7 +198,10 @@ class Replanner:
     way within ``NEAR_M`` of it is still moving (it is waiting for that one to pass) or is
     stalled too and goes first (robots holding each other take turns, the lower-priority
     one first).  Robots at their goal or without a plan never move on, so they are no
-    reason to wait.  Robots that never stall run exactly as without it.
+    reason to wait.  A CBF-MPC robot replans only when another robot is within ``NEAR_M``:
+    its MPC predicts the circles' motion and goes on once they have passed, and a replan
+    can turn it on the spot beside them.  Robots that never stall run exactly as without
+    it.
     """
 
     def __init__(self, scn, plans, seed: int, dt_ctrl: float):
@@ -218,6 +221,7 @@ class Replanner:
         self.events: list[dict] = []
         self.followed = [[p.result.path_x[:, :2]] if p.result.success else [] for p in plans]
         self.enabled = scn.sim.max_replans > 0
+        self.robots_only = sim.tracker == "mpc"  # CBF-MPC: only robot-robot holds replan
 
     def _is_stalled(self, i: int, pl) -> bool:
         past = self.past[i]
@@ -241,6 +245,11 @@ class Replanner:
                 return True
         return False
 
+    def _robot_near(self, i: int, pl) -> bool:
+        x, y, r = pl[i][0], pl[i][1], self.radii[i]
+        return any(math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M
+                   for j in range(len(pl)) if j != i)
+
     def due(self, pl, waiting) -> list[int]:
         """Robots to plan again now (called once per control period with the poses ``pl``)."""
         for i, past in enumerate(self.past):
@@ -249,8 +258,11 @@ class Replanner:
                 past.popleft()
         out = []
         for i in waiting:
-            if self.left[i] > 0 and self._is_stalled(i, pl) and not self._gives_way_to(
-                    i, pl, waiting):
+            if self.left[i] <= 0 or not self._is_stalled(i, pl):
+                continue
+            if self.robots_only and not self._robot_near(i, pl):
+                continue  # the MPC predicts the circles: it goes on once they have passed
+            if not self._gives_way_to(i, pl, waiting):
                 out.append(i)
                 self.past[i].clear()  # the new plan gets a whole window to move
         return out
@@ -258,7 +270,12 @@ class Replanner:
     def replan(self, i: int, t: float, pl, plans):
         """A new plan for robot ``i`` from its pose at time ``t``, or ``None`` if none was found."""
         p = plans[i]
-        x0 = list(pl[i]) if p.spec.kind == "unicycle" else list(pl[i][:2])
+        x, y, yaw = pl[i]
+        if p.spec.kind == "unicycle":  # Kanayama tracks the chassis and its heading
+            x0 = [x, y, yaw]
+        else:  # the point trackers and the MPC track the look-ahead point: start it there
+            l = self.scn.sim.lookahead
+            x0 = [x + l * math.cos(yaw), y + l * math.sin(yaw)]
         o = [j for j in range(len(plans)) if j != i]
         attempt = self.scn.sim.max_replans - self.left[i]
         self.left[i] -= 1

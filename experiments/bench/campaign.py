@@ -95,14 +95,14 @@ def _row(label: str, s: dict) -> str:
              f"[{_pct(lo)}, {_pct(hi)}]", str(s.get("runs_with_collision", "-")),
              _num(s.get("min_clearance_m"), ".4f"), _num(s.get("min_robot_clearance_m"), ".4f"),
              str(s.get("mpc_infeasible_steps", "-")), str(s.get("runs_with_mpc_infeasible", "-")),
-             str(s.get("mpc_fallbacks", "-")), str(s.get("unstable", "-")), str(s["errors"]),
-             _num(s.get("job_wall_time_s"), ".0f")]
+             str(s.get("mpc_fallbacks", "-")), str(s.get("runs_with_replans", "-")),
+             str(s.get("unstable", "-")), str(s["errors"]), _num(s.get("job_wall_time_s"), ".0f")]
     return "| " + " | ".join(cells) + " |"
 
 
 HEAD = ("| scenario | runs | success | 95% CI | runs with contact | min clearance [m] | "
         "min robot-robot [m] | MPC infeasible steps | runs with infeasible | fallbacks | "
-        "unstable | crashed | compute [s] |\n|" + "---|" * 13)
+        "runs replanned | unstable | crashed | compute [s] |\n|" + "---|" * 14)
 
 
 def format_report(results: dict, args, wall_s: float) -> str:
@@ -118,7 +118,10 @@ def format_report(results: dict, args, wall_s: float) -> str:
              "between two robots; "
              "MPC columns count control steps whose CBF-MPC QP was infeasible and the "
              "fallback filter steps that replaced them (mobile CBF-MPC scenarios only). "
-             "Compute is the sum of the jobs' wall times.", "",
+             "Runs replanned: runs in which bounded waiting planned a stalled robot again "
+             "(README, \"Bounded waiting\"). Compute is the sum of the jobs' wall times. "
+             "Every run that is not a success is listed by seed at the end "
+             "(`cbfrrt run SCENARIO --seed N` replays it).", "",
              f"Machine: {m['cpu_model']}, {m['cpu_count']} cores; this invocation took "
              f"{wall_s:.0f} s (finished jobs are resumed, not rerun).", "", HEAD]
     robust = {}
@@ -133,7 +136,21 @@ def format_report(results: dict, args, wall_s: float) -> str:
                   "One perturbation per level, unknown to the planner (README, \"Robustness\").",
                   "", HEAD.replace("| scenario |", "| level |", 1)]
         lines += [_row(f"`{p['level']}`", p["summary"]) for p in points]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _failures(results)) + "\n"
+
+
+def _failures(results: dict) -> list[str]:
+    """The runs that are not a success, by scenario (and level) and seed."""
+    rows = []
+    for folder, res in results.items():
+        for p in res["points"]:
+            label = f"`{folder}`" + (f" `{p['level']}`" if p.get("level") else "")
+            for f in p["summary"].get("failures") or []:
+                rows.append(f"| {label} | {f['seed']} | {f['why']} |")
+    if not rows:
+        return ["", "## Runs that are not a success", "", "None."]
+    return ["", "## Runs that are not a success", "", "| scenario | seed | why |",
+            "|---|---|---|", *rows]
 
 
 def _command(args) -> str:

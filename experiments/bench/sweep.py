@@ -211,6 +211,7 @@ def _execute(family, plan, opts, perturbation: dict | None) -> dict:
         "min_robot_clearance_m": s.get("min_robot_clearance_m"),
         "sim_time_s": s.get("sim_time_s"),
         "unstable": s.get("unstable"),
+        "replans": len(s.get("replans") or []),
     }
 
 
@@ -363,6 +364,20 @@ def _median(xs):
     return float(np.median(xs)) if len(xs) else None
 
 
+MAX_LISTED = 20  # failed runs listed by seed in a summary
+
+
+def _why(r: dict) -> str:
+    """Why a finished run is not a success, in a word."""
+    if not r.get("plan_success"):
+        return "no plan"
+    if r.get("unstable"):
+        return "unstable"
+    if r.get("collisions") or r.get("robot_collisions"):
+        return "contact"
+    return "missed goal"
+
+
 def summarize(records: list[dict]) -> dict:
     """Statistics of one grid point (crashed jobs counted apart, not in the rates)."""
     done = [r for r in records if valid_record(r)]
@@ -409,7 +424,10 @@ def summarize(records: list[dict]) -> dict:
             "mpc_infeasible_steps": int(sum(r.get("mpc_infeasible") or 0 for r in ex)),
             "mpc_fallbacks": int(sum(r.get("mpc_fallbacks") or 0 for r in ex)),
             "runs_with_mpc_infeasible": sum(bool(r.get("mpc_infeasible")) for r in ex),
+            "runs_with_replans": sum(bool(r.get("replans")) for r in ex),
         })
+    out["failures"] = [{"seed": r.get("seed"), "why": _why(r)}
+                       for r in done if not r["success"]][:MAX_LISTED]
     out["job_wall_time_s"] = float(sum(r.get("wall_time_s") or 0.0 for r in done))
     return out
 
