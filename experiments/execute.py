@@ -270,12 +270,7 @@ class Replanner:
     def replan(self, i: int, t: float, pl, plans):
         """A new plan for robot ``i`` from its pose at time ``t``, or ``None`` if none was found."""
         p = plans[i]
-        x, y, yaw = pl[i]
-        if p.spec.kind == "unicycle":  # Kanayama tracks the chassis and its heading
-            x0 = [x, y, yaw]
-        else:  # the point trackers and the MPC track the look-ahead point: start it there
-            l = self.scn.sim.lookahead
-            x0 = [x + l * math.cos(yaw), y + l * math.sin(yaw)]
+        x0 = list(pl[i]) if p.spec.kind == "unicycle" else list(pl[i][:2])
         o = [j for j in range(len(plans)) if j != i]
         attempt = self.scn.sim.max_replans - self.left[i]
         self.left[i] -= 1
