@@ -24,6 +24,17 @@ def _h_lookahead(bar, pose, t):
     return bar.values(np.array([x + L * math.cos(yaw), y + L * math.sin(yaw)]), t)
 
 
+def _h_after(bar, pose, t, v, w, dt):
+    """h at the look-ahead point after the exact unicycle motion (an arc) over ``dt``."""
+    yaw = pose[2] + w * dt
+    if abs(w) > 1e-12:
+        dx = v / w * (math.sin(yaw) - math.sin(pose[2]))
+        dy = -v / w * (math.cos(yaw) - math.cos(pose[2]))
+    else:
+        dx, dy = v * dt * math.cos(yaw), v * dt * math.sin(yaw)
+    return _h_lookahead(bar, (pose[0] + dx, pose[1] + dy, yaw), t + dt)
+
+
 def test_filtered_command_keeps_the_barrier_condition_at_the_lookahead_point():
     """h_l' + k h_l >= 0 for the filtered (v, omega), h_l' by a central difference of the
     unicycle's motion, on random poses among moving discs."""
@@ -42,18 +53,7 @@ def test_filtered_command_keeps_the_barrier_condition_at_the_lookahead_point():
         if not status.ok:
             continue
         e = 1e-6
-
-        def at(dt):
-            yaw = pose[2] + w * dt
-            # exact unicycle motion over dt (arc), so the difference is the derivative
-            if abs(w) > 1e-12:
-                dx = v / w * (math.sin(yaw) - math.sin(pose[2]))
-                dy = -v / w * (math.cos(yaw) - math.cos(pose[2]))
-            else:
-                dx, dy = v * dt * math.cos(yaw), v * dt * math.sin(yaw)
-            return _h_lookahead(bar, (pose[0] + dx, pose[1] + dy, yaw), t + dt)
-
-        hdot = (at(e) - at(-e)) / (2 * e)
+        hdot = (_h_after(bar, pose, t, v, w, e) - _h_after(bar, pose, t, v, w, -e)) / (2 * e)
         assert np.all(hdot + K * _h_lookahead(bar, pose, t) >= -1e-5), (hdot, status)
         checked += 1
     assert checked >= 100
