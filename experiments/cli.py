@@ -43,7 +43,7 @@ GL_DISABLED = ("disable", "disabled", "off", "false", "0")
 def _cmd_run(args) -> int:
     from experiments import scenario
     from experiments.families.base import RunOptions
-    from experiments.run import run
+    from experiments.runs.run import run
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     opts = RunOptions(seed=args.seed, out=Path(args.out) if args.out else None,

@@ -20,9 +20,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from experiments.arm import plan_arm
 from experiments.arm_scenario import ArmScenario
 from experiments.errors import InputError, RunFailed
+from experiments.runs.arm import plan_arm
 from experiments.scenario import SCENARIO_DIR, load, parse
 from planning.arm_barriers import capsule_clearances, min_capsule_clearance
 from planning.geometry import Sphere
@@ -277,7 +277,7 @@ def test_compiled_and_reference_planner_grow_the_same_tree(plans):
     capsule rows differ by round-off only (summation order), far below 1e-9."""
     import dataclasses
 
-    from experiments.arm import build_barrier, planner_options
+    from experiments.runs.arm import build_barrier, planner_options
     from planning.dynamics import SingleIntegrator
     from planning.rrt import SteeringCBFRRT
     from planning.safety_filter import SafetyFilter

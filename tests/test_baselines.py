@@ -1,7 +1,7 @@
 """OMPL baselines, bench with baselines, QP backends on recorded instances.
 
 Validity is checked here independently of the planner's checker: the inflated circles
-come from :func:`experiments.mobile.circle_discs` (the planner's geometry), the arm
+come from :func:`experiments.runs.mobile.circle_discs` (the planner's geometry), the arm
 clearance from :func:`planning.arm_barriers.min_capsule_clearance` (the kinematics'
 own segments, not the batched pass the checker uses).
 """
@@ -19,7 +19,7 @@ pytest.importorskip("ompl", reason="the OMPL baselines need pip install .[baseli
 from experiments.bench import baselines as bl  # noqa: E402
 from experiments.bench.qp import compare_qp_instances, record_qp_instances  # noqa: E402
 from experiments.cli import main  # noqa: E402
-from experiments.mobile import circle_discs  # noqa: E402
+from experiments.runs.mobile import circle_discs  # noqa: E402
 from experiments.scenario import load  # noqa: E402
 
 

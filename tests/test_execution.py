@@ -17,10 +17,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from control.reference import distance_to_polyline  # noqa: E402
 from experiments import scenario  # noqa: E402
 from experiments.cli import main  # noqa: E402
-from experiments.execute import build_scene, execute_mobile  # noqa: E402
 from experiments.families.base import RunOptions  # noqa: E402
-from experiments.mobile import plan_all  # noqa: E402
 from experiments.outputs import OutputDir  # noqa: E402
+from experiments.runs.execute import build_scene, execute_mobile  # noqa: E402
+from experiments.runs.mobile import plan_all  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 
@@ -191,7 +191,7 @@ def test_campaign_misses_reach_the_goal(name, seed, overrides, reaches, tmp_path
 def test_unicycle_goal_extension_heads_along_the_segment():
     from types import SimpleNamespace
 
-    from experiments.execute import reference_to_goal
+    from experiments.runs.execute import reference_to_goal
 
     t = np.array([0.0, 1.0])
     x = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])  # heading ~ pi, goal straight ahead (+x)
@@ -207,7 +207,8 @@ def test_perturbation_is_passed_in_and_leaves_the_module_alone(tmp_path):
     """A robustness level given to execute_mobile changes the run (against the nominal
     run, and to the recorded figures of this level and seed), and execute's functions
     stay as they are."""
-    from experiments import execute, robustness
+    from experiments.bench import robustness
+    from experiments.runs import execute
 
     scn = scenario.load("single-robot")
     plans = plan_all(scn, 0)

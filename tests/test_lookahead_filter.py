@@ -79,10 +79,10 @@ def test_unicycle_moving_seed_690_has_no_contact_with_the_lookahead_filter(tmp_p
     came across the robot's heading and pushed into it (4.7 mm) while the chassis filter
     could only reverse; with the scenario's look-ahead filter it passes clear."""
     from experiments import scenario
-    from experiments.execute import execute_mobile
     from experiments.families.base import RunOptions
-    from experiments.mobile import plan_all
     from experiments.outputs import OutputDir
+    from experiments.runs.execute import execute_mobile
+    from experiments.runs.mobile import plan_all
 
     out = {}
     for point in ("chassis", "lookahead"):

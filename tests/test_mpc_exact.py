@@ -115,10 +115,11 @@ def test_daqp_uses_the_stated_tolerance():
 
 def test_closed_loop_mpc_answers_are_exact(monkeypatch):
     """Every accepted QP answer of a four-robot CBF-MPC run passes the KKT test."""
-    from experiments import mobile, scenario
-    from experiments.execute import execute_mobile
+    from experiments import scenario
     from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
+    from experiments.runs import mobile
+    from experiments.runs.execute import execute_mobile
 
     seen, rejected = [], []
     orig = CBFMPC._exact

@@ -151,7 +151,7 @@ def test_mobile_figure_legends_are_off_the_map_and_time_panels_show_barrier_and_
         four_robots, tmp_path):
     from experiments import scenario
     from experiments.artifacts.plots import plot_mobile
-    from experiments.mobile import plan_all
+    from experiments.runs.mobile import plan_all
 
     scn = scenario.load("four-robots-moving")
     plans = plan_all(scn, 0)
@@ -175,8 +175,8 @@ def test_mobile_figure_legends_are_off_the_map_and_time_panels_show_barrier_and_
 
 def test_arm_figure_legend_is_off_the_configuration_space(arm, tmp_path):
     from experiments import scenario
-    from experiments.arm import plan_arm
     from experiments.artifacts.arm_plots import plot_arm
+    from experiments.runs.arm import plan_arm
 
     plan = plan_arm(scenario.load("two-link-arm"), 0)
     _legend_clear_of_axes(plot_arm(tmp_path / "plot.png", plan))

@@ -26,7 +26,7 @@ import pytest
 
 from experiments import scenario
 from experiments.errors import InputError
-from experiments.mobile import (
+from experiments.runs.mobile import (
     barrier_for,
     circle_discs,
     initial_state,

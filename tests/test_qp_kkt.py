@@ -27,8 +27,8 @@ import pytest
 from scipy.optimize import nnls
 
 from experiments import scenario
-from experiments.arm import plan_arm
-from experiments.mobile import plan_all
+from experiments.runs.arm import plan_arm
+from experiments.runs.mobile import plan_all
 from planning import kernels, rrt
 from planning.compiled_steer import KERNEL_TOLS
 from planning.safety_filter import QPStatus, SafetyFilter

@@ -26,7 +26,7 @@ import pytest
 from scipy.optimize import nnls
 
 from experiments import scenario
-from experiments.mobile import plan_all
+from experiments.runs.mobile import plan_all
 from planning import rrt
 from planning.safety_filter import (
     FEAS_TOL,

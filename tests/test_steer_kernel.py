@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from experiments import scenario
-from experiments.arm import build_barrier, plan_arm
-from experiments.arm import planner_options as arm_options
-from experiments.mobile import (
+from experiments.runs.arm import build_barrier, plan_arm
+from experiments.runs.arm import planner_options as arm_options
+from experiments.runs.mobile import (
     barrier_for,
     circle_discs,
     initial_state,
@@ -287,7 +287,7 @@ def test_four_robots_with_priorities_same_trees(monkeypatch):
     """``four-robots-moving`` planned with priorities (every robot after the first sees the
     earlier robots' time-stamped paths): the compiled edges and the numpy reference grow the
     same four trees, bit for bit."""
-    from experiments import mobile
+    from experiments.runs import mobile
     from planning import rrt
 
     scn = scenario.load("four-robots-moving")

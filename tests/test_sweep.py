@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import robustness, scenario
-from experiments.bench import sweep
+from experiments import scenario
+from experiments.bench import robustness, sweep
 from experiments.cli import main
 from experiments.errors import InputError
 
@@ -199,7 +199,7 @@ def test_levels_parse():
 
 
 def test_perturbations_change_the_model():
-    from experiments import execute
+    from experiments.runs import execute
 
     scn = scenario.load("single-robot")
     nominal = execute.build_scene(scn).model
@@ -225,10 +225,10 @@ def test_perturbations_change_the_model():
 def test_noise_level_runs_with_the_mpc_tracker(tmp_path):
     """Sensing noise wraps the chassis filters (NoisyFilter): the CBF-MPC loop then takes the
     per-robot path and calls them with the circles and the other robots swapped in."""
-    from experiments import execute
     from experiments.families.base import RunOptions
-    from experiments.mobile import plan_all
     from experiments.outputs import OutputDir
+    from experiments.runs import execute
+    from experiments.runs.mobile import plan_all
 
     scn = scenario.load("four-robots-mpc")
     plans = plan_all(scn, 0)
@@ -259,7 +259,7 @@ def test_obstacle_speed_level_moves_every_obstacle():
 
 
 def test_noisy_filter_perturbs_the_circles_only():
-    from experiments import execute, mobile
+    from experiments.runs import execute, mobile
 
     scn = scenario.load("single-robot", {"planner.max_iterations": 400})
     plans = mobile.plan_all(scn, 0)

@@ -152,7 +152,7 @@ def _mobile_scenarios():
 @pytest.mark.parametrize("name", _mobile_scenarios())
 def test_every_robot_is_at_least_8_pixels_across_at_the_scenario_video_size(name):
     from experiments import scenario
-    from experiments.execute import build_scene
+    from experiments.runs.execute import build_scene
 
     scn = scenario.load(name)
     scene = build_scene(scn)
@@ -168,7 +168,7 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     from experiments import scenario
     from experiments.artifacts.colours import rgb8, robot_hex
     from experiments.artifacts.video import robot_marks
-    from experiments.execute import build_scene
+    from experiments.runs.execute import build_scene
     from sim.video import clock_text, stamp_text
 
     scn = scenario.load("four-robots-moving")
@@ -214,7 +214,7 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
 
 def test_geoms_hidden_under_the_chassis_do_not_change_the_top_view():
     from experiments import scenario
-    from experiments.execute import build_scene, hide_under_chassis
+    from experiments.runs.execute import build_scene, hide_under_chassis
 
     scene = build_scene(scenario.load("four-robots-moving"))
     scene.reset()

@@ -14,7 +14,6 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from experiments.arm import path_segments
 from experiments.artifacts.arm_plots import cspace_obstacles
 from experiments.artifacts.recording import (
     EXEC_COLOUR,
@@ -24,6 +23,7 @@ from experiments.artifacts.recording import (
     Recorder,
     blueprint_layout,
 )
+from experiments.runs.arm import path_segments
 
 LINK_COLOUR = [60, 110, 220]
 EXEC_LINK_COLOUR = [230, 120, 30]

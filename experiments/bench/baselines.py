@@ -120,7 +120,7 @@ class DiscScene:
     """Inflated circles (radii ``r + robot.radius + margin``) and bounds of a mobile scene."""
 
     def __init__(self, scn, robot, start_xy=None):
-        from experiments.mobile import circle_discs
+        from experiments.runs.mobile import circle_discs
 
         discs = circle_discs(scn, robot)
         self.centers = discs.centers.copy()
@@ -236,7 +236,7 @@ class ArmProblem:
     """Joint-space validity of an arm scenario from the planner's capsule-sphere barrier."""
 
     def __init__(self, scn):
-        from experiments.arm import build_barrier, ik_goal
+        from experiments.runs.arm import build_barrier, ik_goal
         from sim.arm_model import robot_model
 
         arm = robot_model(scn.robot)

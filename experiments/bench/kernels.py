@@ -29,7 +29,8 @@ def substep_microbench(edges: int = 300, repeats: int = 5) -> dict:
     ``single-robot`` (8 circles and 4 bounds: 12 rows): ``edges`` edges of the scenario's
     ``n_sub`` from random safe states along random headings, each call timed; per edge the
     fastest of ``repeats`` passes (the VM is shared), then the median over edges."""
-    from experiments import mobile, scenario
+    from experiments import scenario
+    from experiments.runs import mobile
     from planning.compiled_steer import compile_steer
     from planning.safety_filter import SafetyFilter
 

@@ -24,9 +24,9 @@ def closed_loop(scn, plans, repeats: int):
     """Execute ``plans`` ``repeats`` times, each followed by a replay of its commands
     through a fresh scene; real-time factors, the largest position difference to the
     first of each repeat that moved differently, the last execution and its scene."""
-    from experiments.execute import build_scene, execute_mobile
     from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
+    from experiments.runs.execute import build_scene, execute_mobile
 
     opts = RunOptions(video=False, recording=False, quiet=True)
     runs, replays, first_xy, differ = [], [], None, []
@@ -84,7 +84,7 @@ def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
 
 def measure(scn, seeds, repeats: int) -> dict:
     """Per executed seed: the fastest of the repeats; and every repeat."""
-    from experiments.mobile import plan_all
+    from experiments.runs.mobile import plan_all
 
     m = {"rtf": [], "phys": [], "fps": [], "rtf_all": [], "phys_all": [], "fps_all": [],
          "differ": []}

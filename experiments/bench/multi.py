@@ -20,10 +20,10 @@ def one(task):
     """Plan and execute ``(scenario, seed, overrides)``; the run's figures."""
     name, seed, overrides = task
     from experiments import scenario
-    from experiments.execute import execute_mobile
     from experiments.families.base import RunOptions
-    from experiments.mobile import plan_all, priority_order
     from experiments.outputs import OutputDir
+    from experiments.runs.execute import execute_mobile
+    from experiments.runs.mobile import plan_all, priority_order
 
     scn = scenario.load(name, overrides)
     t0 = time.perf_counter()

@@ -32,7 +32,7 @@ SEEDS = {"unicycle": 20, "unicycle-moving": 20, "single-robot": 100}
 def _worker(args) -> int:
     """Plan ``args.scenario`` for each seed; one JSON line per seed; trees to ``args.trees``."""
     from experiments import scenario
-    from experiments.mobile import (
+    from experiments.runs.mobile import (
         barrier_for,
         circle_discs,
         initial_state,
@@ -58,7 +58,7 @@ def _worker(args) -> int:
             opts = dataclasses.replace(opts, compiled=False)
         planner = SteeringCBFRRT(model_for(scn, robot),
                                  barrier_for(scn, robot, circle_discs(scn, robot)), qp, opts)
-        # as experiments.mobile.plan_all for one robot
+        # as experiments.runs.mobile.plan_all for one robot
         rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
         t = time.perf_counter()
         res = planner.plan(initial_state(robot), np.array(robot.goal), rng)

@@ -190,9 +190,9 @@ def _job_body(spec: dict) -> dict:
 
 def _execute(family, plan, opts, perturbation: dict | None) -> dict:
     """Execute one plan (no video, no recording), with the robustness level if any."""
+    from experiments.bench.robustness import Perturbation
     from experiments.errors import RunFailed
     from experiments.outputs import OutputDir
-    from experiments.robustness import Perturbation
 
     level = Perturbation(perturbation, opts.seed) if perturbation else None
     with tempfile.TemporaryDirectory(prefix="cbfrrt-sweep-") as tmp:
@@ -269,8 +269,8 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["experiments.bench.sweep", "experiments.mobile",
-                                    "experiments.execute"])
+        ctx.set_forkserver_preload(["experiments.bench.sweep", "experiments.runs.mobile",
+                                    "experiments.runs.execute"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
     try:
         futures = {pool.submit(run_job, s): s for s in specs}
@@ -491,7 +491,7 @@ def format_report(results: dict) -> str:
         "sum(qp_time) / sum(plan_time); crashed jobs are counted under errors only",
     ]
     if results.get("robustness") is not None:
-        from experiments.robustness import DESCRIPTION
+        from experiments.bench.robustness import DESCRIPTION
 
         lines.append(f"- robustness levels (one perturbation each, unknown to the planner): "
                      f"{DESCRIPTION}")
@@ -529,7 +529,7 @@ def run_sweep(args) -> int:
     execute = bool(args.execute)
     robust = bool(args.robustness or args.levels)
     if robust:
-        from experiments.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
+        from experiments.bench.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
 
         if not families.family_for(scn).perturbable:
             raise InputError(f"{args.scenario}: robustness levels apply to mobile scenarios "

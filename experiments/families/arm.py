@@ -1,4 +1,4 @@
-"""Arms among spheres: the joint-space plan (:func:`experiments.arm.plan_arm`), executed
+"""Arms among spheres: the joint-space plan (:func:`experiments.runs.arm.plan_arm`), executed
 with the arm's position servos (:func:`sim.arm_sim.execute_arm`).
 
 The servos lag a moving reference: for ``tau = kp (q_ref - q) - kv q' - damping q'`` a
@@ -17,11 +17,11 @@ import time
 import numpy as np
 
 from control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
-from experiments.arm import ArmPlan, path_segments, plan_arm
 from experiments.arm_scenario import ArmScenario
 from experiments.artifacts.video import open_video
 from experiments.errors import RunFailed
 from experiments.families.base import Family, RunOptions, log, planner_stats
+from experiments.runs.arm import ArmPlan, path_segments, plan_arm
 from planning.arm_barriers import capsule_clearances
 from sim.arm_model import reach_bound, robot_kinematics, robot_model
 from sim.arm_sim import CAMERA, build_arm_scene, execute_arm

@@ -1,6 +1,6 @@
 """The interface of a robot family, and what every run shares (options, progress lines).
 
-A family serves one scenario ``type``. :func:`experiments.run.run` drives it through
+A family serves one scenario ``type``. :func:`experiments.runs.run.run` drives it through
 the pipeline: validate (checks against the robot model) -> plan -> execute (the closed
 loop of :mod:`sim.loop`) -> summary and artifacts.
 """
@@ -60,7 +60,7 @@ class Family(ABC):
     type: str  # the scenario files' ``type``
     schema: type  # the pydantic model of its scenario files
     joint_space: bool = False  # plans one arm in joint space (else robots in the plane)
-    perturbable: bool = False  # takes robustness levels (:class:`experiments.robustness.Perturbation`)
+    perturbable: bool = False  # takes robustness levels (:class:`experiments.bench.robustness.Perturbation`)
 
     def validate(self, scn) -> None:  # noqa: B027  (a family may have nothing to check)
         """Checks that need the robot model; a problem raises ValueError (one line)."""

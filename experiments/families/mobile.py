@@ -1,6 +1,6 @@
 """Mobile robots among circles: plans every robot in priority order
-(:func:`experiments.mobile.plan_all`), executes them together
-(:func:`experiments.execute.execute_mobile`), writes their figures and recording."""
+(:func:`experiments.runs.mobile.plan_all`), executes them together
+(:func:`experiments.runs.execute.execute_mobile`), writes their figures and recording."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.reference import path_length
-from experiments.execute import execute_mobile
 from experiments.families.base import Family, RunOptions, log, planner_stats
-from experiments.mobile import RobotPlan, plan_all, priority_order
+from experiments.runs.execute import execute_mobile
+from experiments.runs.mobile import RobotPlan, plan_all, priority_order
 from experiments.schema import MobileScenario
 
 

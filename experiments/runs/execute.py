@@ -32,7 +32,7 @@ from control.reference import (
 from control.tracking import PathReference, PointTracker, UnicycleSafetyFilter, UnicycleTracker
 from experiments.artifacts import video as _video
 from experiments.errors import RunFailed
-from experiments.mobile import replan, with_result
+from experiments.runs.mobile import replan, with_result
 from planning import kernels as _fk
 from planning.barriers import DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion
@@ -194,7 +194,7 @@ class Replanner:
     another robot that is held itself, would wait for ever on a reference that has become
     unsafe.  A robot still on its way is *stalled* when it is within ``stall_distance`` of
     where it was ``replan_after_s`` ago.  A stalled robot is planned again from where it
-    stands, at the current time (:func:`experiments.mobile.replan`), unless a robot on its
+    stands, at the current time (:func:`experiments.runs.mobile.replan`), unless a robot on its
     way within ``NEAR_M`` of it is still moving (it is waiting for that one to pass) or is
     stalled too and goes first (robots holding each other take turns, the lower-priority
     one first).  Robots at their goal or without a plan never move on, so they are no
@@ -551,7 +551,7 @@ class VideoFrames:
 def execute_mobile(scn, plans, od, opts, log, perturbation=None, batched: bool = True) -> dict:
     """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs.
 
-    ``perturbation`` (:class:`experiments.robustness.Perturbation`): what the plan did
+    ``perturbation`` (:class:`experiments.bench.robustness.Perturbation`): what the plan did
     not know (the scenario, the scene's physics, the filters); ``batched=False`` runs the
     constant-velocity CBF-MPC one robot at a time (the reference of the batched step).
     """
