@@ -145,8 +145,12 @@ def _failures(results: dict) -> list[str]:
     for folder, res in results.items():
         for p in res["points"]:
             label = f"`{folder}`" + (f" `{p['level']}`" if p.get("level") else "")
-            for f in p["summary"].get("failures") or []:
-                rows.append(f"| {label} | {f['seed']} | {f['why']} |")
+            s = p["summary"]
+            listed = s.get("failures") or []
+            rows += [f"| {label} | {f['seed']} | {f['why']} |" for f in listed]
+            more = s["n"] - s["successes"] - len(listed)
+            if more > 0:
+                rows.append(f"| {label} | ... | {more} more (the first {len(listed)} listed) |")
     if not rows:
         return ["", "## Runs that are not a success", "", "None."]
     return ["", "## Runs that are not a success", "", "| scenario | seed | why |",
