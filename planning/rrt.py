@@ -111,8 +111,8 @@ class Tree:
         return v
 
     def kill(self, v: int) -> None:
-        """Vertex ``v`` turned out a dead end (an edge from it was infeasible at its first
-        sub-step): no longer sampled."""
+        """Stop sampling vertex ``v``: a dead end (an edge from it was infeasible at its
+        first sub-step)."""
         self.live.remove(v)
         if v in self.leaves:
             self.leaves.remove(v)

@@ -322,11 +322,11 @@ def test_ik_with_orientation_target():
 
 
 def test_baxter_7dof_seed_15_no_subnode_below_zero():
-    """Regression: the capsule-sphere ``h`` is not convex in ``q``, and explicit Euler
-    sub-steps overshot on this instance (20 of ~2405 tree sub-nodes down to
-    ``h = -2.6e-4``).  A sub-node where some ``h`` turns negative is no longer accepted:
-    the edge ends before it.  Every sub-node of the tree (not only the path) is checked
-    with the barrier's numpy values, independently of the kernel's own ``h``."""
+    """The capsule-sphere ``h`` is not convex in ``q``, and explicit Euler sub-steps
+    overshoot on this instance (20 of ~2405 tree sub-nodes would reach ``h = -2.6e-4``).
+    A sub-node where some ``h`` turns negative is not accepted: the edge ends before it.
+    Every sub-node of the tree (not only the path) is checked with the barrier's numpy
+    values, independently of the kernel's own ``h``."""
     plan = plan_arm(load("baxter-7dof", NO_CLOCK), 15)
     res = plan.result
     assert res.success

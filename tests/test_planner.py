@@ -372,11 +372,11 @@ def test_start_inside_the_planning_margin_with_reject_raises_in_plan_all():
 
 
 def test_unicycle_seed_537_dead_ends_are_not_sampled():
-    """Regression: ``unicycle`` seed 537 ran out of its 20000 iterations, 15345 of them
-    empty edges.  The end of an edge cut by an infeasible QP (§7.4) is a dead end: that QP
-    does not depend on the steering parameter, so every edge from it is empty, and with
-    ``fewest_children_tie = "newest"`` the biased picks kept choosing it.  Dead ends are
-    kept in the tree but no longer sampled; measured: seed 537 plans in 201 iterations."""
+    """The end of an edge cut by an infeasible QP (§7.4) is a dead end: that QP does not
+    depend on the steering parameter, so every edge from it is empty, and with
+    ``fewest_children_tie = "newest"`` biased picks would keep choosing it (``unicycle``
+    seed 537 spent 15345 of 20000 iterations on empty edges).  Dead ends stay in the tree
+    but are not sampled, so seed 537 plans well within its budget."""
     scn = scenario.load("unicycle")
     (p,) = plan_all(scn, 537)
     res, tree = p.result, p.result.tree

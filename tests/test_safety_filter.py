@@ -545,10 +545,10 @@ def test_planner_instances_proxsuite_agrees_with_daqp(recorded, name):
 
 @pytest.mark.parametrize("closed_form", [True, False])
 def test_daqp_tolerance_is_passed(closed_form):
-    """Regression: DAQP ran at its default primal tolerance 1e-6 (the filter's ``eps`` was
-    stored, never passed).  (a) ``u0 + u1 >= 1`` and ``u0 + u1 <= 1 - 2e-7`` are
-    infeasible by 2e-7 (1.4e-7 on the unit normals): it said SOLVED at (0.5, 0.5);
-    (b) ``u0 >= 5e-7`` from ``u_ref = 0``: it returned ``u_ref``, violating the row."""
+    """DAQP runs at the filter's ``eps``, not its default primal tolerance 1e-6, which
+    lets through (a) ``u0 + u1 >= 1`` with ``u0 + u1 <= 1 - 2e-7`` (infeasible by 2e-7,
+    1.4e-7 on the unit normals) as SOLVED at (0.5, 0.5), and (b) ``u0 >= 5e-7`` from
+    ``u_ref = 0`` as ``u_ref`` itself, violating the row."""
     s = math.sqrt(0.5)
     A = np.array([[s, s], [-s, -s]])
     b = np.array([s, -s * (1.0 - 2e-7)])
@@ -580,11 +580,11 @@ def _scaled_cases():
 @pytest.mark.parametrize("closed_form", [True, False])
 @pytest.mark.parametrize("scale", [1e-11, 1e6])
 def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
-    """Regression: ``FEAS_TOL`` and the 1e-12 zero-row cut-off were absolute on
-    un-normalised rows.  A row scaled by 1e-11 (norm 5e-13) was taken for a zero row, or
-    skipped as satisfied while violated by O(1e-2) once normalised; scaled by 1e6 its
-    tolerance shrank.  The filter and the compiled exact forms now decide on unit
-    normals (or ``b / a`` in 1-D): the same status and answer (to round-off)."""
+    """The filter and the compiled exact forms decide on unit normals (or ``b / a`` in
+    1-D), so a row scaled by 1e-11 (norm 5e-13) or by 1e6 gives the same status and
+    answer (to round-off).  Absolute tolerances on the raw rows would take the first for
+    a zero row, or skip it as satisfied while it is violated by O(1e-2) once normalised,
+    and shrink the tolerance of the second."""
     from tests.test_steer_kernel import qp_kernel
 
     for i, (lb, ub, u_ref, A, b) in enumerate(_scaled_cases()):

@@ -4,6 +4,7 @@ in the colours of plot.png and the recording (:mod:`experiments.artifacts.colour
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -29,6 +30,19 @@ def open_video(path, model, **kwargs) -> VideoWriter:
         raise RendererUnavailable(f"no OpenGL backend for the video ({err}); "
                                   "use --no-video or set MUJOCO_GL") from None
     return video
+
+
+def close_video(video: VideoWriter | None, err: BaseException | None = None) -> float:
+    """Exit ``video`` (``None``: nothing to do), passing on ``err`` if a run failed;
+    returns the seconds the encoder took to finish."""
+    if video is None:
+        return 0.0
+    t0 = time.perf_counter()
+    if err is None:
+        video.__exit__(None, None, None)
+    else:
+        video.__exit__(type(err), err, err.__traceback__)
+    return time.perf_counter() - t0
 
 
 def robot_rgba(i: int):

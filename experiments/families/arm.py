@@ -12,13 +12,11 @@ plays the execution back ``s`` times faster, on the plan's clock.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
 from experiments.arm_scenario import ArmScenario
-from experiments.artifacts.video import open_video
+from experiments.artifacts.video import close_video, open_video
 from experiments.errors import RunFailed
 from experiments.families.base import Family, RunOptions, log, planner_stats
 from experiments.runs.arm import ArmPlan, path_segments, plan_arm
@@ -206,16 +204,11 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
                          scn.sim.control_dt, settle_s=SETTLE_S, scene=scene,
                          on_step=_frames(video, plan, arm, scale) if video else None)
     except BaseException as err:
-        if video is not None:
-            video.__exit__(type(err), err, err.__traceback__)
+        close_video(video, err)
         if isinstance(err, RuntimeError):
             raise RunFailed(f"{scn.name}: {err}") from None
         raise
-    render_s = ex["callback_time_s"]
-    if video is not None:
-        r0 = time.perf_counter()
-        video.__exit__(None, None, None)
-        render_s += time.perf_counter() - r0
+    render_s = ex["callback_time_s"] + close_video(video)
     traj = _trajectory(plan, arm, ex, scale)
     od.write_npz("trajectory.npz", **traj)
     summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import collections
 import math
-import time
 
 import mujoco
 import numpy as np
@@ -230,25 +229,21 @@ class Replanner:
         x0, y0 = past[0]
         return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
 
+    def _near(self, i: int, pl, among) -> list[int]:
+        """Robots in ``among`` (other than ``i``) whose chassis is within ``NEAR_M`` of i's."""
+        x, y, r = pl[i][0], pl[i][1], self.radii[i]
+        return [j for j in among if j != i
+                and math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M]
+
     def _gives_way_to(self, i: int, pl, waiting) -> bool:
         """Whether stalled robot ``i`` should keep waiting: a robot near it is moving (it
         is passing), or a stalled one near it goes first (of robots holding each other,
         the one that replanned fewer times, then the lower-priority one, replans; so they
         take turns)."""
-        x, y, r = pl[i][0], pl[i][1], self.radii[i]
         first = (-self.left[i], -self.rank[i])
-        for j in waiting:
-            if j == i or math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] > NEAR_M:
-                continue
-            if not self._is_stalled(j, pl) or (self.left[j] > 0
-                                               and (-self.left[j], -self.rank[j]) < first):
-                return True
-        return False
-
-    def _robot_near(self, i: int, pl) -> bool:
-        x, y, r = pl[i][0], pl[i][1], self.radii[i]
-        return any(math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M
-                   for j in range(len(pl)) if j != i)
+        return any(not self._is_stalled(j, pl)
+                   or (self.left[j] > 0 and (-self.left[j], -self.rank[j]) < first)
+                   for j in self._near(i, pl, waiting))
 
     def due(self, pl, waiting) -> list[int]:
         """Robots to plan again now (called once per control period with the poses ``pl``)."""
@@ -260,7 +255,7 @@ class Replanner:
         for i in waiting:
             if self.left[i] <= 0 or not self._is_stalled(i, pl):
                 continue
-            if self.robots_only and not self._robot_near(i, pl):
+            if self.robots_only and not self._near(i, pl, range(len(pl))):
                 continue  # the MPC predicts the circles: it goes on once they have passed
             if not self._gives_way_to(i, pl, waiting):
                 out.append(i)
@@ -576,14 +571,9 @@ def execute_mobile(scn, plans, od, opts, log, perturbation=None, batched: bool =
     try:
         res = loop.run(control.advance, control, [monitor], [frames] if frames else [])
     except BaseException as err:
-        if video is not None:
-            video.__exit__(type(err), err, err.__traceback__)
+        _video.close_video(video, err)
         raise
-    render_s = res.observer_time_s
-    if video is not None:
-        r0 = time.perf_counter()
-        video.__exit__(None, None, None)
-        render_s += time.perf_counter() - r0
+    render_s = res.observer_time_s + _video.close_video(video)
     traj = _trajectory(scn, scene, control, res)
     od.write_npz("trajectory.npz", **traj)
     result = _result(scn, plans, control, monitor, res, traj, render_s)

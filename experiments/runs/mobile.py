@@ -90,6 +90,13 @@ def circle_discs(scn: MobileScenario, robot: RobotSpec) -> ConstantVelocityDiscs
                                               inflate=robot.radius + scn.planner.margin)
 
 
+def make_planner(scn: MobileScenario, robot: RobotSpec, barrier: Barrier) -> SteeringCBFRRT:
+    """CBF-RRT for ``robot`` against ``barrier``, with its model, input bounds and options."""
+    lo, hi = input_bounds(robot)
+    qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=scn.planner.closed_form)
+    return SteeringCBFRRT(model_for(scn, robot), barrier, qp, planner_options(scn, robot))
+
+
 def priority_order(scn: MobileScenario, seed: int) -> list[int]:
     """Planning order of the robots (indices into ``scn.robots``).
 
@@ -138,11 +145,7 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
                 f"{robot.name}: start {robot.start} violates barrier {barrier.labels[j]} "
                 f"(h = {h0[j]:.3g} < 0)"
             )
-        lo, hi = input_bounds(robot)
-        qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend,
-                          closed_form=scn.planner.closed_form)
-        planner = SteeringCBFRRT(model_for(scn, robot), barrier, qp,
-                                 planner_options(scn, robot))
+        planner = make_planner(scn, robot, barrier)
         cb = (lambda it, tree, _i=i: on_edge(_i, it, tree)) if on_edge else None
         res = planner.plan(x0, np.array(robot.goal), rngs[i], on_edge=cb)
         plans[i] = RobotPlan(robot, res, barrier, circle_barrier, start_safe, x0, rank)
@@ -172,10 +175,7 @@ def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, other
                                       np.concatenate([circles.radii, r]))
     else:
         discs = circles
-    lo, hi = input_bounds(robot)
-    qp = SafetyFilter(lo, hi, backend=scn.planner.qp_backend, closed_form=scn.planner.closed_form)
-    planner = SteeringCBFRRT(model_for(scn, robot), barrier_for(scn, robot, discs), qp,
-                             planner_options(scn, robot))
+    planner = make_planner(scn, robot, barrier_for(scn, robot, discs))
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x5250, i, attempt)))
     return planner.plan(np.asarray(x0, float), np.array(robot.goal), rng, t_init=float(t0))
 
