@@ -5,7 +5,9 @@ a circle that approaches across the robot's heading leaves it no escape.  The lo
 point ``p_l = p + l e(psi)`` is fully actuated, ``p_l' = R(psi) [v, l omega]``, so a
 first-order barrier on ``p_l`` with every disc grown by ``l`` (the chassis centre lies
 within ``l`` of ``p_l``) keeps the chassis out of the original discs with both inputs
-free.  Derivation: ``docs/derivations.md``, "Look-ahead point filter".
+free.  When no admissible input keeps every row, the answer violates them least,
+weighted towards the nearest discs (:meth:`LookaheadSafetyFilter.recover`).
+Derivation: ``docs/derivations.md``, "Look-ahead point filter".
 """
 
 from __future__ import annotations
@@ -14,8 +16,19 @@ import math
 
 import numpy as np
 
-from planning.barriers import Barrier
-from planning.safety_filter import FilterResult, QPStatus, SafetyFilter
+from planning import kernels as _fk
+from planning.barriers import Barrier, DiscBarrier
+from planning.compiled_steer import KERNEL_TOLS
+from planning.obstacles import ConstantVelocityDiscs
+from planning.safety_filter import (
+    RECOVER_WEIGHT,
+    FilterResult,
+    QPStatus,
+    SafetyFilter,
+    least_violation,
+)
+
+RECOVER_GAP = 0.01  # [m] rows nearer their boundary than this get the full recovery weight
 
 
 class LookaheadSafetyFilter:
@@ -25,29 +38,121 @@ class LookaheadSafetyFilter:
     ``barrier``: a relative-degree-1 barrier over a 2-D point (e.g.
     :class:`planning.barriers.DiscBarrier` of discs ``r_obs + r_robot + margin + l``).
     Solved by :class:`~planning.safety_filter.SafetyFilter` in the variables
-    ``w = (v, l omega)``, whose rows are ``a^T R(psi) w >= b``.
+    ``w = (v, l omega)``, whose rows are ``a^T R(psi) w >= b``; a disc barrier over
+    constant-velocity discs by the compiled exact forms first
+    (:func:`planning.kernels.lookahead_filter`, :meth:`filter_discs`).
+
+    ``dt``: the period over which a command is held.  The heading turns by
+    ``theta = omega dt`` meanwhile and ``p_l`` moves along ``R(psi + phi) w``,
+    ``0 <= phi <= theta``; with ``dt`` the rows are imposed at the heading the first
+    answer turns to as well (a second pass), so that they hold over the whole period
+    and not only at its start.
     """
 
     def __init__(self, barrier: Barrier, lookahead: float, v_max: float, omega_max: float,
-                 backend: str = "proxsuite"):
+                 backend: str = "proxsuite", dt: float | None = None):
         self.barrier = barrier
         self.l = float(lookahead)
         self.v_max, self.omega_max = float(v_max), float(omega_max)
-        self.qp = SafetyFilter([-self.v_max, -self.l * self.omega_max],
-                               [self.v_max, self.l * self.omega_max],
-                               backend=backend, closed_form=True)
+        self.dt = float(dt) if dt else 0.0
+        self.lo = np.array([-self.v_max, -self.l * self.omega_max])
+        self.hi = np.array([self.v_max, self.l * self.omega_max])
+        self.qp = SafetyFilter(self.lo, self.hi, backend=backend, closed_form=True)
         self.last: FilterResult | None = None
+        self.recovered = 0  # calls without an admissible command, answered by recover()
+        self._buf_m = -1
+
+    def reference(self, v: float, omega: float) -> np.ndarray:
+        """``w_ref = (v, l omega)`` with ``v`` and ``omega`` clipped to their bounds."""
+        return np.array([min(max(float(v), -self.v_max), self.v_max),
+                         self.l * min(max(float(omega), -self.omega_max), self.omega_max)])
 
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
-        """Filtered ``(v, omega)`` and the status; no admissible command: brake."""
+        """Filtered ``(v, omega)`` and the status (INFEASIBLE: the :meth:`recover` answer)."""
+        bar = self.barrier
+        discs = getattr(bar, "discs", None)
+        if type(bar) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
+            return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
+                                     bar.squared_radii, bar.k)
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         c, s, l = math.cos(yaw), math.sin(yaw), self.l
-        A_pt, b = self.barrier.rows(np.array([x + l * c, y + l * s]), t)
+        p_l = np.array([x + l * c, y + l * s])
+        A_pt, b = bar.rows(p_l, t)
         A = np.column_stack([A_pt[:, 0] * c + A_pt[:, 1] * s, -A_pt[:, 0] * s + A_pt[:, 1] * c])
-        w_ref = np.array([min(max(float(v), -self.v_max), self.v_max),
-                          l * min(max(float(omega), -self.omega_max), self.omega_max)])
+        return self.decide(self.reference(v, omega), A, b, bar.values(p_l, t))
+
+    def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
+                     k: float) -> tuple[float, float, QPStatus]:
+        """:meth:`filter` for the :class:`~planning.barriers.DiscBarrier` of gain ``k`` over
+        constant-velocity discs given as arrays (``centers`` at ``t = 0``,
+        ``velocities``, squared radii ``r2``): rows and exact forms compiled."""
+        M = len(r2)
+        if M != self._buf_m:
+            self._A, self._b, self._h = np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M)
+            self._Aw, self._bw, self._viol = np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M)
+            self._cons, self._out = np.empty((2 * M + 4, 4)), np.empty(2)
+            self._buf_m = M
+        yaw = float(pose[2])
+        w_ref = self.reference(v, omega)
+        code1, code2 = _fk.lookahead_filter(
+            float(pose[0]), float(pose[1]), math.cos(yaw), math.sin(yaw), self.l, float(t),
+            self.dt, centers, velocities, r2, float(k), w_ref, self.lo, self.hi, KERNEL_TOLS,
+            self._A, self._b, self._h, self._Aw, self._bw, self._cons, self._viol, self._out)
+        return self.record_compiled(code1, code2, M, w_ref, self._out, self._A, self._b,
+                                    self._h)
+
+    def record_compiled(self, code1: int, code2: int, M: int, w_ref, out, A, b,
+                        h) -> tuple[float, float, QPStatus]:
+        """The command from :func:`planning.kernels.lookahead_filter`'s codes (``out`` its
+        answer; ``A``, ``b``, ``h`` its ``2M`` rows and barrier values, solved here from
+        where the exact forms did not decide)."""
+        if code1 == _fk.QP_FALLBACK:
+            return self.decide(w_ref, A[:M], b[:M], h[:M])
+        res = self.qp.exact_result(code1, w_ref if code1 == _fk.QP_SKIP else out)
+        if code2 == _fk.QP_FALLBACK:
+            res, u = self._once(w_ref, A[: 2 * M], b[: 2 * M], h[: 2 * M])
+            return self._command(res, u)
+        if code2 != -1:
+            res = self.qp.exact_result(code2, w_ref if code2 == _fk.QP_SKIP else out)
+        return self._command(res, res.u)
+
+    def decide(self, w_ref, A, b, h) -> tuple[float, float, QPStatus]:
+        """Filter ``w_ref`` through the rows ``A w >= b`` (barrier values ``h``), then, with
+        ``dt``, through them at the heading the answer turns to as well."""
+        res, u = self._once(w_ref, A, b, h)
+        theta = 0.0 if u is None else float(u[1]) / self.l * self.dt
+        if theta != 0.0:
+            M = len(b)
+            A2, b2, h2 = np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M)
+            A2[:M], b2[:M], h2[:M] = A, b, h
+            _fk.turned_rows(A2, b2, h2, M, theta)
+            res, u = self._once(w_ref, A2, b2, h2)
+        return self._command(res, u)
+
+    def _once(self, w_ref, A, b, h):
+        """One QP: its result and the answer (:meth:`recover`'s when infeasible; ``None``:
+        nothing recovered)."""
         res = self.qp.solve(w_ref, A, b)
+        if res.status.ok:
+            return res, res.u
+        return res, self.recover(w_ref, A, b, h)
+
+    def _command(self, res: FilterResult, u) -> tuple[float, float, QPStatus]:
         self.last = res
+        if u is None:
+            return 0.0, 0.0, res.status  # brake
         if not res.status.ok:
-            return 0.0, 0.0, res.status
-        return float(res.u[0]), float(res.u[1]) / l, res.status
+            self.recovered += 1
+        return float(u[0]), float(u[1]) / self.l, res.status
+
+    def recover(self, w_ref, A, b, h) -> np.ndarray | None:
+        """No admissible input keeps every row: :func:`~planning.safety_filter.least_violation`
+        with row ``j`` weighted ``RECOVER_WEIGHT min(1, RECOVER_GAP / g_j)^2``, ``g_j =
+        h_j / |a_j|`` the first-order distance to its boundary.  The nearest discs decide;
+        a far disc whose conservative rate limit conflicts with them gives way (its
+        barrier has room to lose over a control period).  ``None``: brake."""
+        A = np.asarray(A, float)
+        norm = np.sqrt(np.einsum("mi,mi->m", A, A))
+        gap = np.divide(np.asarray(h, float), norm, out=np.zeros(len(norm)), where=norm > 0)
+        w = RECOVER_WEIGHT * (RECOVER_GAP / np.maximum(gap, RECOVER_GAP)) ** 2
+        return least_violation(w_ref, A, b, self.lo, self.hi, w)

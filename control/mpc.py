@@ -29,7 +29,12 @@ import numpy as np
 from control import mpc_kernel as _k
 from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
 from planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
-from planning.safety_filter import SafetyFilter, polish  # noqa: F401  (polish: the reference)
+from planning.safety_filter import (  # noqa: F401  (polish: the reference)
+    RECOVER_WEIGHT,
+    SafetyFilter,
+    least_violation,
+    polish,
+)
 
 _INF_PROX = 1e20
 _INF_DAQP = 1e30
@@ -43,7 +48,6 @@ class MPCStatus(enum.StrEnum):
 
 
 FALLBACKS = ("none", "safety_filter", "recover", "brake")
-RECOVER_WEIGHT = 1e6  # slack weight of the least-violation fallback (CBFMPC._least_violation)
 
 
 @dataclass
@@ -610,31 +614,14 @@ class CBFMPC:
         return np.zeros(2), "brake"
 
     def _least_violation(self, uref0, A, b):
-        """The admissible input that violates the filter's (unit-normal) rows least, in
-        the least-squares sense, nearest ``uref0`` among those: ``min |u - uref0|^2 +
-        RECOVER_WEIGHT |s|^2`` s.t. ``a_j u + s_j >= b_j``, ``s >= 0``, ``|u_i| <= u_max``.
+        """:func:`planning.safety_filter.least_violation` of the filter's rows, every row
+        of weight ``RECOVER_WEIGHT``, in the input box.
 
         When no input keeps every row (a robot already inside another's disc, whose
         barrier cannot recover within one step at bounded speed) braking would hold it
-        there for ever; this moves it out as fast as the bounds allow.  ``None`` when
-        DAQP does not solve it."""
-        import daqp
-
-        norm = np.sqrt(np.einsum("mi,mi->m", A, A))
-        keep = norm > 0.0
-        An, bn = A[keep] / norm[keep, None], b[keep] / norm[keep]
-        m = len(bn)
-        H = np.diag(np.concatenate([np.full(2, 2.0), np.full(m, 2.0 * RECOVER_WEIGHT)]))
-        f = np.concatenate([-2.0 * np.asarray(uref0, float), np.zeros(m)])
-        C = np.hstack([An, np.eye(m)])
-        upper = np.concatenate([self.u_max, np.full(m, 1e30), np.full(m, 1e30)])
-        lower = np.concatenate([-self.u_max, np.zeros(m), bn])
-        x, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(C), upper, lower,
-                                   np.zeros(2 + 2 * m, dtype=np.int32),
-                                   primal_tol=self._eps, dual_tol=self._eps)
-        if flag < 1:
-            return None
-        return np.asarray(x[:2], float).copy()
+        there for ever; this moves it out as fast as the bounds allow."""
+        return least_violation(uref0, A, b, -self.u_max, self.u_max,
+                               np.full(len(b), RECOVER_WEIGHT), self._eps)
 
 
 # ---------------------------------------------------------------------- other robots

@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planning.kernels import disc_interval_1d, polish_active_set
+from planning.kernels import disc_interval_1d, lookahead_filter, polish_active_set
 
 INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
 
@@ -300,6 +300,13 @@ def warm_up() -> None:
     command_batch(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, 0.0, np.zeros((1, 1, 2)),
                   np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1), np.ones(1), np.ones(1),
                   1e-10, 1e-12, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+    lookahead_command_batch(a1, np.zeros((1, 3)), np.ones((1, 2)), 0.05, 0.0, 0.02,
+                            np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)),
+                            np.ones(1), np.ones(1), np.ones(1),
+                            np.array([1e-10, 1e-12, 1e-12, 48.0, 1e-12]),
+                            np.zeros((1, 2), np.int64), np.zeros((1, 2)), np.zeros((1, 2)),
+                            np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros((1, 2)),
+                            np.zeros((2, 2)), np.zeros(2), np.zeros((6, 4)), np.zeros(2))
     polish_active_set(e, np.zeros(n), np.ones((1, n)), np.zeros(1), np.full(1, INF_ROW),
                       -np.ones(n), np.ones(n), np.zeros(n), 1e-6, np.empty(n))
     R, K = 2, N + 1
@@ -407,3 +414,29 @@ def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_to
         code, u = disc_interval_1d(x, y, c, sn, t, fc0[i], fv[i], r2[i], k[i], v_ref, -vm,
                                    vm, feas_tol, point_tol)
         codes[i], v_out[i] = code, u
+
+
+@njit(cache=True)
+def lookahead_command_batch(active, poses, U0, l, t, dt, fc0, fv, r2, k, v_max, w_max, tols,
+                            codes, W_ref, W_out, A, b, h, Aw, bw, cons, viol):
+    """:func:`command_batch` with the look-ahead point filter
+    (:func:`planning.kernels.lookahead_filter`, period ``dt``) instead of the chassis
+    filter: per active robot the command ``(v, omega)`` of ``U0[i]``, clipped, as
+    ``W_ref[i] = (v, l omega)``; ``codes[i]`` (both passes), the answer ``W_out[i]`` and
+    the rows ``A[i]``, ``b[i]``, ``h[i]``
+    (:meth:`control.lookahead_filter.LookaheadSafetyFilter.record_compiled` goes on)."""
+    lo, hi = np.empty(2), np.empty(2)
+    for i in range(poses.shape[0]):
+        if not active[i]:
+            continue
+        x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
+        c, sn = math.cos(yaw), math.sin(yaw)
+        u1, u2 = U0[i, 0], U0[i, 1]
+        v, w = c * u1 + sn * u2, (-sn * u1 + c * u2) / l
+        vm, wm = v_max[i], w_max[i]
+        W_ref[i, 0] = min(max(v, -vm), vm)
+        W_ref[i, 1] = l * min(max(w, -wm), wm)
+        lo[0], lo[1], hi[0], hi[1] = -vm, -l * wm, vm, l * wm
+        c1, c2 = lookahead_filter(x, y, c, sn, l, t, dt, fc0[i], fv[i], r2[i], k[i], W_ref[i],
+                                  lo, hi, tols, A[i], b[i], h[i], Aw, bw, cons, viol, W_out[i])
+        codes[i, 0], codes[i, 1] = c1, c2

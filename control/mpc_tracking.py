@@ -16,8 +16,10 @@ import numpy as np
 
 from control import mpc_kernel as _mk
 from control.mpc import CBFMPC, SHORTCUT_TOL
+from control.lookahead_filter import LookaheadSafetyFilter
 from control.mpc_kernel import sample_reference
 from control.tracking import PathReference, TimeGovernor
+from planning.compiled_steer import KERNEL_TOLS
 from planning.safety_filter import FEAS_TOL, POINT_TOL
 
 
@@ -59,10 +61,12 @@ class MPCTracker:
 
 
 class BatchedMPCStep:
-    """Every robot's :meth:`MPCTracker.command` and chassis filter
-    (:meth:`~control.tracking.UnicycleSafetyFilter.filter_discs`) of one control step, in
-    two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`, then
-    :func:`~control.mpc_kernel.command_batch`) around each robot's
+    """Every robot's :meth:`MPCTracker.command` and safety filter (``filter_discs`` of
+    :class:`~control.tracking.UnicycleSafetyFilter` or
+    :class:`~control.lookahead_filter.LookaheadSafetyFilter`, the same for every robot) of
+    one control step, in two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`,
+    then :func:`~control.mpc_kernel.command_batch` or
+    :func:`~control.mpc_kernel.lookahead_command_batch`) around each robot's
     :meth:`~control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
     the per-robot calls, bit for bit (the closed loop's ``batched=False`` runs those), with
     one Python call per step instead of a dozen per robot.  Only for constant-velocity robot prediction
@@ -120,6 +124,22 @@ class BatchedMPCStep:
         self.taus = np.zeros(R)
         self.U0 = np.zeros((R, 2))
         self.fcodes, self.v_out, self.w_out = np.zeros(R, np.int64), np.zeros(R), np.zeros(R)
+        kinds = {type(ctrls[i][1]) for i in self.idx}
+        if len(kinds) != 1:
+            raise ValueError("batched MPC needs the same kind of safety filter for every robot")
+        self.lookahead_filter = kinds == {LookaheadSafetyFilter}
+        if self.lookahead_filter:
+            self.W_ref, self.W_out = np.zeros((R, 2)), np.zeros((R, 2))
+            self.M = M
+            self.fA, self.fb = np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M))
+            self.fh, self.Aw = np.zeros((R, 2 * M)), np.zeros((2 * M, 2))
+            self.bw, self.viol = np.zeros(2 * M), np.zeros(2 * M)
+            self.cons = np.zeros((2 * M + 4, 4))
+            self.lcodes = np.zeros((R, 2), np.int64)
+            dts = {ctrls[i][1].dt for i in self.idx}
+            if len(dts) != 1:
+                raise ValueError("batched MPC needs the same filter period for every robot")
+            self.filter_dt = dts.pop()
 
     def set_reference(self, i: int, tracker: MPCTracker) -> None:
         """Robot ``i`` follows ``tracker`` (same controller, a new reference: a replan)."""
@@ -171,6 +191,8 @@ class BatchedMPCStep:
                                 time.perf_counter() - share)
             self.U0[i] = res.u0
             results[i] = res
+        if self.lookahead_filter:
+            return self._lookahead_commands(t, poses, fc0, fv, r2, k, results)
         _mk.command_batch(self.active, poses, self.U0, self.lookahead, t,
                           fc0, fv, r2, k, self.v_max, self.w_max, FEAS_TOL, POINT_TOL,
                           self.fcodes, self.v_out, self.w_out)
@@ -180,5 +202,20 @@ class BatchedMPCStep:
         for i in self.idx:
             filt = ctrls[i][1]
             v, w, status = filt.record_compiled(fcodes[i], v_out[i], n_rows, w_out[i])
+            out[i] = (v, w, status, results[i])
+        return out
+
+    def _lookahead_commands(self, t, poses, fc0, fv, r2, k, results):
+        _mk.lookahead_command_batch(self.active, poses, self.U0, self.lookahead, t,
+                                    self.filter_dt, fc0, fv, r2, k, self.v_max, self.w_max,
+                                    KERNEL_TOLS, self.lcodes, self.W_ref, self.W_out, self.fA,
+                                    self.fb, self.fh, self.Aw, self.bw, self.cons, self.viol)
+        codes = self.lcodes.tolist()
+        out = [None] * self.R
+        for i in self.idx:
+            filt = self.ctrls[i][1]
+            v, w, status = filt.record_compiled(codes[i][0], codes[i][1], self.M,
+                                                self.W_ref[i].copy(), self.W_out[i].copy(),
+                                                self.fA[i], self.fb[i], self.fh[i])
             out[i] = (v, w, status, results[i])
         return out

@@ -159,7 +159,7 @@ class SimSpec(PhysicsSpec):
     # The point that filter keeps clear: "chassis" (the centre; constrains v only, exact
     # among static circles) or "lookahead" (the look-ahead point, discs grown by
     # `lookahead`; constrains v and omega, so a robot can turn away from a circle that
-    # approaches across its heading). Plain tracking only.
+    # approaches across its heading). With CBF-MPC tracking it is the MPC's last line.
     filter_point: Literal["chassis", "lookahead"] = "chassis"
     # time allowed after the plan's end to reach the goal [s]
     extra_time_s: Annotated[float, Field(ge=0, le=3600.0)] = 5.0
@@ -209,9 +209,6 @@ class MobileScenario(StrictModel):
         if isinstance(order, list) and sorted(order) != list(range(len(self.robots))):
             raise ValueError(f"planner.priority_order {order} is not a permutation of the "
                              f"robot indices 0..{len(self.robots) - 1}")
-        if self.sim.tracker == "mpc" and self.sim.filter_point != "chassis":
-            raise ValueError('sim.filter_point = "lookahead" is for plain tracking (the CBF-MPC '
-                             'already works on the look-ahead point)')
         if self.sim.tracker == "mpc" and any(r.kind != "single-integrator" for r in self.robots):
             raise ValueError('sim.tracker = "mpc" needs single-integrator robots')
         for i, r in enumerate(self.robots):

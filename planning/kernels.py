@@ -83,6 +83,11 @@ def warm_up() -> None:
     z = np.zeros((1, 2))
     disc_interval_1d(1.0, 1.0, 1.0, 0.0, 0.0, z, z, np.array([0.25]), 1.0, 0.1, -1.0, 1.0,
                      1e-10, 1e-12)
+    lookahead_filter(1.0, 1.0, 1.0, 0.0, 0.1, 0.0, 0.02, z, z, np.array([0.25]), 1.0,
+                     np.array([0.5, 0.1]), -np.ones(2), np.ones(2),
+                     np.array([1e-10, 1e-12, 1e-12, 48.0, 1e-12]), np.empty((2, 2)),
+                     np.empty(2), np.empty(2), np.empty((2, 2)), np.empty(2), np.empty((6, 4)),
+                     np.empty(2), np.empty(2))
 
 
 # =========================================================================== SafeSteer edges
@@ -388,6 +393,70 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
         if found:
             return QP_CLOSED, m
     return QP_FALLBACK, m
+
+
+@njit(cache=True)
+def lookahead_rows(x, y, c, s, l, t, centers, velocities, r2, k, A, b, h):
+    """Rows of the disc barrier at the look-ahead point ``p_l = p + l e(psi)`` in the
+    inputs ``w = (v, l omega)``: ``p_l' = R(psi) w``, so row ``j`` is
+    ``(R(psi)^T a_j) w >= b_j`` with ``d = p_l - c_j(t)``, ``a_j = 2 d``,
+    ``b_j = 2 d . c_j' - k h_j``, ``h_j = |d|^2 - R_j^2`` (into ``A (M, 2)``, ``b``, ``h``).
+    The arithmetic of :class:`control.lookahead_filter.LookaheadSafetyFilter`'s reference."""
+    px, py = x + l * c, y + l * s
+    for j in range(centers.shape[0]):
+        vx, vy = velocities[j, 0], velocities[j, 1]
+        dx, dy = px - (centers[j, 0] + vx * t), py - (centers[j, 1] + vy * t)
+        hj = (dx * dx + dy * dy) - r2[j]
+        a0, a1 = 2.0 * dx, 2.0 * dy
+        A[j, 0] = a0 * c + a1 * s
+        A[j, 1] = -a0 * s + a1 * c
+        b[j] = 2.0 * (dx * vx + dy * vy) - k * hj
+        h[j] = hj
+
+
+@njit(cache=True)
+def turned_rows(A, b, h, M, theta):
+    """Rows ``M..2M-1``: rows ``0..M-1`` at the heading turned by ``theta``
+    (``a^T R(psi + theta) = (a^T R(psi)) R(theta)``), same ``b`` and ``h``."""
+    ct, st = math.cos(theta), math.sin(theta)
+    for j in range(M):
+        a0, a1 = A[j, 0], A[j, 1]
+        A[M + j, 0] = a0 * ct + a1 * st
+        A[M + j, 1] = -a0 * st + a1 * ct
+        b[M + j], h[M + j] = b[j], h[j]
+
+
+@njit(cache=True)
+def _exact_on_copy(w_ref, A, b, m, lo, hi, tols, Aw, bw, cons, viol, out):
+    for j in range(m):
+        Aw[j, 0], Aw[j, 1], bw[j] = A[j, 0], A[j, 1], b[j]
+    code, _ = qp_exact(w_ref, Aw, bw, m, lo, hi, True, tols, cons, viol, out)
+    return code
+
+
+@njit(cache=True)
+def lookahead_filter(x, y, c, s, l, t, dt, centers, velocities, r2, k, w_ref, lo, hi, tols,
+                     A, b, h, Aw, bw, cons, viol, out):
+    """The look-ahead point filter's exact forms, in two passes
+    (:class:`control.lookahead_filter.LookaheadSafetyFilter`): :func:`lookahead_rows` into
+    ``A[:M]``, ``b[:M]``, ``h[:M]`` and :func:`qp_exact` on a copy; then, when ``dt > 0``
+    and the answer turns (``theta = omega dt != 0``), the same rows at the heading
+    turned by ``theta`` as well (:func:`turned_rows`, ``A[M:2M]``) and :func:`qp_exact`
+    on all ``2M``.  Returns ``(code1, code2)``: ``QP_SKIP`` (``w_ref`` feasible),
+    ``QP_CLOSED`` (the minimiser in ``out``) or ``QP_FALLBACK`` (undecided: the caller
+    solves from there); ``code2 = -1``: no second pass (``code1`` undecided, or no turn).
+    ``A``, ``b``, ``h``, ``Aw``, ``bw``, ``viol``: ``2M`` rows; ``cons``: ``2M + 4``."""
+    M = centers.shape[0]
+    lookahead_rows(x, y, c, s, l, t, centers, velocities, r2, k, A, b, h)
+    code1 = _exact_on_copy(w_ref, A, b, M, lo, hi, tols, Aw, bw, cons, viol, out)
+    if code1 == QP_FALLBACK or not dt > 0.0:
+        return code1, -1
+    w1 = w_ref[1] if code1 == QP_SKIP else out[1]
+    theta = w1 / l * dt
+    if theta == 0.0:
+        return code1, -1
+    turned_rows(A, b, h, M, theta)
+    return code1, _exact_on_copy(w_ref, A, b, 2 * M, lo, hi, tols, Aw, bw, cons, viol, out)
 
 
 @njit(cache=True)

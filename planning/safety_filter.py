@@ -49,6 +49,7 @@ PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its ro
 KKT_TOL = 1e-12  # relative round-off allowed in the two-input active-set closed form
 KKT_2D_MAX_ROWS = 48  # more rows than this: the reduction and the solver instead
 POINT_TOL = 1e-12  # a 1-D feasible interval [lo, hi] with lo > hi by rounding only is a point
+RECOVER_WEIGHT = 1e6  # slack weight of the least-violation answer (least_violation)
 
 
 def _unit_row(a: list, bj: float) -> tuple[list, float]:
@@ -69,6 +70,41 @@ def _unit_row(a: list, bj: float) -> tuple[list, float]:
         sq += q * q
     norm = amax * math.sqrt(sq)
     return [ai / norm for ai in a], bj / norm
+
+
+def least_violation(u_ref, A, b, u_min, u_max, weights, eps: float = 1e-9):
+    r"""The input in the box that violates the rows ``A u >= b`` least, nearest ``u_ref``
+    among those: the answer when no admissible input keeps every row.
+
+    .. math:: \min_{u, s}\; \|u - u_{ref}\|^2 + \sum_j w_j s_j^2 \quad\text{s.t.}\quad
+              \hat a_j^\top u + s_j \ge \hat b_j,\; s \ge 0,\; u_{min} \le u \le u_{max}
+
+    on the rows scaled to unit normals (``s_j`` is then a velocity along the row's normal;
+    rows with ``a_j = 0`` are left out with their weights).  Braking instead would hold a
+    robot that no input can keep out of every disc (e.g. one already inside another's)
+    where it is.  Solved by DAQP at tolerance ``eps``; ``None`` when DAQP does not solve it.
+    """
+    import daqp
+
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    n = A.shape[1]
+    norm = np.sqrt(np.einsum("mi,mi->m", A, A))
+    keep = norm > 0.0
+    An, bn = A[keep] / norm[keep, None], b[keep] / norm[keep]
+    w = np.asarray(weights, float)[keep]
+    m = len(bn)
+    H = np.diag(np.concatenate([np.full(n, 2.0), 2.0 * w]))
+    f = np.concatenate([-2.0 * np.asarray(u_ref, float), np.zeros(m)])
+    C = np.hstack([An, np.eye(m)])
+    upper = np.concatenate([np.asarray(u_max, float), np.full(m, 1e30), np.full(m, 1e30)])
+    lower = np.concatenate([np.asarray(u_min, float), np.zeros(m), bn])
+    x, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(C), upper, lower,
+                               np.zeros(n + 2 * m, dtype=np.int32),
+                               primal_tol=eps, dual_tol=eps)
+    if flag < 1:
+        return None
+    return np.asarray(x[:n], float).copy()
 
 
 class QPStatus(enum.Enum):
@@ -392,6 +428,20 @@ class SafetyFilter:
             raise ValueError("interval_result needs one input and closed_form=True")
         self.stats.calls += 1
         return self._interval_outcome(code, w, n_rows)
+
+    def exact_result(self, code: int, u) -> FilterResult:
+        """The result (and statistics) of a compiled :meth:`solve` that its exact forms
+        decided (:func:`planning.kernels.qp_exact`'s ``QP_SKIP`` with ``u = u_ref``, or
+        ``QP_CLOSED`` with its answer)."""
+        self.stats.calls += 1
+        if code == _kernels.QP_SKIP:
+            self.stats.skipped += 1
+            return FilterResult(np.array(u, float), QPStatus.SKIPPED, 0)
+        if code != _kernels.QP_CLOSED:
+            raise ValueError(f"exact_result: code {code} is not an exact answer")
+        self.stats.closed_form += 1
+        self._last_u = np.array(u, float)
+        return FilterResult(self._last_u, QPStatus.SOLVED, 1)
 
     def _solve(self, u, A, b, u_arr, A_arr, b_arr, unit: bool = False) -> FilterResult:
         """The skip test and the one-row projection with Python floats, then the solver.

@@ -96,12 +96,3 @@ def test_unicycle_moving_seed_690_has_no_contact_with_the_lookahead_filter(tmp_p
     assert out["lookahead"]["collisions"] == 0 and out["lookahead"]["reached_goal"]
     assert out["lookahead"]["min_clearance_m"] > 0.05
 
-
-def test_lookahead_filter_is_refused_with_the_mpc_tracker():
-    import pytest
-
-    from experiments import scenario
-    from experiments.errors import InputError
-
-    with pytest.raises(InputError, match="filter_point"):
-        scenario.load("four-robots-mpc", {"sim.filter_point": "lookahead"})

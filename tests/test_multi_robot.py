@@ -139,6 +139,7 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
 @pytest.mark.parametrize(("name", "seed", "overrides"), [
     ("four-robots-moving", 1, {"sim.mpc.backend": "daqp"}),
     ("four-robots-mpc", 4, {"sim.mpc.backend": "daqp", "sim.mpc.reference_time": "governed"}),
+    ("four-robots-moving", 1, {"sim.mpc.backend": "daqp", "sim.filter_point": "chassis"}),
 ])
 def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, overrides, tmp_path):
     """BatchedMPCStep (two compiled calls per step for all robots) gives the per-robot path's
@@ -157,7 +158,8 @@ def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, override
         np.testing.assert_array_equal(a["trajectory"][key], b["trajectory"][key], err_msg=key)
     for ra, rb in zip(a["summary"]["robots_exec"], b["summary"]["robots_exec"], strict=True):
         assert ra["mpc"]["stats"] == rb["mpc"]["stats"]
-        for k in ("filter_active_steps", "filter_brake_steps", "reached_goal"):
+        for k in ("filter_active_steps", "filter_infeasible_steps", "filter_recovered_steps",
+                  "reached_goal"):
             assert ra[k] == rb[k]
     assert a["summary"]["mpc"]["fallbacks"] == b["summary"]["mpc"]["fallbacks"]
 

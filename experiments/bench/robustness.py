@@ -152,9 +152,10 @@ class NoisyFilter:
     def barrier(self, b):  # the MPC path swaps in circles + other robots each step
         self.inner.barrier = b
 
-    @property
-    def last(self):
-        return self.inner.last
+    def __getattr__(self, name):  # the rest (last, recovered, l, ...) is the inner filter's
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
 
     def _noisy(self, b):
         nom = self.nominal

@@ -2,9 +2,10 @@
 clearances and contacts measured by MuJoCo (:class:`sim.monitors.MobileMonitor`).
 
 Every control period each robot's tracker (``sim.tracker``: ``"plain"``, or ``"mpc"``,
-CBF-MPC on the look-ahead point, :class:`MPCSteps`) computes ``(v, omega)`` and the
-chassis-centre CBF safety filter (gain ``sim.filter_k``, radii ``+ sim.safety_margin``;
-the circles, and with CBF-MPC the other robots) filters it. A robot without a plan
+CBF-MPC on the look-ahead point, :class:`MPCSteps`) computes ``(v, omega)`` and a CBF
+safety filter (``sim.filter_point``: on the chassis centre or the look-ahead point; gain
+``sim.filter_k``, radii ``+ sim.safety_margin``; the circles, and with CBF-MPC the other
+robots) filters it. A robot without a plan
 stays at its start; the others run and see it.
 """
 
@@ -104,7 +105,8 @@ def make_controllers(scn, plans, scene, dt_ctrl):
         if scn.sim.filter_point == "lookahead":
             discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r + l)
             filt = LookaheadSafetyFilter(DiscBarrier(discs, scn.sim.filter_k), l,
-                                         v_max=spec.max_speed, omega_max=spec.max_omega)
+                                         v_max=spec.max_speed, omega_max=spec.max_omega,
+                                         dt=dt_ctrl)
         else:
             discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r)
             filt = UnicycleSafetyFilter(DiscBarrier(discs, scn.sim.filter_k),
@@ -283,7 +285,7 @@ class Replanner:
 class MPCSteps:
     """The CBF-MPC side of a control period for every robot: predicted discs as arrays
     (one compiled call per step: the circles, then the other robots), the MPC solves
-    (batched, or one ``MPCTracker.command`` per robot), the chassis filter, and the
+    (batched, or one ``MPCTracker.command`` per robot), the safety filter, and the
     counters and logs of the summary.
 
     Each MPC moves its robot's look-ahead point ``p_l = p + l e(yaw)`` along the plan
@@ -295,7 +297,8 @@ class MPCSteps:
     velocity (robots decide simultaneously) or along its latest MPC prediction
     (``"horizon"``: robots decide in priority order, seeing this step's prediction of the
     robots before them and last step's, extended by one sample, of the others). The MPC
-    output becomes ``(v, omega)`` by the near-identity map, then the chassis filter.
+    output becomes ``(v, omega)`` by the near-identity map, then the safety filter
+    (``sim.filter_point``: the chassis or the look-ahead point).
     """
 
     FALLBACKS = ("safety_filter", "recover", "brake")
@@ -321,28 +324,32 @@ class MPCSteps:
         if not self.cv_pred:  # "horizon" prediction: disc sets per step (RobotDiscs.mpc)
             self.mpc_circles = [ConstantVelocityDiscs(circ.centers, circ.velocities, r[:Mc])
                                 for r in self.mpc_radii]
-        self._filters(ctrls)
+        self._filters(ctrls, scn.sim.filter_point)
         self.batch = (BatchedMPCStep(ctrls, Mc + R - 1)
                       if self.cv_pred and batched and all(self.plain_filter) else None)
         self.radii_arr = np.array(self.mpc_radii)
         self.stale: dict[int, np.ndarray | None] = {}
         self.fresh: dict[int, np.ndarray | None] = {}
 
-    def _filters(self, ctrls) -> None:
-        """The chassis filters see their circles (make_controllers) and the other robots'
-        chassis (radii r_i + r_j + sim.safety_margin) at constant measured velocity."""
+    def _filters(self, ctrls, filter_point: str) -> None:
+        """The safety filters see their circles (make_controllers) and the other robots'
+        chassis (radii r_i + r_j + sim.safety_margin, plus l for a look-ahead point
+        filter) at constant measured velocity."""
         circ, rd = self.circ, self.rdiscs
         self.filt_circles = [filt.barrier.discs for _, filt in ctrls]
         for c in self.filt_circles:  # the same circles as the predictions'
             if not (np.array_equal(c.centers, circ.centers)
                     and np.array_equal(c.velocities, circ.velocities)):
-                raise RuntimeError("chassis filter circles differ from the scenario's")
-        self.filt_r2 = [np.concatenate([filt.barrier.squared_radii, rd.filt_r[i, rd.others[i]] ** 2])
+                raise RuntimeError("safety filter circles differ from the scenario's")
+        self.filt_rr = rd.filt_r + (self.l if filter_point == "lookahead" else 0.0)
+        self.filt_r2 = [np.concatenate([filt.barrier.squared_radii,
+                                        self.filt_rr[i, rd.others[i]] ** 2])
                         for i, (_, filt) in enumerate(ctrls)]
         self.k_filt = [filt.barrier.k for _, filt in ctrls]
         # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
         # its `filter` with the barrier swapped in, per robot.
-        self.plain_filter = [type(filt) is UnicycleSafetyFilter for _, filt in ctrls]
+        self.plain_filter = [type(filt) in (UnicycleSafetyFilter, LookaheadSafetyFilter)
+                             for _, filt in ctrls]
         self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
 
     def predict(self, scene, t: float, pl) -> None:
@@ -392,7 +399,7 @@ class MPCSteps:
                                      self.filt_r2[i], self.k_filt[i])
         o, Mc = self.rdiscs.others[i], self.Mc
         filt.barrier = DiscBarrier(DiscUnion([self.filt_circles[i], ConstantVelocityDiscs(
-            self.pred_fc0[i, Mc:], self.pred_fv[i, Mc:], self.rdiscs.filt_r[i, o])]),
+            self.pred_fc0[i, Mc:], self.pred_fv[i, Mc:], self.filt_rr[i, o])]),
             self.k_filt[i])
         return filt.filter(t, pose, v, w)
 
@@ -442,7 +449,7 @@ class MobileControl:
         self.n_steps = int(np.ceil(t_max / self.dt))
         R = self.R = scene.n_robots
         self.cmd: list = []
-        self.filter_active, self.filter_braked = [0] * R, [0] * R
+        self.filter_active, self.filter_infeasible = [0] * R, [0] * R
         self.reached, self.t_reached = [False] * R, [math.nan] * R
         self.waiting = [i for i in range(R) if self.planned[i]]  # planned, not at the goal
         self.goals = [(float(r.goal[0]), float(r.goal[1]), float(r.goal_radius))
@@ -476,7 +483,7 @@ class MobileControl:
             if status is QPStatus.SOLVED:
                 self.filter_active[i] += 1
             elif not status.ok:
-                self.filter_braked[i] += 1
+                self.filter_infeasible[i] += 1
             row[i] = scene.set_unicycle_command(i, v, w)
         if mpc is not None:
             mpc.end_step()
@@ -666,7 +673,10 @@ def _robot_result(i: int, p, control: MobileControl, traj, n: int, M: int) -> di
          # steps with mj_geomDistance <= 0 (touching or penetrating), this robot
          "collision_steps": int((clr_o <= 0).sum()), "robot_collision_steps": int((clr_r <= 0).sum()),
          "filter_active_steps": int(control.filter_active[i]),
-         "filter_brake_steps": int(control.filter_braked[i]),
+         # steps without an admissible command: braked, or the look-ahead point filter's
+         # least violation (filter_recovered_steps)
+         "filter_infeasible_steps": int(control.filter_infeasible[i]),
+         "filter_recovered_steps": int(getattr(control.ctrls[i][1], "recovered", 0)),
          "replans": sum(ev["robot"] == p.spec.name for ev in control.replanner.events)}
     if control.mpc is not None:
         e["mpc"] = control.mpc.robot_summary(i, n, control.ctrls[i][0])
