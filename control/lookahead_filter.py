@@ -44,9 +44,10 @@ class LookaheadSafetyFilter:
 
     ``dt``: the period over which a command is held.  The heading turns by
     ``theta = omega dt`` meanwhile and ``p_l`` moves along ``R(psi + phi) w``,
-    ``0 <= phi <= theta``; with ``dt`` the rows are imposed at the heading the first
-    answer turns to as well (a second pass), so that they hold over the whole period
-    and not only at its start.
+    ``0 <= phi <= theta``.  With ``dt`` a second pass imposes the rows at the heading
+    ``psi + theta_1`` the first pass's answer turns to as well, so that they hold at the
+    end of the period too, not only at its start (at the final answer's own end heading
+    within ``|a| |w| |theta - theta_1|``).
     """
 
     def __init__(self, barrier: Barrier, lookahead: float, v_max: float, omega_max: float,

@@ -161,6 +161,9 @@ class SimSpec(PhysicsSpec):
     # `lookahead`; constrains v and omega, so a robot can turn away from a circle that
     # approaches across its heading). With CBF-MPC tracking it is the MPC's last line.
     filter_point: Literal["chassis", "lookahead"] = "chassis"
+    # Cap on the commanded turn rate [rad/s] (the safety filter's omega bound); default
+    # the wheels' limit, 2 max_speed / track.
+    omega_max: Annotated[float, Field(gt=0, le=1000.0)] | None = None
     # time allowed after the plan's end to reach the goal [s]
     extra_time_s: Annotated[float, Field(ge=0, le=3600.0)] = 5.0
     # Plain tracking of single-integrator plans: the look-ahead error [m] at which the

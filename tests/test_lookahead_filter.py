@@ -1,5 +1,7 @@
 """The look-ahead point filter: rows checked by finite differences, authority where the
-chassis filter has none, and the campaign's unicycle-moving contact (seed 690)."""
+chassis filter has none, the compiled filter against its numpy reference, the rows at the
+heading a command turns to, recovery when no command is admissible, and the campaign's
+contacts it removed (unicycle-moving seed 690, four-robots-moving robustness levels)."""
 
 from __future__ import annotations
 
@@ -7,13 +9,14 @@ import math
 import os
 
 import numpy as np
+import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from control.lookahead_filter import LookaheadSafetyFilter  # noqa: E402
 from control.tracking import UnicycleSafetyFilter  # noqa: E402
 from planning.barriers import DiscBarrier  # noqa: E402
-from planning.obstacles import ConstantVelocityDiscs  # noqa: E402
+from planning.obstacles import ConstantVelocityDiscs, DiscUnion  # noqa: E402
 from planning.safety_filter import QPStatus  # noqa: E402
 
 L, K = 0.1, 1.0
@@ -96,3 +99,148 @@ def test_unicycle_moving_seed_690_has_no_contact_with_the_lookahead_filter(tmp_p
     assert out["lookahead"]["collisions"] == 0 and out["lookahead"]["reached_goal"]
     assert out["lookahead"]["min_clearance_m"] > 0.05
 
+
+
+def _random_case(rng, fast: bool):
+    M = int(rng.integers(1, 6))
+    speed = 1.5 if fast else 0.3
+    discs = ConstantVelocityDiscs(rng.uniform(-1, 1, (M, 2)), rng.uniform(-speed, speed, (M, 2)),
+                                  rng.uniform(0.2, 0.5, M))
+    pose = np.array([*rng.uniform(-1.5, 1.5, 2), rng.uniform(-math.pi, math.pi)])
+    return discs, pose, float(rng.uniform(0, 1)), rng.uniform(-1.5, 1.5), rng.uniform(-20, 20)
+
+
+@pytest.mark.parametrize("dt", [None, 0.02])
+def test_compiled_filter_equals_the_numpy_reference(dt):
+    """filter_discs (compiled rows and exact forms, both passes) gives the numpy reference's
+    status and command (the same barrier as a DiscUnion takes the reference path), on
+    random instances, infeasible ones (answered by recover) included."""
+    rng = np.random.default_rng(1)
+    seen = set()
+    for n in range(400):
+        discs, pose, t, v, w = _random_case(rng, fast=n % 2 == 1)
+        a = LookaheadSafetyFilter(DiscBarrier(discs, K), L, v_max=1.5, omega_max=20.0, dt=dt)
+        b = LookaheadSafetyFilter(DiscBarrier(DiscUnion([discs]), K), L, v_max=1.5,
+                                  omega_max=20.0, dt=dt)
+        va, wa, sa = a.filter(t, pose, v, w)
+        vb, wb, sb = b.filter(t, pose, v, w)
+        assert sa is sb
+        np.testing.assert_allclose([va, wa * L], [vb, wb * L], atol=1e-9)
+        assert a.recovered == b.recovered
+        seen.add(sa)
+    assert {QPStatus.SKIPPED, QPStatus.SOLVED, QPStatus.INFEASIBLE} <= seen
+
+
+def _rows(bar, pose, t, yaw):
+    x, y = pose[0] + L * math.cos(pose[2]), pose[1] + L * math.sin(pose[2])
+    A, b = bar.rows(np.array([x, y]), t)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.column_stack([A[:, 0] * c + A[:, 1] * s, -A[:, 0] * s + A[:, 1] * c]), b
+
+
+def test_rows_hold_at_the_heading_the_command_turns_to():
+    """With the control period dt the answer keeps the rows at the heading psi, and at
+    psi + omega_1 dt, where the first pass's answer (the one-pass filter's) ends the
+    period; at its own end heading psi + omega dt within the heading mismatch,
+    |a| |w| |omega - omega_1| dt.  The one-pass answer breaks the turned rows often."""
+    rng = np.random.default_rng(2)
+    dt, broken, checked = 0.02, 0, 0
+    for _ in range(600):
+        discs, pose, t, v, w = _random_case(rng, fast=False)
+        bar = DiscBarrier(discs, K)
+        if np.any(_h_lookahead(bar, pose, t) < 0):
+            continue
+        v2, w2, st = LookaheadSafetyFilter(bar, L, v_max=1.5, omega_max=20.0, dt=dt).filter(
+            t, pose, v, w)
+        v1, w1, st1 = LookaheadSafetyFilter(bar, L, v_max=1.5, omega_max=20.0).filter(
+            t, pose, v, w)
+        if not (st.ok and st1.ok):
+            continue
+        u2 = np.array([v2, L * w2])
+        for yaw, slack in ((pose[2], 0.0), (pose[2] + w1 * dt, 0.0),
+                           (pose[2] + w2 * dt, np.linalg.norm(u2) * abs(w2 - w1) * dt)):
+            A, b = _rows(bar, pose, t, yaw)
+            tol = 1e-9 * (1 + np.abs(b)) + slack * np.linalg.norm(A, axis=1)
+            assert np.all(A @ u2 - b >= -tol)
+        checked += 1
+        A, b = _rows(bar, pose, t, pose[2] + w1 * dt)
+        broken += bool(np.any(A @ [v1, L * w1] - b < -1e-3))
+    assert checked >= 300 and broken >= 10
+
+
+def test_recover_keeps_out_of_the_near_disc_and_lets_the_far_one_give_way():
+    """A circle close behind, approaching fast, needs v >= ~0.55; a circle 1.5 m ahead,
+    approaching, caps v at ~0.2 by its conservative rate limit: no admissible command
+    (the campaign's speed-0.25 seed 20, where braking let the near one hit).  recover()
+    splits the violation in the ratio of the squared gaps: the far row gives way, the near
+    one loses less than 1% of its gap over a control period."""
+    near = ([-0.6, 0.0], [0.6, 0.0], 0.62)
+    far = ([1.5, 0.0], [-0.5, 0.0], 0.3)
+    discs = ConstantVelocityDiscs([near[0], far[0]], [near[1], far[1]], [near[2], far[2]])
+    bar = DiscBarrier(discs, K)
+    pose = (0.0, 0.0, 0.0)
+    f = LookaheadSafetyFilter(bar, L, v_max=2.0, omega_max=20.0, dt=0.02)
+    v, w, st = f.filter(0.0, pose, 0.3, 0.0)
+    assert st is QPStatus.INFEASIBLE and f.recovered == 1
+    A, b = _rows(bar, pose, 0.0, 0.0)
+    norm = np.linalg.norm(A, axis=1)
+    resid = (A @ [v, L * w] - b) / norm  # normal velocity margin [m/s]
+    gap = _h_lookahead(bar, pose, 0.0) / norm  # h / |grad h| [m]
+    deficit = -resid.sum()
+    assert resid[1] < -0.95 * deficit  # the far one gives way
+    assert -resid[0] * 0.02 < 0.01 * gap[0]  # the near one: < 1% of its gap per period
+    # the weights RECOVER_WEIGHT (RECOVER_GAP / gap)^2; the tracking term shifts it a little
+    np.testing.assert_allclose(resid[0] / resid[1], (gap[0] / gap[1]) ** 2, rtol=1e-2)
+    assert v > 0.5  # away from the near circle, not a brake
+
+
+@pytest.mark.parametrize(("level", "seed", "before_with"), [
+    ("speed-0.25", 20, "chassis filter"),
+    ("mass-1.3", 36, "one pass"),
+    ("gain-1.2", 66, "no turn-rate cap"),
+])
+def test_campaign_robustness_failures_are_gone(level, seed, before_with, tmp_path, monkeypatch):
+    """Three robustness failures of the 1,000-seed campaign (four-robots-moving), each
+    reproduced with what the MPC robots had then, and gone with the scenario as it is:
+    speed-0.25 seed 20, the chassis filter (v only, braking when infeasible) let a circle
+    push into a robot; mass-1.3 seed 36, a one-pass look-ahead filter let a robot turning
+    at ~10 rad/s drift 4 mm into a circle within its control periods; gain-1.2 seed 66, a
+    robot turning at up to 24 rad/s spun beside its goal and never reached it."""
+    from experiments.bench.robustness import Perturbation, parse_level
+    from experiments.families.base import RunOptions
+    from experiments.outputs import OutputDir
+    from experiments.runs import execute
+    from experiments.runs.mobile import plan_all
+
+    scn = scenario_load("four-robots-moving")
+    plans = plan_all(scn, seed)
+    opts = RunOptions(seed=seed, video=False, recording=False, quiet=True)
+
+    def run(name, scn):
+        d = tmp_path / name
+        d.mkdir()
+        pert = Perturbation(parse_level(level)[1], seed)
+        return execute.execute_mobile(scn, plans, OutputDir(d), opts, lambda *a: None,
+                                      pert)["summary"]
+
+    if before_with == "chassis filter":
+        before = run("before", scenario_load("four-robots-moving", {"sim.filter_point": "chassis"}))
+    elif before_with == "no turn-rate cap":
+        before = run("before", scenario_load("four-robots-moving", {"sim.omega_max": 1000.0}))
+    else:
+        with monkeypatch.context() as m:
+            init = LookaheadSafetyFilter.__init__
+            m.setattr(LookaheadSafetyFilter, "__init__",
+                      lambda self, *a, **kw: init(self, *a, **{**kw, "dt": None}))
+            before = run("before", scn)
+    after = run("after", scn)
+    # the campaign's finding, reproduced
+    assert before["collisions"] > 0 if level != "gain-1.2" else not before["reached_goal"]
+    assert after["collisions"] == 0 and after["robot_collisions"] == 0
+    assert after["reached_goal"] and after["min_clearance_m"] > 0.02
+
+
+def scenario_load(name, overrides=None):
+    from experiments import scenario
+
+    return scenario.load(name, overrides or {})

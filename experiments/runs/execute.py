@@ -102,15 +102,16 @@ def make_controllers(scn, plans, scene, dt_ctrl):
                          backend=m.backend)
         tracker = make_tracker(scn, p, dt_ctrl, mpc) if p.result.success else None
         r = p.spec.radius + scn.sim.safety_margin
+        w_max = spec.max_omega if scn.sim.omega_max is None else min(spec.max_omega,
+                                                                      scn.sim.omega_max)
         if scn.sim.filter_point == "lookahead":
             discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r + l)
             filt = LookaheadSafetyFilter(DiscBarrier(discs, scn.sim.filter_k), l,
-                                         v_max=spec.max_speed, omega_max=spec.max_omega,
-                                         dt=dt_ctrl)
+                                         v_max=spec.max_speed, omega_max=w_max, dt=dt_ctrl)
         else:
             discs = ConstantVelocityDiscs.from_circles(scn.circles(), inflate=r)
             filt = UnicycleSafetyFilter(DiscBarrier(discs, scn.sim.filter_k),
-                                        v_max=spec.max_speed, omega_max=spec.max_omega)
+                                        v_max=spec.max_speed, omega_max=w_max)
         ctrls.append((tracker, filt))
     return ctrls
 
