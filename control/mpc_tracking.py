@@ -129,17 +129,23 @@ class BatchedMPCStep:
             raise ValueError("batched MPC needs the same kind of safety filter for every robot")
         self.lookahead_filter = kinds == {LookaheadSafetyFilter}
         if self.lookahead_filter:
-            self.W_ref, self.W_out = np.zeros((R, 2)), np.zeros((R, 2))
-            self.M = M
-            self.fA, self.fb = np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M))
-            self.fh, self.Aw = np.zeros((R, 2 * M)), np.zeros((2 * M, 2))
-            self.bw, self.viol = np.zeros(2 * M), np.zeros(2 * M)
-            self.cons = np.zeros((2 * M + 4, 4))
-            self.lcodes = np.zeros((R, 2), np.int64)
-            dts = {ctrls[i][1].dt for i in self.idx}
-            if len(dts) != 1:
-                raise ValueError("batched MPC needs the same filter period for every robot")
-            self.filter_dt = dts.pop()
+            self._lookahead_buffers(M)
+
+    def _lookahead_buffers(self, M: int) -> None:
+        """Buffers of :func:`control.mpc_kernel.lookahead_command_batch` (``2M`` rows: both
+        passes) and its control period, the same for every robot."""
+        R = self.R
+        self.W_ref, self.W_out = np.zeros((R, 2)), np.zeros((R, 2))
+        self.M = M
+        self.fA, self.fb = np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M))
+        self.fh, self.Aw = np.zeros((R, 2 * M)), np.zeros((2 * M, 2))
+        self.bw, self.viol = np.zeros(2 * M), np.zeros(2 * M)
+        self.cons = np.zeros((2 * M + 4, 4))
+        self.lcodes = np.zeros((R, 2), np.int64)
+        dts = {self.ctrls[i][1].dt for i in self.idx}
+        if len(dts) != 1:
+            raise ValueError("batched MPC needs the same filter period for every robot")
+        self.filter_dt = dts.pop()
 
     def set_reference(self, i: int, tracker: MPCTracker) -> None:
         """Robot ``i`` follows ``tracker`` (same controller, a new reference: a replan)."""
