@@ -368,7 +368,9 @@ class VideoWriter:
             self._writer = imageio.get_writer(
                 self._tmp, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
                 pixelformat="yuv420p", quality=self.quality, macro_block_size=2,
-                ffmpeg_log_level="error",
+                # "fatal": a run stopped by a signal mid-frame leaves ffmpeg a partial
+                # frame, and its error lines would follow the run's one-line message
+                ffmpeg_log_level="fatal",
                 # one encoder thread: the encoder runs beside the control loop and leaves
                 # it a core of a two-core machine
                 ffmpeg_params=["-preset", "fast", "-threads", "1"],
