@@ -194,18 +194,21 @@ def test_recover_keeps_out_of_the_near_disc_and_lets_the_far_one_give_way():
     assert v > 0.5  # away from the near circle, not a brake
 
 
-@pytest.mark.parametrize(("level", "seed", "before_with"), [
-    ("speed-0.25", 20, "chassis filter"),
-    ("mass-1.3", 36, "one pass"),
-    ("gain-1.2", 66, "no turn-rate cap"),
+@pytest.mark.parametrize(("level", "seed", "before", "one_pass", "isolated"), [
+    # the chassis filter (v only, braking when infeasible) let a circle push into a robot
+    ("speed-0.25", 20, {"sim.filter_point": "chassis"}, False, None),
+    # one pass let a robot turning at ~10 rad/s drift 4 mm into a circle within its
+    # control periods; the second pass alone (same cap) removes it
+    ("mass-1.3", 36, {"sim.omega_max": 15.0}, True, {"sim.omega_max": 15.0}),
+    # uncapped, a robot turning at up to 24 rad/s spun beside its goal, never reaching it
+    ("gain-1.2", 66, {"sim.omega_max": 1000.0}, False, None),
+    # at 15 rad/s a robot reversing its turn beside a circle kept turning into it
+    ("speed-0.25", 8, {"sim.omega_max": 15.0}, False, None),
 ])
-def test_campaign_robustness_failures_are_gone(level, seed, before_with, tmp_path, monkeypatch):
-    """Three robustness failures of the 1,000-seed campaign (four-robots-moving), each
-    reproduced with what the MPC robots had then, and gone with the scenario as it is:
-    speed-0.25 seed 20, the chassis filter (v only, braking when infeasible) let a circle
-    push into a robot; mass-1.3 seed 36, a one-pass look-ahead filter let a robot turning
-    at ~10 rad/s drift 4 mm into a circle within its control periods; gain-1.2 seed 66, a
-    robot turning at up to 24 rad/s spun beside its goal and never reached it."""
+def test_campaign_robustness_failures_are_gone(level, seed, before, one_pass, isolated, tmp_path,
+                                               monkeypatch):
+    """Robustness failures of the 1,000-seed campaign (four-robots-moving), each reproduced
+    with what the MPC robots had then, and gone with the scenario as it is."""
     from experiments.bench.robustness import Perturbation, parse_level
     from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
@@ -216,28 +219,28 @@ def test_campaign_robustness_failures_are_gone(level, seed, before_with, tmp_pat
     plans = plan_all(scn, seed)
     opts = RunOptions(seed=seed, video=False, recording=False, quiet=True)
 
-    def run(name, scn):
+    def run(name, overrides=None, one_pass=False):
         d = tmp_path / name
         d.mkdir()
         pert = Perturbation(parse_level(level)[1], seed)
-        return execute.execute_mobile(scn, plans, OutputDir(d), opts, lambda *a: None,
-                                      pert)["summary"]
-
-    if before_with == "chassis filter":
-        before = run("before", scenario_load("four-robots-moving", {"sim.filter_point": "chassis"}))
-    elif before_with == "no turn-rate cap":
-        before = run("before", scenario_load("four-robots-moving", {"sim.omega_max": 1000.0}))
-    else:
         with monkeypatch.context() as m:
-            init = LookaheadSafetyFilter.__init__
-            m.setattr(LookaheadSafetyFilter, "__init__",
-                      lambda self, *a, **kw: init(self, *a, **{**kw, "dt": None}))
-            before = run("before", scn)
-    after = run("after", scn)
+            if one_pass:
+                init = LookaheadSafetyFilter.__init__
+                m.setattr(LookaheadSafetyFilter, "__init__",
+                          lambda self, *a, **kw: init(self, *a, **{**kw, "dt": None}))
+            return execute.execute_mobile(scenario_load("four-robots-moving", overrides), plans,
+                                          OutputDir(d), opts, lambda *a: None, pert)["summary"]
+
+    def clear(s):
+        return (s["collisions"] == 0 and s["robot_collisions"] == 0 and s["reached_goal"]
+                and s["min_clearance_m"] > 0.02)
+
+    was = run("before", before, one_pass)
     # the campaign's finding, reproduced
-    assert before["collisions"] > 0 if level != "gain-1.2" else not before["reached_goal"]
-    assert after["collisions"] == 0 and after["robot_collisions"] == 0
-    assert after["reached_goal"] and after["min_clearance_m"] > 0.02
+    assert was["collisions"] > 0 if level != "gain-1.2" else not was["reached_goal"]
+    if isolated is not None:
+        assert clear(run("isolated", isolated))
+    assert clear(run("after"))
 
 
 def scenario_load(name, overrides=None):
