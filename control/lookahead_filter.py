@@ -16,10 +16,10 @@ import math
 
 import numpy as np
 
+from control.tracking import constant_velocity_disc_arrays
 from planning import kernels as _fk
-from planning.barriers import Barrier, DiscBarrier
+from planning.barriers import Barrier
 from planning.compiled_steer import KERNEL_TOLS
-from planning.obstacles import ConstantVelocityDiscs
 from planning.safety_filter import (
     RECOVER_WEIGHT,
     FilterResult,
@@ -71,10 +71,9 @@ class LookaheadSafetyFilter:
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
         """Filtered ``(v, omega)`` and the status (INFEASIBLE: the :meth:`recover` answer)."""
         bar = self.barrier
-        discs = getattr(bar, "discs", None)
-        if type(bar) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
-            return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
-                                     bar.squared_radii, bar.k)
+        arrays = constant_velocity_disc_arrays(bar)
+        if arrays is not None:
+            return self.filter_discs(t, pose, v, omega, *arrays)
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         c, s, l = math.cos(yaw), math.sin(yaw), self.l
         p_l = np.array([x + l * c, y + l * s])

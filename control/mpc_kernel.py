@@ -393,6 +393,16 @@ def mpc_prepare_batch(active, poses, l, taus, dt, path_t, path_x, path_dx, path_
         codes[i], ms[i], n_used[i] = code, m, nu
 
 
+@njit(cache=True, inline="always")
+def _unicycle_command(poses, U0, l, i):
+    """Robot ``i``'s ``(x, y, cos yaw, sin yaw)`` and the unicycle command ``(v, omega)`` of
+    its look-ahead velocity ``U0[i]`` (``MPCTracker``'s inverse near-identity map)."""
+    x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
+    c, sn = math.cos(yaw), math.sin(yaw)
+    u1, u2 = U0[i, 0], U0[i, 1]
+    return x, y, c, sn, c * u1 + sn * u2, (-sn * u1 + c * u2) / l
+
+
 @njit(cache=True)
 def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_tol,
                   point_tol, codes, v_out, w_out):
@@ -404,10 +414,7 @@ def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_to
     for i in range(poses.shape[0]):
         if not active[i]:
             continue
-        x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
-        c, sn = math.cos(yaw), math.sin(yaw)
-        u1, u2 = U0[i, 0], U0[i, 1]
-        v, w = c * u1 + sn * u2, (-sn * u1 + c * u2) / l
+        x, y, c, sn, v, w = _unicycle_command(poses, U0, l, i)
         vm, wm = v_max[i], w_max[i]
         v_ref = min(max(v, -vm), vm)
         w_out[i] = min(max(w, -wm), wm)
@@ -429,10 +436,7 @@ def lookahead_command_batch(active, poses, U0, l, t, dt, fc0, fv, r2, k, v_max, 
     for i in range(poses.shape[0]):
         if not active[i]:
             continue
-        x, y, yaw = poses[i, 0], poses[i, 1], poses[i, 2]
-        c, sn = math.cos(yaw), math.sin(yaw)
-        u1, u2 = U0[i, 0], U0[i, 1]
-        v, w = c * u1 + sn * u2, (-sn * u1 + c * u2) / l
+        x, y, c, sn, v, w = _unicycle_command(poses, U0, l, i)
         vm, wm = v_max[i], w_max[i]
         W_ref[i, 0] = min(max(v, -vm), vm)
         W_ref[i, 1] = l * min(max(w, -wm), wm)

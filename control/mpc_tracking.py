@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import mpc_kernel as _mk
-from control.mpc import CBFMPC, SHORTCUT_TOL
 from control.lookahead_filter import LookaheadSafetyFilter
+from control.mpc import CBFMPC, SHORTCUT_TOL
 from control.mpc_kernel import sample_reference
 from control.tracking import PathReference, TimeGovernor
 from planning.compiled_steer import KERNEL_TOLS

@@ -159,6 +159,15 @@ class UnicycleTracker:
         return v, w
 
 
+def constant_velocity_disc_arrays(barrier):
+    """``(centers, velocities, squared radii, k)`` of a :class:`DiscBarrier` over
+    :class:`ConstantVelocityDiscs` (what the compiled filters take), else ``None``."""
+    discs = getattr(barrier, "discs", None)
+    if type(barrier) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
+        return discs.centers, discs.velocities, barrier.squared_radii, barrier.k
+    return None
+
+
 class UnicycleSafetyFilter:
     """CBF filter of ``(v, omega)`` for the chassis centre ``p`` of a unicycle.
 
@@ -195,10 +204,9 @@ class UnicycleSafetyFilter:
     def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
         """Filtered ``(v, omega)`` and the status."""
         bar = self.barrier
-        discs = getattr(bar, "discs", None)
-        if type(bar) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
-            return self.filter_discs(t, pose, v, omega, discs.centers, discs.velocities,
-                                     bar.squared_radii, bar.k)
+        arrays = constant_velocity_disc_arrays(bar)
+        if arrays is not None:
+            return self.filter_discs(t, pose, v, omega, *arrays)
         x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
         A_pt, b = bar.rows(np.array([x, y]), t)
         a = A_pt[:, 0] * c + A_pt[:, 1] * s

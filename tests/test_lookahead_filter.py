@@ -15,6 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from control.lookahead_filter import LookaheadSafetyFilter  # noqa: E402
 from control.tracking import UnicycleSafetyFilter  # noqa: E402
+from experiments import scenario  # noqa: E402
 from planning.barriers import DiscBarrier  # noqa: E402
 from planning.obstacles import ConstantVelocityDiscs, DiscUnion  # noqa: E402
 from planning.safety_filter import QPStatus  # noqa: E402
@@ -81,7 +82,6 @@ def test_unicycle_moving_seed_690_has_no_contact_with_the_lookahead_filter(tmp_p
     """The 1,000-seed campaign's one unicycle-moving contact: a circle moving at 0.15 m/s
     came across the robot's heading and pushed into it (4.7 mm) while the chassis filter
     could only reverse; with the scenario's look-ahead filter it passes clear."""
-    from experiments import scenario
     from experiments.families.base import RunOptions
     from experiments.outputs import OutputDir
     from experiments.runs.execute import execute_mobile
@@ -215,7 +215,7 @@ def test_campaign_robustness_failures_are_gone(level, seed, before, one_pass, is
     from experiments.runs import execute
     from experiments.runs.mobile import plan_all
 
-    scn = scenario_load("four-robots-moving")
+    scn = scenario.load("four-robots-moving")
     plans = plan_all(scn, seed)
     opts = RunOptions(seed=seed, video=False, recording=False, quiet=True)
 
@@ -228,7 +228,7 @@ def test_campaign_robustness_failures_are_gone(level, seed, before, one_pass, is
                 init = LookaheadSafetyFilter.__init__
                 m.setattr(LookaheadSafetyFilter, "__init__",
                           lambda self, *a, **kw: init(self, *a, **{**kw, "dt": None}))
-            return execute.execute_mobile(scenario_load("four-robots-moving", overrides), plans,
+            return execute.execute_mobile(scenario.load("four-robots-moving", overrides or {}), plans,
                                           OutputDir(d), opts, lambda *a: None, pert)["summary"]
 
     def clear(s):
@@ -241,9 +241,3 @@ def test_campaign_robustness_failures_are_gone(level, seed, before, one_pass, is
     if isolated is not None:
         assert clear(run("isolated", isolated))
     assert clear(run("after"))
-
-
-def scenario_load(name, overrides=None):
-    from experiments import scenario
-
-    return scenario.load(name, overrides or {})
