@@ -119,7 +119,7 @@ def test_rerun_replaces_own_output_but_not_added_files(tmp_path, capsys):
 def test_kinds_do_not_replace_each_other(tmp_path):
     run_dir = tmp_path / "r"
     run_dir.mkdir()
-    outputs.write_marker(run_dir, "run", [])
+    outputs.write_marker(run_dir, "run")
     with pytest.raises(InputError, match="run output, not a bench output"):
         outputs.check_destination(run_dir, "bench")
     with pytest.raises(InputError, match="run output, not a sweep output"):
@@ -139,16 +139,15 @@ def test_bench_out_checked_before_work(tmp_path, capsys):
     assert (keep / "thesis.tex").read_text() == "x"
 
 
-def test_legacy_run_output_is_recognised(tmp_path):
-    """Outputs written before markers existed are replaced when they hold only their files."""
+def test_output_without_marker_is_not_recognised(tmp_path):
+    """A folder that looks like an output written before markers existed (its summary.json
+    lists its files) is refused: only the marker says a folder is ours."""
     old = tmp_path / "old"
     old.mkdir()
     (old / "summary.json").write_text(json.dumps(
         {"scenario": "single-robot", "artifacts": {"summary": "summary.json", "plot": "plot.png"}}))
     (old / "plot.png").write_bytes(b"png")
-    assert outputs.check_destination(old, "run") == old
-    (old / "extra.csv").write_text("1")
-    with pytest.raises(InputError, match="extra.csv"):
+    with pytest.raises(InputError, match="holds no cbfrrt run output.*move or delete it"):
         outputs.check_destination(old, "run")
 
 

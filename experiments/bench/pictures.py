@@ -10,30 +10,138 @@ mesa-vulkan-drivers``; the viewer then renders with Mesa's software Vulkan), lar
 the window so that the pointer, at the screen's centre, hovers over nothing; without
 ``Xvfb`` the screenshots are skipped with a message.  The images are shrunk and stored
 with a 256-colour palette to keep them small.
+
+Only pictures it wrote are replaced: :data:`MARKER` in the folder lists each picture's
+SHA-256, and a picture there that is not listed (the user's, or changed since) is bad
+input (exit 2) before any work. Every file is written atomically (temporary + rename).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
+import json
 import os
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from experiments.errors import InputError
+from experiments.outputs import (
+    check_name_encodable,
+    check_parent,
+    check_writable_folder,
+    write_bytes_atomic,
+)
+
 RUNS = {"mobile": ("four-robots-moving", 15.0), "arm": ("two-link-arm", 8.0)}  # video still at [s]
+MARKER = ".cbfrrt-pictures.json"
+MARKER_KEY = "cbfrrt_pictures"
+PICTURES = [f"{kind}-{what}.png" for kind in RUNS for what in ("plot", "video", "rerun")]
 
 
-def _save(img, path: Path, width: int) -> None:
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_marker(out: Path) -> dict[str, list[str]] | None:
+    """{picture: SHA-256 values it may have} from the folder's marker; {} when there is
+    none; None when the marker is not one cbfrrt wrote (a link, not JSON, other keys)."""
+    path = out / MARKER
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return {}
+    except OSError:
+        return None
+    if not stat.S_ISREG(st.st_mode) or st.st_size > 1 << 20:
+        return None
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(data, dict) or data.get(MARKER_KEY) != 1:
+        return None
+    files = data.get("files")
+    if not isinstance(files, dict) or not all(
+            isinstance(k, str) and isinstance(v, list) and all(isinstance(h, str) for h in v)
+            for k, v in files.items()):
+        return None
+    return files
+
+
+def _write_marker(out: Path, known: dict[str, list[str]]) -> None:
+    text = json.dumps({MARKER_KEY: 1, "files": dict(sorted(known.items()))}, indent=1)
+    write_bytes_atomic(out / MARKER, (text + "\n").encode("utf-8"))
+
+
+def _check_picture(out: Path, name: str, known: dict[str, list[str]]) -> None:
+    """The picture ``name`` in ``out`` is absent, or a regular file cbfrrt wrote there."""
+    path = out / name
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    ours = False
+    if stat.S_ISREG(st.st_mode):
+        try:
+            ours = _sha256(path.read_bytes()) in known.get(name, [])
+        except OSError:
+            ours = False
+    if not ours:
+        raise InputError(f"--out {out}: {name} was not written by cbfrrt bench pictures (or "
+                         "was changed since); cbfrrt does not replace it: move it or give "
+                         "another --out")
+
+
+def check_pictures_folder(out: Path) -> dict[str, list[str]]:
+    """Checked before any work: ``out`` is a new folder or a real one whose pictures are
+    all cbfrrt's (its marker's); returns the marker's content."""
+    text = os.fspath(out)
+    if not text.strip():
+        raise InputError("--out: empty path")
+    check_name_encodable(text, "--out")
+    if not os.path.lexists(out):
+        check_parent(out, f"--out {text}")
+        return {}
+    if out.is_symlink() or not out.is_dir():
+        raise InputError(f"--out {text}: exists and is not a folder (or is a link); give "
+                         "another --out")
+    known = read_marker(out)
+    if known is None:
+        raise InputError(f"--out {text}: its {MARKER} was not written by cbfrrt; move it or "
+                         "give another --out")
+    for name in PICTURES:
+        _check_picture(out, name, known)
+    check_writable_folder(out, f"--out {text}")
+    return known
+
+
+def _save(img, path: Path, width: int, known: dict[str, list[str]]) -> None:
+    """Write ``img`` shrunk to ``width`` with 256 colours at ``path``, atomically, if the
+    file there is absent or ours; the marker lists the new file before it appears."""
     from PIL import Image
 
     img = img.convert("RGB")
     if img.width > width:
         img = img.resize((width, round(img.height * width / img.width)), Image.LANCZOS)
-    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
-    print(f"wrote {path} ({path.stat().st_size // 1024} KiB)")
+    buf = io.BytesIO()
+    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(buf, format="PNG",
+                                                                     optimize=True)
+    data = buf.getvalue()
+    out, name = path.parent, path.name
+    _check_picture(out, name, known)  # it may have changed during the runs
+    known[name] = [*known.get(name, []), _sha256(data)]
+    _write_marker(out, known)  # old and new both listed: a kill in between leaves it ours
+    write_bytes_atomic(path, data)
+    known[name] = [_sha256(data)]
+    _write_marker(out, known)
+    print(f"wrote {path} ({len(data) // 1024} KiB)")
 
 
 def _video_frame(video: Path, t: float):
@@ -76,7 +184,7 @@ def _display():
         proc.wait(timeout=30)
 
 
-def _screenshot(rrd: Path, out: Path, env) -> bool:
+def _screenshot(rrd: Path, out: Path, env, known: dict[str, list[str]]) -> bool:
     from PIL import Image
 
     from experiments.view import viewer_binary
@@ -84,12 +192,13 @@ def _screenshot(rrd: Path, out: Path, env) -> bool:
     if env is None:
         print(f"skipped {out.name}: no display and no Xvfb", file=sys.stderr)
         return False
-    shot = out.with_suffix(".full.png")
+    shot = rrd.with_name(out.stem + ".full.png")  # beside the recording, in the temporary folder
     subprocess.run([viewer_binary(), str(rrd), "--window-size", "1280x800",
                     "--screenshot-to", str(shot)], check=True, timeout=300, env=env,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _save(Image.open(shot), out, 1280)
+        with Image.open(shot) as img:
+            _save(img, out, 1280, known)
     finally:
         shot.unlink(missing_ok=True)
     return True
@@ -101,6 +210,7 @@ def run(args) -> int:
     from PIL import Image
 
     out = Path(args.out)
+    known = check_pictures_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp, _display() as env:
         for kind, (name, t_still) in RUNS.items():
@@ -110,7 +220,9 @@ def run(args) -> int:
             if code != 0:
                 print(f"cbfrrt run {name} exited with {code}", file=sys.stderr)
                 return code
-            _save(Image.open(folder / "plot.png"), out / f"{kind}-plot.png", 720)
-            _save(_video_frame(folder / "video.mp4", t_still), out / f"{kind}-video.png", 640)
-            _screenshot(folder / "recording.rrd", out / f"{kind}-rerun.png", env)
+            with Image.open(folder / "plot.png") as img:
+                _save(img, out / f"{kind}-plot.png", 720, known)
+            _save(_video_frame(folder / "video.mp4", t_still), out / f"{kind}-video.png", 640,
+                  known)
+            _screenshot(folder / "recording.rrd", out / f"{kind}-rerun.png", env, known)
     return 0

@@ -9,11 +9,19 @@ import io
 import os
 import platform
 import re
+import stat
 import sys
 from pathlib import Path
 
 from experiments.errors import InputError
-from experiments.outputs import atomic_output_dir, check_destination, versions, write_text_atomic
+from experiments.outputs import (
+    atomic_output_dir,
+    check_destination,
+    check_name_lengths,
+    check_writable_folder,
+    versions,
+    write_text_atomic,
+)
 
 SECTION_BEGIN = "<!-- begin: written by {key}; regenerate with it, do not edit -->"
 SECTION_END = "<!-- end: {key} -->"
@@ -70,19 +78,50 @@ def replace_section(text: str, key: str, body: str) -> str:
     return text.rstrip("\n") + ("\n\n" if text.strip() else "") + block + "\n"
 
 
-def check_report(path: str | os.PathLike | None) -> Path | None:
-    """``--report FILE`` as a path, checked before any work: a Markdown file (or none yet)
-    in an existing folder; anything else is bad input (exit 2)."""
+def check_report(path: str | os.PathLike | None, owner_tag: str | None = None) -> Path | None:
+    """``--report FILE`` as a path, checked before any work (exit 2): a Markdown file with
+    a UTF-8 name, in an existing folder cbfrrt may write in (with room),
+    and either new or a writable UTF-8 text file (``owner_tag``: whose first line is that
+    tag, a report cbfrrt wrote). The campaign calls this too."""
     if path is None:
         return None
-    path = Path(path)
+    text = os.fspath(path)
+    if not text.strip() or "\0" in text:
+        raise InputError(f"--report {text!r}: expected a Markdown file (.md)")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise InputError(f"--report {ascii(text)}: the name is not valid UTF-8; give the "
+                         "report a UTF-8 name") from None
+    path = Path(text)
     if path.suffix != ".md":
         raise InputError(f"--report {path}: expected a Markdown file (.md)")
-    if os.path.lexists(path) and (path.is_symlink() or not path.is_file()):
-        raise InputError(f"--report {path}: exists and is not a file")
+    check_name_lengths(Path(os.path.abspath(path)), f"--report {path}")
     if not path.parent.is_dir():
         raise InputError(f"--report {path}: no folder {path.parent}")
+    check_writable_folder(path.parent, f"--report {path}")
+    if os.path.lexists(path):
+        _check_existing_report(path, owner_tag)
     return path
+
+
+def _check_existing_report(path: Path, owner_tag: str | None) -> None:
+    """An existing report is replaced (atomically) only if it is a regular, writable,
+    readable UTF-8 file (and starts with ``owner_tag``, if given)."""
+    st = os.lstat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"--report {path}: exists and is not a file")
+    if not st.st_mode & stat.S_IWUSR:
+        raise InputError(f"--report {path}: is read-only; cbfrrt does not replace it "
+                         "(make it writable or give another --report)")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"--report {path}: cannot be read as UTF-8 text "
+                         f"({' '.join(str(err).split())})") from None
+    if owner_tag is not None and text.splitlines()[:1] != [owner_tag]:
+        raise InputError(f"--report {path}: exists and is not a report cbfrrt wrote (its "
+                         "first line is not cbfrrt's tag); cbfrrt does not replace it")
 
 
 def update_report(path: str | os.PathLike | None, key: str, body: str) -> None:
@@ -92,7 +131,7 @@ def update_report(path: str | os.PathLike | None, key: str, body: str) -> None:
     if path is None:
         return
     try:
-        text = path.read_text() if path.exists() else ""
+        text = path.read_text(encoding="utf-8") if path.exists() else ""
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"--report {path}: cannot be read ({err})") from None
     write_text_atomic(path, replace_section(text, key, body))
@@ -122,9 +161,20 @@ def tee_stdout():
 
 def check_outputs(args) -> None:
     """``--out`` and ``--report`` checked before any work (exit 2 if either is unsafe)."""
-    if getattr(args, "out", None):
-        check_destination(args.out, "bench")
-    check_report(getattr(args, "report", None))
+    out = getattr(args, "out", None)
+    if out is not None:
+        out = check_destination(out, "bench")
+    report = check_report(getattr(args, "report", None))
+    if out is not None and report is not None and _inside(report, out):
+        raise InputError(f"--report {report}: is inside --out {out}, which is replaced "
+                         "whole; give a report outside it")
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """``path`` lies in ``folder`` (after resolving links of the existing parts)."""
+    p = Path(os.path.abspath(path)).parent.resolve() / path.name
+    f = Path(os.path.abspath(folder)).parent.resolve() / folder.name
+    return f in p.parents
 
 
 def text_report(command: str, text: str) -> str:
@@ -144,6 +194,6 @@ def publish_text(args, text: str, data=None) -> None:
             od.write_json("results.json", {"command": args.command_line, "machine": machine_info(),
                                            "versions": versions(), "results": data,
                                            "printed": text})
-            od.path("results.md").write_text(md)
+            od.path("results.md").write_text(md, encoding="utf-8")
         print(f"wrote {args.out}/ (results.json, results.md)", file=sys.stderr)
     update_report(args.report, args.command_line, md)
