@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +44,7 @@ def test_grid_expansion_is_the_cartesian_product():
     assert {(g["planner.k"], g["planner.sigma2"]) for g in grid} == {
         (k, s) for k in (0.5, 1, 2) for s in (0.1, 0.2)}
     assert sweep.expand_grid([]) == [{}]
-    # repeated values collapse; lists stay values
-    assert sweep.parse_axes(["planner.k=1,1,2"]) == [("planner.k", [1, 2])]
+    # lists stay values
     assert sweep.parse_axes(["robots.x=[1, 2],[3, 4]"]) == [("robots.x", [[1, 2], [3, 4]])]
     for bad in (["planner.k"], ["=1"], ["planner.k=1,"], ["planner.k=1", "planner.k=2"]):
         with pytest.raises(InputError):
@@ -274,3 +275,122 @@ def test_noisy_filter_perturbs_the_circles_only():
     before = filt.barrier
     v, w, status = noisy.filter(0.0, pose, 0.3, 0.0)
     assert filt.barrier is before and math.isfinite(v) and math.isfinite(w)
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+@pytest.mark.parametrize("item", ["planner.k=1,1.0,1", "planner.k=1,1", "planner.k=2,1,2.0",
+                                  "robots.x=[1, 2],[1.0, 2]", "planner.k=nan,nan",
+                                  'planner.qp_backend="daqp","daqp"'])
+def test_a_grid_value_given_twice_is_an_error(item):
+    key = item.split("=")[0]
+    with pytest.raises(InputError, match=f"--set {key}: .* list each grid value once"):
+        sweep.parse_axes([item])
+
+
+def test_distinct_grid_values_stay():
+    assert sweep.parse_axes(["planner.k=true,1"]) == [("planner.k", [True, 1])]
+    assert sweep.parse_axes(["planner.k=1,1.5"]) == [("planner.k", [1, 1.5])]
+    assert not sweep.same_value([1, 2], [1, 2, 3]) and sweep.same_value({"a": 1}, {"a": 1.0})
+
+
+def test_duplicate_grid_values_are_exit_2_naming_the_key(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["sweep", "single-robot", "--set", "planner.k=1,1.0,1", "--out", str(out),
+                 "-q"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("cbfrrt: error: --set planner.k: '1' and '1.0' are the same value")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("levels", ["mass-1.3,mass-1.30", "nominal,none",
+                                    "mass-1.3+noise-0.05,noise-0.05+mass-1.3"])
+def test_a_level_given_twice_is_an_error(levels):
+    with pytest.raises(InputError, match="is the same level as"):
+        robustness.parse_levels(levels)
+
+
+@pytest.mark.parametrize("argv", [["--levels", ""], ["--levels", " "], ["--ray", ""],
+                                  ["--ray", "not an address"], ["--ray", "host:99999"]])
+def test_empty_or_malformed_levels_and_ray_are_exit_2(argv, tmp_path, capsys):
+    out = tmp_path / "out"
+    try:
+        code = main(["sweep", "single-robot", "--seeds", "1", "--out", str(out), "-q", *argv])
+    except SystemExit as exit_:  # refused by the flag parser (a usage error)
+        code = exit_.code
+    assert code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_jobs_are_generated_lazily():
+    ident = sweep.scenario_identity("single-robot")
+    grid = sweep.expand_grid(sweep.parse_axes(["planner.k=0.5,1"]))
+    t0 = time.perf_counter()
+    jobs = sweep.build_specs(ident, grid, {}, range(10**12), False, [("-", None)])
+    assert len(jobs) == 2 * 10**12
+    first = list(itertools.islice(jobs, 3))
+    assert time.perf_counter() - t0 < 1.0
+    assert [s["seed"] for s in first] == [0, 1, 2]
+    assert all(s["params"] == {"planner.k": 0.5} for s in first)
+    small = sweep.build_specs(ident, grid, {}, range(2), False, [("-", None)])
+    assert [(p, [s["seed"] for s in specs]) for p, _, _, specs in small.points()] == [
+        ({"planner.k": 0.5}, [0, 1]), ({"planner.k": 1}, [0, 1])]
+
+
+def _sweep_args(out, **kw):
+    import argparse
+
+    base = dict(scenario="single-robot", set=None, seeds=1, first_seed=0, out=str(out),
+                workers=1, ray=None, execute=False, robustness=False, levels=None, quiet=True)
+    return argparse.Namespace(**(base | kw))
+
+
+def test_huge_sweeps_are_refused_before_anything(tmp_path, capsys):
+    """Bounded inside as well as by the flag: jobs are grid points x levels x seeds."""
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    with pytest.raises(InputError, match=r"1,000,000,000,000 jobs .* more than the "):
+        sweep.run_sweep(_sweep_args(out, seeds=10**12))
+    with pytest.raises(InputError, match=r"55,000,000 jobs \(5 grid points x 11 levels"):
+        sweep.run_sweep(_sweep_args(out, seeds=10**6, robustness=True,
+                                    set=["planner.k=1,2,3,4,5"]))
+    # the grid is sized before it is expanded: 10 axes of 10 values are 10^10 points
+    axes = [f"planner.x{i}=" + ",".join(map(str, range(10))) for i in range(10)]
+    with pytest.raises(InputError, match="10000000000 grid points"):
+        sweep.run_sweep(_sweep_args(out, set=axes))
+    assert time.perf_counter() - t0 < 10
+    assert not out.exists()
+    try:
+        code = main(["sweep", "single-robot", "--seeds", "1000000000000", "--out", str(out),
+                     "-q"])
+    except SystemExit as exit_:  # refused by the flag parser (a usage error)
+        code = exit_.code
+    assert code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_the_pool_is_fed_a_window_of_jobs_at_a_time():
+    """At most ``window`` jobs are submitted ahead of the finished ones."""
+    from concurrent.futures import Future
+
+    pulled, seen = [], []
+
+    def specs():
+        for i in range(50):
+            pulled.append(i)
+            yield {"key": str(i), "seed": i, "params": {}}
+
+    class Pool:
+        def submit(self, fn, spec):
+            f = Future()
+            f.set_result({"key": spec["key"]})
+            return f
+
+    def on_done(rec):
+        seen.append(rec["key"])
+        assert len(pulled) - len(seen) <= 4
+
+    sweep._drain(Pool(), specs(), 4, on_done)
+    assert sorted(seen, key=int) == [str(i) for i in range(50)]

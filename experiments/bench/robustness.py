@@ -58,12 +58,17 @@ def parse_level(name: str) -> tuple[str, dict]:
 
 
 def parse_levels(text: str) -> list[tuple[str, dict]]:
-    out = []
+    """``"nominal,mass-1.3"`` -> the levels; one given twice (``mass-1.3`` and ``mass-1.30``,
+    ``none`` and ``nominal``) is an error: their rows would pool each other's jobs."""
+    out: list[tuple[str, dict]] = []
     for part in (text or "").split(","):
         if part.strip():
-            lvl = parse_level(part)
-            if lvl[0] not in [n for n, _ in out]:
-                out.append(lvl)
+            name, pert = parse_level(part)
+            for other, seen in out:
+                if seen == pert:
+                    raise InputError(f"--levels: {part.strip()!r} is the same level as "
+                                     f"{other!r}; list each level once")
+            out.append((name, pert))
     if not out:
         raise InputError("--levels: no level given")
     return out
