@@ -1,12 +1,37 @@
 """What the closed loop (:mod:`sim.loop`) logs after every control period, measured with
-MuJoCo's own geometry (``mj_geomDistance``, contacts), never with a planner's barrier."""
+MuJoCo's own geometry (geom poses and sizes, ``mj_geomDistance``, contacts), never with a
+planner's barrier.
+
+Mobile robots report planar clearances (:func:`sim.clearance_kernel.planar_clearances`:
+the signed distance between footprints, whose depth ``mj_geomDistance`` under-reports for
+a chassis inside a tall cylinder), arms MuJoCo's 3-D ``mj_geomDistance``.  The summaries
+state which, in these words (:data:`MOBILE_CLEARANCE_MEASURE`, :data:`ARM_CLEARANCE_MEASURE`).
+"""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
 
+from sim import clearance_kernel as _ck
+
 DIST_MAX = 10.0  # [m] mj_geomDistance search radius (clearances beyond it read as 10)
+_PLANAR = ("planar signed distance between the {} footprints (m): vertical projections of "
+           "MuJoCo's {} cylinder geoms as simulated, every control step; negative: the "
+           "overlap's depth in the plane; a pair that does not overlap in height counts its "
+           "3-D gap (>= 0)")
+MOBILE_CLEARANCE_MEASURE = {
+    "min_clearance_m": _PLANAR.format("robot's and the obstacle's", "chassis and obstacle"),
+    "min_robot_clearance_m": _PLANAR.format("two robots'", "chassis"),
+    "collision_steps": "per robot: control steps whose min_clearance_m figure is <= 0",
+    "robot_collision_steps": "per robot: control steps whose min_robot_clearance_m figure "
+                             "is <= 0",
+}
+ARM_CLEARANCE_MEASURE = {
+    "min_clearance_m": "3-D signed distance between an arm link's capsule and an obstacle "
+                       "sphere (m): MuJoCo's mj_geomDistance, every control step; negative: "
+                       "penetration depth",
+}
 
 
 def link_clearances(scene, data: mujoco.MjData) -> np.ndarray:
@@ -24,12 +49,14 @@ def link_clearances(scene, data: mujoco.MjData) -> np.ndarray:
 
 
 class MobileMonitor:
-    """Poses, the clearance of every chassis to the nearest obstacle and to the nearest
-    other robot, and the number of steps with a contact (:class:`sim.scene.MobileScene`)."""
+    """Poses, the planar clearance of every chassis to the nearest obstacle and to the
+    nearest other robot (:func:`planar_clearances`), and the number of steps with a contact
+    (:class:`sim.scene.MobileScene`)."""
 
     def __init__(self, scene):
         self.scene = scene
         self.screen = scene.contact_screen_m
+        self.clearances = planar_clearances(scene)
         self.t: list[float] = []
         self.poses: list = []
         self.clearance: list = []
@@ -43,10 +70,11 @@ class MobileMonitor:
         self.t.append(scene.data.time)
         self.poses.append(pl)
         # The scene rests with positions and contacts of the current state (MobileScene.step).
-        to_obst, to_robot = scene.min_clearances()
+        to_obst, to_robot = self.clearances()
         self.clearance.append(to_obst + to_robot)
         # Contacts need a chassis within the screen distance of something
-        # (MobileScene.contact_screen_m); otherwise there is none to count.
+        # (MobileScene.contact_screen_m); a planar figure never exceeds the 3-D distance
+        # (sim.clearance_kernel), so beyond it there is none to count.
         if min(to_obst + to_robot) <= self.screen:
             co, cr = scene.count_robot_contacts()
             self.contact_steps_obstacles += co > 0
@@ -60,6 +88,92 @@ class MobileMonitor:
         return {"t": np.array(self.t[:n]), "robot_xy": poses[:, :, :2],
                 "robot_yaw": poses[:, :, 2], "clearance_obstacles": clr[:, :R],
                 "clearance_robots": clr[:, R:]}
+
+
+def _cylinder_ids(m: mujoco.MjModel, ids) -> np.ndarray:
+    ids = np.asarray(ids, dtype=np.int64)
+    bad = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ids
+           if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_CYLINDER]
+    if bad:
+        raise ValueError(f"planar clearances need cylinder geoms; not cylinders: {bad}")
+    return ids
+
+
+def planar_clearances(scene):
+    """A function of no argument that returns, for the scene's current MuJoCo state,
+    ``(to_obstacles, to_robots)``: per robot the smallest planar clearance
+    (:func:`sim.clearance_kernel.planar_clearances`) to any obstacle and to any other robot,
+    as lists of floats (``inf`` where there is nothing to measure against)."""
+    m, d = scene.model, scene.data
+    chassis = _cylinder_ids(m, scene.chassis_geom_ids)
+    obst = _cylinder_ids(m, scene.obstacle_geom_ids)
+    iu = np.triu_indices(len(chassis), 1)
+    to_obst, to_robot = np.empty(len(chassis)), np.empty(len(chassis))
+    # Live views: the geoms' poses as MuJoCo last computed them, their sizes in the model.
+    args = (d.geom_xpos, d.geom_xmat, m.geom_size, chassis, obst, iu[0], iu[1], to_obst,
+            to_robot)
+
+    def measure() -> tuple[list[float], list[float]]:
+        _ck.planar_clearances(*args)
+        return to_obst.tolist(), to_robot.tolist()
+
+    return measure
+
+
+def planar_clearances_reference(xpos, xmat, size, chassis, obst, cells: int = 256):
+    """The numpy reference of :func:`sim.clearance_kernel.planar_clearances`, every pair by
+    brute force: ``(robot_obstacle (R, M), robot_robot (R, R))`` [m], ``inf`` diagonal.
+
+    The footprint distance is the largest separation found by a golden-section search on
+    each of ``cells`` equal cells of the circle of directions, with no bounds or windows."""
+    chassis, obst = np.asarray(chassis, int), np.asarray(obst, int)
+    R, M = len(chassis), len(obst)
+    ro = _figures(xpos, xmat, size, np.repeat(chassis, M), np.tile(obst, R), cells)
+    iu = np.triu_indices(R, 1)
+    rr = np.full((R, R), np.inf)
+    rr[iu] = _figures(xpos, xmat, size, chassis[iu[0]], chassis[iu[1]], cells)
+    rr.T[iu] = rr[iu]
+    return ro.reshape(R, M), rr
+
+
+def _figures(xpos, xmat, size, a, b, cells: int) -> np.ndarray:
+    """The figure of every pair ``(a[p], b[p])`` of cylinder geoms (clearance_kernel)."""
+    if len(a) == 0:
+        return np.zeros(0)
+    d = xpos[b, :2] - xpos[a, :2]
+
+    def support(u, g):  # a footprint's support about its centre, along u (P, K, 2)
+        n = xmat[g][:, None, [2, 5, 8]]  # the axes (P, 1, 3)
+        u3 = np.concatenate([u, np.zeros_like(u[..., :1])], axis=-1)
+        return (size[g, 0][:, None] * np.linalg.norm(np.cross(u3, n), axis=-1)
+                + size[g, 1][:, None] * np.abs((u3 * n).sum(-1)))
+
+    def gap(phi):  # separation along the directions phi (P, K)
+        u = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+        return (u * d[:, None]).sum(-1) - support(u, a) - support(u, b)
+
+    lo = np.broadcast_to(np.linspace(0.0, 2.0 * np.pi, cells, endpoint=False), (len(a), cells))
+    sd = _golden_max(gap, lo, lo + 2.0 * np.pi / cells).max(axis=1)
+
+    def half_height(g):  # half the vertical extent
+        return size[g, 0] * np.hypot(xmat[g, 2], xmat[g, 5]) + size[g, 1] * np.abs(xmat[g, 8])
+
+    gz = np.abs(xpos[a, 2] - xpos[b, 2]) - half_height(a) - half_height(b)
+    return np.where(gz < 0.0, sd, np.hypot(np.maximum(sd, 0.0), gz))
+
+
+def _golden_max(f, lo, hi, steps: int = 60) -> np.ndarray:
+    """Element-wise golden-section maximum of ``f`` on ``[lo, hi]`` (the largest value
+    evaluated, the ends included); both inner points are evaluated anew every step."""
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    best = np.maximum(f(lo), f(hi))
+    for _ in range(steps):
+        c, d = hi - g * (hi - lo), lo + g * (hi - lo)
+        fc, fd = f(c), f(d)
+        best = np.maximum(best, np.maximum(fc, fd))
+        left = fc >= fd  # a maximum lies in [lo, d]
+        lo, hi = np.where(left, lo, c), np.where(left, d, hi)
+    return best
 
 
 class ArmMonitor:

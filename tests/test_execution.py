@@ -48,7 +48,7 @@ def test_single_robot_executes_without_collision(seed, tmp_path):
     s = res["summary"]
     assert s["reached_goal"]
     assert s["collisions"] == 0
-    assert s["min_clearance_m"] >= 0.0  # measured with mj_geomDistance, not a barrier
+    assert s["min_clearance_m"] >= 0.0  # measured on MuJoCo's geoms, not with a barrier
 
 
 @pytest.mark.parametrize(("name", "seed"), [("unicycle", 0), ("unicycle", 1),
@@ -65,10 +65,24 @@ def test_unicycle_executes_without_collision(name, seed, tmp_path):
 
 
 def test_unicycle_paper_start_cannot_be_executed_cleanly(tmp_path):
-    """The printed start is inside a circle: the run begins in penetration, and says so."""
+    """The printed start is inside a circle: the run begins in penetration, and says so,
+    with the planar depth (the chassis ends 1.08 m inside the circle; MuJoCo's 3-D
+    mj_geomDistance said -0.105, the vertical way out), and names its measure."""
     _, _, res = _execute("unicycle-paper-start", 0, tmp_path)
-    s = res["summary"]
+    s, traj = res["summary"], res["trajectory"]
     assert s["min_clearance_m"] < 0 and s["collisions"] > 0 and not s["reached_goal"]
+    # The disc formula on the logged poses; the chassis, tilted up to ~4 degrees as it is
+    # pushed, has its footprint a few mm off (its centre 0.06 m up moves, its rim leans).
+    disc = (np.linalg.norm(traj["robot_xy"][:, 0, None] - traj["obstacle_xy"], axis=2)
+            - traj["obstacle_radius"] - traj["robot_radius"][0]).min(axis=1)
+    assert disc.min() == pytest.approx(-1.0832, abs=1e-3)
+    np.testing.assert_allclose(traj["clearance_obstacles"][:, 0], disc, rtol=0, atol=8e-3)
+    assert s["min_clearance_m"] == pytest.approx(-1.0839, abs=1e-3)
+    assert s["min_clearance_m"] == s["robots_exec"][0]["min_clearance_m"]
+    measure = s["clearance_measure"]
+    assert measure["min_clearance_m"].startswith("planar signed distance between the robot's "
+                                                 "and the obstacle's footprints (m)")
+    assert measure["min_robot_clearance_m"].startswith("planar signed distance")
 
 
 def test_governor_does_not_wait_for_a_robot_ahead_of_its_reference():

@@ -23,11 +23,18 @@ from experiments.runs.arm import ArmPlan, path_segments, plan_arm
 from planning.arm_barriers import capsule_clearances
 from sim.arm_model import reach_bound, robot_kinematics, robot_model
 from sim.arm_sim import CAMERA, build_arm_scene, execute_arm
+from sim.monitors import ARM_CLEARANCE_MEASURE
 from sim.video import Polyline
 
 TRACKING_LAG_RAD = 0.05  # steady servo lag allowed per joint when choosing the time scale
 SETTLE_S = 1.0  # simulated time after the reference ends [s]
 VIDEO_WIDTH, VIDEO_HEIGHT, VIDEO_FPS = 480, 360, 30.0
+PLAN_CLEARANCE_MEASURE = {  # the summary's planned clearance figures (planning geometry)
+    "min_capsule_clearance_m": "smallest capsule-sphere surface distance at the planned "
+                               "path's sub-nodes (m), from the planner's geometry, not MuJoCo",
+    "ik.min_clearance_m": "capsule-sphere surface distance of the IK goal (m; with an "
+                          "ee_goal), from the planner's geometry, not MuJoCo",
+}
 
 
 # ---------------------------------------------------------------------------- checks
@@ -162,6 +169,7 @@ def plan_summary(plan) -> dict:
         "min_capsule_barrier_label": None,
         "active_barriers": [],
         "min_capsule_clearance_m": plan.min_clearance if r.success else None,
+        "clearance_measure": dict(PLAN_CLEARANCE_MEASURE),  # what the clearance figures are
     }
     if r.success and plan.active.any():
         v = np.where(plan.active, plan.values, np.inf)
@@ -218,7 +226,7 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
                             "speedup": scale}
     log(opts, f"executed {summary['sim_time_s']:.1f} s in MuJoCo ({summary['realtime_factor']:.0f}x "
               f"real time), reached goal: {summary['reached_goal']} (final error "
-              f"{summary['final_joint_error_rad']:.3f} rad), min clearance "
+              f"{summary['final_joint_error_rad']:.3f} rad), min 3-D clearance "
               f"{ex['link_clearance'].min():.3f} m, {summary['collisions']} contact steps, "
               f"tracking error max {summary['tracking_error_rad']['max']:.3f} rad, path "
               f"deviation max {summary['path_deviation_rad']['max']:.3f} rad")
@@ -273,6 +281,7 @@ def _execution_summary(plan: ArmPlan, arm, ex: dict, path_q, scale: float, exten
         "min_clearance_m": float(clr.min()) if plan.spheres else None,
         "min_clearance_link": (str(arm.capsules[int(np.argmin(clr.min(axis=0)))].name)
                                if plan.spheres else None),
+        "clearance_measure": {**PLAN_CLEARANCE_MEASURE, **ARM_CLEARANCE_MEASURE},
         "collisions": int((contacts > 0).sum()),
         "contacts_total": int(contacts.sum()),
         "tracking_error_rad": {"max": float(err_n.max()), "rms": float(np.sqrt(np.mean(

@@ -1,5 +1,6 @@
 """Closed-loop execution of mobile plans in MuJoCo (:func:`sim.loop.run`), with
-clearances and contacts measured by MuJoCo (:class:`sim.monitors.MobileMonitor`).
+clearances (planar, from MuJoCo's geoms) and contacts measured by MuJoCo
+(:class:`sim.monitors.MobileMonitor`).
 
 Every control period each robot's tracker (``sim.tracker``: ``"plain"``, or ``"mpc"``,
 CBF-MPC on the look-ahead point, :class:`MPCSteps`) computes ``(v, omega)`` and a CBF
@@ -39,7 +40,7 @@ from planning.obstacles import ConstantVelocityDiscs, DiscUnion
 from planning.safety_filter import QPStatus
 from sim import clearance_kernel as _ck
 from sim import loop
-from sim.monitors import MobileMonitor
+from sim.monitors import MOBILE_CLEARANCE_MEASURE, MobileMonitor
 from sim.scene import DiffDriveSpec, build_mobile_scene
 
 # Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
@@ -646,6 +647,7 @@ def _result(scn, plans, control: MobileControl, monitor, res, traj, render_s) ->
         "robots_reached_goal": int(reached.sum()),
         "min_clearance_m": float(np.min(clr_o)) if M else None,
         "min_robot_clearance_m": float(np.min(clr_r)) if R > 1 else None,
+        "clearance_measure": dict(MOBILE_CLEARANCE_MEASURE),  # what the figures above are
         "collisions": int(monitor.contact_steps_obstacles),
         "robot_collisions": int(monitor.contact_steps_robots),
         "tracking_error_m": {"max": err_max, "rms": err_rms},
@@ -671,7 +673,7 @@ def _robot_result(i: int, p, control: MobileControl, traj, n: int, M: int) -> di
          "time_to_goal_s": None if np.isnan(t_reached) else float(t_reached),
          "min_clearance_m": float(np.min(clr_o)) if M else None,
          "min_robot_clearance_m": float(np.min(clr_r)) if control.R > 1 else None,
-         # steps with mj_geomDistance <= 0 (touching or penetrating), this robot
+         # steps with a planar clearance <= 0 (footprints touching or overlapping)
          "collision_steps": int((clr_o <= 0).sum()), "robot_collision_steps": int((clr_r <= 0).sum()),
          "filter_active_steps": int(control.filter_active[i]),
          # steps without an admissible command: braked, or the look-ahead point filter's
@@ -694,7 +696,7 @@ def _log_summary(opts, log, summary: dict, R: int, M: int) -> None:
     rc = summary["min_robot_clearance_m"]
     log(opts, f"executed {summary['sim_time_s']:.1f} s in MuJoCo ({summary['realtime_factor']:.0f}x "
               f"real time), reached goal: {summary['reached_goal']} "
-              f"({summary['robots_reached_goal']}/{R}), min clearance "
+              f"({summary['robots_reached_goal']}/{R}), min planar clearance "
               f"{summary['min_clearance_m'] if M else float('nan'):.3f} m"
               + (f", robot-robot {rc:.3f} m" if rc is not None else "")
               + f", {summary['collisions']} collision steps"
