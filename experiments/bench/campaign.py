@@ -208,9 +208,10 @@ HEAD = ("| scenario | runs | success | 95% CI | runs with contact | measure | "
 CLEARANCE = ("Clearances are measured in MuJoCo over every run, never the planner's barrier, "
              "and *measure* says which: `planar` (mobile robots) is the planar signed "
              "distance between the robot's footprint and an obstacle's (negative: how deep "
-             "they overlap in the plane), `3-D` (arms) is MuJoCo's `mj_geomDistance` between "
-             "a link and an obstacle (negative: penetration depth); min robot-robot is the "
-             "same measure between two robots.")
+             "they overlap in the plane), `3-D` is MuJoCo's `mj_geomDistance` between "
+             "a link and an obstacle (negative: penetration depth; arms, and mobile runs "
+             "resumed from records written before the planar measure); min robot-robot is "
+             "the same measure between two robots.")
 
 
 def format_report(results: dict, args, wall_s: float) -> str:
