@@ -124,4 +124,5 @@ def _time_panels(fig, gs, plans, executed) -> None:
         ax_c.text(0.5, 0.5, "not executed (--plan-only): no MuJoCo clearance",
                   transform=ax_c.transAxes, ha="center", va="center", fontsize=8, color="0.4")
     else:
-        ax_c.set_title("MuJoCo clearance to the nearest circle (mj_geomDistance)", fontsize=9)
+        ax_c.set_title("MuJoCo clearance to the nearest circle (planar signed distance "
+                       "between footprints)", fontsize=9)
