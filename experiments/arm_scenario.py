@@ -26,6 +26,7 @@ from experiments.schema import (
     Mix,
     PhysicsSpec,
     ScenarioName,
+    Seed,
     StrictModel,
     Variance,
 )
@@ -99,7 +100,7 @@ class ArmScenario(StrictModel):
     type: Literal["arm"]
     name: ScenarioName
     description: Annotated[str, Field(max_length=1000)] = ""
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Seed = 0
     robot: Literal["two-link-arm", "baxter"]
     active_joints: list[str] | None = None  # default: all joints, in model order
     fixed: dict[str, Annotated[float, Field(ge=-1e3, le=1e3)]] = {}  # joint -> angle [rad]

@@ -17,7 +17,19 @@ class CbfrrtError(Exception):
     exit_code = EXIT_FAILED
 
 
-class InputError(CbfrrtError):
+class InputError(CbfrrtError, ValueError):
+    """Bad input (exit 2); from Python, a ``ValueError``."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class ArgumentError(InputError):
+    """A bad value passed to a public function (a ``ValueError``; exit 2 in the CLI)."""
+
+
+class ArgumentTypeError(CbfrrtError, TypeError):
+    """A value of the wrong type passed to a public function (a ``TypeError``; exit 2)."""
+
     exit_code = EXIT_BAD_INPUT
 
 
@@ -51,6 +63,17 @@ class Interrupted(KeyboardInterrupt):
 # raised by the handler can be swallowed (inside a finaliser or a C callback), so long work
 # also checks this at the points where stopping is safe (before publishing an output).
 STOP_SIGNALS: list[int] = []
+
+
+# The exit code of a command whose output is complete (published), once it is: a stop
+# signal after that no longer changes the outcome (the CLI says so and exits with it).
+COMPLETED: list[int] = []
+
+
+def mark_complete(code: int) -> int:
+    """Record that the command's output is complete and its exit code is ``code``."""
+    COMPLETED.append(int(code))
+    return int(code)
 
 
 def check_stop() -> None:

@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from experiments.families.base import MAX_SEED
 from planning.geometry import Circle
 
 # Bounds of every physical quantity (README, "Scenario files"): values outside are input
@@ -30,6 +31,7 @@ Iterations = Annotated[int, Field(ge=1, le=10_000_000)]
 Angle = Annotated[float, Field(ge=-1e3, le=1e3)]  # [rad]
 Variance = Annotated[float, Field(gt=0, le=1e3)]  # [rad^2]
 Mix = Annotated[float, Field(ge=0, le=1e6)]  # sampling mixture weights
+Seed = Annotated[int, Field(ge=0, le=MAX_SEED)]  # TOML's largest integer
 # A scenario's name names its output folder (runs/<name>/...): a plain name, never a path.
 ScenarioName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._\-]{0,99}$")]
 
@@ -193,7 +195,7 @@ class MobileScenario(StrictModel):
     type: Literal["mobile"] = "mobile"
     name: ScenarioName
     description: Annotated[str, Field(max_length=1000)] = ""
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Seed = 0
     bounds: Annotated[list[Coord], Field(min_length=4, max_length=4)]  # xmin, xmax, ymin, ymax
     robots: Annotated[list[RobotSpec], Field(min_length=1)]
     obstacles: list[ObstacleSpec] = []

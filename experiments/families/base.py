@@ -7,21 +7,81 @@ loop of :mod:`sim.loop`) -> summary and artifacts.
 
 from __future__ import annotations
 
+import functools
+import numbers
+import os
+import secrets
 import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from experiments.errors import ArgumentError, ArgumentTypeError
+
+MAX_SEED = 2**63 - 1  # TOML's largest integer: the same bound in files, flags and Python
+_FLAGS = ("plan_only", "video", "recording", "quiet")
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """``seed`` as an ``int`` in ``0 .. MAX_SEED``; a bool, a float, a string or a number
+    out of range is a ``TypeError``/``ValueError`` naming ``name``."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise ArgumentTypeError(f"{name} must be a whole number (int), got "
+                                f"{type(seed).__name__} {seed!r}")
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise ArgumentError(f"{name} must be in 0..{MAX_SEED} (2**63 - 1), got {int(seed)}")
+    return int(seed)
+
+
+def draw_seed() -> int:
+    """A seed from the OS, for ``seed=None``: used and recorded like a given one."""
+    return secrets.randbits(63)
+
 
 @dataclass
 class RunOptions:
-    seed: int | None = None
+    """How a run is made. Checked on construction and again by every entry point (a field
+    set afterwards): a wrong type is a ``TypeError``, a bad value a ``ValueError``."""
+
+    seed: int | None = None  # None: the scenario file's seed (run) or one drawn (plan)
     out: Path | None = None
     plan_only: bool = False
     video: bool = True
     recording: bool = True
     quiet: bool = False
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> RunOptions:
+        if self.seed is not None:
+            self.seed = check_seed(self.seed, "RunOptions.seed")
+        if self.out is not None:
+            if not isinstance(self.out, (str, os.PathLike)) or isinstance(
+                    os.fspath(self.out), bytes):
+                raise ArgumentTypeError(f"RunOptions.out must be a path (str or os.PathLike), "
+                                        f"got {type(self.out).__name__}")
+            if not os.fspath(self.out).strip():
+                raise ArgumentError("RunOptions.out must not be empty (None: the default)")
+            self.out = Path(self.out)
+        for name in _FLAGS:
+            if not isinstance(getattr(self, name), bool):
+                raise ArgumentTypeError(f"RunOptions.{name} must be True or False, got "
+                                        f"{getattr(self, name)!r}")
+        if not isinstance(self.extra, dict):
+            raise ArgumentTypeError(f"RunOptions.extra must be a dict, got "
+                                    f"{type(self.extra).__name__}")
+        return self
+
+
+def check_options(opts, name: str = "opts") -> RunOptions:
+    """``opts`` checked (``None``: the defaults); anything but a RunOptions is a TypeError."""
+    if opts is None:
+        return RunOptions()
+    if not isinstance(opts, RunOptions):
+        raise ArgumentTypeError(f"{name} must be a RunOptions, got {type(opts).__name__}")
+    return opts.check()
 
 
 def log(opts: RunOptions, msg: str) -> None:
@@ -61,6 +121,17 @@ class Family(ABC):
     schema: type  # the pydantic model of its scenario files
     joint_space: bool = False  # plans one arm in joint space (else robots in the plane)
     perturbable: bool = False  # takes robustness levels (:class:`experiments.bench.robustness.Perturbation`)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "plan" in vars(cls):  # every family's plan checks its arguments
+            cls.plan = _checked_plan(vars(cls)["plan"])
+
+    def check_scenario(self, scn, name: str = "scn") -> None:
+        """A TypeError unless ``scn`` is a scenario of this family (``scenario.load``)."""
+        if not isinstance(scn, self.schema):
+            raise ArgumentTypeError(f"{name} must be a {self.type} scenario (from "
+                                    f"experiments.scenario.load), got {type(scn).__name__}")
 
     def validate(self, scn) -> None:  # noqa: B027  (a family may have nothing to check)
         """Checks that need the robot model; a problem raises ValueError (one line)."""
@@ -105,3 +176,19 @@ class Family(ABC):
     @abstractmethod
     def failure(self, plan, summary: dict) -> str | None:
         """Why the run failed (the ``run failed: ...`` line), or ``None``."""
+
+
+def _checked_plan(plan):
+    """``Family.plan`` with its arguments checked: the scenario's type, the seed (``None``:
+    one drawn from the OS, logged, and recorded as the plan's seed) and the options."""
+
+    @functools.wraps(plan)
+    def checked(self, scn, seed=None, opts=None):
+        self.check_scenario(scn)
+        opts = check_options(opts)
+        if seed is None:
+            seed = draw_seed()
+            log(opts, f"seed {seed} (drawn from the OS: seed=None)")
+        return plan(self, scn, check_seed(seed), opts)
+
+    return checked

@@ -6,8 +6,8 @@ from __future__ import annotations
 import time
 
 from experiments import families
-from experiments.errors import EXIT_FAILED, EXIT_OK
-from experiments.families.base import RunOptions, default_out, log
+from experiments.errors import EXIT_FAILED, EXIT_OK, mark_complete
+from experiments.families.base import RunOptions, check_options, default_out, log
 from experiments.outputs import (
     atomic_output_dir,
     check_destination,
@@ -16,10 +16,12 @@ from experiments.outputs import (
 )
 
 
-def run(scn, opts: RunOptions) -> int:
-    """Plan and execute ``scn``, write its outputs; returns the exit code (0 success, 1 a
-    run that failed, the files still written)."""
+def run(scn, opts: RunOptions | None = None) -> int:
+    """Plan and execute ``scn`` (from :func:`experiments.scenario.load`), write its outputs;
+    returns the exit code (0 success, 1 a run that failed, the files still written).
+    ``opts.seed=None``: the scenario's own seed. Bad arguments: ``TypeError``/``ValueError``."""
     family = families.family_for(scn)
+    opts = check_options(opts)
     seed = scn.seed if opts.seed is None else opts.seed
     out = check_destination(opts.out or default_out(scn.name, seed), "run")
     t_wall = time.perf_counter()
@@ -41,10 +43,10 @@ def run(scn, opts: RunOptions) -> int:
         summary["versions"] = versions()
         summary["artifacts"] = dict(od.artifacts) | {"summary": "summary.json"}
         od.write_json("summary.json", summary)
+        failure = family.failure(plan, summary)
+    # published: from here a stop signal no longer changes the outcome (experiments.cli)
+    code = mark_complete(EXIT_OK if failure is None else EXIT_FAILED)
     log(opts, f"wrote {out}/ ({', '.join(sorted(summary['artifacts'].values()))})")
-    failure = family.failure(plan, summary)
     if failure is not None:
         log(opts, f"run failed: {failure}")
-        return EXIT_FAILED
-    return EXIT_OK
-
+    return code
