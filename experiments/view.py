@@ -67,7 +67,8 @@ def cmd_view(args) -> int:
     if exe is None:
         raise RunFailed("the Rerun viewer (`rerun`, installed with rerun-sdk) was not found")
     # The viewer's log goes to a file, not a pipe (a long session would fill a pipe).
-    with tempfile.TemporaryFile(mode="w+") as log:
+    # UTF-8 whatever the locale (LC_ALL=C): the log is the viewer's, not ours to fail on.
+    with tempfile.TemporaryFile(mode="w+", encoding="utf-8", errors="replace") as log:
         code = subprocess.run([exe, str(rrd)], stdout=subprocess.DEVNULL, stderr=log).returncode
         if code == 0:
             return 0

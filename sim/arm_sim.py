@@ -10,12 +10,13 @@ visual-only floor and the camera ``"workspace"``, nothing that moves or collides
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-# dm_control binds an OpenGL backend at import: default to headless EGL (as sim.scene does).
-os.environ.setdefault("MUJOCO_GL", "egl")
+# dm_control binds an OpenGL backend at import: sim.video sets MUJOCO_GL first (ensure_gl).
+from sim.video import ensure_gl  # noqa: I001  (before mujoco)
+
+ensure_gl()
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

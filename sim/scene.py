@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-# MuJoCo and dm_control bind their OpenGL backend at import: default to headless EGL, as
-# sim.video.ensure_gl does, so rendering works whichever module is imported first.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# MuJoCo and dm_control bind their OpenGL backend at import: sim.video sets MUJOCO_GL to a
+# value both accept (ensure_gl, on its import) before either loads, whichever module is first.
+from sim.video import ensure_gl  # noqa: I001  (before mujoco)
+
+ensure_gl()
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -51,6 +52,8 @@ _GOAL_THICKNESS = 0.002  # [m] disc height; only drawn, never collides
 OFFSCREEN_SIZE = (1920, 1080)  # offscreen framebuffer: the largest video the schema allows
 _MIN_ASPECT = 4.0 / 3.0  # narrowest frame the top camera must fit the workspace into
 _CAMERA_MARGIN = 1.08  # fraction of the workspace extent the top camera shows
+_MAX_ORTHO_FOVY = 170.0  # [m] widest orthographic view (MuJoCo refuses fovy >= 180)
+_WIDE_FOVY = 45.0  # [deg] the perspective top camera of a wider workspace
 
 
 class SimulationUnstable(RuntimeError):
@@ -282,12 +285,23 @@ def _add_environment(root: mjcf.RootElement, bounds: tuple[float, float, float, 
         root.worldbody.add("geom", name=f"grid_y{k}", dclass="visual", type="box",
                            size=[width / 2.0, w, 0.0005], pos=[cx, y, 0.0005],
                            rgba=list(_GRID_RGBA))  # fmt: skip
-    # Orthographic: fovy is the visible height [m]; fit the workspace in a 4:3 frame or wider.
-    fovy = _CAMERA_MARGIN * max(height, width / _MIN_ASPECT)
-    root.worldbody.add(
-        "camera", name="top", pos=[cx, cy, 2.0 * extent], quat=[1.0, 0.0, 0.0, 0.0],
-        projection="orthographic", fovy=fovy,
-    )  # fmt: skip
+    _add_top_camera(root, cx, cy, _CAMERA_MARGIN * max(height, width / _MIN_ASPECT), extent)
+
+
+def _add_top_camera(root, cx: float, cy: float, visible: float, extent: float) -> None:
+    """The camera ``top``, looking down on ``(cx, cy)`` and showing ``visible`` metres of
+    height (the workspace fits a 4:3 frame or wider). Orthographic (fovy is that height),
+    but MuJoCo caps fovy below 180: a wider workspace gets a perspective camera of
+    ``_WIDE_FOVY`` degrees, placed where it shows the same (a flat floor looks the same)."""
+    if visible <= _MAX_ORTHO_FOVY:
+        root.worldbody.add(
+            "camera", name="top", pos=[cx, cy, 2.0 * extent], quat=[1.0, 0.0, 0.0, 0.0],
+            projection="orthographic", fovy=visible,
+        )  # fmt: skip
+        return
+    height = visible / (2.0 * math.tan(math.radians(_WIDE_FOVY) / 2.0))
+    root.worldbody.add("camera", name="top", pos=[cx, cy, height], quat=[1.0, 0.0, 0.0, 0.0],
+                       projection="perspective", fovy=_WIDE_FOVY)  # fmt: skip
 
 
 def build_mobile_scene(

@@ -1,7 +1,9 @@
 """Off-screen rendering of a scene with line overlays, and atomic H.264 video writing.
 
-:func:`ensure_gl` sets ``MUJOCO_GL`` (``egl`` unless set) before ``mujoco`` is imported;
-if it was imported earlier with another backend the renderer binds an EGL or OSMesa
+:func:`ensure_gl` sets ``MUJOCO_GL`` to a value MuJoCo and dm_control accept before
+``mujoco`` is imported (``egl`` unless set; importing this module calls it, and so do
+:mod:`sim.scene`, :mod:`sim.arm_sim` and :func:`experiments.families.for_type`); if
+``mujoco`` was imported earlier with another backend the renderer binds an EGL or OSMesa
 context itself, and when nothing works raises :class:`RenderingUnavailable` with each
 backend's error. Overlays (plans, tree edges, trails) are ``mjvGeom`` lines added after
 ``update_scene``, so robots and obstacles hide them; long polylines are subsampled to
@@ -13,10 +15,35 @@ from __future__ import annotations
 
 import os
 
+# MUJOCO_GL values (normalised: case and blanks) and the backend each names: mujoco's
+# 'glx' and its synonyms of glfw are glfw (dm_control knows no 'glx'); empty is unset.
+_GL_NAMES = {"egl": "egl", "osmesa": "osmesa", "glfw": "glfw", "glx": "glfw", "enable": "glfw",
+             "enabled": "glfw", "on": "glfw", "true": "glfw", "1": "glfw", "": "egl"}
+_GL_OFF = ("disable", "disabled", "off", "false", "0")
+
+
+def gl_backend(value: str | None) -> str | None:
+    """The backend a ``MUJOCO_GL`` value names ('egl' when unset or empty, 'disable' for
+    rendering off), case and blanks ignored; None for a value mujoco does not know."""
+    v = (value or "").strip().lower()
+    return "disable" if v in _GL_OFF else _GL_NAMES.get(v)
+
+
+def has_display() -> bool:
+    """Whether an X11 or Wayland display is named (what GLFW needs on Linux)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
 
 def ensure_gl() -> str:
-    """Default ``MUJOCO_GL`` to ``egl`` (headless) and return the backend in force."""
-    return os.environ.setdefault("MUJOCO_GL", "egl")
+    """Set ``MUJOCO_GL`` to a value MuJoCo and dm_control accept and return it: unset or
+    empty -> ``egl``; case and blanks normalised; an unknown value, or glfw without a
+    display, -> ``disable`` (no GL context at import, nothing to abort at exit; a
+    renderer binds EGL or OSMesa itself). Effective before ``mujoco`` is imported."""
+    backend = gl_backend(os.environ.get("MUJOCO_GL"))
+    if backend is None or (backend == "glfw" and not has_display()):
+        backend = "disable"
+    os.environ["MUJOCO_GL"] = backend
+    return backend
 
 
 ensure_gl()
@@ -179,18 +206,20 @@ def _bound_backend() -> str | None:
     return None if cls is None else cls.__module__.rsplit(".", 1)[-1]
 
 
+def _attempts(requested: str) -> list[str | None]:
+    """The backends to try in turn (None: the one bound at import, tried only when
+    ``requested`` is not EGL or OSMesa). A GLFW context attempted without a display
+    fails and makes the process abort at exit (libc++abi), so it is never tried then."""
+    if requested in _FALLBACK_BACKENDS:
+        return [requested] + [b for b in _FALLBACK_BACKENDS if b != requested]
+    bound = _bound_backend()
+    usable = bound is not None and (bound != "glfw" or has_display())
+    return ([None] if usable else []) + list(_FALLBACK_BACKENDS)
+
+
 def _new_renderer(model: mujoco.MjModel, height: int, width: int, max_geom: int):
-    errors = []
-    requested = ensure_gl().lower()
-    tried = []
-    # mujoco imported before MUJOCO_GL was set binds GLFW, which fails headless and can spoil
-    # a later EGL attempt in the same process: bind the requested backend before any attempt.
-    if requested in _FALLBACK_BACKENDS and _bound_backend() != requested:
-        try:
-            _bind_gl_context(requested)
-        except Exception as err:  # noqa: BLE001
-            errors.append(f"binding {requested}: {err!r}")
-    for backend in (None, *_FALLBACK_BACKENDS):
+    errors, tried = [], []
+    for backend in _attempts(ensure_gl()):
         if backend is not None:
             if backend in tried:
                 continue
@@ -454,6 +483,8 @@ __all__ = [
     "VideoWriter",
     "clock_text",
     "ensure_gl",
+    "gl_backend",
+    "has_display",
     "render_frame",
     "simplify",
     "stamp_text",

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from experiments import scenario
 from experiments.cli import main
@@ -280,6 +282,11 @@ def test_unreadable_file(tmp_path, capsys):
     "robots.radius=1",  # robots is a list, not a table
     "planner.edge_duration=0",
     "planner.max_iterations=nan",
+    "planner.k=1\n[sim]\nphysics_dt=0.5",  # a second table, once silently dropped
+    "planner.k=1\nplanner.k2=3",  # a second key
+    "planner.k=1\r\n[sim]",
+    "description=one\ntwo",  # a bare word with a line break
+    "description=a\0b",
 ])
 def test_bad_set(item, tmp_path, capsys):
     out = tmp_path / "out"
@@ -351,20 +358,107 @@ def test_bench_bad_input(argv, tmp_path, capsys):
     assert_bad_input(argv + ["--out", str(out)], tmp_path, capsys, out)
 
 
-@pytest.mark.parametrize("argv", [
-    ["run", "single-robot", "--seed", "-1"],
-    ["run", "single-robot", "--seed", "1.5"],
-    ["bench", "single-robot", "--seeds", "0"],
-    ["sweep", "single-robot", "--first-seed", "-3"],
+@pytest.mark.parametrize("argv, words", [
+    (["run", "single-robot", "--seed", "-1"], "0..9223372036854775807"),
+    (["run", "single-robot", "--seed", "1.5"], "whole number"),
+    (["run", "single-robot", "--seed", str(2**63)], "0..9223372036854775807"),
+    (["bench", "single-robot", "--seeds", "0"], ">= 1, got 0"),
+    (["bench", "single-robot", "--seeds", "-1"], ">= 1, got -1"),
+    (["bench", "planner", "--seeds", "1000000000000"], "at most 1,000,000"),
+    (["bench", "planner", "--first-seed", str(2**63 - 1), "--seeds", "2"], "largest seed"),
+    (["sweep", "single-robot", "--seeds", "1000001"], "at most 1,000,000"),
+    (["sweep", "single-robot", "--first-seed", "-3"], "0..9223372036854775807"),
+    (["campaign", "--robustness-seeds", "0"], ">= 1"),
 ])
-def test_bad_seed_flags_are_usage_errors(argv, tmp_path, monkeypatch, capsys):
+def test_bad_seed_flags_are_usage_errors(argv, words, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "Traceback" not in err and "internal error" not in err
+    assert words in one_line(err) and "Traceback" not in err and "internal error" not in err
     assert not (tmp_path / "runs").exists()
+
+
+def one_line(text: str) -> str:
+    lines = text.strip("\n").split("\n")
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "single-robot", "--out", ""], ["run", "single-robot", "--out", " "],
+    ["bench", "planner", "--out", ""], ["bench", "multi", "--report", ""],
+    ["bench", "planner", "--backends", ""],
+    ["sweep", "single-robot", "--out", ""], ["sweep", "single-robot", "--levels", ""],
+    ["sweep", "single-robot", "--ray", ""], ["campaign", "--scenarios", ""],
+    ["campaign", "--out", ""], ["campaign", "--report", ""], ["campaign", "--ray", ""],
+], ids=lambda a: " ".join(a) + "''")
+def test_empty_flag_values_are_errors(argv, tmp_path, monkeypatch, capsys):
+    """An empty value is never taken for the default."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "must not be empty" in one_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- names, paths
+
+
+def test_bare_name_is_the_bundled_scenario_even_if_shadowed(tmp_path, monkeypatch, capsys):
+    """A folder or a file named like a bundled scenario in the current folder is not read:
+    a bare name is the bundled scenario, a path is a path."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "single-robot").mkdir()
+    (tmp_path / "unicycle").write_text("this is not TOML [")
+    for name in ("single-robot", "unicycle"):
+        assert scenario.resolve(name) == scenario.SCENARIO_DIR / f"{name}.toml"
+    rc = main(["run", "single-robot", "--plan-only", "--no-recording", "-q", "--out", "o"])
+    assert rc == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["scenario"] == "single-robot"
+    msg = assert_bad_input(["run", "./single-robot", "--plan-only", "--out", "p"], tmp_path,
+                           capsys, tmp_path / "p")
+    assert "no such scenario file" in msg
+    msg = assert_bad_input(["run", "./unicycle", "--plan-only", "--out", "p"], tmp_path,
+                           capsys, tmp_path / "p")
+    assert "malformed TOML" in msg
+
+
+def test_a_local_file_needs_a_path(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    d = base_dict()
+    d["name"] = "mine"
+    (tmp_path / "mine").write_text(dump_toml(d))
+    msg = assert_bad_input(["run", "mine", "--plan-only", "--out", "o"], tmp_path, capsys,
+                           tmp_path / "o")
+    assert "unknown scenario 'mine'" in msg and "./mine" in msg
+    assert main(["run", "./mine", "--plan-only", "--no-recording", "-q", "--out", "o"]) == 0
+    with pytest.raises(ValueError, match="no such scenario file"):  # a path by its suffix
+        scenario.resolve("X.TOML")
+
+
+def test_set_value_is_one_toml_value_or_an_error():
+    """Whatever follows a line break is never dropped: parse_value returns what TOML
+    parses for the whole text, or the bare word itself, or raises."""
+
+    @settings(max_examples=300, deadline=None, derandomize=True, database=None)
+    @given(st.lists(st.sampled_from(["1", "2.5", "x", '"s"', "[1, 2]", "\n", "\r\n",
+                                     "[sim]", "k = 3", "#c", " ", '"""a\nb"""', "=", "{a=1}"]),
+                    min_size=1, max_size=6).map("".join))
+    def check(text):
+        try:
+            value = scenario.parse_value(text, "--set k")
+        except ValueError as err:
+            assert "\n" not in str(err)
+            return
+        try:
+            assert tomllib.loads(f"v = {text}") == {"v": value}
+        except tomllib.TOMLDecodeError:
+            assert value == text and not any(c in text for c in "\n\r")
+
+    check()
 
 
 def test_bench_execute_reports_mujoco_safety(tmp_path):
@@ -378,3 +472,48 @@ def test_bench_execute_reports_mujoco_safety(tmp_path):
     assert ex["n"] == 1 and ex["reached_goal"] == 1 and ex["runs_with_collision"] == 0
     assert ex["min_clearance_m"] > 0 and ex["realtime_factor_median"] > 0
     assert "Executed in MuJoCo" in (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["bench", "multi", "two-link-arm"], "needs two or more mobile robots: two-link-arm is an arm"),
+    (["bench", "multi", "single-robot"], "single-robot has 1 mobile robot"),
+    (["bench", "multi", "four-robots", "unicycle"], "unicycle has 1 mobile robot"),
+    (["bench", "loop", "two-link-arm"], "bench loop needs mobile robots"),
+    (["bench", "loop", "baxter-7dof"], "baxter-7dof is an arm scenario"),
+    (["bench", "revision", "two-link-arm", "--baseline", "none"], "bench revision needs mobile"),
+    (["bench", "arm", "single-robot"], "bench arm needs an arm scenario"),
+    (["bench", "arm", "two-link-arm", "four-robots-mpc"], "four-robots-mpc has 4 mobile"),
+])
+def test_bench_on_the_wrong_kind_of_scenario_is_exit_2(argv, words, tmp_path, capsys):
+    out = tmp_path / "out"
+    msg = assert_bad_input(argv + ["--seeds", "1", "--out", str(out)], tmp_path, capsys, out)
+    assert words in msg
+
+
+def test_bench_revision_worker_failure_is_one_line(tmp_path, monkeypatch, capsys):
+    from experiments.bench import revision
+
+    real = subprocess.run
+
+    def failing(cmd, *a, **kw):
+        if "experiments.bench.revision" not in cmd:
+            return real(cmd, *a, **kw)
+        return subprocess.CompletedProcess(cmd, 1, "", "Traceback (most recent call last):\n"
+                                           '  File "x.py", line 1\nKeyError: \'boom\'\n')
+
+    monkeypatch.setattr(revision.subprocess, "run", failing)
+    rc = main(["bench", "revision", "single-robot", "--baseline", "none", "--seeds", "1"])
+    err = capsys.readouterr().err
+    assert rc == 1 and one_line(err) == ("cbfrrt: error: bench revision: the 'after' worker "
+                                         "failed on single-robot: KeyError: 'boom'")
+
+
+def test_bench_revision_takes_a_scenario_file_by_path(tmp_path, monkeypatch, capsys):
+    """The workers run in a folder of their own: a relative path still reaches them."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.toml").write_text(dump_toml(base_dict()))
+    rc = main(["bench", "revision", "mine.toml", "--baseline", "none", "--seeds", "1",
+               "--set", "planner.max_iterations=200"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "== mine.toml: 1 seeds" in cap.out and "identical on 1/1 seeds" in cap.out

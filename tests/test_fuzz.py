@@ -331,3 +331,80 @@ def test_valid_variants_run(edit):
     edit(d)
     rc, stderr = run_case(dump(d))
     assert rc in (0, 1), stderr
+
+
+# --------------------------------------------------------------------------- flags
+
+
+def run_argv(argv: list[str], tmp: Path) -> tuple[int, str]:
+    """``cbfrrt run`` in-process with ``argv`` (plan only, tiny budget) from ``tmp``: exit
+    0 or 1 with a complete output, or exit 2 with one line and nothing written."""
+    out = tmp / "out"
+    err, std = io.StringIO(), io.StringIO()
+    cwd = os.getcwd()
+    try:
+        os.chdir(tmp)
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
+            try:
+                rc = main(["run", *argv, "--plan-only", "--no-recording", "--out", str(out),
+                           "-q", *BUDGET])
+            except SystemExit as exc:  # a usage error, from argparse
+                rc = exc.code
+    finally:
+        os.chdir(cwd)
+    stderr = err.getvalue()
+    note = f"argv {argv!r}: exit {rc}, stderr {stderr!r}"
+    assert rc in (0, 1, 2), note
+    assert "Traceback" not in stderr and "internal error" not in stderr, note
+    if rc == 2:
+        assert len(stderr.strip("\n").split("\n")) == 1, note
+        assert not out.exists(), note
+    else:
+        assert (out / "summary.json").is_file(), note
+    assert not [p for p in tmp.iterdir() if p.name.startswith(".")], note
+    return rc, stderr
+
+
+set_values = st.lists(st.sampled_from(
+    ["1", "0.5", "-1", "x", "mpc", '"s"', "[1, 2]", "\n", "\r\n", "[sim]", "physics_dt = 0.5",
+     "k2 = 3", "#", " ", "\0", "nan", "inf", "=", "{a = 1}", '"""a\nb"""', "1e999", "true"]),
+    min_size=1, max_size=5).map("".join)
+set_keys = st.sampled_from(["planner.k", "planner.max_iterations", "sim.tracker", "description",
+                            "name", "seed", "planner", "robots", "bounds", "planner.k.x"])
+
+
+@settings(max_examples=100, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(set_keys, set_values)
+def test_fuzzed_set_values_end_cleanly(tmp_path_factory, key, value):
+    """No value is cut at a line break: it is one TOML value, a bare word, or an error."""
+    with tempfile.TemporaryDirectory(prefix="cbfrrt-fuzz-") as tmp:
+        rc, _ = run_argv(["single-robot", "--set", f"{key}={value}"], Path(tmp))
+    if "\n" in value or "\r" in value:
+        multi_line_string = value.count('"""') >= 2
+        assert rc == 2 or multi_line_string, f"{key}={value!r} was accepted"
+    event(f"exit {rc}")
+
+
+scenario_names = st.one_of(
+    st.sampled_from(scenario.available() + ["", " ", ".", "..", "/", "-", "x.toml", "X.TOML",
+                                            "single-robot/", "./single-robot", "a" * 300]),
+    st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), max_size=12),
+)
+
+
+@settings(max_examples=80, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(scenario_names, st.booleans())
+def test_fuzzed_scenario_names_end_cleanly(name, shadow):
+    """Any name: the bundled scenario, or a path, or one line and exit 2; a folder of the
+    same name in the current folder (``shadow``) changes nothing."""
+    if name.startswith("-"):
+        name = "./" + name  # an option to argparse, not a name
+    with tempfile.TemporaryDirectory(prefix="cbfrrt-fuzz-") as tmp:
+        if shadow and name and "/" not in name and "\0" not in name and len(name) < 200 \
+                and name.strip(".") and name not in ("out",):
+            (Path(tmp) / name).mkdir(exist_ok=True)
+        rc, _ = run_argv([name], Path(tmp))
+    bundled = name in scenario.available()
+    assert (rc in (0, 1)) if bundled else rc == 2, (name, rc)  # 1: the tiny budget

@@ -13,27 +13,56 @@ import shlex
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from experiments.families.base import MAX_SEED
+
 SHARED = ("seeds", "first_seed", "out", "set", "jobs", "report")
 SERIAL = "the runs are timed one at a time: parallel jobs would compete for the cores"
+MAX_SEEDS = 1_000_000  # seeds per scenario (or grid point) of one command
+
+
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
 
 
 def nonneg_int(text: str) -> int:
-    """argparse type: an integer >= 0 (seeds); anything else is a usage error (exit 2)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    """argparse type: a seed, an integer in ``0 .. MAX_SEED``; else a usage error (exit 2)."""
+    value = _whole(text)
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be in 0..{MAX_SEED}, got {value}")
     return value
 
 
 def pos_int(text: str) -> int:
     """argparse type: an integer >= 1."""
-    value = nonneg_int(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("must be >= 1, got 0")
+    value = _whole(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def seed_count(text: str) -> int:
+    """argparse type: a number of seeds, ``1 .. MAX_SEEDS``."""
+    value = pos_int(text)
+    if value > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_SEEDS:,}, got {value:,}")
+    return value
+
+
+def nonempty(text: str) -> str:
+    """argparse type: a value that is not empty (``--out ''`` is an error, not the default)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must not be empty")
+    return text
+
+
+def seed_range_error(first: int, count: int) -> str | None:
+    """Why seeds ``first .. first + count - 1`` are refused (past ``MAX_SEED``), or None."""
+    if first + count - 1 > MAX_SEED:
+        return f"--first-seed {first} with {count} seeds goes past the largest seed, {MAX_SEED}"
+    return None
 
 
 @dataclass
@@ -47,6 +76,7 @@ class Sub:
     defaults: dict = field(default_factory=dict)
     not_for: dict = field(default_factory=dict)
     notes: dict = field(default_factory=dict)  # help of a shared option that means more here
+    needs: str = ""  # what its scenarios must be (a key of NEEDS), checked before any work
 
 
 def shared_options(defaults: dict, not_for: dict, notes: dict) -> argparse.ArgumentParser:
@@ -60,11 +90,11 @@ def shared_options(defaults: dict, not_for: dict, notes: dict) -> argparse.Argum
             return f"not for this subcommand: {not_for[dest]}"
         return notes.get(dest, text).format(default=defaults.get(dest))
 
-    g.add_argument("--seeds", type=pos_int, default=None,
+    g.add_argument("--seeds", type=seed_count, default=None,
                    help=helped("seeds", "seeds per scenario (default {default})"))
     g.add_argument("--first-seed", type=nonneg_int, default=None,
                    help=helped("first_seed", "first seed (default {default})"))
-    g.add_argument("--out", default=None,
+    g.add_argument("--out", type=nonempty, default=None,
                    help=helped("out", "folder for results.json and results.md (an earlier "
                                       "bench output is replaced, nothing else)"))
     g.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -72,7 +102,7 @@ def shared_options(defaults: dict, not_for: dict, notes: dict) -> argparse.Argum
                                       "(repeatable)"))
     g.add_argument("--jobs", type=pos_int, default=None,
                    help=helped("jobs", "worker processes (default {default})"))
-    g.add_argument("--report", default=None, metavar="FILE.md",
+    g.add_argument("--report", type=nonempty, default=None, metavar="FILE.md",
                    help=helped("report", "also rewrite this command's section of a Markdown "
                                          "file, e.g. docs/performance.md"))
     return p
@@ -87,7 +117,7 @@ def _planner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--execute", action="store_true",
                    help="also execute each seed's plan in MuJoCo (first configuration): "
                         "reached goal, collisions, clearances, MPC solve times")
-    p.add_argument("--backends", default="proxsuite,closed-form",
+    p.add_argument("--backends", type=nonempty, default="proxsuite,closed-form",
                    help="comma-separated QP configurations to compare")
     p.add_argument("--baselines", default="", metavar="P1,P2,...",
                    help="OMPL baselines on the same scenes and seeds: rrt, rrtconnect, "
@@ -158,16 +188,17 @@ SUBCOMMANDS: dict[str, Sub] = {
                {"seeds": NO_SEEDS, "first_seed": NO_SEEDS, "jobs": SERIAL,
                 "set": "it uses no scenario file"}),
     "multi": Sub("multi-robot scenarios planned and executed over many seeds", _multi_args,
-                 "experiments.bench.multi:run", {"seeds": 100, "first_seed": 0, "jobs": 1}),
+                 "experiments.bench.multi:run", {"seeds": 100, "first_seed": 0, "jobs": 1},
+                 needs="multi"),
     "loop": Sub("closed-loop speed without rendering, the physics alone, video frame rate",
                 _loop_args, "experiments.bench.loop:run",
-                {"seeds": 5, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
+                {"seeds": 5, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
     "arm": Sub("arm scenarios: success, plan times, IK time, clearance", _arm_args,
                "experiments.bench.arm:run", {"seeds": 20, "first_seed": 0, "jobs": 1},
-               {"jobs": SERIAL}),
+               {"jobs": SERIAL}, needs="arm"),
     "revision": Sub("the planner of a git revision against the working tree: times and "
                     "trees", _revision_args, "experiments.bench.revision:run",
-                    {"first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
+                    {"first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
     "pictures": Sub("regenerate the README's pictures of the outputs (docs/outputs/)",
                     _no_args, "experiments.bench.pictures:run",
                     {"jobs": 1, "out": "docs/outputs"},
@@ -177,6 +208,13 @@ SUBCOMMANDS: dict[str, Sub] = {
                             "(default {default})"}),
 }
 SUBCOMMANDS["revision"].defaults["seeds"] = None  # per scenario: revision.SEEDS
+# What a subcommand's scenarios must be: (the words of the error, the test).
+NEEDS: dict[str, tuple[str, Callable]] = {
+    "mobile": ("mobile robots", lambda scn: scn.type == "mobile"),
+    "multi": ("two or more mobile robots",
+              lambda scn: scn.type == "mobile" and len(scn.robots) >= 2),
+    "arm": ("an arm scenario", lambda scn: scn.type == "arm"),
+}
 
 
 def bench_parser(parser_class=argparse.ArgumentParser):
@@ -207,6 +245,9 @@ def resolve_shared(args, subs) -> None:
             subs[args.subcommand].error(f"{flag} does not apply: {spec.not_for[dest]}")
         if value is None:
             setattr(args, dest, spec.defaults.get(dest))
+    if args.seeds is not None and args.first_seed is not None:
+        if (why := seed_range_error(args.first_seed, args.seeds)) is not None:
+            subs[args.subcommand].error(why)
 
 
 def command_line(argv: list[str]) -> str:
@@ -242,9 +283,35 @@ class ParseBench(argparse.Action):
         namespace.func = run_bench_command
 
 
+def _kind(scn) -> str:
+    if scn.type != "mobile":
+        return f"is an {scn.type} scenario"
+    n = len(scn.robots)
+    return f"has {n} mobile robot{'s' if n != 1 else ''}"
+
+
+def check_scenarios(args) -> None:
+    """Each scenario is of the kind the subcommand needs (:data:`NEEDS`): else one line,
+    exit 2, before any work."""
+    need = SUBCOMMANDS[args.subcommand].needs
+    if not need:
+        return
+    from experiments import scenario
+    from experiments.errors import InputError
+
+    what, fits = NEEDS[need]
+    names = args.scenarios if hasattr(args, "scenarios") else [args.scenario]
+    overrides = scenario.parse_overrides(args.set)
+    for name in names:
+        scn = scenario.load(name, overrides)
+        if not fits(scn):
+            raise InputError(f"cbfrrt bench {args.subcommand} needs {what}: {name} {_kind(scn)}")
+
+
 def run_bench_command(args) -> int:
     import importlib
 
+    check_scenarios(args)
     module, func = SUBCOMMANDS[args.subcommand].run.split(":")
     return getattr(importlib.import_module(module), func)(args)
 
@@ -255,13 +322,22 @@ def run_bench_command(args) -> int:
 def _run_sweep(args) -> int:
     from experiments.bench.sweep import run_sweep
 
+    _check_seed_range(args.first_seed, args.seeds, "sweep")
     return run_sweep(args)
 
 
 def _run_campaign(args) -> int:
     from experiments.bench.campaign import run_campaign
 
+    _check_seed_range(args.first_seed, max(args.seeds, args.robustness_seeds), "campaign")
     return run_campaign(args)
+
+
+def _check_seed_range(first: int, count: int, command: str) -> None:
+    from experiments.errors import InputError
+
+    if (why := seed_range_error(first, count)) is not None:
+        raise InputError(f"cbfrrt {command}: {why}")
 
 
 def add_commands(sub) -> None:
@@ -280,18 +356,20 @@ def _add_sweep(sub) -> None:
     sw.add_argument("scenario", help="scenario name or path to a .toml file")
     sw.add_argument("--set", action="append", metavar="KEY=V1[,V2...]",
                     help="a grid axis (comma-separated values) or a fixed override (repeatable)")
-    sw.add_argument("--seeds", type=pos_int, default=20, help="seeds per grid point (default 20)")
+    sw.add_argument("--seeds", type=seed_count, default=20,
+                    help="seeds per grid point (default 20)")
     sw.add_argument("--first-seed", type=nonneg_int, default=0)
-    sw.add_argument("--out", default=None, help="folder (default runs/sweep/<scenario>)")
+    sw.add_argument("--out", type=nonempty, default=None,
+                    help="folder (default runs/sweep/<scenario>)")
     sw.add_argument("--jobs", "--workers", dest="workers", type=pos_int, default=None,
                     help="parallel workers (default: os.cpu_count())")
-    sw.add_argument("--ray", default=None, metavar="ADDRESS|local",
+    sw.add_argument("--ray", type=nonempty, default=None, metavar="ADDRESS|local",
                     help="run the jobs as Ray tasks on a cluster, or on a local instance")
     sw.add_argument("--execute", action="store_true",
                     help="also execute each plan in MuJoCo (no video, no recording)")
     sw.add_argument("--robustness", action="store_true",
                     help="execute under the default perturbation levels (implies --execute)")
-    sw.add_argument("--levels", default=None, metavar="L1,L2,...",
+    sw.add_argument("--levels", type=nonempty, default=None, metavar="L1,L2,...",
                     help="robustness levels, e.g. nominal,mass-1.3,noise-0.05 (implies "
                          "--robustness)")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -304,19 +382,22 @@ def _add_campaign(sub) -> None:
     c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
                                         "over many seeds, the robustness levels, one report",
                        description=f"Regenerates docs/campaign.md: {COMMAND}")
-    c.add_argument("--scenarios", default=",".join(SCENARIOS),
+    c.add_argument("--scenarios", type=nonempty, default=",".join(SCENARIOS),
                    help="comma-separated scenarios (default: %(default)s)")
     c.add_argument("--robustness-scenarios", default=",".join(ROBUSTNESS),
                    help="executed under every robustness level, '' for none (default: "
                         "%(default)s)")
-    c.add_argument("--seeds", type=pos_int, default=1000, help="seeds per scenario")
-    c.add_argument("--robustness-seeds", type=pos_int, default=100,
+    c.add_argument("--seeds", type=seed_count, default=1000, help="seeds per scenario")
+    c.add_argument("--robustness-seeds", type=seed_count, default=100,
                    help="seeds per robustness level")
     c.add_argument("--first-seed", type=nonneg_int, default=0)
-    c.add_argument("--out", default="runs/campaign", help="folder of the sweeps (resumable)")
-    c.add_argument("--report", default="docs/campaign.md", help="the Markdown report")
+    c.add_argument("--out", type=nonempty, default="runs/campaign",
+                   help="folder of the sweeps (resumable)")
+    c.add_argument("--report", type=nonempty, default="docs/campaign.md",
+                   help="the Markdown report")
     c.add_argument("--jobs", "--workers", dest="workers", type=pos_int, default=None,
                    help="parallel workers (default: os.cpu_count())")
-    c.add_argument("--ray", default=None, metavar="ADDRESS|local", help="run on Ray")
+    c.add_argument("--ray", type=nonempty, default=None, metavar="ADDRESS|local",
+                   help="run on Ray")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=_run_campaign)

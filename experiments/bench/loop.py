@@ -127,8 +127,8 @@ def print_summary(scn, m: dict, repeats: int) -> None:
 
 
 def run(args) -> int:
-    """``cbfrrt bench loop [SCENARIO]``: see the module docstring."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    """``cbfrrt bench loop [SCENARIO]``: see the module docstring (MUJOCO_GL: set by the
+    CLI, else by :func:`sim.video.ensure_gl` when the scenario's family is loaded)."""
     from experiments import scenario
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))

@@ -16,11 +16,13 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from experiments.bench.report import check_outputs, publish_text, tee_stdout
+from experiments.errors import RunFailed
 
 ROOT = Path(__file__).resolve().parents[2]
 SEEDS = {"unicycle": 20, "unicycle-moving": 20, "single-robot": 100}
@@ -92,7 +94,8 @@ def _baseline_tree(rev: str, into: Path) -> Path:
 
 
 def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
-    out = tmp / f"{scenario}-{cfg['name']}-{tag}.npz"
+    key = f"{Path(scenario).stem}-{zlib.crc32(scenario.encode()):08x}"  # a path has '/'
+    out = tmp / f"{key}-{cfg['name']}-{tag}.npz"
     cmd = [sys.executable, "-m", "experiments.bench.revision", "--scenario", scenario,
            "--seeds", ",".join(map(str, seeds)), "--trees", str(out)]
     if cfg["closed_form"]:
@@ -107,7 +110,8 @@ def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
     # revision's planning/ must come before the working tree's
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tmp)
     if p.returncode:
-        raise RuntimeError(f"{cfg['name']} {scenario}: worker failed\n{p.stderr[-2000:]}")
+        raise RunFailed(f"bench revision: the {cfg['name']!r} worker failed on {scenario}: "
+                        f"{_last_line(p.stderr) or f'exit code {p.returncode}'}")
     rows = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
     expect = str(ROOT) if not cfg["path"] else cfg["path"][0]
     assert all(r["planning"].startswith(expect) for r in rows), (cfg, rows[0]["planning"])
@@ -115,6 +119,12 @@ def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
     trees = {s: {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith(f"{s}/")}
              for s in seeds}
     return rows, trees
+
+
+def _last_line(text: str) -> str:
+    """The last non-blank line (a worker's exception, without its traceback)."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
 
 
 def _compare(t1: dict, t2: dict) -> tuple[bool, float]:
@@ -192,6 +202,9 @@ def run(args) -> int:
 
     for name in args.scenarios:
         scenarios.load(name, scenarios.parse_overrides(args.set))
+    # the workers run in a temporary folder: a scenario file goes to them by absolute path
+    where = {n: n if scenarios.resolve(n).parent == scenarios.SCENARIO_DIR
+             else str(scenarios.resolve(n).resolve()) for n in args.scenarios}
     check_outputs(args)
     tmp = Path(tempfile.mkdtemp(prefix="bench_revision_"))
     try:
@@ -206,7 +219,8 @@ def run(args) -> int:
                 trees = {c["name"]: {} for c in cfgs}
                 for i in range(0, n, args.chunk):
                     for c in cfgs:
-                        r, t = _run_chunk(c, scenario, seeds[i : i + args.chunk], tmp, str(i))
+                        r, t = _run_chunk(c, where[scenario], seeds[i : i + args.chunk],
+                                          tmp, str(i))
                         rows[c["name"]] += r
                         trees[c["name"]].update(t)
                 print_scenario(scenario, seeds, cfgs, rows, trees)
