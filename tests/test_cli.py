@@ -517,3 +517,20 @@ def test_bench_revision_takes_a_scenario_file_by_path(tmp_path, monkeypatch, cap
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     assert "== mine.toml: 1 seeds" in cap.out and "identical on 1/1 seeds" in cap.out
+
+
+def test_the_widest_allowed_workspace_gets_a_video(tmp_path):
+    """MuJoCo caps an orthographic camera's fovy below 180 (m): past 170 m the top camera
+    is a perspective one, so a workspace the schema allows never fails after planning."""
+    half, out = 1e6, tmp_path / "o"
+    rc = main(["run", "single-robot", "--no-recording", "-q", "--out", str(out),
+               "--set", f"bounds=[{-half}, {half}, {-half}, {half}]",
+               "--set", "sim.video_width=64", "--set", "sim.video_height=64",
+               "--set", "sim.extra_time_s=0"])
+    assert rc == 0 and (out / "video.mp4").stat().st_size > 0
+    from experiments.runs.execute import build_scene
+    from sim.video import render_frame
+
+    scene = build_scene(scenario.load("single-robot", {"bounds": [-half, half, -half, half]}))
+    frame = render_frame(scene.render_model, scene.render_data(), width=64, height=64)
+    assert frame.std() > 5  # the floor grid and the workspace outline are in the frame

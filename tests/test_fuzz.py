@@ -403,7 +403,7 @@ def test_fuzzed_scenario_names_end_cleanly(name, shadow):
         name = "./" + name  # an option to argparse, not a name
     with tempfile.TemporaryDirectory(prefix="cbfrrt-fuzz-") as tmp:
         if shadow and name and "/" not in name and "\0" not in name and len(name) < 200 \
-                and name.strip(".") and name not in ("out",):
+                and not name.startswith(".") and name != "out":  # hidden: a staging folder
             (Path(tmp) / name).mkdir(exist_ok=True)
         rc, _ = run_argv([name], Path(tmp))
     bundled = name in scenario.available()
