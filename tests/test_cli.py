@@ -35,7 +35,7 @@ def rerun_binary() -> str | None:
 
 
 def base_dict() -> dict:
-    return tomllib.loads((scenario.SCENARIO_DIR / "single-robot.toml").read_text())
+    return tomllib.loads((scenario.SCENARIO_DIR / "single-robot.toml").read_bytes().decode())
 
 
 class Raw(str):
@@ -216,7 +216,7 @@ def _bad_file(tmp_path, name) -> Path:
     for path, value in BAD_FILES[name]:
         _edit(d, path, value)
     p = tmp_path / f"{name}.toml"
-    p.write_text(dump_toml(d))
+    p.write_text(dump_toml(d), encoding="utf-8")
     return p
 
 
@@ -296,10 +296,10 @@ def test_bad_set(item, tmp_path, capsys):
 
 def test_unicycle_paper_start_rejected(tmp_path, capsys):
     """The paper's unicycle start lies inside a circle: 'reject' refuses it."""
-    d = tomllib.loads((scenario.SCENARIO_DIR / "unicycle-paper-start.toml").read_text())
+    d = tomllib.loads((scenario.SCENARIO_DIR / "unicycle-paper-start.toml").read_bytes().decode())
     d["robots"][0]["unsafe_start"] = "reject"
     path = tmp_path / "u.toml"
-    path.write_text(dump_toml(d))
+    path.write_text(dump_toml(d), encoding="utf-8")
     out = tmp_path / "out"
     msg = assert_bad_input(["run", str(path), "--plan-only", "--out", str(out)], tmp_path,
                            capsys, out)
@@ -430,7 +430,7 @@ def test_a_local_file_needs_a_path(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     d = base_dict()
     d["name"] = "mine"
-    (tmp_path / "mine").write_text(dump_toml(d))
+    (tmp_path / "mine").write_text(dump_toml(d), encoding="utf-8")
     msg = assert_bad_input(["run", "mine", "--plan-only", "--out", "o"], tmp_path, capsys,
                            tmp_path / "o")
     assert "unknown scenario 'mine'" in msg and "./mine" in msg
@@ -511,7 +511,7 @@ def test_bench_revision_worker_failure_is_one_line(tmp_path, monkeypatch, capsys
 def test_bench_revision_takes_a_scenario_file_by_path(tmp_path, monkeypatch, capsys):
     """The workers run in a folder of their own: a relative path still reaches them."""
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "mine.toml").write_text(dump_toml(base_dict()))
+    (tmp_path / "mine.toml").write_text(dump_toml(base_dict()), encoding="utf-8")
     rc = main(["bench", "revision", "mine.toml", "--baseline", "none", "--seeds", "1",
                "--set", "planner.max_iterations=200"])
     cap = capsys.readouterr()

@@ -250,7 +250,7 @@ def run_case(text: str) -> tuple[int, str]:
     with tempfile.TemporaryDirectory(prefix="cbfrrt-fuzz-") as tmp:
         tmp = Path(tmp)
         path = tmp / "scenario.toml"
-        path.write_text(text)
+        path.write_text(text, encoding="utf-8")
         out = tmp / "out"
         err, std = io.StringIO(), io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
@@ -287,7 +287,7 @@ def test_fuzzed_scenarios_end_cleanly(text):
 
 
 def _single_robot() -> dict:
-    return tomllib.loads((scenario.SCENARIO_DIR / "single-robot.toml").read_text())
+    return tomllib.loads((scenario.SCENARIO_DIR / "single-robot.toml").read_bytes().decode())
 
 
 def test_toml_writer_round_trips():
