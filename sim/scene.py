@@ -712,8 +712,8 @@ class MobileScene:
         against), with fewer ``mj_geomDistance`` calls: a pair's signed distance is at least
         ``|c_1 - c_2|_xy - rbound_1 - rbound_2`` (each geom lies in its bounding sphere about
         its centre), so after the pair of smallest bound only pairs whose bound is below the
-        smallest distance measured so far are measured.  What the closed loop logs every
-        control period.
+        smallest distance measured so far are measured.  MuJoCo's 3-D measure, kept as the
+        cross-check of the planar figures the closed loop logs (``sim.monitors``).
         """
         m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
         R = self.n_robots

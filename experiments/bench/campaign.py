@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from experiments import families, scenario
-from experiments.errors import EXIT_OK, InputError, RunFailed
+from experiments.errors import EXIT_FAILED, EXIT_OK, InputError, RunFailed, mark_complete
 from experiments.outputs import incremental_output_dir, write_text_atomic
 
 SCENARIOS = ["single-robot", "unicycle", "unicycle-moving", "four-robots-mpc",
@@ -148,10 +148,11 @@ def run_campaign(args) -> int:
                    for _, folder, _, _ in runs}
     text = format_report(results, args, time.perf_counter() - t0)
     write_text_atomic(report, text)
+    verdict = safety_verdict(results)
+    mark_complete(EXIT_FAILED if verdict else EXIT_OK)  # the report is complete
     print(text)
     if not args.quiet:
         print(f"wrote {report}", file=sys.stderr)
-    verdict = safety_verdict(results)
     if verdict:
         raise RunFailed(f"campaign: {verdict} (see {report})")
     return EXIT_OK

@@ -13,6 +13,7 @@ import shlex
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from experiments.errors import mark_complete
 from experiments.families.base import MAX_SEED
 
 SHARED = ("seeds", "first_seed", "out", "set", "jobs", "report")
@@ -323,7 +324,7 @@ def _run_sweep(args) -> int:
     from experiments.bench.sweep import run_sweep
 
     _check_seed_range(args.first_seed, args.seeds, "sweep")
-    return run_sweep(args)
+    return mark_complete(run_sweep(args))  # results written: a later signal keeps them
 
 
 def _run_campaign(args) -> int:
@@ -377,11 +378,12 @@ def _add_sweep(sub) -> None:
 
 
 def _add_campaign(sub) -> None:
-    from experiments.bench.campaign import COMMAND, ROBUSTNESS, SCENARIOS
+    from experiments.bench.campaign import COMMAND, EXIT_CODES, ROBUSTNESS, SCENARIOS
 
     c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
                                         "over many seeds, the robustness levels, one report",
-                       description=f"Regenerates docs/campaign.md: {COMMAND}")
+                       description=f"Regenerates docs/campaign.md: {COMMAND}",
+                       epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("--scenarios", type=nonempty, default=",".join(SCENARIOS),
                    help="comma-separated scenarios (default: %(default)s)")
     c.add_argument("--robustness-scenarios", default=",".join(ROBUSTNESS),

@@ -1,6 +1,6 @@
 """``cbfrrt bench multi``: multi-robot scenarios planned (priorities) and executed in
 MuJoCo over many seeds, without video; prints success, contacts, the smallest clearances
-(``mj_geomDistance``), MPC solve times and fallbacks, the real-time factor. What it
+(planar signed distance between footprints), MPC solve times and fallbacks, the real-time factor. What it
 measures: docs/performance.md.
 """
 
@@ -79,7 +79,7 @@ def report(name, rows) -> dict:
           f"runs with robot-obstacle contact {out['runs_with_obstacle_contact']}, "
           f"robot-robot contact {out['runs_with_robot_contact']}")
     print(f"min clearance {out['min_clearance_m']:.4f} m to circles, "
-          f"{out['min_robot_clearance_m']:.4f} m robot-robot (mj_geomDistance)")
+          f"{out['min_robot_clearance_m']:.4f} m robot-robot (planar)")
     if out["mpc_solve_ms"]:
         ms = out["mpc_solve_ms"]
         print(f"MPC solve per robot-step [ms] over {out['mpc_steps']} steps: median "

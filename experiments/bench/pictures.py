@@ -206,7 +206,6 @@ def _screenshot(rrd: Path, out: Path, env, known: dict[str, list[str]]) -> bool:
 
 def run(args) -> int:
     """Run both scenarios into a temporary folder; the pictures into ``args.out``."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from PIL import Image
 
     out = Path(args.out)

@@ -65,7 +65,7 @@ def plan_record(scn, seed: int) -> dict:
 def execute_record(scn, seed: int) -> dict:
     """Plan and execute one seed in MuJoCo (no video, no recording); executed figures.
 
-    Clearances and contacts are MuJoCo's (``mj_geomDistance``), never a barrier value.
+    Clearances and contacts are MuJoCo's (planar signed distance between footprints), never a barrier value.
     """
     import tempfile
 
@@ -289,7 +289,7 @@ def format_report(results: dict, image_dir: str | None = None) -> str:
         lines += ["## Compiled kernels", "", format_kernels(results), ""]
     if results.get("execution"):
         lines += ["## Executed in MuJoCo (plans of the first configuration; clearance and "
-                  "contacts from mj_geomDistance)", "", format_execution(results), ""]
+                  "contacts from MuJoCo's geometry, planar)", "", format_execution(results), ""]
     if results.get("qp_instances"):
         lines += ["## QP backends on the recorded instances", "", format_qp(results), ""]
     if results.get("plots"):

@@ -13,7 +13,7 @@ import stat
 import sys
 from pathlib import Path
 
-from experiments.errors import InputError
+from experiments.errors import EXIT_OK, InputError, mark_complete
 from experiments.outputs import (
     atomic_output_dir,
     check_destination,
@@ -197,3 +197,4 @@ def publish_text(args, text: str, data=None) -> None:
             od.path("results.md").write_text(md, encoding="utf-8")
         print(f"wrote {args.out}/ (results.json, results.md)", file=sys.stderr)
     update_report(args.report, args.command_line, md)
+    mark_complete(EXIT_OK)  # a signal from here on keeps the published output

@@ -308,7 +308,7 @@ class ArmFamily(Family):
     def validate(self, scn: ArmScenario) -> None:
         validate(scn)
 
-    def plan(self, scn: ArmScenario, seed: int, opts: RunOptions) -> ArmPlan:
+    def make_plan(self, scn: ArmScenario, seed: int, opts: RunOptions) -> ArmPlan:
         """Raises InputError (exit 2) for an unreachable or colliding IK goal, RunFailed
         (exit 1) when the IK does not converge."""
         arm = robot_model(scn.robot)

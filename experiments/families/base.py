@@ -7,7 +7,6 @@ loop of :mod:`sim.loop`) -> summary and artifacts.
 
 from __future__ import annotations
 
-import functools
 import numbers
 import os
 import secrets
@@ -122,11 +121,6 @@ class Family(ABC):
     joint_space: bool = False  # plans one arm in joint space (else robots in the plane)
     perturbable: bool = False  # takes robustness levels (:class:`experiments.bench.robustness.Perturbation`)
 
-    def __init_subclass__(cls, **kwargs):
-        super().__init_subclass__(**kwargs)
-        if "plan" in vars(cls):  # every family's plan checks its arguments
-            cls.plan = _checked_plan(vars(cls)["plan"])
-
     def check_scenario(self, scn, name: str = "scn") -> None:
         """A TypeError unless ``scn`` is a scenario of this family (``scenario.load``)."""
         if not isinstance(scn, self.schema):
@@ -136,9 +130,20 @@ class Family(ABC):
     def validate(self, scn) -> None:  # noqa: B027  (a family may have nothing to check)
         """Checks that need the robot model; a problem raises ValueError (one line)."""
 
+    def plan(self, scn, seed: int | None = None, opts: RunOptions | None = None):
+        """Plan ``scn`` from ``seed``, with progress lines; the arguments are checked first
+        (the scenario's type, the seed, the options). ``seed=None`` draws one from the OS,
+        logs it and records it as the plan's seed."""
+        self.check_scenario(scn)
+        opts = check_options(opts)
+        if seed is None:
+            seed = draw_seed()
+            log(opts, f"seed {seed} (drawn from the OS: seed=None)")
+        return self.make_plan(scn, check_seed(seed), opts)
+
     @abstractmethod
-    def plan(self, scn, seed: int, opts: RunOptions):
-        """Plan ``scn`` from ``seed``, with progress lines."""
+    def make_plan(self, scn, seed: int, opts: RunOptions):
+        """Plan ``scn`` from a checked ``seed`` and options (called by :meth:`plan`)."""
 
     @abstractmethod
     def summary(self, plan) -> dict:
@@ -176,19 +181,3 @@ class Family(ABC):
     @abstractmethod
     def failure(self, plan, summary: dict) -> str | None:
         """Why the run failed (the ``run failed: ...`` line), or ``None``."""
-
-
-def _checked_plan(plan):
-    """``Family.plan`` with its arguments checked: the scenario's type, the seed (``None``:
-    one drawn from the OS, logged, and recorded as the plan's seed) and the options."""
-
-    @functools.wraps(plan)
-    def checked(self, scn, seed=None, opts=None):
-        self.check_scenario(scn)
-        opts = check_options(opts)
-        if seed is None:
-            seed = draw_seed()
-            log(opts, f"seed {seed} (drawn from the OS: seed=None)")
-        return plan(self, scn, check_seed(seed), opts)
-
-    return checked

@@ -50,7 +50,7 @@ class MobileFamily(Family):
     schema = MobileScenario
     perturbable = True
 
-    def plan(self, scn, seed: int, opts: RunOptions) -> MobilePlans:
+    def make_plan(self, scn, seed: int, opts: RunOptions) -> MobilePlans:
         order = priority_order(scn, seed)
         if len(scn.robots) > 1:
             log(opts, "priority order: " + " > ".join(scn.robots[i].name for i in order))
