@@ -1,6 +1,6 @@
 """CBF filter of a unicycle's ``(v, omega)`` through its look-ahead point (both inputs).
 
-The chassis filter (:class:`control.tracking.UnicycleSafetyFilter`) constrains only ``v``:
+The chassis filter (:class:`cbfrrt.control.tracking.UnicycleSafetyFilter`) constrains only ``v``:
 a circle that approaches across the robot's heading leaves it no escape.  The look-ahead
 point ``p_l = p + l e(psi)`` is fully actuated, ``p_l' = R(psi) [v, l omega]``, so a
 first-order barrier on ``p_l`` with every disc grown by ``l`` (the chassis centre lies
@@ -16,11 +16,11 @@ import math
 
 import numpy as np
 
-from control.tracking import constant_velocity_disc_arrays
-from planning import kernels as _fk
-from planning.barriers import Barrier
-from planning.compiled_steer import KERNEL_TOLS
-from planning.safety_filter import (
+from cbfrrt.control.tracking import constant_velocity_disc_arrays
+from cbfrrt.planning import kernels as _fk
+from cbfrrt.planning.barriers import Barrier
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.safety_filter import (
     RECOVER_WEIGHT,
     FilterResult,
     QPStatus,
@@ -36,11 +36,11 @@ class LookaheadSafetyFilter:
     distance) subject to ``barrier``'s rows at ``p_l`` and the input box.
 
     ``barrier``: a relative-degree-1 barrier over a 2-D point (e.g.
-    :class:`planning.barriers.DiscBarrier` of discs ``r_obs + r_robot + margin + l``).
-    Solved by :class:`~planning.safety_filter.SafetyFilter` in the variables
+    :class:`cbfrrt.planning.barriers.DiscBarrier` of discs ``r_obs + r_robot + margin + l``).
+    Solved by :class:`~cbfrrt.planning.safety_filter.SafetyFilter` in the variables
     ``w = (v, l omega)``, whose rows are ``a^T R(psi) w >= b``; a disc barrier over
     constant-velocity discs by the compiled exact forms first
-    (:func:`planning.kernels.lookahead_filter`, :meth:`filter_discs`).
+    (:func:`cbfrrt.planning.kernels.lookahead_filter`, :meth:`filter_discs`).
 
     ``dt``: the period over which a command is held.  The heading turns by
     ``theta = omega dt`` meanwhile and ``p_l`` moves along ``R(psi + phi) w``,
@@ -83,7 +83,7 @@ class LookaheadSafetyFilter:
 
     def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
                      k: float) -> tuple[float, float, QPStatus]:
-        """:meth:`filter` for the :class:`~planning.barriers.DiscBarrier` of gain ``k`` over
+        """:meth:`filter` for the :class:`~cbfrrt.planning.barriers.DiscBarrier` of gain ``k`` over
         constant-velocity discs given as arrays (``centers`` at ``t = 0``,
         ``velocities``, squared radii ``r2``): rows and exact forms compiled."""
         M = len(r2)
@@ -103,7 +103,7 @@ class LookaheadSafetyFilter:
 
     def record_compiled(self, code1: int, code2: int, M: int, w_ref, out, A, b,
                         h) -> tuple[float, float, QPStatus]:
-        """The command from :func:`planning.kernels.lookahead_filter`'s codes (``out`` its
+        """The command from :func:`cbfrrt.planning.kernels.lookahead_filter`'s codes (``out`` its
         answer; ``A``, ``b``, ``h`` its ``2M`` rows and barrier values, solved here from
         where the exact forms did not decide)."""
         if code1 == _fk.QP_FALLBACK:
@@ -146,7 +146,7 @@ class LookaheadSafetyFilter:
         return float(u[0]), float(u[1]) / self.l, res.status
 
     def recover(self, w_ref, A, b, h) -> np.ndarray | None:
-        """No admissible input keeps every row: :func:`~planning.safety_filter.least_violation`
+        """No admissible input keeps every row: :func:`~cbfrrt.planning.safety_filter.least_violation`
         with row ``j`` weighted ``RECOVER_WEIGHT min(1, RECOVER_GAP / g_j)^2``, ``g_j =
         h_j / |a_j|`` the first-order distance to its boundary.  The nearest discs decide;
         a far disc whose conservative rate limit conflicts with them gives way (its

@@ -26,10 +26,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from control import mpc_kernel as _k
-from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
-from planning.safety_filter import (  # noqa: F401  (polish: the reference)
+from cbfrrt.control import mpc_kernel as _k
+from cbfrrt.planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscSet, PathDiscs
+from cbfrrt.planning.safety_filter import (  # noqa: F401  (polish: the reference)
     RECOVER_WEIGHT,
     SafetyFilter,
     least_violation,
@@ -393,7 +393,7 @@ class CBFMPC:
 
     def kernel_constants(self) -> MPCKernelConstants:
         """The data-independent arrays the compiled step needs
-        (:func:`control.mpc_kernel.mpc_prepare`)."""
+        (:func:`cbfrrt.control.mpc_kernel.mpc_prepare`)."""
         return MPCKernelConstants(self._Gx, self._Gu, self._Hinv, self._ub, self._reach,
                                   self._step, self._S, self.state_lo is not None,
                                   self._lo_arr, self._hi_arr)
@@ -424,9 +424,9 @@ class CBFMPC:
 
     def finish(self, code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g, Uu,
                A_buf, lo_buf, up_buf, t_call) -> MPCResult:
-        """The rest of a step after :func:`control.mpc_kernel.mpc_prepare`: solver, status,
+        """The rest of a step after :func:`cbfrrt.control.mpc_kernel.mpc_prepare`: solver, status,
         fallback, statistics and the result (shared by :meth:`solve_centres` and
-        :class:`control.mpc_tracking.BatchedMPCStep`)."""
+        :class:`cbfrrt.control.mpc_tracking.BatchedMPCStep`)."""
         N, dt, st = self.N, self.dt, self.stats
         st.calls += 1
         if code == _k.NON_FINITE:
@@ -519,7 +519,7 @@ class CBFMPC:
         ``Cc (M, N+1, 2)`` predicted centres, ``Xbar`` the linearisation trajectory.
         Returns ``A (m, 2N)``, ``b (m,)``, the number of discs kept and whether some row is
         violated by every admissible input (exact infeasibility).  The reference for the
-        compiled :func:`control.mpc_kernel.mpc_prepare` (:meth:`solve` uses the kernel).
+        compiled :func:`cbfrrt.control.mpc_kernel.mpc_prepare` (:meth:`solve` uses the kernel).
         """
         n = self.n_var
         empty = (np.zeros((0, n)), np.zeros(0), 0, False)
@@ -614,7 +614,7 @@ class CBFMPC:
         return np.zeros(2), "brake"
 
     def _least_violation(self, uref0, A, b):
-        """:func:`planning.safety_filter.least_violation` of the filter's rows, every row
+        """:func:`cbfrrt.planning.safety_filter.least_violation` of the filter's rows, every row
         of weight ``RECOVER_WEIGHT``, in the input box.
 
         When no input keeps every row (a robot already inside another's disc, whose

@@ -1,12 +1,12 @@
-"""Compiled inner step of :class:`control.mpc.CBFMPC` (numba).
+"""Compiled inner step of :class:`cbfrrt.control.mpc.CBFMPC` (numba).
 
 One call does everything of an MPC step that comes before a solver: the linear cost
 term, the exact exclusion of far discs, the linearised DCBF rows of the others
 (unit-normalised, exactly inactive rows dropped, exact infeasibility), the state-bound
 rows, and the unconstrained minimiser with its feasibility test.  The mathematics and
-every test are those documented in :mod:`control.mpc`; the numpy methods there
-(:meth:`~control.mpc.CBFMPC.far_mask`, :meth:`~control.mpc.CBFMPC.linearised_rows`,
-:meth:`~control.mpc.CBFMPC.disc_rows`) are the reference this kernel is tested against
+every test are those documented in :mod:`cbfrrt.control.mpc`; the numpy methods there
+(:meth:`~cbfrrt.control.mpc.CBFMPC.far_mask`, :meth:`~cbfrrt.control.mpc.CBFMPC.linearised_rows`,
+:meth:`~cbfrrt.control.mpc.CBFMPC.disc_rows`) are the reference this kernel is tested against
 (``tests/test_mpc_kernel.py``).
 
 Why compiled: per robot and control step these are ~40 small array operations on
@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planning.kernels import disc_interval_1d, lookahead_filter, polish_active_set
+from cbfrrt.planning.kernels import disc_interval_1d, lookahead_filter, polish_active_set
 
 INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
 
@@ -261,7 +261,7 @@ def mpc_prepare(p0, ref_points, ref_inputs, Cc, radii, prev_U, warm, Gx, Gu, Hin
 @njit(cache=True)
 def sample_reference(tk, xk, dxk, tau, dt, pts, uref):
     """``pts[k] = path(tau + k dt)`` (first two components), ``uref[k] = (pts[k+1] -
-    pts[k]) / dt``: :meth:`control.tracking.PathReference.state`'s arithmetic (segment by
+    pts[k]) / dt``: :meth:`cbfrrt.control.tracking.PathReference.state`'s arithmetic (segment by
     ``bisect_right``, time clamped to the path, ``x_k + (t - t_k) dx_k``)."""
     n_seg = dxk.shape[0]
     for k in range(pts.shape[0]):
@@ -326,12 +326,12 @@ def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others
     ``c(t) = circ_c0 + circ_v t``, ``others (R, R-1)`` the other robots of each robot.
 
     * ``lp_out``/``lpv_out (R, 2)``: look-ahead points ``p + l e`` and their velocities
-      ``v e + l omega n`` (``control.lookahead.point_velocity_from_unicycle``).
+      ``v e + l omega n`` (``cbfrrt.control.lookahead.point_velocity_from_unicycle``).
     * ``centres_out (R, Mc + R - 1, N+1, 2)``: for robot ``i``'s MPC, the circles at
       ``t + k dt`` then the other robots' look-ahead points at constant velocity,
       ``lp_j + lpv_j k dt``.
     * ``fc0_out``/``fv_out (R, Mc + R - 1, 2)``: for robot ``i``'s chassis filter, the
-      same discs as :class:`~planning.obstacles.ConstantVelocityDiscs` (centre at
+      same discs as :class:`~cbfrrt.planning.obstacles.ConstantVelocityDiscs` (centre at
       ``t = 0``, velocity): the circles, then the other robots' chassis at their
       measured velocity ``v e`` (centre ``p - v e t``).
     """
@@ -408,7 +408,7 @@ def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_to
                   point_tol, codes, v_out, w_out):
     """For every active robot: the unicycle command of look-ahead velocity ``U0[i]``
     (``MPCTracker``'s inverse near-identity map), clipped to ``v_max``/``w_max``, and the
-    chassis disc filter (:func:`planning.kernels.disc_interval_1d`, discs ``fc0[i]``,
+    chassis disc filter (:func:`cbfrrt.planning.kernels.disc_interval_1d`, discs ``fc0[i]``,
     ``fv[i]``, ``r2[i]``, gain ``k[i]``): ``codes[i]`` and the filtered ``v_out[i]``
     (before braking on infeasibility), ``w_out[i]``."""
     for i in range(poses.shape[0]):
@@ -427,11 +427,11 @@ def command_batch(active, poses, U0, l, t, fc0, fv, r2, k, v_max, w_max, feas_to
 def lookahead_command_batch(active, poses, U0, l, t, dt, fc0, fv, r2, k, v_max, w_max, tols,
                             codes, W_ref, W_out, A, b, h, Aw, bw, cons, viol):
     """:func:`command_batch` with the look-ahead point filter
-    (:func:`planning.kernels.lookahead_filter`, period ``dt``) instead of the chassis
+    (:func:`cbfrrt.planning.kernels.lookahead_filter`, period ``dt``) instead of the chassis
     filter: per active robot the command ``(v, omega)`` of ``U0[i]``, clipped, as
     ``W_ref[i] = (v, l omega)``; ``codes[i]`` (both passes), the answer ``W_out[i]`` and
     the rows ``A[i]``, ``b[i]``, ``h[i]``
-    (:meth:`control.lookahead_filter.LookaheadSafetyFilter.record_compiled` goes on)."""
+    (:meth:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter.record_compiled` goes on)."""
     lo, hi = np.empty(2), np.empty(2)
     for i in range(poses.shape[0]):
         if not active[i]:

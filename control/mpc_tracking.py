@@ -1,9 +1,9 @@
 """Tracking a planned path with CBF-MPC on the look-ahead point, one robot or all at once.
 
 :class:`MPCTracker` is one robot's controller (reference sampling, time governor,
-:class:`control.mpc.CBFMPC`, inverse near-identity map); :class:`BatchedMPCStep` runs
+:class:`cbfrrt.control.mpc.CBFMPC`, inverse near-identity map); :class:`BatchedMPCStep` runs
 every robot's tracker and chassis filter of a control step through two compiled calls
-(:mod:`control.mpc_kernel`).  Pure computation: no I/O, no MuJoCo.
+(:mod:`cbfrrt.control.mpc_kernel`).  Pure computation: no I/O, no MuJoCo.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control import mpc_kernel as _mk
-from control.lookahead_filter import LookaheadSafetyFilter
-from control.mpc import CBFMPC, SHORTCUT_TOL
-from control.mpc_kernel import sample_reference
-from control.tracking import PathReference, TimeGovernor
-from planning.compiled_steer import KERNEL_TOLS
-from planning.safety_filter import FEAS_TOL, POINT_TOL
+from cbfrrt.control import mpc_kernel as _mk
+from cbfrrt.control.lookahead_filter import LookaheadSafetyFilter
+from cbfrrt.control.mpc import CBFMPC, SHORTCUT_TOL
+from cbfrrt.control.mpc_kernel import sample_reference
+from cbfrrt.control.tracking import PathReference, TimeGovernor
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.safety_filter import FEAS_TOL, POINT_TOL
 
 
 @dataclass
@@ -62,19 +62,19 @@ class MPCTracker:
 
 class BatchedMPCStep:
     """Every robot's :meth:`MPCTracker.command` and safety filter (``filter_discs`` of
-    :class:`~control.tracking.UnicycleSafetyFilter` or
-    :class:`~control.lookahead_filter.LookaheadSafetyFilter`, the same for every robot) of
-    one control step, in two compiled calls (:func:`control.mpc_kernel.mpc_prepare_batch`,
-    then :func:`~control.mpc_kernel.command_batch` or
-    :func:`~control.mpc_kernel.lookahead_command_batch`) around each robot's
-    :meth:`~control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
+    :class:`~cbfrrt.control.tracking.UnicycleSafetyFilter` or
+    :class:`~cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`, the same for every robot) of
+    one control step, in two compiled calls (:func:`cbfrrt.control.mpc_kernel.mpc_prepare_batch`,
+    then :func:`~cbfrrt.control.mpc_kernel.command_batch` or
+    :func:`~cbfrrt.control.mpc_kernel.lookahead_command_batch`) around each robot's
+    :meth:`~cbfrrt.control.mpc.CBFMPC.finish` (solver, fallback, statistics): the same numbers as
     the per-robot calls, bit for bit (the closed loop's ``batched=False`` runs those), with
     one Python call per step instead of a dozen per robot.  Only for constant-velocity robot prediction
     (robots decide simultaneously); ``"horizon"`` prediction decides in priority order and
     takes the per-robot path.
 
     ``solve_time_s`` of each robot's result is its share of the first compiled call plus
-    its own :meth:`~control.mpc.CBFMPC.finish`.
+    its own :meth:`~cbfrrt.control.mpc.CBFMPC.finish`.
     """
 
     def __init__(self, ctrls, M: int):
@@ -132,7 +132,7 @@ class BatchedMPCStep:
             self._lookahead_buffers(M)
 
     def _lookahead_buffers(self, M: int) -> None:
-        """Buffers of :func:`control.mpc_kernel.lookahead_command_batch` (``2M`` rows: both
+        """Buffers of :func:`cbfrrt.control.mpc_kernel.lookahead_command_batch` (``2M`` rows: both
         passes) and its control period, the same for every robot."""
         R = self.R
         self.W_ref, self.W_out = np.zeros((R, 2)), np.zeros((R, 2))

@@ -1,11 +1,11 @@
 """Tracking a time-stamped plan with a differential-drive robot, behind a CBF safety filter.
 
 :class:`PointTracker` (single-integrator plans) steers the look-ahead point with
-feed-forward through the near-identity map (:mod:`control.lookahead`);
+feed-forward through the near-identity map (:mod:`cbfrrt.control.lookahead`);
 :class:`UnicycleTracker` (unicycle plans) is Kanayama et al.'s (1990) pose-error law in
 ``(v, omega)``. :class:`UnicycleSafetyFilter`, the last line of defence, applies the
 planner's disc barrier to the chassis centre, with the planner's
-:class:`~planning.safety_filter.SafetyFilter` over ``(v, omega)``. The control laws and
+:class:`~cbfrrt.planning.safety_filter.SafetyFilter` over ``(v, omega)``. The control laws and
 why the filter acts on the centre: docs/derivations.md ("Tracking").
 """
 
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning import kernels as _fk
-from planning.barriers import Barrier, DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs
-from planning.safety_filter import FEAS_TOL, POINT_TOL, FilterResult, QPStatus, SafetyFilter
+from cbfrrt.planning import kernels as _fk
+from cbfrrt.planning.barriers import Barrier, DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+from cbfrrt.planning.safety_filter import FEAS_TOL, POINT_TOL, FilterResult, QPStatus, SafetyFilter
 
 
 class PathReference:
@@ -172,7 +172,7 @@ class UnicycleSafetyFilter:
     """CBF filter of ``(v, omega)`` for the chassis centre ``p`` of a unicycle.
 
     ``barrier`` is a relative-degree-1 barrier over a 2-D point moving as ``p' = u``
-    (e.g. :class:`planning.barriers.DiscBarrier` with discs of radius
+    (e.g. :class:`cbfrrt.planning.barriers.DiscBarrier` with discs of radius
     ``r_obs + r_robot``).  For the unicycle ``p' = v e(psi)``, so its rows ``a^T p' >= b``
     become ``(a . e) v >= b``: linear in ``v``, independent of ``omega``.  Braking
     (``v = 0``) satisfies every row of a static obstacle whenever ``h >= 0``, so the
@@ -183,7 +183,7 @@ class UnicycleSafetyFilter:
     ``min (v - v_ref)^2 + (omega - omega_ref)^2`` over the rows and the box separates:
     ``omega = clip(omega_ref)``, and ``v`` is the projection of ``v_ref`` onto the
     interval the rows leave in ``[-v_max, v_max]``, which
-    :class:`~planning.safety_filter.SafetyFilter` solves exactly for one input
+    :class:`~cbfrrt.planning.safety_filter.SafetyFilter` solves exactly for one input
     (``closed_form=True``: no solver call, the same statuses).
     """
 
@@ -214,10 +214,10 @@ class UnicycleSafetyFilter:
 
     def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
                      k: float) -> tuple[float, float, QPStatus]:
-        """:meth:`filter` for the :class:`~planning.barriers.DiscBarrier` of gain ``k`` over
-        :class:`~planning.obstacles.ConstantVelocityDiscs` given as arrays (``centers`` at
+        """:meth:`filter` for the :class:`~cbfrrt.planning.barriers.DiscBarrier` of gain ``k`` over
+        :class:`~cbfrrt.planning.obstacles.ConstantVelocityDiscs` given as arrays (``centers`` at
         ``t = 0``, ``velocities``, squared radii ``r2``), compiled: the same rows and
-        interval bit for bit (:mod:`planning.kernels`)."""
+        interval bit for bit (:mod:`cbfrrt.planning.kernels`)."""
         x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
         code, u = _fk.disc_interval_1d(x, y, c, s, float(t), centers, velocities, r2, float(k),
                                        v_ref, -self.v_max, self.v_max, FEAS_TOL, POINT_TOL)
@@ -226,7 +226,7 @@ class UnicycleSafetyFilter:
     def record_compiled(self, code: int, u: float, n_rows: int,
                         w: float) -> tuple[float, float, QPStatus]:
         """:meth:`filter_discs`'s result and statistics from the compiled filter's ``code``
-        and value ``u`` (:func:`planning.kernels.disc_interval_1d`; ``w`` already clipped)."""
+        and value ``u`` (:func:`cbfrrt.planning.kernels.disc_interval_1d`; ``w`` already clipped)."""
         return self._finish(self.qp.interval_result(code, u, n_rows), w)
 
     def _finish(self, res: FilterResult, w: float) -> tuple[float, float, QPStatus]:

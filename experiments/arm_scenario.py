@@ -1,11 +1,11 @@
 """Arm scenario files (``type = "arm"``): CBF-RRT in joint space (paper §7-8).
 
-Same conventions as :mod:`experiments.schema` (unknown keys are errors, strict types, no
+Same conventions as :mod:`cbfrrt.experiments.schema` (unknown keys are errors, strict types, no
 inf/nan, frozen). Angles in radians, lengths in metres, times in seconds. Obstacle
 spheres are given in ``frame = "world"`` or ``"arm_base"`` (the arm's base body,
-:data:`sim.arm_model.ARM_BASE_BODY`); :meth:`ArmScenario.spheres` returns them in the
+:data:`cbfrrt.sim.arm_model.ARM_BASE_BODY`); :meth:`ArmScenario.spheres` returns them in the
 world frame. The schema checks the data; the checks against the robot model (joint
-names and limits, collisions, reach) are :func:`experiments.families.arm.validate`'s.
+names and limits, collisions, reach) are :func:`cbfrrt.experiments.families.arm.validate`'s.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from experiments.schema import (
+from cbfrrt.experiments.schema import (
     Budget,
     Coord,
     Duration,
@@ -30,8 +30,8 @@ from experiments.schema import (
     StrictModel,
     Variance,
 )
-from planning.geometry import Sphere
-from sim.arm_model import arm_base_pose, robot_model
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.sim.arm_model import arm_base_pose, robot_model
 
 Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(min_length=4, max_length=4)]
@@ -48,7 +48,7 @@ class SphereSpec(StrictModel):
 
 
 class ArmPlannerSpec(StrictModel):
-    """Steering CBF-RRT in joint space (see :class:`planning.rrt.PlannerOptions`)."""
+    """Steering CBF-RRT in joint space (see :class:`cbfrrt.planning.rrt.PlannerOptions`)."""
 
     k: Gain = 2.0  # CBF gain: grad_h . u >= -k h (also the joint-limit barriers)
     sigma2: Variance = 0.4  # variance of the Gaussian added to the goal direction
@@ -80,7 +80,7 @@ class ArmPlannerSpec(StrictModel):
 
 
 class IKSpec(StrictModel):
-    """Inverse kinematics for ``ee_goal`` (mink, see :mod:`planning.ik`)."""
+    """Inverse kinematics for ``ee_goal`` (mink, see :mod:`cbfrrt.planning.ik`)."""
 
     position_tolerance: Annotated[float, Field(gt=0, le=1.0)] = 1e-3  # [m]
     orientation_tolerance: Annotated[float, Field(gt=0, le=math.pi)] = 1e-2  # [rad]

@@ -9,8 +9,8 @@ import sys
 import warnings
 from pathlib import Path
 
-from experiments.bench.cli import add_commands, nonempty, nonneg_int
-from experiments.errors import (
+from cbfrrt.experiments.bench.cli import add_commands, nonempty, nonneg_int
+from cbfrrt.experiments.errors import (
     COMPLETED,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -50,9 +50,9 @@ RENDERING_BENCHES = ("loop", "pictures")  # bench subcommands that render frames
 
 
 def _cmd_run(args) -> int:
-    from experiments import scenario
-    from experiments.families.base import RunOptions
-    from experiments.runs.run import run
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.runs.run import run
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     opts = RunOptions(seed=args.seed, out=Path(args.out) if args.out else None,
@@ -62,7 +62,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    from experiments import scenario
+    from cbfrrt.experiments import scenario
 
     names = scenario.available()
     width = max(map(len, names), default=0)
@@ -73,7 +73,7 @@ def _cmd_list(args) -> int:
 
 
 def _cmd_view(args) -> int:
-    from experiments.view import cmd_view
+    from cbfrrt.experiments.view import cmd_view
 
     return cmd_view(args)
 
@@ -151,7 +151,7 @@ def _check_gl(args) -> None:
     'disable' (no GL library, no context: nothing can abort at exit); one that renders
     gets the normalised backend ('disable': the renderer binds EGL or OSMesa itself), and
     an unknown one, or glfw without a display, stops it before any work (exit 3)."""
-    from experiments.view import has_display
+    from cbfrrt.experiments.view import has_display
 
     value = os.environ.get("MUJOCO_GL")
     backend = gl_backend(value)

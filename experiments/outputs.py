@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.errors import InputError, OutputWriteError, check_stop
+from cbfrrt.experiments.errors import InputError, OutputWriteError, check_stop
 
 PACKAGES = ["cbfrrt", "numpy", "mujoco", "dm-control", "proxsuite", "daqp", "pin", "mink",
             "rerun-sdk", "pydantic", "matplotlib"]

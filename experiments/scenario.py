@@ -1,10 +1,10 @@
 """Scenario files: TOML, validated on load (unknown keys are errors).
 
 A scenario is loaded by name (``experiments/scenarios/<name>.toml``) or by path.
-Any problem is raised as :class:`~experiments.errors.InputError` with one line
+Any problem is raised as :class:`~cbfrrt.experiments.errors.InputError` with one line
 naming the file, the field and the reason. The schema checks the data
-(:mod:`experiments.schema`, :mod:`experiments.arm_scenario`); the robot family then
-checks what needs a robot model (:meth:`experiments.families.base.Family.validate`).
+(:mod:`cbfrrt.experiments.schema`, :mod:`cbfrrt.experiments.arm_scenario`); the robot family then
+checks what needs a robot model (:meth:`cbfrrt.experiments.families.base.Family.validate`).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from experiments import families
-from experiments.errors import ArgumentError, ArgumentTypeError, InputError
+from cbfrrt.experiments import families
+from cbfrrt.experiments.errors import ArgumentError, ArgumentTypeError, InputError
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 MAX_DEPTH = 16  # nesting of arrays and tables in a scenario file or an override
@@ -157,7 +157,7 @@ def load(name_or_path: str | os.PathLike, overrides: Mapping | None = None):
 
     ``name_or_path``: a bundled scenario's name, or a path (``str`` with a ``/`` or ending
     in ``.toml``, or any ``os.PathLike``). A wrong type is a ``TypeError``; a bad file or
-    value an :class:`~experiments.errors.InputError` (one line).
+    value an :class:`~cbfrrt.experiments.errors.InputError` (one line).
     """
     path = resolve(name_or_path)
     overrides = _check_overrides(overrides)

@@ -1,5 +1,5 @@
 """The scenario schema: pydantic models of the mobile scenario file (data only; unknown
-keys, wrong types, inf and nan are errors). The arm schema is :mod:`experiments.arm_scenario`."""
+keys, wrong types, inf and nan are errors). The arm schema is :mod:`cbfrrt.experiments.arm_scenario`."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from experiments.families.base import MAX_SEED
-from planning.geometry import Circle
+from cbfrrt.experiments.families.base import MAX_SEED
+from cbfrrt.planning.geometry import Circle
 
 # Bounds of every physical quantity (README, "Scenario files"): values outside are input
 # errors, so that nothing overflows into a silently wrong run.
@@ -71,7 +71,7 @@ class ObstacleSpec(StrictModel):
 
 
 class PlannerSpec(StrictModel):
-    """Steering CBF-RRT parameters (see :class:`planning.rrt.PlannerOptions`)."""
+    """Steering CBF-RRT parameters (see :class:`cbfrrt.planning.rrt.PlannerOptions`)."""
 
     k: Gain = 1.0  # relative-degree-1 gain (single integrator)
     k1: Gain = 2.0  # exponential CBF gains (unicycle): h'' + k2 h' + k1 h >= 0
@@ -98,7 +98,7 @@ class PlannerSpec(StrictModel):
 
 
 class MPCSpec(StrictModel):
-    """CBF-MPC tracking (``sim.tracker = "mpc"``, :class:`control.mpc.CBFMPC`).
+    """CBF-MPC tracking (``sim.tracker = "mpc"``, :class:`cbfrrt.control.mpc.CBFMPC`).
 
     The MPC moves each robot's look-ahead point as a single integrator; its output goes
     through the near-identity map and then the chassis-centre safety filter.

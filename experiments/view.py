@@ -1,7 +1,7 @@
 """``cbfrrt view RUN_DIR``: open a run's ``recording.rrd`` in the Rerun viewer.
 
 The viewer is the ``rerun`` binary that ``rerun-sdk`` installs beside the Python
-interpreter; the recording carries its own layout (``experiments.artifacts.recording``).  The
+interpreter; the recording carries its own layout (``cbfrrt.experiments.artifacts.recording``).  The
 command waits until the viewer window is closed.
 
 Exit codes: 0 the viewer ran and closed; 2 no recording at ``RUN_DIR`` (bad input);
@@ -19,7 +19,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from experiments.errors import EXIT_FAILED, InputError, RunFailed
+from cbfrrt.experiments.errors import EXIT_FAILED, InputError, RunFailed
 
 EXIT_NO_DISPLAY = 4
 

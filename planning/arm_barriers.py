@@ -3,7 +3,7 @@ r"""Capsule-sphere control barrier functions for manipulators (paper §7.2-7.3).
 Geometry
 --------
 Every link is a capsule: the points within ``r_j`` of a segment ``[p0_j(q), p1_j(q)]``
-(:class:`planning.arm_kinematics.LinkCapsule`). Every obstacle is a sphere with centre
+(:class:`cbfrrt.planning.arm_kinematics.LinkCapsule`). Every obstacle is a sphere with centre
 ``c_i`` and radius ``R_i``. With ``e = p1 - p0`` the closest point of the segment to the
 centre is
 
@@ -71,7 +71,7 @@ rows keep only the Jacobian columns of the active joints.
 
 Kinematics are evaluated for all ``K`` states at once (:class:`BatchedCapsuleKinematics`,
 a vectorised forward pass over the Pinocchio model; it agrees with
-:class:`~planning.arm_kinematics.ArmKinematics` to round-off, tested), because the
+:class:`~cbfrrt.planning.arm_kinematics.ArmKinematics` to round-off, tested), because the
 planner asks for up to ``n_sub`` states per call.
 """
 
@@ -82,9 +82,9 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
-from planning.arm_kinematics import ArmKinematics, find_frame
-from planning.barriers import Barrier
-from planning.geometry import Sphere
+from cbfrrt.planning.arm_kinematics import ArmKinematics, find_frame
+from cbfrrt.planning.barriers import Barrier
+from cbfrrt.planning.geometry import Sphere
 
 INACTIVE_B = -1e30  # right-hand side of an excluded row: 0 . u >= -1e30 always holds
 
@@ -336,7 +336,7 @@ class CapsuleSphereBarrier(Barrier):
         return self._labels
 
     def kernel_tables(self) -> tuple:
-        """The arrays of :func:`planning.kernels.edge_arm`'s rows, from the Pinocchio model
+        """The arrays of :func:`cbfrrt.planning.kernels.edge_arm`'s rows, from the Pinocchio model
         this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed``, the
         planned joints, joint parents, joint ``q`` indices, the axis-aligned placements
         ``M'_j``, each capsule point's joint slot and local position, the joint slot of

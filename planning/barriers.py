@@ -32,7 +32,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from planning.obstacles import DiscSet
+from cbfrrt.planning.obstacles import DiscSet
 
 
 class Barrier(ABC):

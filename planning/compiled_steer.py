@@ -1,21 +1,21 @@
-"""SafeSteer edges through the compiled kernels of :mod:`planning.kernels`.
+"""SafeSteer edges through the compiled kernels of :mod:`cbfrrt.planning.kernels`.
 
 :func:`compile_steer` reads a planner's model, barrier stack and safety filter into the
 arrays of one kernel, or returns ``None`` when the kernels do not cover them (the planner
 then runs its numpy reference).  Covered:
 
-* a :class:`~planning.dynamics.SingleIntegrator` in the plane or a
-  :class:`~planning.dynamics.ConstantSpeedUnicycle` with the disc barrier of its model
-  (:class:`~planning.barriers.DiscBarrier` / :class:`~planning.barriers.UnicycleDiscECBF`)
+* a :class:`~cbfrrt.planning.dynamics.SingleIntegrator` in the plane or a
+  :class:`~cbfrrt.planning.dynamics.ConstantSpeedUnicycle` with the disc barrier of its model
+  (:class:`~cbfrrt.planning.barriers.DiscBarrier` / :class:`~cbfrrt.planning.barriers.UnicycleDiscECBF`)
   over constant-velocity discs and time-stamped paths (higher-priority robots), optionally
-  followed by its state bounds (:class:`~planning.barriers.BoxBarrier` /
-  :class:`~planning.barriers.UnicycleBoxECBF`);
-* a joint-space :class:`~planning.dynamics.SingleIntegrator` with a
-  :class:`~planning.arm_barriers.CapsuleSphereBarrier` (tables of its Pinocchio model),
-  optionally followed by joint limits (:class:`~planning.barriers.BoxBarrier`).
+  followed by its state bounds (:class:`~cbfrrt.planning.barriers.BoxBarrier` /
+  :class:`~cbfrrt.planning.barriers.UnicycleBoxECBF`);
+* a joint-space :class:`~cbfrrt.planning.dynamics.SingleIntegrator` with a
+  :class:`~cbfrrt.planning.arm_barriers.CapsuleSphereBarrier` (tables of its Pinocchio model),
+  optionally followed by joint limits (:class:`~cbfrrt.planning.barriers.BoxBarrier`).
 
 Every QP that the exact forms do not decide is handed back here and solved by the
-filter's configured backend (:meth:`planning.safety_filter.SafetyFilter.solve`); the
+filter's configured backend (:meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve`); the
 kernel then resumes the edge with that answer.
 """
 
@@ -25,18 +25,18 @@ import time
 
 import numpy as np
 
-from planning import kernels as K
-from planning.arm_barriers import CapsuleSphereBarrier
-from planning.barriers import (
+from cbfrrt.planning import kernels as K
+from cbfrrt.planning.arm_barriers import CapsuleSphereBarrier
+from cbfrrt.planning.barriers import (
     BarrierStack,
     BoxBarrier,
     DiscBarrier,
     UnicycleBoxECBF,
     UnicycleDiscECBF,
 )
-from planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
-from planning.safety_filter import (
+from cbfrrt.planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.safety_filter import (
     FEAS_TOL,
     KKT_2D_MAX_ROWS,
     KKT_TOL,
@@ -257,9 +257,9 @@ def warm_up() -> None:
     of real calls, outside any timed loop."""
     global _warm
     _warm = True
-    from planning.barriers import BoxBarrier, DiscBarrier
-    from planning.obstacles import ConstantVelocityDiscs
-    from planning.safety_filter import SafetyFilter
+    from cbfrrt.planning.barriers import BoxBarrier, DiscBarrier
+    from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+    from cbfrrt.planning.safety_filter import SafetyFilter
 
     discs = ConstantVelocityDiscs(np.array([[1.0, 1.0]]), np.zeros((1, 2)), np.array([0.3]))
     bar = BarrierStack([DiscBarrier(discs, 1.0), BoxBarrier(-np.ones(2) * 5, np.ones(2) * 5, 1.0)])

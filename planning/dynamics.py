@@ -7,7 +7,7 @@ Each model knows how to
   an edge (a heading angle, or a unit direction in joint space);
 * ``reference(x, steer)``: the reference input ``u_ref`` at state ``x``.
 
-The compiled edges (:mod:`planning.kernels`) repeat ``step`` and ``reference`` operation
+The compiled edges (:mod:`cbfrrt.planning.kernels`) repeat ``step`` and ``reference`` operation
 by operation.
 """
 

@@ -1,7 +1,7 @@
 """Joint-space goal from an end-effector target: differential IK with mink.
 
 Iterates ``mink.solve_ik`` from a seed configuration on a MuJoCo model that the caller
-builds (the arm plus its obstacle geoms, e.g. :func:`sim.arm_sim.build_arm_scene`):
+builds (the arm plus its obstacle geoms, e.g. :func:`cbfrrt.sim.arm_sim.build_arm_scene`):
 
 * ``mink.FrameTask`` on the end-effector site: position cost 1, orientation cost 1
   when a target orientation is given, else 0 (position only);

@@ -3,14 +3,14 @@
 :func:`edge_planar` and :func:`edge_arm` integrate one planner edge per call (rows, the
 exact QP forms of :func:`qp_exact`, step, goal test, truncation); the Python side that
 builds their arguments and solves the QPs they hand back is
-:mod:`planning.compiled_steer`.
+:mod:`cbfrrt.planning.compiled_steer`.
 
-:func:`disc_interval_1d` is the rows of :class:`planning.barriers.DiscBarrier` over
-:class:`~planning.obstacles.ConstantVelocityDiscs`, projected on a unit heading, followed
-by the one-input :meth:`planning.safety_filter.SafetyFilter.solve`: the same
+:func:`disc_interval_1d` is the rows of :class:`cbfrrt.planning.barriers.DiscBarrier` over
+:class:`~cbfrrt.planning.obstacles.ConstantVelocityDiscs`, projected on a unit heading, followed
+by the one-input :meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve`: the same
 floating-point operations in the same order (no ``fastmath``), so the answers are bit for
 bit those of the numpy path (``tests/test_filter_kernel.py``).  It is what
-:class:`control.tracking.UnicycleSafetyFilter` runs every control period for every robot;
+:class:`cbfrrt.control.tracking.UnicycleSafetyFilter` runs every control period for every robot;
 in Python the rows and the interval cost ~8 us for eight circles, compiled ~1 us.
 
 Pure computation, no I/O.  ``cache=True`` keeps the compiled code in ``__pycache__``.
@@ -51,7 +51,7 @@ def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_
                      feas_tol, point_tol):
     """Filter ``w`` for the rows ``(a_j . e) w >= b_j`` of the disc barrier at ``(p, t)``.
 
-    Row ``j`` (:class:`~planning.barriers.DiscBarrier`): ``d = p - c_j(t)``,
+    Row ``j`` (:class:`~cbfrrt.planning.barriers.DiscBarrier`): ``d = p - c_j(t)``,
     ``a_j = 2 d``, ``b_j = 2 d . c_j' - k h_j``, ``h_j = |d|^2 - R_j^2``.  Returns
     ``(code, w_filtered)``: :data:`SKIPPED`, :data:`SOLVED` (projection onto the interval)
     or :data:`INFEASIBLE` (``w`` clipped to the box).
@@ -99,7 +99,7 @@ def warm_up() -> None:
 # operations follow it term by term (no ``fastmath``), so trees agree to round-off
 # (``tests/test_steer_kernel.py``).  Where the exact forms cannot decide a QP the call
 # returns FALLBACK with the rows and ``u_ref`` in its buffers; Python solves that QP
-# (:meth:`planning.safety_filter.SafetyFilter.solve`) and resumes the edge with the answer.
+# (:meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve`) and resumes the edge with the answer.
 
 EDGE_DONE = 0  # all n_sub sub-steps integrated
 EDGE_GOAL = 1  # a sub-node entered the goal ball: the edge ends there
@@ -119,7 +119,7 @@ C_CALLS, C_SKIP, C_CLOSED, C_INFEAS, C_LAST = 0, 1, 2, 3, 4
 
 @njit(cache=True)
 def _kkt_2d(u0, u1, A, b, m, lo0, lo1, hi0, hi1, kkt_tol, cons, out):
-    """:meth:`planning.safety_filter.SafetyFilter._kkt_2d` on ``m`` rows; True if found."""
+    """:meth:`cbfrrt.planning.safety_filter.SafetyFilter._kkt_2d` on ``m`` rows; True if found."""
     if not (math.isfinite(u0) and math.isfinite(u1)):
         return False
     for i in range(m):
@@ -177,7 +177,7 @@ def _kkt_feasible(p0, p1, cons, n, kkt_tol):
 
 @njit(cache=True)
 def _kkt_pairs(u, A, b, m, u_min, u_max, kkt_tol, cons, out):
-    """:meth:`planning.safety_filter.SafetyFilter._kkt_pairs` (three or more inputs) on
+    """:meth:`cbfrrt.planning.safety_filter.SafetyFilter._kkt_pairs` (three or more inputs) on
     ``m`` rows; True if found.  ``cons`` (``m + 2n`` rows): unit normals, ``d``, residual."""
     n = u.shape[0]
     for k in range(n):
@@ -263,7 +263,7 @@ def _kkt_feasible_nd(p, cons, nc, n, kkt_tol):
 
 @njit(cache=True, inline="always")
 def _unit_row(A, b, j, n):
-    """Row ``j`` scaled to a unit normal (as :func:`planning.safety_filter._unit_row`):
+    """Row ``j`` scaled to a unit normal (as :func:`cbfrrt.planning.safety_filter._unit_row`):
     ``|a| = max|a_i| sqrt(sum (a_i / max|a_i|)^2)`` (no under- or overflow); rows with
     ``a = 0`` or a non-finite ``max|a_i|`` unchanged.  Every tolerance after it is on the
     normalised row, so a row's scale does not change the decision."""
@@ -288,7 +288,7 @@ def _unit_row(A, b, j, n):
 def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
     """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
 
-    :meth:`planning.safety_filter.SafetyFilter.solve` step by step: one input with
+    :meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve` step by step: one input with
     ``closed``: the interval (SKIP, CLOSED or INFEASIBLE, always decided); otherwise the
     rows that can never be active (``a = 0``, ``b <= 0``) are dropped (``A``, ``b`` and
     ``m`` compacted in place; returned), then the skip test, and with ``closed`` the
@@ -401,7 +401,7 @@ def lookahead_rows(x, y, c, s, l, t, centers, velocities, r2, k, A, b, h):
     inputs ``w = (v, l omega)``: ``p_l' = R(psi) w``, so row ``j`` is
     ``(R(psi)^T a_j) w >= b_j`` with ``d = p_l - c_j(t)``, ``a_j = 2 d``,
     ``b_j = 2 d . c_j' - k h_j``, ``h_j = |d|^2 - R_j^2`` (into ``A (M, 2)``, ``b``, ``h``).
-    The arithmetic of :class:`control.lookahead_filter.LookaheadSafetyFilter`'s reference."""
+    The arithmetic of :class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`'s reference."""
     px, py = x + l * c, y + l * s
     for j in range(centers.shape[0]):
         vx, vy = velocities[j, 0], velocities[j, 1]
@@ -438,7 +438,7 @@ def _exact_on_copy(w_ref, A, b, m, lo, hi, tols, Aw, bw, cons, viol, out):
 def lookahead_filter(x, y, c, s, l, t, dt, centers, velocities, r2, k, w_ref, lo, hi, tols,
                      A, b, h, Aw, bw, cons, viol, out):
     """The look-ahead point filter's exact forms, in two passes
-    (:class:`control.lookahead_filter.LookaheadSafetyFilter`): :func:`lookahead_rows` into
+    (:class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`): :func:`lookahead_rows` into
     ``A[:M]``, ``b[:M]``, ``h[:M]`` and :func:`qp_exact` on a copy; then, when ``dt > 0``
     and the answer turns (``theta = omega dt != 0``), the same rows at the heading
     turned by ``theta`` as well (:func:`turned_rows`, ``A[M:2M]``) and :func:`qp_exact`
@@ -709,7 +709,7 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
     ``h`` (``hb``, active or not); returns the count.
 
     The forward pass is the one of
-    :class:`planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
+    :class:`cbfrrt.planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
     Pinocchio model (joint placements, axes, parents): ``T_j = T_parent (M'_j Rz(q_j))``,
     points ``T_slot p_local``, Jacobian columns ``w x (p - o)`` on the supporting joints.
     """
@@ -834,7 +834,7 @@ def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, 
 
 @njit(cache=True)
 def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
-    """Compiled :func:`planning.safety_filter.polish` (the numpy reference): writes the exact
+    """Compiled :func:`cbfrrt.planning.safety_filter.polish` (the numpy reference): writes the exact
     minimiser on the active set of ``x`` into ``z`` and returns True, or returns False
     when it fails the KKT test. Gaussian elimination with partial pivoting, in index
     order, so the answer depends only on the inputs."""

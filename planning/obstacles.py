@@ -2,7 +2,7 @@
 
 Every disc collection answers one question, vectorised over times: where are the
 discs and how fast do they move at time ``t``.  The barriers in
-:mod:`planning.barriers` only talk to this interface, so a static circle, a circle
+:mod:`cbfrrt.planning.barriers` only talk to this interface, so a static circle, a circle
 moving at constant velocity and a higher-priority robot's planned path are the
 same thing to the planner and to the MPC.
 """
@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from planning.geometry import Circle
+from cbfrrt.planning.geometry import Circle
 
 
 class DiscSet(Protocol):

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from planning.barriers import Barrier
-from planning.compiled_steer import compile_steer
-from planning.safety_filter import QPStatus, SafetyFilter
+from cbfrrt.planning.barriers import Barrier
+from cbfrrt.planning.compiled_steer import compile_steer
+from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
 
 
 @dataclass(frozen=True)
@@ -189,7 +189,7 @@ class PlanResult:
 class SteeringCBFRRT:
     """Steering CBF-RRT over a planning model, a barrier stack and input bounds.
 
-    ``model`` is one of :mod:`planning.dynamics`; ``barrier`` gives the CBF rows over
+    ``model`` is one of :mod:`cbfrrt.planning.dynamics`; ``barrier`` gives the CBF rows over
     ``model``'s input; ``qp`` is the safety filter (its bounds are the input bounds).
     ``goal_distance(X) -> (K,)`` measures the distance of states to the goal
     (default: Euclidean on the first ``len(goal)`` components).
@@ -218,7 +218,7 @@ class SteeringCBFRRT:
         not accepted: the discrete step can overshoot where ``h`` is not convex (arms) or
         the CBF holds in continuous time only (unicycle); the edge ends before it.
 
-        With ``compiled`` (and a robot the kernels cover, :mod:`planning.compiled_steer`)
+        With ``compiled`` (and a robot the kernels cover, :mod:`cbfrrt.planning.compiled_steer`)
         one compiled call integrates the edge and hands back only the QPs its exact forms
         cannot decide; otherwise :meth:`reference_steer` does it in numpy.
         """

@@ -21,7 +21,7 @@ Exact shortcuts keep the answer identical to a full solve (up to the solver's to
 
 The skip test and the one-row projection run on Python floats (at a dozen rows a numpy
 call costs more than the arithmetic).  The planner's compiled edges
-(:mod:`planning.kernels`) repeat these exact forms and call :meth:`SafetyFilter.solve`
+(:mod:`cbfrrt.planning.kernels`) repeat these exact forms and call :meth:`SafetyFilter.solve`
 only for the QPs they leave undecided.  The QP objects are built once per row count and
 reused (``update`` + ``solve``).
 Every solver answer is polished: the rows and bounds it holds tight are solved as
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning import kernels as _kernels
+from cbfrrt.planning import kernels as _kernels
 
 FEAS_TOL = 1e-10  # slack allowed when testing whether u_ref already satisfies a row
 PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its row
@@ -56,7 +56,7 @@ def _unit_row(a: list, bj: float) -> tuple[list, float]:
     """The row ``a u >= b`` scaled to a unit normal, with
     ``|a| = max|a_i| sqrt(sum (a_i / max|a_i|)^2)`` (no under- or overflow for tiny or huge
     rows); a row with ``a = 0`` or a non-finite ``max|a_i|`` unchanged.  The operations of
-    :func:`planning.kernels._unit_row`."""
+    :func:`cbfrrt.planning.kernels._unit_row`."""
     amax = 0.0
     for ai in a:
         x = abs(ai)
@@ -409,7 +409,7 @@ class SafetyFilter:
     def solve_undecided(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
         """:meth:`solve` for a QP whose exact forms were already tried and did not decide
         (rows scaled to unit normals, without the never-active ``a = 0, b <= 0`` ones):
-        the compiled edges (:func:`planning.kernels.qp_exact`) hand such QPs here, and
+        the compiled edges (:func:`cbfrrt.planning.kernels.qp_exact`) hand such QPs here, and
         :meth:`solve` would go on exactly so (``closed_form=True``: the reduction, then
         the backend; ``False``: from the skip test on, rows not scaled again)."""
         self.stats.calls += 1
@@ -423,7 +423,7 @@ class SafetyFilter:
 
     def interval_result(self, code: int, w: float, n_rows: int) -> FilterResult:
         """The result (and statistics) of a compiled one-input :meth:`solve`
-        (:func:`planning.kernels.disc_interval_1d`'s ``code`` and value)."""
+        (:func:`cbfrrt.planning.kernels.disc_interval_1d`'s ``code`` and value)."""
         if not (self.n == 1 and self.closed_form):
             raise ValueError("interval_result needs one input and closed_form=True")
         self.stats.calls += 1
@@ -431,7 +431,7 @@ class SafetyFilter:
 
     def exact_result(self, code: int, u) -> FilterResult:
         """The result (and statistics) of a compiled :meth:`solve` that its exact forms
-        decided (:func:`planning.kernels.qp_exact`'s ``QP_SKIP`` with ``u = u_ref``, or
+        decided (:func:`cbfrrt.planning.kernels.qp_exact`'s ``QP_SKIP`` with ``u = u_ref``, or
         ``QP_CLOSED`` with its answer)."""
         self.stats.calls += 1
         if code == _kernels.QP_SKIP:
@@ -610,7 +610,7 @@ class SafetyFilter:
         of :math:`2 (u - u_{ref})` are :math:`2 \lambda`, they must be non-negative).  The
         first candidate that satisfies every constraint is a KKT point of the strictly
         convex QP, hence the minimiser.  Tolerances as :meth:`_kkt_2d`; the operations in
-        the order of :func:`planning.kernels._kkt_pairs`.  ``None``: the solver decides
+        the order of :func:`cbfrrt.planning.kernels._kkt_pairs`.  ``None``: the solver decides
         (three or more active constraints, degenerate or infeasible instances).
         """
         n = self.n
@@ -759,7 +759,7 @@ class SafetyFilter:
 
 def polish(H, g, C, lo, up, lb, ub, x, tol):
     """The exact minimiser on the active set of ``x``, or None when it fails the KKT test
-    (numpy reference of :func:`planning.kernels.polish_active_set`).
+    (numpy reference of :func:`cbfrrt.planning.kernels.polish_active_set`).
 
     QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
     ``tol`` of a bound at ``x`` are taken as equalities; the KKT system

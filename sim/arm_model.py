@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from planning.arm_kinematics import ArmKinematics, LinkCapsule
+from cbfrrt.planning.arm_kinematics import ArmKinematics, LinkCapsule
 
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
 TWO_LINK_ARM_XML = ASSETS_DIR / "two_link_arm" / "two_link_arm.xml"

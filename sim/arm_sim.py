@@ -3,8 +3,8 @@
 The arm's MJCF file is attached (``dm_control.mjcf``, prefix ``<model name>/``) to a
 world with one mocap body per obstacle sphere (mocap, so that mink's collision-pair
 filter does not take the obstacles for the base link's parent). :func:`execute_arm`
-runs the position servos on the path in :func:`sim.loop.run`, logged by
-:class:`sim.monitors.ArmMonitor`. ``build_arm_scene(..., visual=True)`` adds a skybox, a
+runs the position servos on the path in :func:`cbfrrt.sim.loop.run`, logged by
+:class:`cbfrrt.sim.monitors.ArmMonitor`. ``build_arm_scene(..., visual=True)`` adds a skybox, a
 visual-only floor and the camera ``"workspace"``, nothing that moves or collides.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 # dm_control binds an OpenGL backend at import: sim.video sets MUJOCO_GL first (ensure_gl).
-from sim.video import ensure_gl  # noqa: I001  (before mujoco)
+from cbfrrt.sim.video import ensure_gl  # noqa: I001  (before mujoco)
 
 ensure_gl()
 
@@ -22,9 +22,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
-from planning.geometry import Sphere  # noqa: E402
-from sim import loop  # noqa: E402
-from sim.monitors import ArmMonitor  # noqa: E402
+from cbfrrt.planning.geometry import Sphere  # noqa: E402
+from cbfrrt.sim import loop  # noqa: E402
+from cbfrrt.sim.monitors import ArmMonitor  # noqa: E402
 
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 0.6)
 CAMERA = "workspace"
@@ -55,7 +55,7 @@ class ArmScene:
 
 def build_arm_scene(arm, spheres: Sequence[Sphere], visual: bool = False,
                     view_points: np.ndarray | None = None) -> ArmScene:
-    """Attach ``arm`` (a :class:`sim.arm_model.ArmModel`) and add ``spheres`` (world frame).
+    """Attach ``arm`` (a :class:`cbfrrt.sim.arm_model.ArmModel`) and add ``spheres`` (world frame).
 
     ``visual``: also a skybox, a visual-only floor and the camera :data:`CAMERA` framing
     ``view_points`` ((N, 3) world points [m]; default the arm at ``home`` and the
@@ -147,7 +147,7 @@ def execute_arm(arm, spheres: Sequence[Sphere], path_t, path_q, physics_dt: floa
     """Track a joint-space path with the position servos in MuJoCo.
 
     Args:
-        arm: :class:`sim.arm_model.ArmModel`.
+        arm: :class:`cbfrrt.sim.arm_model.ArmModel`.
         spheres: obstacles (world frame).
         path_t: times ``(K,)`` [s]; path_q: full configurations ``(K, dof)`` [rad].
         physics_dt, control_dt: step sizes [s]; the servo targets are updated every
@@ -182,7 +182,7 @@ def execute_arm(arm, spheres: Sequence[Sphere], path_t, path_q, physics_dt: floa
 
 class JointServo:
     """The position servos' targets: the path interpolated at each control step, held
-    after its end, for ``settle_s`` more (a :class:`sim.loop.Controller`)."""
+    after its end, for ``settle_s`` more (a :class:`cbfrrt.sim.loop.Controller`)."""
 
     def __init__(self, scene: ArmScene, d: mujoco.MjData, path_t, path_q, physics_dt: float,
                  control_dt: float, settle_s: float):

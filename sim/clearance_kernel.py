@@ -1,7 +1,7 @@
-"""Compiled (numba) clearance kernels of :class:`sim.scene.MobileScene`.  Pure computation.
+"""Compiled (numba) clearance kernels of :class:`cbfrrt.sim.scene.MobileScene`.  Pure computation.
 
 :func:`planar_clearances` is what the closed loop reports for mobile robots
-(:class:`sim.monitors.MobileMonitor`): per robot, the smallest *planar signed distance*
+(:class:`cbfrrt.sim.monitors.MobileMonitor`): per robot, the smallest *planar signed distance*
 between its chassis footprint and any obstacle's, and any other robot's.  A footprint is
 the vertical projection of a MuJoCo cylinder geom, posed as MuJoCo has it (``geom_xpos``,
 ``geom_xmat``, ``geom_size``), never a planner's barrier.  Why planar: MuJoCo's
@@ -36,7 +36,7 @@ bounding sphere); it sorts each robot's obstacles by these bounds so that only p
 can still be the closest are measured with ``mj_geomDistance``.
 
 The numpy reference of :func:`planar_clearances`, every pair by brute force, is
-:func:`sim.monitors.planar_clearances_reference`; the tests compare the two.
+:func:`cbfrrt.sim.monitors.planar_clearances_reference`; the tests compare the two.
 """
 
 from __future__ import annotations

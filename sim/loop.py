@@ -2,7 +2,7 @@
 
 The loop owns no robot: the family's controller sets the commands of each control
 period and decides when to stop, monitors log the state after every step (clearance,
-contacts: see :mod:`sim.monitors`), and observers passed in (e.g. a video's frame
+contacts: see :mod:`cbfrrt.sim.monitors`), and observers passed in (e.g. a video's frame
 capture) run after the monitors, timed apart. No file I/O, logging or drawing here.
 """
 

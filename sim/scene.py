@@ -2,7 +2,7 @@
 
 Assembled with ``dm_control.mjcf`` and compiled once: one differential-drive robot per
 :class:`DiffDriveSpec` (``assets/diffdrive``, scaled to its radius, prefix ``robot{i}/``,
-free joint), one mocap cylinder per :class:`planning.geometry.Circle` (moved to
+free joint), one mocap cylinder per :class:`cbfrrt.planning.geometry.Circle` (moved to
 ``circle.center_at(data.time)`` before every physics step), goal discs that do not collide,
 a floor, a light and the top-down orthographic camera ``top``. Units: metres, seconds,
 radians; poses are ``(x, y, yaw)`` in the world frame.
@@ -18,7 +18,7 @@ from pathlib import Path
 
 # MuJoCo and dm_control bind their OpenGL backend at import: sim.video sets MUJOCO_GL to a
 # value both accept (ensure_gl, on its import) before either loads, whichever module is first.
-from sim.video import ensure_gl  # noqa: I001  (before mujoco)
+from cbfrrt.sim.video import ensure_gl  # noqa: I001  (before mujoco)
 
 ensure_gl()
 
@@ -26,13 +26,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
-from control.lookahead import (  # noqa: E402
+from cbfrrt.control.lookahead import (  # noqa: E402
     saturate_wheel_speeds,
     unicycle_from_wheels,
     wheel_speeds,
 )
-from planning.geometry import Circle  # noqa: E402
-from sim import clearance_kernel as _ck  # noqa: E402
+from cbfrrt.planning.geometry import Circle  # noqa: E402
+from cbfrrt.sim import clearance_kernel as _ck  # noqa: E402
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "assets"
 DIFFDRIVE_XML = ASSETS_DIR / "diffdrive" / "diffdrive.xml"
@@ -546,7 +546,7 @@ class MobileScene:
     def set_unicycle_command(self, i: int, v: float, omega: float) -> tuple[float, float]:
         """Command robot ``i`` to forward speed ``v`` [m/s] and yaw rate ``omega`` [rad/s].
 
-        Converted to wheel speeds with :func:`control.lookahead.wheel_speeds`; when a wheel
+        Converted to wheel speeds with :func:`cbfrrt.control.lookahead.wheel_speeds`; when a wheel
         would exceed its limit both are scaled by one factor, which keeps the curvature
         ``omega / v``.  Returns the ``(v, omega)`` actually sent.
         """
@@ -713,7 +713,7 @@ class MobileScene:
         ``|c_1 - c_2|_xy - rbound_1 - rbound_2`` (each geom lies in its bounding sphere about
         its centre), so after the pair of smallest bound only pairs whose bound is below the
         smallest distance measured so far are measured.  MuJoCo's 3-D measure, kept as the
-        cross-check of the planar figures the closed loop logs (``sim.monitors``).
+        cross-check of the planar figures the closed loop logs (``cbfrrt.sim.monitors``).
         """
         m, d, dmax, dist = self.model, self.data, self._distmax, mujoco.mj_geomDistance
         R = self.n_robots

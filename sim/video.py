@@ -2,7 +2,7 @@
 
 :func:`ensure_gl` sets ``MUJOCO_GL`` to a value MuJoCo and dm_control accept before
 ``mujoco`` is imported (``egl`` unless set; importing this module calls it, and so do
-:mod:`sim.scene`, :mod:`sim.arm_sim` and :func:`experiments.families.for_type`); if
+:mod:`cbfrrt.sim.scene`, :mod:`cbfrrt.sim.arm_sim` and :func:`cbfrrt.experiments.families.for_type`); if
 ``mujoco`` was imported earlier with another backend the renderer binds an EGL or OSMesa
 context itself, and when nothing works raises :class:`RenderingUnavailable` with each
 backend's error. Overlays (plans, tree edges, trails) are ``mjvGeom`` lines added after

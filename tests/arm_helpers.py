@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from planning.geometry import Sphere
+from cbfrrt.planning.geometry import Sphere
 
 
 def spheres_near(arm, rng, n=4):

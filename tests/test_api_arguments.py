@@ -1,5 +1,5 @@
 """The Python API's arguments: ``scenario.load``, ``Family.plan``, ``RunOptions`` and
-``experiments.runs.run.run`` refuse a wrong type with a ``TypeError`` and a bad value with
+``cbfrrt.experiments.runs.run.run`` refuse a wrong type with a ``TypeError`` and a bad value with
 a ``ValueError``, each naming the argument (Hypothesis draws the wrong ones); paths may be
 any ``os.PathLike``; ``seed=None`` draws a seed from the OS, uses it and records it."""
 
@@ -15,10 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments import families, scenario
-from experiments.errors import InputError
-from experiments.families.base import MAX_SEED, RunOptions, check_seed
-from experiments.runs.run import run
+from cbfrrt.experiments import families, scenario
+from cbfrrt.experiments.errors import InputError
+from cbfrrt.experiments.families.base import MAX_SEED, RunOptions, check_seed
+from cbfrrt.experiments.runs.run import run
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True, database=None)
 BUDGET = {"planner.max_iterations": 30}

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planning.arm_barriers import (
+from cbfrrt.planning.arm_barriers import (
     INACTIVE_B,
     BatchedCapsuleKinematics,
     CapsuleSphereBarrier,
@@ -24,9 +24,9 @@ from planning.arm_barriers import (
     min_capsule_clearance,
     segment_closest,
 )
-from planning.geometry import Sphere
-from planning.safety_filter import QPStatus, SafetyFilter
-from sim.arm_model import load_arm
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
+from cbfrrt.sim.arm_model import load_arm
 from tests.arm_helpers import spheres_near
 
 BAXTER_4DOF = [0, 1, 2, 3]  # s0 s1 e0 e1

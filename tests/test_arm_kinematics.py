@@ -16,8 +16,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from planning.arm_kinematics import ArmKinematics, LinkCapsule
-from sim.arm_model import ARM_XML, load_arm
+from cbfrrt.planning.arm_kinematics import ArmKinematics, LinkCapsule
+from cbfrrt.sim.arm_model import ARM_XML, load_arm
 
 ARMS = sorted(ARM_XML)
 N_RANDOM = 50

@@ -20,15 +20,15 @@ import tomllib
 import numpy as np
 import pytest
 
-from experiments.arm_scenario import ArmScenario
-from experiments.errors import InputError, RunFailed
-from experiments.runs.arm import plan_arm
-from experiments.scenario import SCENARIO_DIR, load, parse
-from planning.arm_barriers import capsule_clearances, min_capsule_clearance
-from planning.geometry import Sphere
-from planning.ik import UnreachableTargetError, solve_ee_ik
-from sim.arm_model import robot_model
-from sim.arm_sim import build_arm_scene
+from cbfrrt.experiments.arm_scenario import ArmScenario
+from cbfrrt.experiments.errors import InputError, RunFailed
+from cbfrrt.experiments.runs.arm import plan_arm
+from cbfrrt.experiments.scenario import SCENARIO_DIR, load, parse
+from cbfrrt.planning.arm_barriers import capsule_clearances, min_capsule_clearance
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.planning.ik import UnreachableTargetError, solve_ee_ik
+from cbfrrt.sim.arm_model import robot_model
+from cbfrrt.sim.arm_sim import build_arm_scene
 
 ARM_SCENARIOS = ["two-link-arm", "baxter-4dof", "baxter-7dof"]
 # Deterministic: the iteration budget, not the clock, bounds these runs.
@@ -241,7 +241,7 @@ def test_mujoco_geom_distance_agrees_with_capsule_clearance(plans, name):
     """MuJoCo's mj_geomDistance (capsule geom vs sphere geom) = the barrier's geometry."""
     import mujoco
 
-    from sim.monitors import link_clearances
+    from cbfrrt.sim.monitors import link_clearances
 
     plan = plans[name][0]
     arm = robot_model(plan.scenario.robot)
@@ -258,7 +258,7 @@ def test_mujoco_geom_distance_agrees_with_capsule_clearance(plans, name):
 
 
 def test_execute_arm_tracks_the_plan(plans):
-    from sim.arm_sim import execute_arm
+    from cbfrrt.sim.arm_sim import execute_arm
 
     plan = plans["baxter-4dof"][0]
     scn = plan.scenario
@@ -277,10 +277,10 @@ def test_compiled_and_reference_planner_grow_the_same_tree(plans):
     capsule rows differ by round-off only (summation order), far below 1e-9."""
     import dataclasses
 
-    from experiments.runs.arm import build_barrier, planner_options
-    from planning.dynamics import SingleIntegrator
-    from planning.rrt import SteeringCBFRRT
-    from planning.safety_filter import SafetyFilter
+    from cbfrrt.experiments.runs.arm import build_barrier, planner_options
+    from cbfrrt.planning.dynamics import SingleIntegrator
+    from cbfrrt.planning.rrt import SteeringCBFRRT
+    from cbfrrt.planning.safety_filter import SafetyFilter
 
     plan = plans["baxter-4dof"][0]
     scn = plan.scenario

@@ -1,6 +1,6 @@
 """``cbfrrt run <arm scenario>`` end to end (experiments/families/arm.py).
 
-Checked through ``experiments.cli.main`` into temporary folders:
+Checked through ``cbfrrt.experiments.cli.main`` into temporary folders:
 - two-link-arm and baxter-4dof run, execute and write every file (exit 0), with the
   documented summary keys and npz layouts;
 - the executed motion has no arm-obstacle contact, a non-negative MuJoCo clearance,
@@ -26,7 +26,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from experiments.cli import main  # noqa: E402
+from cbfrrt.experiments.cli import main  # noqa: E402
 
 SUMMARY_KEYS = {"scenario", "seed", "success", "plan_success", "plan_time_s", "tree_nodes",
                 "qp_solves", "qp_infeasible", "path_length", "min_barrier",
@@ -178,12 +178,12 @@ def test_unreachable_ee_goal_exits_2_and_writes_nothing(tmp_path_factory, capsys
 
 
 def test_no_renderer_exits_3_and_writes_nothing(tmp_path_factory, monkeypatch, capsys):
-    import sim.video
+    from cbfrrt.sim import video
 
     def broken():
-        raise sim.video.RenderingUnavailable("no GL here (test)")
+        raise video.RenderingUnavailable("no GL here (test)")
 
-    monkeypatch.setattr(sim.video, "ensure_gl", broken)
+    monkeypatch.setattr(video, "ensure_gl", broken)
     rc, out, s = _run(tmp_path_factory, "baxter-4dof", "--no-recording")
     assert rc == 3 and s is None and not out.exists()
     assert "--no-video" in capsys.readouterr().err

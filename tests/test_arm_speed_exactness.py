@@ -1,4 +1,4 @@
-"""The compiled arm rows (``planning.kernels._arm_rows``) against the numpy barrier and the
+"""The compiled arm rows (``cbfrrt.planning.kernels._arm_rows``) against the numpy barrier and the
 two kinematics libraries.
 
 The kernel's forward kinematics is built from the Pinocchio model at load time
@@ -21,12 +21,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from planning import kernels
-from planning.arm_barriers import INACTIVE_B, CapsuleSphereBarrier
-from planning.arm_kinematics import find_frame
-from planning.barriers import BoxBarrier
-from planning.geometry import Sphere
-from sim.arm_model import load_arm
+from cbfrrt.planning import kernels
+from cbfrrt.planning.arm_barriers import INACTIVE_B, CapsuleSphereBarrier
+from cbfrrt.planning.arm_kinematics import find_frame
+from cbfrrt.planning.barriers import BoxBarrier
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.sim.arm_model import load_arm
 from tests.arm_helpers import spheres_near
 
 BAXTER_4DOF = [0, 1, 2, 3]

@@ -1,6 +1,6 @@
 """Barrier derivatives against central finite differences along the exact dynamics.
 
-Every barrier in :mod:`planning.barriers` claims exact time derivatives of ``h``
+Every barrier in :mod:`cbfrrt.planning.barriers` claims exact time derivatives of ``h``
 along its dynamics.  Here they are compared with central differences of ``h``
 (and of ``h_dot``) evaluated on the exact flow:
 
@@ -8,7 +8,7 @@ along its dynamics.  Here they are compared with central differences of ``h``
 * unicycle at constant speed ``v`` and constant turn rate ``omega``: the exact arc
   ``x(s) = x + v/omega (sin(th + omega s) - sin th)``, ``y(s) = y - v/omega (cos(th +
   omega s) - cos th)``, ``th(s) = th + omega s`` (written here independently of
-  :mod:`planning.dynamics`, and compared with its ``step``);
+  :mod:`cbfrrt.planning.dynamics`, and compared with its ``step``);
 * discs at ``c(t)`` from the disc set itself (static, constant velocity, or a
   time-stamped polyline evaluated strictly inside a segment).
 
@@ -22,15 +22,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planning.barriers import (
+from cbfrrt.planning.barriers import (
     BarrierStack,
     BoxBarrier,
     DiscBarrier,
     UnicycleBoxECBF,
     UnicycleDiscECBF,
 )
-from planning.dynamics import ConstantSpeedUnicycle
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.dynamics import ConstantSpeedUnicycle
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 
 N_STATES = 200
 EPS = 1e-6  # FD step for h (h is a polynomial in s along these flows: FD is exact up to round-off)

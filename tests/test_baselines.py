@@ -1,8 +1,8 @@
 """OMPL baselines, bench with baselines, QP backends on recorded instances.
 
 Validity is checked here independently of the planner's checker: the inflated circles
-come from :func:`experiments.runs.mobile.circle_discs` (the planner's geometry), the arm
-clearance from :func:`planning.arm_barriers.min_capsule_clearance` (the kinematics'
+come from :func:`cbfrrt.experiments.runs.mobile.circle_discs` (the planner's geometry), the arm
+clearance from :func:`cbfrrt.planning.arm_barriers.min_capsule_clearance` (the kinematics'
 own segments, not the batched pass the checker uses).
 """
 
@@ -16,11 +16,11 @@ import pytest
 
 pytest.importorskip("ompl", reason="the OMPL baselines need pip install .[baselines]")
 
-from experiments.bench import baselines as bl  # noqa: E402
-from experiments.bench.qp import compare_qp_instances, record_qp_instances  # noqa: E402
-from experiments.cli import main  # noqa: E402
-from experiments.runs.mobile import circle_discs  # noqa: E402
-from experiments.scenario import load  # noqa: E402
+from cbfrrt.experiments.bench import baselines as bl  # noqa: E402
+from cbfrrt.experiments.bench.qp import compare_qp_instances, record_qp_instances  # noqa: E402
+from cbfrrt.experiments.cli import main  # noqa: E402
+from cbfrrt.experiments.runs.mobile import circle_discs  # noqa: E402
+from cbfrrt.experiments.scenario import load  # noqa: E402
 
 
 def _outside_inflated_circles(scn, xy) -> bool:
@@ -82,8 +82,8 @@ def test_unicycle_arc_is_exact():
 
 
 def test_geometric_arm_valid_path():
-    from planning.arm_barriers import min_capsule_clearance
-    from sim.arm_model import robot_model
+    from cbfrrt.planning.arm_barriers import min_capsule_clearance
+    from cbfrrt.sim.arm_model import robot_model
 
     scn = load("two-link-arm")
     r = bl.plan(scn, "rrtconnect", 0)

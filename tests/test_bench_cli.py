@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from experiments.bench import cli as bench_cli
-from experiments.bench.report import SECTION_BEGIN, replace_section
-from experiments.cli import build_parser, main
+from cbfrrt.experiments.bench import cli as bench_cli
+from cbfrrt.experiments.bench.report import SECTION_BEGIN, replace_section
+from cbfrrt.experiments.cli import build_parser, main
 
 
 def parse(*argv):

@@ -9,11 +9,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from experiments import cli
-from experiments.bench import campaign
-from experiments.bench.campaign import REPORT_TAG
-from experiments.bench.sweep import LEGACY_MEASURE
-from experiments.errors import InputError
+from cbfrrt.experiments import cli
+from cbfrrt.experiments.bench import campaign
+from cbfrrt.experiments.bench.campaign import REPORT_TAG
+from cbfrrt.experiments.bench.sweep import LEGACY_MEASURE
+from cbfrrt.experiments.errors import InputError
 
 
 def test_campaign_report_resume_and_refusal(tmp_path, capsys):
@@ -52,8 +52,8 @@ def test_campaign_bad_input_is_exit_2(argv, tmp_path, capsys):
 
 
 def test_campaign_lists_the_runs_that_are_not_a_success():
-    from experiments.bench.campaign import format_report
-    from experiments.bench.sweep import summarize
+    from cbfrrt.experiments.bench.campaign import format_report
+    from cbfrrt.experiments.bench.sweep import summarize
 
     def rec(seed, **kw):
         r = {"key": str(seed), "seed": seed, "success": True, "plan_success": True,
@@ -110,7 +110,7 @@ def test_the_safety_verdict_counts_contacts_unstable_and_crashed_runs():
 
 
 def test_the_measure_column_names_each_clearance():
-    monitors = pytest.importorskip("sim.monitors")
+    monitors = pytest.importorskip("cbfrrt.sim.monitors")
     mobile = getattr(monitors, "MOBILE_CLEARANCE_MEASURE", None)
     arm = getattr(monitors, "ARM_CLEARANCE_MEASURE", None)
     if not (mobile and arm):
@@ -187,7 +187,7 @@ def test_a_read_only_earlier_report_is_kept(tmp_path, monkeypatch):
 
 
 def test_too_many_robustness_jobs_are_exit_2_before_any_run(tmp_path, capsys):
-    from experiments.bench.sweep import MAX_JOBS
+    from cbfrrt.experiments.bench.sweep import MAX_JOBS
 
     seeds = MAX_JOBS // 2  # 11 levels each
     assert _code(["campaign", "--scenarios", "single-robot", "--robustness-seeds", str(seeds),

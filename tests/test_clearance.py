@@ -14,11 +14,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments.cli import main
-from planning.geometry import Circle
-from sim import clearance_kernel as ck
-from sim.monitors import MobileMonitor, planar_clearances, planar_clearances_reference
-from sim.scene import DiffDriveSpec, build_mobile_scene
+from cbfrrt.experiments.cli import main
+from cbfrrt.planning.geometry import Circle
+from cbfrrt.sim import clearance_kernel as ck
+from cbfrrt.sim.monitors import MobileMonitor, planar_clearances, planar_clearances_reference
+from cbfrrt.sim.scene import DiffDriveSpec, build_mobile_scene
 
 BOUNDS = (-4.0, 8.0, -4.0, 8.0)
 

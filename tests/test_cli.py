@@ -1,6 +1,6 @@
 """The ``cbfrrt`` command line: outputs, determinism, budgets, bad inputs, bench.
 
-Most runs call :func:`experiments.cli.main` in-process (fast); one bad input runs the
+Most runs call :func:`cbfrrt.experiments.cli.main` in-process (fast); one bad input runs the
 installed console script as a subprocess to show that the user never sees a traceback.
 """
 
@@ -20,8 +20,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments import scenario
-from experiments.cli import main
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.cli import main
 
 BIN = Path(sys.executable).parent
 SUMMARY_KEYS = {"scenario", "seed", "success", "plan_time_s", "tree_nodes", "qp_solves",
@@ -308,7 +308,7 @@ def test_unicycle_paper_start_rejected(tmp_path, capsys):
 
 def test_subprocess_bad_input_has_no_traceback(tmp_path):
     exe = BIN / "cbfrrt"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "experiments.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "cbfrrt.experiments.cli"]
     path = _bad_file(tmp_path, "nan-radius")
     out = tmp_path / "out"
     proc = subprocess.run(cmd + ["run", str(path), "--plan-only", "--out", str(out)],
@@ -491,12 +491,12 @@ def test_bench_on_the_wrong_kind_of_scenario_is_exit_2(argv, words, tmp_path, ca
 
 
 def test_bench_revision_worker_failure_is_one_line(tmp_path, monkeypatch, capsys):
-    from experiments.bench import revision
+    from cbfrrt.experiments.bench import revision
 
     real = subprocess.run
 
     def failing(cmd, *a, **kw):
-        if "experiments.bench.revision" not in cmd:
+        if "cbfrrt.experiments.bench.revision" not in cmd:
             return real(cmd, *a, **kw)
         return subprocess.CompletedProcess(cmd, 1, "", "Traceback (most recent call last):\n"
                                            '  File "x.py", line 1\nKeyError: \'boom\'\n')
@@ -528,8 +528,8 @@ def test_the_widest_allowed_workspace_gets_a_video(tmp_path):
                "--set", "sim.video_width=64", "--set", "sim.video_height=64",
                "--set", "sim.extra_time_s=0"])
     assert rc == 0 and (out / "video.mp4").stat().st_size > 0
-    from experiments.runs.execute import build_scene
-    from sim.video import render_frame
+    from cbfrrt.experiments.runs.execute import build_scene
+    from cbfrrt.sim.video import render_frame
 
     scene = build_scene(scenario.load("single-robot", {"bounds": [-half, half, -half, half]}))
     frame = render_frame(scene.render_model, scene.render_data(), width=64, height=64)

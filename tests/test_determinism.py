@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from experiments import scenario
+from cbfrrt.experiments import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTED = ["single-robot", "four-robots-mpc", "two-link-arm"]
@@ -16,7 +16,7 @@ SCRIPT = r"""
 import hashlib, sys
 from pathlib import Path
 import numpy as np
-from experiments import cli, scenario
+from cbfrrt.experiments import cli, scenario
 
 out = Path(sys.argv[1])
 for name in scenario.available():

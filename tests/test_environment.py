@@ -17,13 +17,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments import cli, scenario
-from experiments.cli import main
-from sim import video
+from cbfrrt.experiments import cli, scenario
+from cbfrrt.experiments.cli import main
+from cbfrrt.sim import video
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = Path(sys.executable).parent / "cbfrrt"
-CBFRRT = [str(EXE)] if EXE.exists() else [sys.executable, "-m", "experiments.cli"]
+CBFRRT = [str(EXE)] if EXE.exists() else [sys.executable, "-m", "cbfrrt.experiments.cli"]
 PLAN = ["run", "single-robot", "--plan-only", "--no-recording", "-q"]
 TINY_VIDEO = ["run", "single-robot", "--no-recording", "-q", "--set", "sim.video_width=64",
               "--set", "sim.video_height=64", "--set", "sim.extra_time_s=0"]
@@ -221,7 +221,7 @@ def test_signal_once_the_output_is_written_keeps_it(sig, tmp_path):
 
 def test_signal_after_publishing_is_one_line_and_the_runs_code(tmp_path, monkeypatch, capsys):
     """In the window between publishing and returning: the run's exit code, one line."""
-    from experiments.runs import run as run_module
+    from cbfrrt.experiments.runs import run as run_module
 
     def log(opts, msg):
         if msg.startswith("wrote"):

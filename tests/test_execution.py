@@ -14,13 +14,13 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from control.reference import distance_to_polyline  # noqa: E402
-from experiments import scenario  # noqa: E402
-from experiments.cli import main  # noqa: E402
-from experiments.families.base import RunOptions  # noqa: E402
-from experiments.outputs import OutputDir  # noqa: E402
-from experiments.runs.execute import build_scene, execute_mobile  # noqa: E402
-from experiments.runs.mobile import plan_all  # noqa: E402
+from cbfrrt.control.reference import distance_to_polyline  # noqa: E402
+from cbfrrt.experiments import scenario  # noqa: E402
+from cbfrrt.experiments.cli import main  # noqa: E402
+from cbfrrt.experiments.families.base import RunOptions  # noqa: E402
+from cbfrrt.experiments.outputs import OutputDir  # noqa: E402
+from cbfrrt.experiments.runs.execute import build_scene, execute_mobile  # noqa: E402
+from cbfrrt.experiments.runs.mobile import plan_all  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 
@@ -88,7 +88,7 @@ def test_unicycle_paper_start_cannot_be_executed_cleanly(tmp_path):
 def test_governor_does_not_wait_for_a_robot_ahead_of_its_reference():
     """A robot ahead of the reference (ex < 0) keeps the reference time running: waiting
     would leave the reference behind it and stall Kanayama's law (v -> 0)."""
-    from control.tracking import PathReference, UnicycleTracker
+    from cbfrrt.control.tracking import PathReference, UnicycleTracker
 
     t = np.array([0.0, 10.0])
     x = np.array([[0.0, 0.0, 0.0], [15.0, 0.0, 0.0]])  # 1.5 m/s along +x
@@ -162,7 +162,7 @@ def _has_pyav() -> bool:
 
 def test_unstable_simulation_fails_with_exit_1_and_keeps_files(tmp_path, monkeypatch, capsys):
     """A run whose physics goes bad stops there, exits 1 and still publishes what it has."""
-    from sim.scene import MobileScene
+    from cbfrrt.sim.scene import MobileScene
 
     calls = {"n": 0}
     real = MobileScene.check_unstable
@@ -205,7 +205,7 @@ def test_campaign_misses_reach_the_goal(name, seed, overrides, reaches, tmp_path
 def test_unicycle_goal_extension_heads_along_the_segment():
     from types import SimpleNamespace
 
-    from experiments.runs.execute import reference_to_goal
+    from cbfrrt.experiments.runs.execute import reference_to_goal
 
     t = np.array([0.0, 1.0])
     x = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])  # heading ~ pi, goal straight ahead (+x)
@@ -221,8 +221,8 @@ def test_perturbation_is_passed_in_and_leaves_the_module_alone(tmp_path):
     """A robustness level given to execute_mobile changes the run (against the nominal
     run, and to the recorded figures of this level and seed), and execute's functions
     stay as they are."""
-    from experiments.bench import robustness
-    from experiments.runs import execute
+    from cbfrrt.experiments.bench import robustness
+    from cbfrrt.experiments.runs import execute
 
     scn = scenario.load("single-robot")
     plans = plan_all(scn, 0)

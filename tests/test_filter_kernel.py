@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from control.tracking import UnicycleSafetyFilter
-from planning.barriers import BarrierStack, DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs
-from planning.safety_filter import QPStatus
+from cbfrrt.control.tracking import UnicycleSafetyFilter
+from cbfrrt.planning.barriers import BarrierStack, DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+from cbfrrt.planning.safety_filter import QPStatus
 
 
 def test_compiled_filter_equals_the_list_path_bit_for_bit():

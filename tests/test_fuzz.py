@@ -2,7 +2,7 @@
 
 Every generated file (wrong types, missing and unknown keys, NaN and infinities, huge and
 negative numbers, overlapping or enclosing obstacles, empty robot lists, bad kinds,
-broken TOML) goes through :func:`experiments.cli.main` in-process, plan only, with a
+broken TOML) goes through :func:`cbfrrt.experiments.cli.main` in-process, plan only, with a
 tiny planning budget.  Every case must end with exit code 0, 1 or 2 and no traceback:
 
 * exit 2 (bad input): exactly one line on stderr, ``cbfrrt: error: ...``, and no output
@@ -30,8 +30,8 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from experiments import scenario
-from experiments.cli import main
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.cli import main
 
 _ENV_EXAMPLES = os.environ.get("CBFRRT_FUZZ_EXAMPLES")
 EXAMPLES = int(_ENV_EXAMPLES) if _ENV_EXAMPLES else 200

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from control.lookahead import (
+from cbfrrt.control.lookahead import (
     lookahead_matrix,
     lookahead_point,
     point_velocity_from_unicycle,

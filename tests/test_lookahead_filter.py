@@ -13,12 +13,12 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from control.lookahead_filter import LookaheadSafetyFilter  # noqa: E402
-from control.tracking import UnicycleSafetyFilter  # noqa: E402
-from experiments import scenario  # noqa: E402
-from planning.barriers import DiscBarrier  # noqa: E402
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion  # noqa: E402
-from planning.safety_filter import QPStatus  # noqa: E402
+from cbfrrt.control.lookahead_filter import LookaheadSafetyFilter  # noqa: E402
+from cbfrrt.control.tracking import UnicycleSafetyFilter  # noqa: E402
+from cbfrrt.experiments import scenario  # noqa: E402
+from cbfrrt.planning.barriers import DiscBarrier  # noqa: E402
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion  # noqa: E402
+from cbfrrt.planning.safety_filter import QPStatus  # noqa: E402
 
 L, K = 0.1, 1.0
 
@@ -82,10 +82,10 @@ def test_unicycle_moving_seed_690_has_no_contact_with_the_lookahead_filter(tmp_p
     """The 1,000-seed campaign's one unicycle-moving contact: a circle moving at 0.15 m/s
     came across the robot's heading and pushed into it (4.7 mm) while the chassis filter
     could only reverse; with the scenario's look-ahead filter it passes clear."""
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs.execute import execute_mobile
-    from experiments.runs.mobile import plan_all
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs.execute import execute_mobile
+    from cbfrrt.experiments.runs.mobile import plan_all
 
     out = {}
     for point in ("chassis", "lookahead"):
@@ -209,11 +209,11 @@ def test_campaign_robustness_failures_are_gone(level, seed, before, one_pass, is
                                                monkeypatch):
     """Robustness failures of the 1,000-seed campaign (four-robots-moving), each reproduced
     with what the MPC robots had then, and gone with the scenario as it is."""
-    from experiments.bench.robustness import Perturbation, parse_level
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs import execute
-    from experiments.runs.mobile import plan_all
+    from cbfrrt.experiments.bench.robustness import Perturbation, parse_level
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs import execute
+    from cbfrrt.experiments.runs.mobile import plan_all
 
     scn = scenario.load("four-robots-moving")
     plans = plan_all(scn, seed)

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 N = 3
 

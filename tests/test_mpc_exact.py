@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.mpc import CBFMPC, MPCStatus, _DAQPBackend, _ProxBackend
-from planning.kernels import polish_active_set
-from planning.safety_filter import polish
+from cbfrrt.control.mpc import CBFMPC, MPCStatus, _DAQPBackend, _ProxBackend
+from cbfrrt.planning.kernels import polish_active_set
+from cbfrrt.planning.safety_filter import polish
 
 N = 3
 n = 2 * N
@@ -115,11 +115,11 @@ def test_daqp_uses_the_stated_tolerance():
 
 def test_closed_loop_mpc_answers_are_exact(monkeypatch):
     """Every accepted QP answer of a four-robot CBF-MPC run passes the KKT test."""
-    from experiments import scenario
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs import mobile
-    from experiments.runs.execute import execute_mobile
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs import mobile
+    from cbfrrt.experiments.runs.execute import execute_mobile
 
     seen, rejected = [], []
     orig = CBFMPC._exact

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control import mpc_kernel as K
-from control.mpc import CBFMPC, MPCStatus
-from planning.obstacles import ConstantVelocityDiscs, PathDiscs
+from cbfrrt.control import mpc_kernel as K
+from cbfrrt.control.mpc import CBFMPC, MPCStatus
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, PathDiscs
 
 N = 3
 DT = 0.02
@@ -163,7 +163,7 @@ def test_solve_equals_the_qp_of_the_numpy_rows_on_random_instances():
 
 
 def test_sample_reference_is_path_reference_state():
-    from control.tracking import PathReference
+    from cbfrrt.control.tracking import PathReference
 
     rng = np.random.default_rng(2)
     t = np.cumsum(rng.uniform(0.05, 0.5, 12))

@@ -10,13 +10,13 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from experiments import scenario  # noqa: E402
-from experiments.errors import EXIT_FAILED  # noqa: E402
-from experiments.families.base import RunOptions  # noqa: E402
-from experiments.outputs import OutputDir  # noqa: E402
-from experiments.runs.execute import execute_mobile  # noqa: E402
-from experiments.runs.mobile import plan_all, priority_order  # noqa: E402
-from experiments.runs.run import run  # noqa: E402
+from cbfrrt.experiments import scenario  # noqa: E402
+from cbfrrt.experiments.errors import EXIT_FAILED  # noqa: E402
+from cbfrrt.experiments.families.base import RunOptions  # noqa: E402
+from cbfrrt.experiments.outputs import OutputDir  # noqa: E402
+from cbfrrt.experiments.runs.execute import execute_mobile  # noqa: E402
+from cbfrrt.experiments.runs.mobile import plan_all, priority_order  # noqa: E402
+from cbfrrt.experiments.runs.run import run  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 

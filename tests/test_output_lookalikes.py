@@ -24,9 +24,9 @@ from hypothesis import strategies as st
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from experiments import cli, outputs  # noqa: E402
-from experiments.bench import pictures, report  # noqa: E402
-from experiments.errors import InputError, OutputWriteError  # noqa: E402
+from cbfrrt.experiments import cli, outputs  # noqa: E402
+from cbfrrt.experiments.bench import pictures, report  # noqa: E402
+from cbfrrt.experiments.errors import InputError, OutputWriteError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ["run", "single-robot", "--plan-only", "--no-recording", "-q"]
@@ -664,7 +664,7 @@ def test_subprocess_lookalike_run_is_exit_2(tmp_path):
     folder = tmp_path / "paper"
     _legacy_run(folder)
     before = sentinel(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "experiments.cli", *RUN, "--out", str(folder)],
+    r = subprocess.run([sys.executable, "-m", "cbfrrt.experiments.cli", *RUN, "--out", str(folder)],
                        cwd=tmp_path, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)})
     assert r.returncode == 2

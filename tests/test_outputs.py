@@ -18,12 +18,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from experiments import cli, outputs, scenario, schema
-from experiments.bench import sweep
-from experiments.errors import InputError, OutputWriteError
+from cbfrrt.experiments import cli, outputs, scenario, schema
+from cbfrrt.experiments.bench import sweep
+from cbfrrt.experiments.errors import InputError, OutputWriteError
 
 ROOT = Path(__file__).resolve().parents[1]
-CBFRRT = [sys.executable, "-m", "experiments.cli"]
+CBFRRT = [sys.executable, "-m", "cbfrrt.experiments.cli"]
 ENV = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)}
 
 
@@ -260,7 +260,7 @@ def test_failure_inside_removes_staging_and_created_parents(tmp_path):
 
 _HOLD = """
 import sys, time
-from experiments import outputs
+from cbfrrt.experiments import outputs
 with outputs.atomic_output_dir(sys.argv[1], "run") as od:
     od.path("a.txt").write_text("x")
     print("ready", flush=True)
@@ -445,7 +445,7 @@ UNBOUNDED_OK = {"seed", "priority_order[]"}  # any seed >= 0; robot indices (a p
 
 
 def test_every_physical_quantity_is_bounded():
-    from experiments.arm_scenario import ArmScenario
+    from cbfrrt.experiments.arm_scenario import ArmScenario
 
     missing = []
     for model in (schema.MobileScenario, ArmScenario):
@@ -584,7 +584,7 @@ def test_usage_errors_are_one_line(argv, capsys):
 
 
 def test_largest_video_the_schema_allows_fits_the_framebuffer():
-    from sim import scene as sim_scene
+    from cbfrrt.sim import scene as sim_scene
 
     fields = schema.SimSpec.model_fields
     w = _bounds(fields["video_width"])[1]

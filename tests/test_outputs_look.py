@@ -13,8 +13,8 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from experiments.cli import main  # noqa: E402
-from experiments.view import has_display, viewer_binary  # noqa: E402
+from cbfrrt.experiments.cli import main  # noqa: E402
+from cbfrrt.experiments.view import has_display, viewer_binary  # noqa: E402
 
 
 def _run(tmp_path_factory, name, *flags):
@@ -149,9 +149,9 @@ def _legend_clear_of_axes(fig) -> None:
 
 def test_mobile_figure_legends_are_off_the_map_and_time_panels_show_barrier_and_clearance(
         four_robots, tmp_path):
-    from experiments import scenario
-    from experiments.artifacts.plots import plot_mobile
-    from experiments.runs.mobile import plan_all
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.artifacts.plots import plot_mobile
+    from cbfrrt.experiments.runs.mobile import plan_all
 
     scn = scenario.load("four-robots-moving")
     plans = plan_all(scn, 0)
@@ -174,9 +174,9 @@ def test_mobile_figure_legends_are_off_the_map_and_time_panels_show_barrier_and_
 
 
 def test_arm_figure_legend_is_off_the_configuration_space(arm, tmp_path):
-    from experiments import scenario
-    from experiments.artifacts.arm_plots import plot_arm
-    from experiments.runs.arm import plan_arm
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.artifacts.arm_plots import plot_arm
+    from cbfrrt.experiments.runs.arm import plan_arm
 
     plan = plan_arm(scenario.load("two-link-arm"), 0)
     _legend_clear_of_axes(plot_arm(tmp_path / "plot.png", plan))
@@ -193,7 +193,7 @@ def test_plan_only_moving_obstacles_move_on_path_time(tmp_path_factory):
     """Without execution, moving circles are still at c + v t on the plans' clock."""
     from rerun.chunk import RrdReader
 
-    from experiments import scenario
+    from cbfrrt.experiments import scenario
 
     out = _run(tmp_path_factory, "four-robots-moving", "--plan-only")
     circles = scenario.load("four-robots-moving").circles()

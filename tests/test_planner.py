@@ -24,9 +24,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from experiments import scenario
-from experiments.errors import InputError
-from experiments.runs.mobile import (
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.errors import InputError
+from cbfrrt.experiments.runs.mobile import (
     barrier_for,
     circle_discs,
     initial_state,
@@ -35,11 +35,11 @@ from experiments.runs.mobile import (
     plan_all,
     planner_options,
 )
-from planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
-from planning.dynamics import SingleIntegrator
-from planning.obstacles import ConstantVelocityDiscs
-from planning.rrt import PlannerOptions, PlanStats, SteeringCBFRRT
-from planning.safety_filter import QPStatus, SafetyFilter
+from cbfrrt.planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
+from cbfrrt.planning.dynamics import SingleIntegrator
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+from cbfrrt.planning.rrt import PlannerOptions, PlanStats, SteeringCBFRRT
+from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
 
 SLOW = bool(os.environ.get("CBFRRT_SLOW"))
 H_TOL = 1e-9

@@ -4,7 +4,7 @@ the KKT conditions and an independent solver.
 ``min |u - u_ref|^2  s.t.  A u >= b,  lb <= u <= ub``: strictly convex, so a KKT point is
 the minimiser.  Checked for every backend (proxsuite, daqp), both configurations
 (``closed_form`` True / False) and the compiled exact forms
-(:func:`planning.kernels.qp_exact`, where they decide):
+(:func:`cbfrrt.planning.kernels.qp_exact`, where they decide):
 
 * primal feasibility on the rows scaled to unit normals and on the bounds, within 1e-9;
 * multipliers, recovered by non-negative least squares on the active set (constraints
@@ -26,12 +26,12 @@ import numpy as np
 import pytest
 from scipy.optimize import nnls
 
-from experiments import scenario
-from experiments.runs.arm import plan_arm
-from experiments.runs.mobile import plan_all
-from planning import kernels, rrt
-from planning.compiled_steer import KERNEL_TOLS
-from planning.safety_filter import QPStatus, SafetyFilter
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.runs.arm import plan_arm
+from cbfrrt.experiments.runs.mobile import plan_all
+from cbfrrt.planning import kernels, rrt
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
 
 PRIMAL_TOL = 1e-9  # unit-normal rows and bounds
 # Solver answers are polished on their active set (SafetyFilter._polished): ProxQP alone

@@ -14,12 +14,12 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from experiments import scenario  # noqa: E402
-from experiments.families.base import RunOptions  # noqa: E402
-from experiments.outputs import OutputDir  # noqa: E402
-from experiments.runs.execute import execute_mobile  # noqa: E402
-from experiments.runs.mobile import RobotPlan, barrier_for, circle_discs, initial_state  # noqa: E402
-from planning.rrt import PlanResult, PlanStats, Tree  # noqa: E402
+from cbfrrt.experiments import scenario  # noqa: E402
+from cbfrrt.experiments.families.base import RunOptions  # noqa: E402
+from cbfrrt.experiments.outputs import OutputDir  # noqa: E402
+from cbfrrt.experiments.runs.execute import execute_mobile  # noqa: E402
+from cbfrrt.experiments.runs.mobile import RobotPlan, barrier_for, circle_discs, initial_state  # noqa: E402
+from cbfrrt.planning.rrt import PlanResult, PlanStats, Tree  # noqa: E402
 
 QUIET = RunOptions(seed=0, video=False, recording=False, quiet=True)
 

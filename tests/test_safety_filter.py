@@ -25,10 +25,10 @@ import numpy as np
 import pytest
 from scipy.optimize import nnls
 
-from experiments import scenario
-from experiments.runs.mobile import plan_all
-from planning import rrt
-from planning.safety_filter import (
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.runs.mobile import plan_all
+from cbfrrt.planning import rrt
+from cbfrrt.planning.safety_filter import (
     FEAS_TOL,
     QPStatus,
     SafetyFilter,

@@ -8,8 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from planning.geometry import Circle
-from sim.scene import DiffDriveSpec, SimulationUnstable, build_mobile_scene
+from cbfrrt.planning.geometry import Circle
+from cbfrrt.sim.scene import DiffDriveSpec, SimulationUnstable, build_mobile_scene
 
 BOUNDS = (-2.0, 8.0, -2.0, 8.0)
 CONTROL_STEPS = 10  # 0.02 s control period at the default 0.002 s physics step

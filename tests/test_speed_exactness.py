@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.dynamics import ConstantSpeedUnicycle, wrap_angle
-from planning.safety_filter import BACKENDS, QPStatus, SafetyFilter
+from cbfrrt.planning.dynamics import ConstantSpeedUnicycle, wrap_angle
+from cbfrrt.planning.safety_filter import BACKENDS, QPStatus, SafetyFilter
 
 # --------------------------------------------------------------------------- dynamics
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from experiments.stats import wilson_interval
+from cbfrrt.experiments.stats import wilson_interval
 
 # (successes, n) -> 95% Wilson interval, as printed (4 decimals) in Newcombe (1998),
 # method 3 ("score method"), plus the textbook 8/10 example (statsmodels gives the same).

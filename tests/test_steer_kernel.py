@@ -1,4 +1,4 @@
-"""The compiled SafeSteer edge (``planning.kernels``, ``planning.compiled_steer``) against
+"""The compiled SafeSteer edge (``cbfrrt.planning.kernels``, ``cbfrrt.planning.compiled_steer``) against
 its numpy reference (``SteeringCBFRRT.reference_steer``: ``Barrier.rows_batch``,
 ``SafetyFilter.solve``, ``model.step``).
 
@@ -20,10 +20,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from experiments import scenario
-from experiments.runs.arm import build_barrier, plan_arm
-from experiments.runs.arm import planner_options as arm_options
-from experiments.runs.mobile import (
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.runs.arm import build_barrier, plan_arm
+from cbfrrt.experiments.runs.arm import planner_options as arm_options
+from cbfrrt.experiments.runs.mobile import (
     barrier_for,
     circle_discs,
     initial_state,
@@ -31,13 +31,13 @@ from experiments.runs.mobile import (
     model_for,
     planner_options,
 )
-from planning import kernels
-from planning.barriers import BarrierStack, DiscBarrier
-from planning.compiled_steer import KERNEL_TOLS
-from planning.dynamics import SingleIntegrator
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
-from planning.rrt import SteeringCBFRRT
-from planning.safety_filter import QPStatus, SafetyFilter
+from cbfrrt.planning import kernels
+from cbfrrt.planning.barriers import BarrierStack, DiscBarrier
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.dynamics import SingleIntegrator
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.rrt import SteeringCBFRRT
+from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
 from tests.test_safety_filter import random_instance
 
 SEEDS = range(20)
@@ -159,7 +159,7 @@ def test_uncovered_barrier_runs_the_reference():
     discs = ConstantVelocityDiscs(np.array([[2.0, 2.0]]), np.zeros((1, 2)), np.array([0.5]))
     bar = BarrierStack([DiscBarrier(discs, 1.0, n_u=3)])
     qp = SafetyFilter(-np.ones(3), np.ones(3), closed_form=True)
-    from planning.rrt import PlannerOptions
+    from cbfrrt.planning.rrt import PlannerOptions
 
     pl = SteeringCBFRRT(SingleIntegrator(3, 0.5), bar, qp, PlannerOptions(max_iterations=5),
                         goal_dims=3)
@@ -287,8 +287,8 @@ def test_four_robots_with_priorities_same_trees(monkeypatch):
     """``four-robots-moving`` planned with priorities (every robot after the first sees the
     earlier robots' time-stamped paths): the compiled edges and the numpy reference grow the
     same four trees, bit for bit."""
-    from experiments.runs import mobile
-    from planning import rrt
+    from cbfrrt.experiments.runs import mobile
+    from cbfrrt.planning import rrt
 
     scn = scenario.load("four-robots-moving")
     for seed in (0, 2):

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import scenario
-from experiments.bench import robustness, sweep
-from experiments.cli import main
-from experiments.errors import InputError
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.bench import robustness, sweep
+from cbfrrt.experiments.cli import main
+from cbfrrt.experiments.errors import InputError
 
 FAST = ["--set", "planner.max_iterations=400"]
 
@@ -200,7 +200,7 @@ def test_levels_parse():
 
 
 def test_perturbations_change_the_model():
-    from experiments.runs import execute
+    from cbfrrt.experiments.runs import execute
 
     scn = scenario.load("single-robot")
     nominal = execute.build_scene(scn).model
@@ -226,10 +226,10 @@ def test_perturbations_change_the_model():
 def test_noise_level_runs_with_the_mpc_tracker(tmp_path):
     """Sensing noise wraps the chassis filters (NoisyFilter): the CBF-MPC loop then takes the
     per-robot path and calls them with the circles and the other robots swapped in."""
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs import execute
-    from experiments.runs.mobile import plan_all
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs import execute
+    from cbfrrt.experiments.runs.mobile import plan_all
 
     scn = scenario.load("four-robots-mpc")
     plans = plan_all(scn, 0)
@@ -260,7 +260,7 @@ def test_obstacle_speed_level_moves_every_obstacle():
 
 
 def test_noisy_filter_perturbs_the_circles_only():
-    from experiments.runs import execute, mobile
+    from cbfrrt.experiments.runs import execute, mobile
 
     scn = scenario.load("single-robot", {"planner.max_iterations": 400})
     plans = mobile.plan_all(scn, 0)

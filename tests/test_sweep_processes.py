@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from experiments.bench import sweep
+from cbfrrt.experiments.bench import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
-CBFRRT = [sys.executable, "-m", "experiments.cli"]
+CBFRRT = [sys.executable, "-m", "cbfrrt.experiments.cli"]
 ENV = {**os.environ, "MUJOCO_GL": "disable", "PYTHONPATH": str(ROOT)}
 needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 
@@ -113,8 +113,8 @@ def test_ray_init_that_does_not_answer_is_cut_short(tmp_path):
         srv.bind(("0.0.0.0", 0))
         srv.listen(8)
         port = srv.getsockname()[1]
-        code = ("import sys; from experiments.bench import sweep; "
-                "sweep.RAY_CONNECT_TIMEOUT_S = 3; from experiments.cli import main; "
+        code = ("import sys; from cbfrrt.experiments.bench import sweep; "
+                "sweep.RAY_CONNECT_TIMEOUT_S = 3; from cbfrrt.experiments.cli import main; "
                 f"sys.exit(main(['sweep', 'single-robot', '--seeds', '1', '--ray', "
                 f"'127.0.0.1:{port}', '--out', {str(tmp_path / 'sw')!r}, '-q']))")
         t0 = time.monotonic()

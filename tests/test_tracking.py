@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from control.tracking import PathReference, UnicycleSafetyFilter
-from planning.barriers import DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs
-from planning.safety_filter import BACKENDS, QPStatus
+from cbfrrt.control.tracking import PathReference, UnicycleSafetyFilter
+from cbfrrt.planning.barriers import DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+from cbfrrt.planning.safety_filter import BACKENDS, QPStatus
 
 
 def test_path_reference_lists_are_bitwise_the_arrays():

@@ -6,9 +6,9 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from planning.geometry import Circle
-from sim.scene import DiffDriveSpec, build_mobile_scene
-from sim.video import (
+from cbfrrt.planning.geometry import Circle
+from cbfrrt.sim.scene import DiffDriveSpec, build_mobile_scene
+from cbfrrt.sim.video import (
     FrameRenderer,
     Polyline,
     RenderingUnavailable,
@@ -85,8 +85,8 @@ def test_long_polyline_is_subsampled_keeping_the_ends():
 
 
 def test_simplified_polyline_stays_within_tolerance_and_keeps_the_ends():
-    from control.reference import distance_to_polyline
-    from sim.video import simplify
+    from cbfrrt.control.reference import distance_to_polyline
+    from cbfrrt.sim.video import simplify
 
     t = np.linspace(0, 6, 2001)
     pts = np.column_stack([t, np.sin(t) + 0.3 * np.sign(np.sin(3 * t))])  # curves and jumps
@@ -110,7 +110,7 @@ def test_no_file_left_when_writer_raises(scene, renderer, tmp_path):
 
 
 def test_missing_gl_raises_rendering_unavailable(scene, monkeypatch):
-    import sim.video as video
+    import cbfrrt.sim.video as video
 
     def broken(*args, **kwargs):
         raise RuntimeError("no display")
@@ -143,7 +143,7 @@ def _pixel_of(model, width, height, x, y):
 
 
 def _mobile_scenarios():
-    from experiments import scenario
+    from cbfrrt.experiments import scenario
 
     return [n for n in scenario.available()
             if scenario.load(n).type == "mobile"]
@@ -151,8 +151,8 @@ def _mobile_scenarios():
 
 @pytest.mark.parametrize("name", _mobile_scenarios())
 def test_every_robot_is_at_least_8_pixels_across_at_the_scenario_video_size(name):
-    from experiments import scenario
-    from experiments.runs.execute import build_scene
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.runs.execute import build_scene
 
     scn = scenario.load(name)
     scene = build_scene(scn)
@@ -165,11 +165,11 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
     """Rendered at four-robots-moving's video size: at each robot's projected position its
     plot.png colour covers a disc >= 8 px across, the heading mark is white on the side
     the robot faces (not behind), and the clock is stamped in the top-left corner only."""
-    from experiments import scenario
-    from experiments.artifacts.colours import rgb8, robot_hex
-    from experiments.artifacts.video import robot_marks
-    from experiments.runs.execute import build_scene
-    from sim.video import clock_text, stamp_text
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.artifacts.colours import rgb8, robot_hex
+    from cbfrrt.experiments.artifacts.video import robot_marks
+    from cbfrrt.experiments.runs.execute import build_scene
+    from cbfrrt.sim.video import clock_text, stamp_text
 
     scn = scenario.load("four-robots-moving")
     W, H = scn.sim.video_width, scn.sim.video_height
@@ -213,8 +213,8 @@ def test_four_robot_frame_shows_each_robot_in_its_plot_colour_with_heading_and_c
 
 
 def test_geoms_hidden_under_the_chassis_do_not_change_the_top_view():
-    from experiments import scenario
-    from experiments.runs.execute import build_scene, hide_under_chassis
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.runs.execute import build_scene, hide_under_chassis
 
     scene = build_scene(scenario.load("four-robots-moving"))
     scene.reset()

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments.cli import main
-from experiments.view import EXIT_NO_DISPLAY
+from cbfrrt.experiments.cli import main
+from cbfrrt.experiments.view import EXIT_NO_DISPLAY
 
 
 @pytest.fixture(scope="module")

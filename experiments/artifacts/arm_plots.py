@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from sim.arm_model import robot_model  # noqa: E402
+from cbfrrt.sim.arm_model import robot_model  # noqa: E402
 
 CSPACE_GRID = 200
 

@@ -14,8 +14,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from experiments.artifacts.arm_plots import cspace_obstacles
-from experiments.artifacts.recording import (
+from cbfrrt.experiments.artifacts.arm_plots import cspace_obstacles
+from cbfrrt.experiments.artifacts.recording import (
     EXEC_COLOUR,
     OBST_COLOUR,
     PLAN_COLOUR,
@@ -23,7 +23,7 @@ from experiments.artifacts.recording import (
     Recorder,
     blueprint_layout,
 )
-from experiments.runs.arm import path_segments
+from cbfrrt.experiments.runs.arm import path_segments
 
 LINK_COLOUR = [60, 110, 220]
 EXEC_LINK_COLOUR = [230, 120, 30]
@@ -37,7 +37,7 @@ def entity_name(label: str) -> str:
 
 
 class ArmRecorder(Recorder):
-    """:class:`experiments.artifacts.recording.Recorder` with 3-D arm entities.
+    """:class:`cbfrrt.experiments.artifacts.recording.Recorder` with 3-D arm entities.
 
     Entity layout:
 

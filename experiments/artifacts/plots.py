@@ -7,7 +7,7 @@ each robot (planned path on its path time, dashed; executed motion on the simula
 clock, solid) and, when executed, the MuJoCo clearance of each robot to the nearest
 circle (``trajectory.npz`` ``clearance_obstacles``).
 
-Colours come from :mod:`experiments.artifacts.colours` (the video and the recording use the same).
+Colours come from :mod:`cbfrrt.experiments.artifacts.colours` (the video and the recording use the same).
 Legends sit outside the axes, so they never cover a start, a goal or a path.
 """
 
@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, robot_hex  # noqa: E402
+from cbfrrt.experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, robot_hex  # noqa: E402
 
 
 def _executed_states(p, traj, i) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, rgb8, robot_hex
+from cbfrrt.experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, rgb8, robot_hex
 
 PLAN_COLOUR = rgb8(robot_hex(0))
 TREE_COLOUR = rgb8(TREE_HEX)

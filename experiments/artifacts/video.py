@@ -1,5 +1,5 @@
 """Videos of runs: opening the writer, and the lines drawn into the mobile runs' frames
-in the colours of plot.png and the recording (:mod:`experiments.artifacts.colours`)."""
+in the colours of plot.png and the recording (:mod:`cbfrrt.experiments.artifacts.colours`)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import time
 
 import numpy as np
 
-from experiments.artifacts import colours
-from experiments.errors import RendererUnavailable
-from sim.video import Polyline, RenderingUnavailable, Segments, VideoWriter, ensure_gl
+from cbfrrt.experiments.artifacts import colours
+from cbfrrt.experiments.errors import RendererUnavailable
+from cbfrrt.sim.video import Polyline, RenderingUnavailable, Segments, VideoWriter, ensure_gl
 
 ROBOT_RGBA = [colours.rgba(colours.robot_hex(i)) for i in range(6)]
 HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
@@ -20,8 +20,8 @@ PATH_TOLERANCE = 0.005  # [m] planned paths drawn simplified (0.3 px at 640 px o
 
 
 def open_video(path, model, **kwargs) -> VideoWriter:
-    """An entered :class:`sim.video.VideoWriter` on ``model`` (its caller exits it);
-    no OpenGL backend raises :class:`~experiments.errors.RendererUnavailable` (exit 3)."""
+    """An entered :class:`cbfrrt.sim.video.VideoWriter` on ``model`` (its caller exits it);
+    no OpenGL backend raises :class:`~cbfrrt.experiments.errors.RendererUnavailable` (exit 3)."""
     try:
         ensure_gl()
         video = VideoWriter(path, model, **kwargs)

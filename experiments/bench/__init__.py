@@ -1,2 +1,2 @@
 """Benchmarks, sweeps and campaigns: ``cbfrrt bench <subcommand>``, ``cbfrrt sweep``,
-``cbfrrt campaign`` (:mod:`experiments.bench.cli` builds their parsers)."""
+``cbfrrt campaign`` (:mod:`cbfrrt.experiments.bench.cli` builds their parsers)."""

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from experiments.bench.report import check_outputs, publish_text, tee_stdout
+from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
 
 
 def bench(names, seeds: int = 20, first_seed: int = 0, overrides: dict | None = None) -> list[dict]:
@@ -17,8 +17,8 @@ def bench(names, seeds: int = 20, first_seed: int = 0, overrides: dict | None = 
     Plan time is the planner's own ``plan_time_s`` (wall clock); the IK and the scene
     build for an ``ee_goal`` are the rest of the call. One dict per scenario.
     """
-    from experiments.runs.arm import plan_arm
-    from experiments.scenario import load
+    from cbfrrt.experiments.runs.arm import plan_arm
+    from cbfrrt.experiments.scenario import load
 
     out = []
     for name in names:
@@ -47,8 +47,8 @@ def bench(names, seeds: int = 20, first_seed: int = 0, overrides: dict | None = 
 
 def run(args) -> int:
     """``cbfrrt bench arm [SCENARIO ...]``: one line per scenario."""
-    from experiments import families, scenario
-    from experiments.errors import InputError
+    from cbfrrt.experiments import families, scenario
+    from cbfrrt.experiments.errors import InputError
 
     overrides = scenario.parse_overrides(args.set)
     for name in args.scenarios:

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from experiments import families
-from experiments.errors import InputError
+from cbfrrt.experiments import families
+from cbfrrt.experiments.errors import InputError
 
 PLANNERS = ("rrt", "rrtconnect", "kinodynamic")
 LABELS = {"rrt": "ompl-rrt", "rrtconnect": "ompl-rrtconnect", "kinodynamic": "ompl-kino-rrt"}
@@ -120,7 +120,7 @@ class DiscScene:
     """Inflated circles (radii ``r + robot.radius + margin``) and bounds of a mobile scene."""
 
     def __init__(self, scn, robot, start_xy=None):
-        from experiments.runs.mobile import circle_discs
+        from cbfrrt.experiments.runs.mobile import circle_discs
 
         discs = circle_discs(scn, robot)
         self.centers = discs.centers.copy()
@@ -236,8 +236,8 @@ class ArmProblem:
     """Joint-space validity of an arm scenario from the planner's capsule-sphere barrier."""
 
     def __init__(self, scn):
-        from experiments.runs.arm import build_barrier, ik_goal
-        from sim.arm_model import robot_model
+        from cbfrrt.experiments.runs.arm import build_barrier, ik_goal
+        from cbfrrt.sim.arm_model import robot_model
 
         arm = robot_model(scn.robot)
         self.dofs = scn.active_dofs
@@ -415,7 +415,7 @@ def plan(scn, planner: str, seed: int, time_limit: float | None = None) -> Basel
 
 
 def record(scn, planner: str, seed: int, time_limit: float | None = None) -> dict:
-    """One bench record (the keys of :func:`experiments.bench.planner.plan_record` that apply)."""
+    """One bench record (the keys of :func:`cbfrrt.experiments.bench.planner.plan_record` that apply)."""
     r = plan(scn, planner, seed, time_limit)
     return {
         "seed": int(seed),

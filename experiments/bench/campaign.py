@@ -2,7 +2,7 @@
 MuJoCo over many seeds plus the robustness levels, each as a resumable sweep, summarised
 in one Markdown report (``docs/campaign.md``).
 
-Each scenario is a :mod:`experiments.bench.sweep` folder ``OUT/<scenario>`` (robustness:
+Each scenario is a :mod:`cbfrrt.experiments.bench.sweep` folder ``OUT/<scenario>`` (robustness:
 ``OUT/<scenario>-robustness``), so an interrupted campaign resumes where it stopped and
 a larger ``--seeds`` only runs the new seeds. Success is planned, reached every goal and
 no contact. Clearances are measured in MuJoCo, never the planner's barrier: for mobile
@@ -30,9 +30,9 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import families, scenario
-from experiments.errors import EXIT_FAILED, EXIT_OK, InputError, RunFailed, mark_complete
-from experiments.outputs import incremental_output_dir, write_text_atomic
+from cbfrrt.experiments import families, scenario
+from cbfrrt.experiments.errors import EXIT_FAILED, EXIT_OK, InputError, RunFailed, mark_complete
+from cbfrrt.experiments.outputs import incremental_output_dir, write_text_atomic
 
 SCENARIOS = ["single-robot", "unicycle", "unicycle-moving", "four-robots-mpc",
              "four-robots-moving", "two-link-arm", "baxter-4dof", "baxter-7dof"]
@@ -116,8 +116,8 @@ def _probe_write(path: Path) -> None:
 
 def _plan(args) -> list[tuple[str, str, int, bool]]:
     """``(scenario, folder, seeds, robustness)`` per sweep, each checked (exit 2)."""
-    from experiments.bench.robustness import DEFAULT_LEVELS
-    from experiments.bench.sweep import check_size
+    from cbfrrt.experiments.bench.robustness import DEFAULT_LEVELS
+    from cbfrrt.experiments.bench.sweep import check_size
 
     names = _names(args.scenarios)
     robust = _names(args.robustness_scenarios, mobile_only=True)
@@ -129,7 +129,7 @@ def _plan(args) -> list[tuple[str, str, int, bool]]:
 
 
 def run_campaign(args) -> int:
-    from experiments.bench.sweep import ray_session, run_sweep
+    from cbfrrt.experiments.bench.sweep import ray_session, run_sweep
 
     runs = _plan(args)
     report = Path(args.report)
@@ -216,7 +216,7 @@ CLEARANCE = ("Clearances are measured in MuJoCo over every run, never the planne
 
 
 def format_report(results: dict, args, wall_s: float) -> str:
-    from experiments.bench.report import machine_info
+    from cbfrrt.experiments.bench.report import machine_info
 
     m = machine_info()
     lines = [REPORT_TAG, "", "# Safety campaign", "",

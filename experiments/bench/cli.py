@@ -13,8 +13,8 @@ import shlex
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from experiments.errors import mark_complete
-from experiments.families.base import MAX_SEED
+from cbfrrt.experiments.errors import mark_complete
+from cbfrrt.experiments.families.base import MAX_SEED
 
 SHARED = ("seeds", "first_seed", "out", "set", "jobs", "report")
 SERIAL = "the runs are timed one at a time: parallel jobs would compete for the cores"
@@ -179,29 +179,29 @@ def _no_args(p: argparse.ArgumentParser) -> None:
 NO_SEEDS = "it has no random seeds"
 SUBCOMMANDS: dict[str, Sub] = {
     "planner": Sub("CBF-RRT (QP configurations, OMPL baselines) over many seeds, plan only",
-                   _planner_args, "experiments.bench.planner:run_bench",
+                   _planner_args, "cbfrrt.experiments.bench.planner:run_bench",
                    {"seeds": 20, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}),
     "qp": Sub("the QP backends on the recorded QPs of CBF-RRT plans", _qp_args,
-              "experiments.bench.qp:run_qp", {"seeds": 1, "first_seed": 0, "jobs": 1},
+              "cbfrrt.experiments.bench.qp:run_qp", {"seeds": 1, "first_seed": 0, "jobs": 1},
               {"jobs": SERIAL}),
     "mpc": Sub("CBF-MPC solve times in closed loop on a point-robot model", _mpc_args,
-               "experiments.bench.mpc:run", {"jobs": 1},
+               "cbfrrt.experiments.bench.mpc:run", {"jobs": 1},
                {"seeds": NO_SEEDS, "first_seed": NO_SEEDS, "jobs": SERIAL,
                 "set": "it uses no scenario file"}),
     "multi": Sub("multi-robot scenarios planned and executed over many seeds", _multi_args,
-                 "experiments.bench.multi:run", {"seeds": 100, "first_seed": 0, "jobs": 1},
+                 "cbfrrt.experiments.bench.multi:run", {"seeds": 100, "first_seed": 0, "jobs": 1},
                  needs="multi"),
     "loop": Sub("closed-loop speed without rendering, the physics alone, video frame rate",
-                _loop_args, "experiments.bench.loop:run",
+                _loop_args, "cbfrrt.experiments.bench.loop:run",
                 {"seeds": 5, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
     "arm": Sub("arm scenarios: success, plan times, IK time, clearance", _arm_args,
-               "experiments.bench.arm:run", {"seeds": 20, "first_seed": 0, "jobs": 1},
+               "cbfrrt.experiments.bench.arm:run", {"seeds": 20, "first_seed": 0, "jobs": 1},
                {"jobs": SERIAL}, needs="arm"),
     "revision": Sub("the planner of a git revision against the working tree: times and "
-                    "trees", _revision_args, "experiments.bench.revision:run",
+                    "trees", _revision_args, "cbfrrt.experiments.bench.revision:run",
                     {"first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
     "pictures": Sub("regenerate the README's pictures of the outputs (docs/outputs/)",
-                    _no_args, "experiments.bench.pictures:run",
+                    _no_args, "cbfrrt.experiments.bench.pictures:run",
                     {"jobs": 1, "out": "docs/outputs"},
                     {k: "it runs seed 0 of two fixed scenarios" for k in
                      ("seeds", "first_seed", "set", "report", "jobs")},
@@ -297,8 +297,8 @@ def check_scenarios(args) -> None:
     need = SUBCOMMANDS[args.subcommand].needs
     if not need:
         return
-    from experiments import scenario
-    from experiments.errors import InputError
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.errors import InputError
 
     what, fits = NEEDS[need]
     names = args.scenarios if hasattr(args, "scenarios") else [args.scenario]
@@ -321,21 +321,21 @@ def run_bench_command(args) -> int:
 
 
 def _run_sweep(args) -> int:
-    from experiments.bench.sweep import run_sweep
+    from cbfrrt.experiments.bench.sweep import run_sweep
 
     _check_seed_range(args.first_seed, args.seeds, "sweep")
     return mark_complete(run_sweep(args))  # results written: a later signal keeps them
 
 
 def _run_campaign(args) -> int:
-    from experiments.bench.campaign import run_campaign
+    from cbfrrt.experiments.bench.campaign import run_campaign
 
     _check_seed_range(args.first_seed, max(args.seeds, args.robustness_seeds), "campaign")
     return run_campaign(args)
 
 
 def _check_seed_range(first: int, count: int, command: str) -> None:
-    from experiments.errors import InputError
+    from cbfrrt.experiments.errors import InputError
 
     if (why := seed_range_error(first, count)) is not None:
         raise InputError(f"cbfrrt {command}: {why}")
@@ -378,7 +378,7 @@ def _add_sweep(sub) -> None:
 
 
 def _add_campaign(sub) -> None:
-    from experiments.bench.campaign import COMMAND, EXIT_CODES, ROBUSTNESS, SCENARIOS
+    from cbfrrt.experiments.bench.campaign import COMMAND, EXIT_CODES, ROBUSTNESS, SCENARIOS
 
     c = sub.add_parser("campaign", help="safety campaign: every campaign scenario executed "
                                         "over many seeds, the robustness levels, one report",

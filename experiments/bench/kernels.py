@@ -16,8 +16,8 @@ FIRST_RUN = ["run", "single-robot", "--plan-only", "--no-video", "--no-recording
 
 def kernel_load_s() -> float:
     """Seconds to compile, or load from numba's cache, the planner's edge kernels in this
-    process (:func:`planning.compiled_steer.warm_up`), before any timed plan."""
-    from planning import compiled_steer
+    process (:func:`cbfrrt.planning.compiled_steer.warm_up`), before any timed plan."""
+    from cbfrrt.planning import compiled_steer
 
     t0 = time.perf_counter()
     compiled_steer.warm_up()
@@ -29,10 +29,10 @@ def substep_microbench(edges: int = 300, repeats: int = 5) -> dict:
     ``single-robot`` (8 circles and 4 bounds: 12 rows): ``edges`` edges of the scenario's
     ``n_sub`` from random safe states along random headings, each call timed; per edge the
     fastest of ``repeats`` passes (the VM is shared), then the median over edges."""
-    from experiments import scenario
-    from experiments.runs import mobile
-    from planning.compiled_steer import compile_steer
-    from planning.safety_filter import SafetyFilter
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.runs import mobile
+    from cbfrrt.planning.compiled_steer import compile_steer
+    from cbfrrt.planning.safety_filter import SafetyFilter
 
     scn = scenario.load("single-robot")
     robot = scn.robots[0]
@@ -72,9 +72,9 @@ def first_run_costs() -> dict:
     import tempfile
 
     code = ("import sys, time; t0 = time.perf_counter(); "
-            "from planning import compiled_steer; t1 = time.perf_counter(); "
+            "from cbfrrt.planning import compiled_steer; t1 = time.perf_counter(); "
             "compiled_steer.warm_up(); t2 = time.perf_counter(); "
-            "from experiments.cli import main; rc = main(sys.argv[1:]); "
+            "from cbfrrt.experiments.cli import main; rc = main(sys.argv[1:]); "
             "print(f'{t2 - t1} {time.perf_counter() - t0}'); raise SystemExit(rc)")
     out: dict = {"command": "cbfrrt " + " ".join(FIRST_RUN)}
     with tempfile.TemporaryDirectory() as tmp:

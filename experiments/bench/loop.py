@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.bench.report import check_outputs, publish_text, tee_stdout
+from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
 
 FRAMES = 60  # rendered frames per pass
 
@@ -24,9 +24,9 @@ def closed_loop(scn, plans, repeats: int):
     """Execute ``plans`` ``repeats`` times, each followed by a replay of its commands
     through a fresh scene; real-time factors, the largest position difference to the
     first of each repeat that moved differently, the last execution and its scene."""
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs.execute import build_scene, execute_mobile
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs.execute import build_scene, execute_mobile
 
     opts = RunOptions(video=False, recording=False, quiet=True)
     runs, replays, first_xy, differ = [], [], None, []
@@ -61,8 +61,8 @@ def replay(scn, scene, res) -> float:
 
 def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
     """Frames per second of step + render with the video's overlays, one per repeat."""
-    from experiments.artifacts.video import robot_marks, static_overlays, trails
-    from sim.video import FrameRenderer, clock_text
+    from cbfrrt.experiments.artifacts.video import robot_marks, static_overlays, trails
+    from cbfrrt.sim.video import FrameRenderer, clock_text
 
     overlays = static_overlays(plans)
     radii = [r.radius for r in scn.robots]
@@ -84,7 +84,7 @@ def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
 
 def measure(scn, seeds, repeats: int) -> dict:
     """Per executed seed: the fastest of the repeats; and every repeat."""
-    from experiments.runs.mobile import plan_all
+    from cbfrrt.experiments.runs.mobile import plan_all
 
     m = {"rtf": [], "phys": [], "fps": [], "rtf_all": [], "phys_all": [], "fps_all": [],
          "differ": []}
@@ -128,8 +128,8 @@ def print_summary(scn, m: dict, repeats: int) -> None:
 
 def run(args) -> int:
     """``cbfrrt bench loop [SCENARIO]``: see the module docstring (MUJOCO_GL: set by the
-    CLI, else by :func:`sim.video.ensure_gl` when the scenario's family is loaded)."""
-    from experiments import scenario
+    CLI, else by :func:`cbfrrt.sim.video.ensure_gl` when the scenario's family is loaded)."""
+    from cbfrrt.experiments import scenario
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     check_outputs(args)

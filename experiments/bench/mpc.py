@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from control.mpc import CBFMPC, predicted_discs
-from experiments.bench.report import check_outputs, publish_text, tee_stdout
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.control.mpc import CBFMPC, predicted_discs
+from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 DT = 0.02
 N = 3

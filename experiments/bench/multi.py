@@ -13,17 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.bench.report import check_outputs, publish_text, tee_stdout
+from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
 
 
 def one(task):
     """Plan and execute ``(scenario, seed, overrides)``; the run's figures."""
     name, seed, overrides = task
-    from experiments import scenario
-    from experiments.families.base import RunOptions
-    from experiments.outputs import OutputDir
-    from experiments.runs.execute import execute_mobile
-    from experiments.runs.mobile import plan_all, priority_order
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+    from cbfrrt.experiments.runs.execute import execute_mobile
+    from cbfrrt.experiments.runs.mobile import plan_all, priority_order
 
     scn = scenario.load(name, overrides)
     t0 = time.perf_counter()
@@ -96,7 +96,7 @@ def report(name, rows) -> dict:
 
 def run(args) -> int:
     """``cbfrrt bench multi [SCENARIO ...]``: every scenario over ``--seeds`` seeds."""
-    from experiments import scenario
+    from cbfrrt.experiments import scenario
 
     overrides = scenario.parse_overrides(args.set)
     for name in args.scenarios:

@@ -31,8 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from experiments.errors import InputError
-from experiments.outputs import (
+from cbfrrt.experiments.errors import InputError
+from cbfrrt.experiments.outputs import (
     check_name_encodable,
     check_parent,
     check_writable_folder,
@@ -164,7 +164,7 @@ def _video_frame(video: Path, t: float):
 @contextlib.contextmanager
 def _display():
     """Environment with a display for the viewer (a virtual one if need be), else None."""
-    from experiments.view import has_display
+    from cbfrrt.experiments.view import has_display
 
     if has_display():
         yield dict(os.environ)
@@ -187,7 +187,7 @@ def _display():
 def _screenshot(rrd: Path, out: Path, env, known: dict[str, list[str]]) -> bool:
     from PIL import Image
 
-    from experiments.view import viewer_binary
+    from cbfrrt.experiments.view import viewer_binary
 
     if env is None:
         print(f"skipped {out.name}: no display and no Xvfb", file=sys.stderr)
@@ -214,7 +214,7 @@ def run(args) -> int:
     with tempfile.TemporaryDirectory() as tmp, _display() as env:
         for kind, (name, t_still) in RUNS.items():
             folder = Path(tmp) / name
-            code = subprocess.run([sys.executable, "-m", "experiments.cli", "run", name,
+            code = subprocess.run([sys.executable, "-m", "cbfrrt.experiments.cli", "run", name,
                                    "--seed", "0", "--out", str(folder), "-q"]).returncode
             if code != 0:
                 print(f"cbfrrt run {name} exited with {code}", file=sys.stderr)

@@ -4,7 +4,7 @@ alike; success with its Wilson interval, plan-time median and p90, tree size, QP
 time per sub-step, the ratios to the baselines, optionally the executed figures.
 
 What each figure means: docs/performance.md ("How the benchmarks measure").
-Every robot family plans through :mod:`experiments.families` (its ``plan_figures``).
+Every robot family plans through :mod:`cbfrrt.experiments.families` (its ``plan_figures``).
 """
 
 from __future__ import annotations
@@ -19,15 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import families
-from experiments.bench.kernels import (
+from cbfrrt.experiments import families
+from cbfrrt.experiments.bench.kernels import (
     first_run_costs,
     format_kernels,
     kernel_load_s,
     substep_microbench,
 )
-from experiments.bench.qp import REFERENCE, compare_qp_instances, format_qp, record_qp_instances
-from experiments.bench.report import (
+from cbfrrt.experiments.bench.qp import REFERENCE, compare_qp_instances, format_qp, record_qp_instances
+from cbfrrt.experiments.bench.report import (
     check_report,
     demote,
     fmt,
@@ -35,10 +35,10 @@ from experiments.bench.report import (
     md_table,
     update_report,
 )
-from experiments.errors import EXIT_OK, InputError
-from experiments.families.base import RunOptions
-from experiments.outputs import OutputDir, atomic_output_dir, check_destination, versions
-from experiments.stats import wilson_interval
+from cbfrrt.experiments.errors import EXIT_OK, InputError
+from cbfrrt.experiments.families.base import RunOptions
+from cbfrrt.experiments.outputs import OutputDir, atomic_output_dir, check_destination, versions
+from cbfrrt.experiments.stats import wilson_interval
 
 CONFIGS: dict[str, dict] = {
     "proxsuite": REFERENCE,
@@ -57,7 +57,7 @@ def quiet_opts() -> RunOptions:
 
 def plan_record(scn, seed: int) -> dict:
     """Plan a scenario once (every robot of a mobile one, in priority order); one flat
-    record (:meth:`experiments.families.base.Family.plan_figures`, sums over robots)."""
+    record (:meth:`cbfrrt.experiments.families.base.Family.plan_figures`, sums over robots)."""
     family = families.family_for(scn)
     return {"seed": seed, **family.plan_figures(family.plan(scn, seed, quiet_opts()))}
 
@@ -254,7 +254,7 @@ def format_ratios(results: dict) -> str:
 
 def format_report(results: dict, image_dir: str | None = None) -> str:
     """The Markdown report; plots linked from ``image_dir`` (default: beside it)."""
-    from experiments.bench.baselines import GUARANTEES, LABELS
+    from cbfrrt.experiments.bench.baselines import GUARANTEES, LABELS
 
     m, v = results["machine"], results["versions"]
     seeds = results["seeds"]
@@ -377,8 +377,8 @@ class Setup:
 
 def load_setup(args) -> Setup:
     """Parse and load every scenario and configuration (bad input: exit 2, before work)."""
-    from experiments import scenario
-    from experiments.bench import baselines as bl
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.bench import baselines as bl
 
     configs = parse_configs(args.backends)
     planners = bl.parse_planners(getattr(args, "baselines", None))
@@ -406,7 +406,7 @@ def measure(setup: Setup) -> dict:
     """Plan (and execute) every scenario, seed and planner, seeds interleaved; the records."""
     from tqdm import tqdm
 
-    from experiments.bench import baselines as bl
+    from cbfrrt.experiments.bench import baselines as bl
 
     names, configs = setup.names, setup.configs
     records = {n: {c: [] for c in configs} for n in names}
@@ -442,7 +442,7 @@ def measure(setup: Setup) -> dict:
 
 
 def _baseline_entries(setup: Setup, base_records: dict) -> dict:
-    from experiments.bench import baselines as bl
+    from cbfrrt.experiments.bench import baselines as bl
 
     if not setup.planners:
         return {}
@@ -462,7 +462,7 @@ def _baseline_entries(setup: Setup, base_records: dict) -> dict:
 
 def collect(setup: Setup, measured: dict, kernels: dict) -> dict:
     """The results (``results.json``): summaries, records, ratios, machine and versions."""
-    from experiments.bench import baselines as bl
+    from cbfrrt.experiments.bench import baselines as bl
 
     records = measured["records"]
     results = {

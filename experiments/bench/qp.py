@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from experiments import families
-from experiments.bench.report import fmt, md_table
-from experiments.families.base import RunOptions
+from cbfrrt.experiments import families
+from cbfrrt.experiments.bench.report import fmt, md_table
+from cbfrrt.experiments.families.base import RunOptions
 
 
 def cbf_plan(scn, seed: int):
@@ -30,8 +30,8 @@ def recording_qp():
     ``SafetyFilter.solve`` at every sub-step; the compiled edges answer most QPs
     themselves) and the calls whose ``u_ref`` satisfies every row and the box (returned
     unchanged, no QP) are left out."""
-    from planning import rrt
-    from planning import safety_filter as sf
+    from cbfrrt.planning import rrt
+    from cbfrrt.planning import safety_filter as sf
 
     original, compile_steer = sf.SafetyFilter.solve, rrt.compile_steer
     recorded: list[tuple] = []
@@ -71,7 +71,7 @@ def compare_qp_instances(instances: list[tuple], max_instances: int = MAX_QP_INS
     ProxSuite and DAQP get the full row set, rows scaled to unit normals and rows with a
     zero normal dropped (the feasible set is unchanged; the filter does the same), with
     the filter's settings (``eps = 1e-9``, ProxQP ``max_iter = 50``).  The closed form is
-    :class:`~planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
+    :class:`~cbfrrt.planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
     hint; it *applies* when it answers without a solver call (the one-active-row
     projection, the exact interval for one input, the active-set enumeration for two).
     Disagreement: ``max |u - u_daqp|`` (infinity norm) over the instances both solvers
@@ -112,7 +112,7 @@ class _Tally:
         self.rows: list[int] = []
 
     def _backends(self, n: int, lb, ub):
-        from planning.safety_filter import BACKENDS, SafetyFilter
+        from cbfrrt.planning.safety_filter import BACKENDS, SafetyFilter
 
         key = (n, tuple(lb), tuple(ub))
         if key not in self.solvers:
@@ -122,7 +122,7 @@ class _Tally:
         return self.solvers[key], self.filters[key]
 
     def add(self, u_ref, A, b, lb, ub) -> None:
-        from planning.safety_filter import QPStatus
+        from cbfrrt.planning.safety_filter import QPStatus
 
         scaled = _normalised(A, b)
         if scaled is None:
@@ -209,8 +209,8 @@ def run_qp(args) -> int:
     scenario (reference configuration), solved again by every backend."""
     import sys
 
-    from experiments import scenario
-    from experiments.bench.report import check_outputs, demote, update_report
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.bench.report import check_outputs, demote, update_report
 
     overrides = {**scenario.parse_overrides(args.set), **REFERENCE}
     scns = {name: scenario.load(name, overrides) for name in dict.fromkeys(args.scenarios)}
@@ -226,7 +226,7 @@ def run_qp(args) -> int:
     md = f"# cbfrrt bench qp\n\n{format_qp(results)}\n"
     print(md, flush=True)
     if args.out:
-        from experiments.outputs import atomic_output_dir
+        from cbfrrt.experiments.outputs import atomic_output_dir
 
         with atomic_output_dir(args.out, "bench") as od:
             od.write_json("results.json", results)

@@ -13,8 +13,8 @@ import stat
 import sys
 from pathlib import Path
 
-from experiments.errors import EXIT_OK, InputError, mark_complete
-from experiments.outputs import (
+from cbfrrt.experiments.errors import EXIT_OK, InputError, mark_complete
+from cbfrrt.experiments.outputs import (
     atomic_output_dir,
     check_destination,
     check_name_lengths,

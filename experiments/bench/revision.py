@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -21,20 +22,40 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.bench.report import check_outputs, publish_text, tee_stdout
-from experiments.errors import RunFailed
+from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
+from cbfrrt.experiments.errors import RunFailed
 
 ROOT = Path(__file__).resolve().parents[2]
+PLANNING_ENV = "CBFRRT_BASELINE_PLANNING"  # a worker's planning/ folder, if not the tree's
 SEEDS = {"unicycle": 20, "unicycle-moving": 20, "single-robot": 100}
 
 
 # --------------------------------------------------------------------------- worker
 
 
+def _use_planning_from(folder: str) -> None:
+    """Make ``folder`` (a revision's ``planning/``) the package ``cbfrrt.planning``, before
+    anything imports the working tree's."""
+    import importlib.util
+
+    import cbfrrt
+
+    if "cbfrrt.planning" in sys.modules:
+        raise RuntimeError("cbfrrt.planning was imported before the baseline could replace it")
+    spec = importlib.util.spec_from_file_location(
+        "cbfrrt.planning", Path(folder) / "__init__.py", submodule_search_locations=[folder])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["cbfrrt.planning"] = module
+    cbfrrt.planning = module
+    spec.loader.exec_module(module)
+
+
 def _worker(args) -> int:
     """Plan ``args.scenario`` for each seed; one JSON line per seed; trees to ``args.trees``."""
-    from experiments import scenario
-    from experiments.runs.mobile import (
+    if os.environ.get(PLANNING_ENV):
+        _use_planning_from(os.environ[PLANNING_ENV])
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.runs.mobile import (
         barrier_for,
         circle_discs,
         initial_state,
@@ -42,8 +63,8 @@ def _worker(args) -> int:
         model_for,
         planner_options,
     )
-    from planning.rrt import SteeringCBFRRT
-    from planning.safety_filter import SafetyFilter
+    from cbfrrt.planning.rrt import SteeringCBFRRT
+    from cbfrrt.planning.safety_filter import SafetyFilter
 
     over = scenario.parse_overrides(args.set)
     if args.closed_form:
@@ -70,7 +91,7 @@ def _worker(args) -> int:
             "seed": seed, "success": bool(res.success), "time_s": wall,
             "vertices": len(res.tree), "substeps": int(st.substeps),
             "qp_solves": int(st.qp_solves), "budget_hit": "budget" in st.stop_reason,
-            "planning": sys.modules["planning.rrt"].__file__,
+            "planning": sys.modules["cbfrrt.planning.rrt"].__file__,
         }), flush=True)
         for key, arr in res.tree.as_arrays().items():
             trees[f"{seed}/{key}"] = arr
@@ -81,22 +102,28 @@ def _worker(args) -> int:
 # --------------------------------------------------------------------------- driver
 
 
+_OLD_IMPORT = re.compile(r"^(\s*)(from|import) planning\b(\.| import|)", re.M)
+
+
 def _baseline_tree(rev: str, into: Path) -> Path:
-    """``planning/`` of commit ``rev`` under ``into`` (a directory to put first on sys.path)."""
-    from experiments.errors import InputError
+    """``planning/`` of commit ``rev``, extracted under ``into`` with its imports in the
+    ``cbfrrt`` namespace (older revisions import ``planning``); returns that folder."""
+    from cbfrrt.experiments.errors import InputError
 
     p = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "planning"], capture_output=True)
     if p.returncode:
         raise InputError(f"--baseline {rev}: no planning/ at that git revision of {ROOT}")
     archive = p.stdout
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    return into
+    for f in (into / "planning").rglob("*.py"):  # a revision from before the namespace
+        f.write_text(_OLD_IMPORT.sub(r"\1\2 cbfrrt.planning\3", f.read_text()))
+    return into / "planning"
 
 
 def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
     key = f"{Path(scenario).stem}-{zlib.crc32(scenario.encode()):08x}"  # a path has '/'
     out = tmp / f"{key}-{cfg['name']}-{tag}.npz"
-    cmd = [sys.executable, "-m", "experiments.bench.revision", "--scenario", scenario,
+    cmd = [sys.executable, "-m", "cbfrrt.experiments.bench.revision", "--scenario", scenario,
            "--seeds", ",".join(map(str, seeds)), "--trees", str(out)]
     if cfg["closed_form"]:
         cmd.append("--closed-form")
@@ -105,7 +132,10 @@ def _run_chunk(cfg: dict, scenario: str, seeds: list[int], tmp: Path, tag: str):
     for item in cfg.get("set", []):
         cmd += ["--set", item]
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([*cfg["path"], str(ROOT), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env.pop(PLANNING_ENV, None)
+    if cfg["path"]:
+        env[PLANNING_ENV] = cfg["path"][0]
     # run from tmp: the first entry of the worker's path is its working folder, and the
     # revision's planning/ must come before the working tree's
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tmp)
@@ -143,7 +173,7 @@ def _compare(t1: dict, t2: dict) -> tuple[bool, float]:
 def worker_main(argv=None) -> int:
     """The worker process: ``python -m experiments.bench.revision --scenario S --seeds
     1,2 --trees FILE [--closed-form] [--no-batch] [--set K=V ...]``."""
-    ap = argparse.ArgumentParser(prog="experiments.bench.revision (worker)")
+    ap = argparse.ArgumentParser(prog="cbfrrt.experiments.bench.revision (worker)")
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--seeds", required=True)
     ap.add_argument("--trees", required=True)
@@ -198,7 +228,7 @@ def print_scenario(scenario: str, seeds: list[int], cfgs, rows, trees) -> None:
 
 def run(args) -> int:
     """``cbfrrt bench revision [SCENARIO ...]``: see the module docstring."""
-    from experiments import scenario as scenarios
+    from cbfrrt.experiments import scenario as scenarios
 
     for name in args.scenarios:
         scenarios.load(name, scenarios.parse_overrides(args.set))

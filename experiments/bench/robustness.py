@@ -4,7 +4,7 @@ the planner does not know, for ``cbfrrt sweep SCENARIO --robustness``.
 A level is ``KIND-VALUE`` (:data:`KINDS`; the README's robustness table says what each
 changes), levels combine with ``+`` (``mass-1.3+noise-0.05``), ``nominal`` is none. A
 level becomes a :class:`Perturbation` passed to
-:func:`experiments.runs.execute.execute_mobile`: it changes the scenario executed, the compiled
+:func:`cbfrrt.experiments.runs.execute.execute_mobile`: it changes the scenario executed, the compiled
 scene's physics and the safety filters, nothing else; its randomness comes from the job's
 seed.
 """
@@ -16,10 +16,10 @@ import math
 import mujoco
 import numpy as np
 
-from experiments.errors import InputError
-from experiments.schema import ObstacleSpec
-from planning.barriers import DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.experiments.errors import InputError
+from cbfrrt.experiments.schema import ObstacleSpec
+from cbfrrt.planning.barriers import DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
 
 KINDS = {
     "mass": "robot mass and inertia x F",

@@ -63,22 +63,22 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import families, scenario
-from experiments.bench.report import fmt, machine_info, md_table
-from experiments.errors import (
+from cbfrrt.experiments import families, scenario
+from cbfrrt.experiments.bench.report import fmt, machine_info, md_table
+from cbfrrt.experiments.errors import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
     EXIT_OK,
     EXIT_SIGNAL_BASE,
     InputError,
 )
-from experiments.outputs import (
+from cbfrrt.experiments.outputs import (
     incremental_output_dir,
     remove_stale_temporaries,
     write_json_atomic,
     write_text_atomic,
 )
-from experiments.stats import wilson_interval
+from cbfrrt.experiments.stats import wilson_interval
 
 RECORD_KEYS = ("success", "plan_time_s", "tree_nodes", "qp_solves", "qp_time_s", "path_length",
                "min_barrier")
@@ -215,7 +215,7 @@ def run_job(spec: dict) -> dict:
 
 
 def _job_body(spec: dict) -> dict:
-    from experiments.families.base import RunOptions
+    from cbfrrt.experiments.families.base import RunOptions
 
     scn = scenario.load(spec["scenario"]["path"], spec["overrides"])
     seed = int(spec["seed"])
@@ -244,9 +244,9 @@ def _job_body(spec: dict) -> dict:
 
 def _execute(family, plan, opts, perturbation: dict | None) -> dict:
     """Execute one plan (no video, no recording), with the robustness level if any."""
-    from experiments.bench.robustness import Perturbation
-    from experiments.errors import RunFailed
-    from experiments.outputs import OutputDir
+    from cbfrrt.experiments.bench.robustness import Perturbation
+    from cbfrrt.experiments.errors import RunFailed
+    from cbfrrt.experiments.outputs import OutputDir
 
     level = Perturbation(perturbation, opts.seed) if perturbation else None
     with job_tempdir() as tmp:
@@ -465,8 +465,8 @@ def _mp_context():
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["experiments.bench.sweep", "experiments.runs.mobile",
-                                    "experiments.runs.execute"])
+        ctx.set_forkserver_preload(["cbfrrt.experiments.bench.sweep", "cbfrrt.experiments.runs.mobile",
+                                    "cbfrrt.experiments.runs.execute"])
     return ctx
 
 
@@ -889,7 +889,7 @@ def format_report(results: dict) -> str:
     if measures:
         lines.append("- min clearance [m]: " + "; ".join(measures))
     if results.get("robustness") is not None:
-        from experiments.bench.robustness import DESCRIPTION
+        from cbfrrt.experiments.bench.robustness import DESCRIPTION
 
         lines.append(f"- robustness levels (one perturbation each, unknown to the planner): "
                      f"{DESCRIPTION}")
@@ -953,7 +953,7 @@ def _levels(args, scn) -> tuple[list[tuple[str, dict | None]], bool]:
         raise InputError("--levels: no level given")
     if not (args.robustness or args.levels):
         return [("-", None)], bool(args.execute)
-    from experiments.bench.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
+    from cbfrrt.experiments.bench.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
 
     if not families.family_for(scn).perturbable:
         raise InputError(f"{args.scenario}: robustness levels apply to mobile scenarios "
@@ -1009,7 +1009,7 @@ def _points(jobs: Jobs, records: dict) -> list[dict]:
 def _sweep_in(out: Path, args, jobs: Jobs, axes, fixed, levels, execute, robust, ident) -> int:
     from tqdm import tqdm
 
-    from experiments.outputs import versions
+    from cbfrrt.experiments.outputs import versions
 
     jobs_dir = out / "jobs"
     jobs_dir.mkdir(exist_ok=True)

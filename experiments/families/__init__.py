@@ -2,7 +2,7 @@
 
 A family module is imported on first use: it brings its robot's planner and simulator
 (MuJoCo), which loading a scenario of another type, or the CLI before it has checked
-``MUJOCO_GL``, must not import. Before the first import :func:`sim.video.ensure_gl` sets
+``MUJOCO_GL``, must not import. Before the first import :func:`cbfrrt.sim.video.ensure_gl` sets
 ``MUJOCO_GL`` to a value MuJoCo and dm_control accept (the CLI has set it already; from
 Python this is where it is set).
 """
@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import importlib
 
-from experiments.errors import ArgumentTypeError
-from experiments.families.base import Family
+from cbfrrt.experiments.errors import ArgumentTypeError
+from cbfrrt.experiments.families.base import Family
 
 REGISTRY: dict[str, str] = {
-    "mobile": "experiments.families.mobile:MobileFamily",
-    "arm": "experiments.families.arm:ArmFamily",
+    "mobile": "cbfrrt.experiments.families.mobile:MobileFamily",
+    "arm": "cbfrrt.experiments.families.arm:ArmFamily",
 }
 DEFAULT_TYPE = "mobile"
 _loaded: dict[str, Family] = {}
@@ -28,7 +28,7 @@ def for_type(scenario_type) -> Family:
     key = scenario_type if isinstance(scenario_type, str) and scenario_type in REGISTRY \
         else DEFAULT_TYPE
     if key not in _loaded:
-        from sim.video import ensure_gl
+        from cbfrrt.sim.video import ensure_gl
 
         ensure_gl()
         module, name = REGISTRY[key].split(":")
@@ -40,7 +40,7 @@ def family_for(scn) -> Family:
     """The family of a validated scenario; anything else is a TypeError."""
     kind = getattr(scn, "type", None)
     if not isinstance(kind, str) or kind not in REGISTRY:
-        raise ArgumentTypeError(f"scn must be a scenario (from experiments.scenario.load), "
+        raise ArgumentTypeError(f"scn must be a scenario (from cbfrrt.experiments.scenario.load), "
                                 f"got {type(scn).__name__}")
     family = for_type(kind)
     family.check_scenario(scn)

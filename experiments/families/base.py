@@ -1,8 +1,8 @@
 """The interface of a robot family, and what every run shares (options, progress lines).
 
-A family serves one scenario ``type``. :func:`experiments.runs.run.run` drives it through
+A family serves one scenario ``type``. :func:`cbfrrt.experiments.runs.run.run` drives it through
 the pipeline: validate (checks against the robot model) -> plan -> execute (the closed
-loop of :mod:`sim.loop`) -> summary and artifacts.
+loop of :mod:`cbfrrt.sim.loop`) -> summary and artifacts.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from experiments.errors import ArgumentError, ArgumentTypeError
+from cbfrrt.experiments.errors import ArgumentError, ArgumentTypeError
 
 MAX_SEED = 2**63 - 1  # TOML's largest integer: the same bound in files, flags and Python
 _FLAGS = ("plan_only", "video", "recording", "quiet")
@@ -94,7 +94,7 @@ def default_out(scenario_name: str, seed: int) -> Path:
 
 
 def planner_stats(r) -> dict:
-    """The planner's own figures for one :class:`planning.rrt.PlanResult` (summary keys)."""
+    """The planner's own figures for one :class:`cbfrrt.planning.rrt.PlanResult` (summary keys)."""
     st = r.stats
     return {
         "plan_success": r.success,
@@ -119,7 +119,7 @@ class Family(ABC):
     type: str  # the scenario files' ``type``
     schema: type  # the pydantic model of its scenario files
     joint_space: bool = False  # plans one arm in joint space (else robots in the plane)
-    perturbable: bool = False  # takes robustness levels (:class:`experiments.bench.robustness.Perturbation`)
+    perturbable: bool = False  # takes robustness levels (bench.robustness.Perturbation)
 
     def check_scenario(self, scn, name: str = "scn") -> None:
         """A TypeError unless ``scn`` is a scenario of this family (``scenario.load``)."""

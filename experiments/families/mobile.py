@@ -1,6 +1,6 @@
 """Mobile robots among circles: plans every robot in priority order
-(:func:`experiments.runs.mobile.plan_all`), executes them together
-(:func:`experiments.runs.execute.execute_mobile`), writes their figures and recording."""
+(:func:`cbfrrt.experiments.runs.mobile.plan_all`), executes them together
+(:func:`cbfrrt.experiments.runs.execute.execute_mobile`), writes their figures and recording."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.reference import path_length
-from experiments.families.base import Family, RunOptions, log, planner_stats
-from experiments.runs.execute import execute_mobile
-from experiments.runs.mobile import RobotPlan, plan_all, priority_order
-from experiments.schema import MobileScenario
+from cbfrrt.control.reference import path_length
+from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
+from cbfrrt.experiments.runs.execute import execute_mobile
+from cbfrrt.experiments.runs.mobile import RobotPlan, plan_all, priority_order
+from cbfrrt.experiments.schema import MobileScenario
 
 
 @dataclass
@@ -137,13 +137,13 @@ class MobileFamily(Family):
                                     for k, v in p.result.tree.as_arrays().items()})
 
     def plot(self, path, plan: MobilePlans, executed: dict | None, title: str) -> None:
-        from experiments.artifacts.plots import plot_mobile  # matplotlib: only when drawing
+        from cbfrrt.experiments.artifacts.plots import plot_mobile  # matplotlib: only when drawing
 
         plot_mobile(path, plan.scenario, plan.robots,
                     executed["trajectory"] if executed else None, title=title)
 
     def record(self, path, plan: MobilePlans, executed: dict | None) -> None:
-        from experiments.artifacts.recording import record_mobile  # rerun: only when recording
+        from cbfrrt.experiments.artifacts.recording import record_mobile  # rerun: only when recording
 
         record_mobile(path, plan.scenario, plan.robots, plan.seed, executed)
 

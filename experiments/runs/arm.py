@@ -1,7 +1,7 @@
 """Wiring an arm scenario into the joint-space steering CBF-RRT (paper §7-8).
 
 :func:`plan_arm` loads the arm, puts the obstacles in the world frame, turns an
-``ee_goal`` into a joint-space goal with mink (:mod:`planning.ik`, on a MuJoCo scene
+``ee_goal`` into a joint-space goal with mink (:mod:`cbfrrt.planning.ik`, on a MuJoCo scene
 with the obstacle spheres), builds the barrier stack (capsule-sphere CBFs with the
 paper's activation thresholds + joint-limit box CBFs, both with gain ``k``), the CBF-QP
 safety filter and the planner, and plans. The planner state is the vector of the
@@ -16,17 +16,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.arm_scenario import ArmScenario
-from experiments.errors import InputError, RunFailed
-from planning.arm_barriers import BatchedCapsuleKinematics, CapsuleSphereBarrier
-from planning.barriers import BarrierStack, BoxBarrier
-from planning.dynamics import SingleIntegrator
-from planning.geometry import Sphere
-from planning.ik import IKResult, UnreachableTargetError, solve_ee_ik
-from planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
-from planning.safety_filter import SafetyFilter
-from sim.arm_model import robot_model
-from sim.arm_sim import build_arm_scene
+from cbfrrt.experiments.arm_scenario import ArmScenario
+from cbfrrt.experiments.errors import InputError, RunFailed
+from cbfrrt.planning.arm_barriers import BatchedCapsuleKinematics, CapsuleSphereBarrier
+from cbfrrt.planning.barriers import BarrierStack, BoxBarrier
+from cbfrrt.planning.dynamics import SingleIntegrator
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.planning.ik import IKResult, UnreachableTargetError, solve_ee_ik
+from cbfrrt.planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
+from cbfrrt.planning.safety_filter import SafetyFilter
+from cbfrrt.sim.arm_model import robot_model
+from cbfrrt.sim.arm_sim import build_arm_scene
 
 
 @dataclass

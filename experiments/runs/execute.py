@@ -1,6 +1,6 @@
-"""Closed-loop execution of mobile plans in MuJoCo (:func:`sim.loop.run`), with
+"""Closed-loop execution of mobile plans in MuJoCo (:func:`cbfrrt.sim.loop.run`), with
 clearances (planar, from MuJoCo's geoms) and contacts measured by MuJoCo
-(:class:`sim.monitors.MobileMonitor`).
+(:class:`cbfrrt.sim.monitors.MobileMonitor`).
 
 Every control period each robot's tracker (``sim.tracker``: ``"plain"``, or ``"mpc"``,
 CBF-MPC on the look-ahead point, :class:`MPCSteps`) computes ``(v, omega)`` and a CBF
@@ -18,30 +18,30 @@ import math
 import mujoco
 import numpy as np
 
-from control import mpc_kernel as _mk
-from control.lookahead_filter import LookaheadSafetyFilter
-from control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
-from control.mpc_kernel import constant_velocity_predictions
-from control.mpc_tracking import BatchedMPCStep, MPCTracker
-from control.reference import (
+from cbfrrt.control import mpc_kernel as _mk
+from cbfrrt.control.lookahead_filter import LookaheadSafetyFilter
+from cbfrrt.control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from cbfrrt.control.mpc_kernel import constant_velocity_predictions
+from cbfrrt.control.mpc_tracking import BatchedMPCStep, MPCTracker
+from cbfrrt.control.reference import (
     distance_to_polyline,
     extend_to_goal,
     goal_gap,
     heading_towards,
     mean_speed,
 )
-from control.tracking import PathReference, PointTracker, UnicycleSafetyFilter, UnicycleTracker
-from experiments.artifacts import video as _video
-from experiments.errors import RunFailed
-from experiments.runs.mobile import replan, with_result
-from planning import kernels as _fk
-from planning.barriers import DiscBarrier
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion
-from planning.safety_filter import QPStatus
-from sim import clearance_kernel as _ck
-from sim import loop
-from sim.monitors import MOBILE_CLEARANCE_MEASURE, MobileMonitor
-from sim.scene import DiffDriveSpec, build_mobile_scene
+from cbfrrt.control.tracking import PathReference, PointTracker, UnicycleSafetyFilter, UnicycleTracker
+from cbfrrt.experiments.artifacts import video as _video
+from cbfrrt.experiments.errors import RunFailed
+from cbfrrt.experiments.runs.mobile import replan, with_result
+from cbfrrt.planning import kernels as _fk
+from cbfrrt.planning.barriers import DiscBarrier
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.planning.safety_filter import QPStatus
+from cbfrrt.sim import clearance_kernel as _ck
+from cbfrrt.sim import loop
+from cbfrrt.sim.monitors import MOBILE_CLEARANCE_MEASURE, MobileMonitor
+from cbfrrt.sim.scene import DiffDriveSpec, build_mobile_scene
 
 # Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
 # camera never sees them, and each costs ~90 us a frame with the software rasteriser.
@@ -169,7 +169,7 @@ class RobotDiscs:
 
     def mpc(self, i, t, dt, lp, lpv, fresh, stale):
         """The other robots along their latest MPC predictions ("horizon" prediction; the
-        constant-velocity one is an array, ``control.mpc_kernel.constant_velocity_predictions``).
+        constant-velocity one is an array, ``cbfrrt.control.mpc_kernel.constant_velocity_predictions``).
 
         ``fresh[j]``: j's prediction from this step (at t), ``stale[j]``: from t - dt; a
         robot with neither is predicted at constant velocity.
@@ -197,7 +197,7 @@ class Replanner:
     another robot that is held itself, would wait for ever on a reference that has become
     unsafe.  A robot still on its way is *stalled* when it is within ``stall_distance`` of
     where it was ``replan_after_s`` ago.  A stalled robot is planned again from where it
-    stands, at the current time (:func:`experiments.runs.mobile.replan`), unless a robot on its
+    stands, at the current time (:func:`cbfrrt.experiments.runs.mobile.replan`), unless a robot on its
     way within ``NEAR_M`` of it is still moving (it is waiting for that one to pass) or is
     stalled too and goes first (robots holding each other take turns, the lower-priority
     one first).  Robots at their goal or without a plan never move on, so they are no
@@ -430,7 +430,7 @@ class MPCSteps:
 
 class MobileControl:
     """Every robot's tracker and safety filter, the goal checks and bounded waiting: the
-    :class:`sim.loop.Controller` of a mobile run."""
+    :class:`cbfrrt.sim.loop.Controller` of a mobile run."""
 
     def __init__(self, scn, plans, scene, monitor, seed: int, perturbation=None,
                  batched: bool = True):
@@ -529,7 +529,7 @@ class MobileControl:
 
 
 class VideoFrames:
-    """Frames of a mobile run (a :mod:`sim.loop` observer): the plans, the trails so far,
+    """Frames of a mobile run (a :mod:`cbfrrt.sim.loop` observer): the plans, the trails so far,
     the MPC predictions and every robot's outline and heading."""
 
     def __init__(self, video, control: MobileControl, plans):
@@ -555,7 +555,7 @@ class VideoFrames:
 def execute_mobile(scn, plans, od, opts, log, perturbation=None, batched: bool = True) -> dict:
     """Run the closed loop; returns ``summary`` additions, the trajectory and barrier logs.
 
-    ``perturbation`` (:class:`experiments.bench.robustness.Perturbation`): what the plan did
+    ``perturbation`` (:class:`cbfrrt.experiments.bench.robustness.Perturbation`): what the plan did
     not know (the scenario, the scene's physics, the filters); ``batched=False`` runs the
     constant-velocity CBF-MPC one robot at a time (the reference of the batched step).
     """

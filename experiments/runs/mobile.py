@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from experiments.errors import InputError
-from experiments.schema import MobileScenario, RobotSpec
-from planning.barriers import (
+from cbfrrt.experiments.errors import InputError
+from cbfrrt.experiments.schema import MobileScenario, RobotSpec
+from cbfrrt.planning.barriers import (
     Barrier,
     BarrierStack,
     BoxBarrier,
@@ -28,10 +28,10 @@ from planning.barriers import (
     UnicycleBoxECBF,
     UnicycleDiscECBF,
 )
-from planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
-from planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
-from planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
-from planning.safety_filter import SafetyFilter
+from cbfrrt.planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
+from cbfrrt.planning.safety_filter import SafetyFilter
 
 
 @dataclass

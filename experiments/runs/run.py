@@ -1,14 +1,14 @@
-"""``cbfrrt run``: one run skeleton for every robot family (:mod:`experiments.families`):
+"""``cbfrrt run``: one run skeleton for every robot family (:mod:`cbfrrt.experiments.families`):
 plan, execute unless ``--plan-only``, and write the results into one atomic folder."""
 
 from __future__ import annotations
 
 import time
 
-from experiments import families
-from experiments.errors import EXIT_FAILED, EXIT_OK, mark_complete
-from experiments.families.base import RunOptions, check_options, default_out, log
-from experiments.outputs import (
+from cbfrrt.experiments import families
+from cbfrrt.experiments.errors import EXIT_FAILED, EXIT_OK, mark_complete
+from cbfrrt.experiments.families.base import RunOptions, check_options, default_out, log
+from cbfrrt.experiments.outputs import (
     atomic_output_dir,
     check_destination,
     recording_write_errors,
@@ -17,7 +17,7 @@ from experiments.outputs import (
 
 
 def run(scn, opts: RunOptions | None = None) -> int:
-    """Plan and execute ``scn`` (from :func:`experiments.scenario.load`), write its outputs;
+    """Plan and execute ``scn`` (from :func:`cbfrrt.experiments.scenario.load`), write its outputs;
     returns the exit code (0 success, 1 a run that failed, the files still written).
     ``opts.seed=None``: the scenario's own seed. Bad arguments: ``TypeError``/``ValueError``."""
     family = families.family_for(scn)
