@@ -28,13 +28,10 @@ from scipy.optimize import nnls
 from cbfrrt.experiments import scenario
 from cbfrrt.experiments.runs.mobile import plan_all
 from cbfrrt.planning import rrt
-from cbfrrt.planning.safety_filter import (
-    FEAS_TOL,
-    QPStatus,
-    SafetyFilter,
-    _DAQPBackend,
-    _ProxQPBackend,
-)
+from cbfrrt.planning.safety_filter import BACKENDS, FEAS_TOL, QPStatus, SafetyFilter
+from tests.helpers import qp_kernel, random_instance
+
+DAQP, PROXQP = BACKENDS["daqp"], BACKENDS["proxsuite"]  # the solver backends themselves
 
 AGREE = 1e-6  # backends agree to this (inf-norm, rows normalised)
 KKT_TOL = 1e-6
@@ -80,29 +77,6 @@ def assert_kkt(u, u_ref, A, b, lb, ub, what=""):
     assert r["complementarity"] <= KKT_TOL, f"{what}: complementarity {r}"
 
 
-def random_instance(rng, n: int, m: int):
-    """A feasible instance: rows through or around a point ``u0`` inside the box."""
-    U = rng.uniform(0.5, 5.0, n)
-    lb, ub = -U, U.copy()
-    u0 = rng.uniform(lb, ub)
-    if rng.random() < 0.4:  # put the known feasible point on some bounds: bounds become active
-        idx = rng.random(n) < 0.5
-        u0[idx] = np.where(rng.random(idx.sum()) < 0.5, lb[idx], ub[idx])
-    A = rng.standard_normal((m, n)) * rng.uniform(0.1, 10.0, (m, 1))
-    slack = np.where(rng.random(m) < 0.5, 0.0, rng.exponential(1.0, m))
-    # Rows through u0 keep a common direction w strictly inside them, so the feasible set
-    # stays full-dimensional (not pinched to a point or a segment, where round-off decides).
-    w = rng.standard_normal(n)
-    w = np.where(u0 <= lb, np.abs(w), np.where(u0 >= ub, -np.abs(w), w))  # into the box
-    flip = (slack == 0) & (A @ w < 0)
-    A[flip] *= -1
-    b = A @ u0 - slack
-    u_ref = u0 + rng.standard_normal(n) * 3.0
-    if rng.random() < 0.2:  # reference outside the box
-        u_ref += np.sign(rng.standard_normal(n)) * 2 * U
-    return u_ref, A, b, lb, ub
-
-
 def random_instances(seed=0, count=300):
     rng = np.random.default_rng(seed)
     dims = [1, 2, 7]
@@ -121,7 +95,7 @@ def test_random_instances_have_active_constraints(instances):
     """The generator is not trivial: most references are infeasible, bounds get active."""
     n_bound = n_row = n_infeasible_ref = 0
     for u_ref, A, b, lb, ub in instances:
-        u, flag = _DAQPBackend(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
+        u, flag = DAQP(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
         assert flag is QPStatus.SOLVED
         n_bound += bool(np.any(np.isclose(u, lb) | np.isclose(u, ub)))
         n_row += bool(np.any(np.abs(A @ u - b) < 1e-7 * (1 + np.abs(b))))
@@ -132,7 +106,7 @@ def test_random_instances_have_active_constraints(instances):
 
 
 def test_daqp_backend_satisfies_kkt(instances):
-    daqp = {n: _DAQPBackend(n, 1e-9, 200) for n in (1, 2, 7)}
+    daqp = {n: DAQP(n, 1e-9, 200) for n in (1, 2, 7)}
     for i, (u_ref, A, b, lb, ub) in enumerate(instances):
         n = len(lb)
         ud, sd = daqp[n].solve(u_ref, *normalise(A, b), lb, ub)
@@ -142,7 +116,7 @@ def test_daqp_backend_satisfies_kkt(instances):
 
 def test_proxsuite_answers_are_feasible(instances):
     """A SOLVED ProxQP answer is feasible (never unsafe)."""
-    prox = {n: _ProxQPBackend(n, 1e-9, 50) for n in (1, 2, 7)}
+    prox = {n: PROXQP(n, 1e-9, 50) for n in (1, 2, 7)}
     for i, (u_ref, A, b, lb, ub) in enumerate(instances):
         up, sp = prox[len(lb)].solve(u_ref, *normalise(A, b), lb, ub)
         if sp is QPStatus.SOLVED:
@@ -156,8 +130,8 @@ def test_proxsuite_answers_are_feasible(instances):
 
 def test_proxsuite_agrees_with_daqp_and_satisfies_kkt(instances):
     """ProxSuite and DAQP agree to 1e-6 and both satisfy KKT (ProxQP as the filter runs it)."""
-    prox = {n: _ProxQPBackend(n, 1e-9, 50) for n in (1, 2, 7)}
-    daqp = {n: _DAQPBackend(n, 1e-9, 200) for n in (1, 2, 7)}
+    prox = {n: PROXQP(n, 1e-9, 50) for n in (1, 2, 7)}
+    daqp = {n: DAQP(n, 1e-9, 200) for n in (1, 2, 7)}
     not_converged = 0
     for i, (u_ref, A, b, lb, ub) in enumerate(instances):
         n = len(lb)
@@ -222,7 +196,7 @@ def _check_filter(instances, backend, closed_form, tol=None):
                                                  closed_form=closed_form))
         res = f.solve(u_ref, A, b)
         assert res.status.ok, f"instance {i}: {res.status}"
-        ud, _ = _DAQPBackend(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
+        ud, _ = DAQP(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
         if tol is None:
             assert_kkt(res.u, u_ref, A, b, lb, ub, f"instance {i}")
             assert np.max(np.abs(res.u - ud)) <= AGREE
@@ -253,7 +227,7 @@ def test_closed_form_matches_full_solve_to_1e9(instances):
         if f.stats.closed_form:
             triggered += 1
             assert f.stats.solves == 0
-            ud, sd = _DAQPBackend(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
+            ud, sd = DAQP(len(lb), 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
             assert sd is QPStatus.SOLVED
             assert np.max(np.abs(res.u - ud)) <= 1e-9 * (1 + np.max(np.abs(ud)))
             g = SafetyFilter(lb, ub, closed_form=False, backend="daqp").solve(u_ref, A, b)
@@ -278,7 +252,7 @@ def test_two_input_active_set_closed_form_is_exact():
             u_ref = v - 2.0 * (A[0] / np.linalg.norm(A[0]) + A[1] / np.linalg.norm(A[1]))
         f = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
         found = f._kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
-        ud, sd = _DAQPBackend(2, 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
+        ud, sd = DAQP(2, 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
         assert sd is QPStatus.SOLVED
         if found is None:
             n_none += 1
@@ -485,7 +459,7 @@ def test_planner_instances(recorded, name):
     recs = recorded[name]
     assert len(recs) >= 200
     n = len(recs[0][0])
-    daqp = _DAQPBackend(n, 1e-9, 200)
+    daqp = DAQP(n, 1e-9, 200)
     n_solved = n_infeasible = n_closed = 0
     for lb, ub, u_ref, A, b, res, i in _sample(recs):
         An, bn = normalise(A, b)
@@ -529,12 +503,12 @@ def test_planner_answers_are_feasible(recorded, name):
 @pytest.mark.parametrize("name", ["single-robot", "unicycle-paper-start"])
 def test_planner_instances_proxsuite_agrees_with_daqp(recorded, name):
     n = len(recorded[name][0][0])
-    prox = _ProxQPBackend(n, 1e-9, 50)
+    prox = PROXQP(n, 1e-9, 50)
     for lb, ub, u_ref, A, b, res, i in _sample(recorded[name]):
         if res.status.ok:
             assert_kkt(res.u, u_ref, A, b, lb, ub, f"{name} call {i} (planner answer)")
             An, bn = normalise(A, b)
-            ud, _ = _DAQPBackend(n, 1e-9, 200).solve(u_ref, An, bn, lb, ub)
+            ud, _ = DAQP(n, 1e-9, 200).solve(u_ref, An, bn, lb, ub)
             up, sp = prox.solve(u_ref, An, bn, lb, ub)
             if sp is QPStatus.SOLVED:
                 assert np.max(np.abs(up - ud)) <= AGREE, f"{name} call {i}"
@@ -554,7 +528,7 @@ def test_daqp_tolerance_is_passed(closed_form):
     b = np.array([s, -s * (1.0 - 2e-7)])
     f = SafetyFilter(-np.ones(2), np.ones(2), backend="daqp", closed_form=closed_form)
     assert f.solve(np.zeros(2), A, b).status is QPStatus.INFEASIBLE
-    u, st = _DAQPBackend(2, 1e-9, 50).solve(np.zeros(2), A, b, -np.ones(2), np.ones(2))
+    u, st = DAQP(2, 1e-9, 50).solve(np.zeros(2), A, b, -np.ones(2), np.ones(2))
     assert st is QPStatus.INFEASIBLE
     res = SafetyFilter(-np.ones(2), np.ones(2), backend="daqp").solve(
         np.zeros(2), np.array([[1.0, 0.0]]), np.array([5e-7]))
@@ -585,8 +559,6 @@ def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
     answer (to round-off).  Absolute tolerances on the raw rows would take the first for
     a zero row, or skip it as satisfied while it is violated by O(1e-2) once normalised,
     and shrink the tolerance of the second."""
-    from tests.test_steer_kernel import qp_kernel
-
     for i, (lb, ub, u_ref, A, b) in enumerate(_scaled_cases()):
         ref = SafetyFilter(lb, ub, backend=backend, closed_form=closed_form).solve(
             u_ref.copy(), A.copy(), b.copy())
@@ -607,22 +579,23 @@ def test_row_scale_does_not_change_the_answer(backend, closed_form, scale):
         np.testing.assert_allclose(out2, out, rtol=0, atol=1e-12, err_msg=str(i))
 
 
-def test_solver_answers_do_not_depend_on_the_last_bits_of_the_iterates():
+def test_solver_answers_do_not_depend_on_the_last_bits_of_the_iterates(monkeypatch):
     """ProxQP's iterates end anywhere within its tolerance, and their last bits follow heap
     alignment; the polished answer is the exact solve on the active set, so an iterate
     moved by 1e-10 gives the same bits, and ProxQP and DAQP agree to round-off."""
     rng = np.random.default_rng(3)
+
+    class Noisy(PROXQP):  # ProxQP's answer moved by up to 1e-10
+        def solve(self, *args):
+            x, status = super().solve(*args)
+            return x + rng.uniform(-1e-10, 1e-10, x.shape), status
+
     solved = 0
     for u_ref, A, b, lb, ub in random_instances(seed=7, count=200):
         plain = SafetyFilter(lb, ub).solve(u_ref, A, b)
-        shaken = SafetyFilter(lb, ub)
-        inner = shaken._backend.solve
-
-        def noisy(*args, _inner=inner):
-            x, status = _inner(*args)
-            return x + rng.uniform(-1e-10, 1e-10, x.shape), status
-
-        shaken._backend.solve = noisy
+        with monkeypatch.context() as m:
+            m.setitem(BACKENDS, "proxsuite", Noisy)
+            shaken = SafetyFilter(lb, ub)
         other = shaken.solve(u_ref, A, b)
         daqp = SafetyFilter(lb, ub, backend="daqp").solve(u_ref, A, b)
         if plain.status is QPStatus.SOLVED and plain.n_rows:

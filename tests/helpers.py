@@ -1,0 +1,47 @@
+"""Helpers shared by several test modules (imported as ``from tests.helpers import ...``).
+
+Test modules import from here, never from each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbfrrt.planning import kernels
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+
+
+def random_instance(rng, n: int, m: int):
+    """A feasible filter QP ``min |u - u_ref|^2, A u >= b, lb <= u <= ub``: rows through
+    or around a point ``u0`` inside the box.  Returns ``(u_ref, A, b, lb, ub)``."""
+    U = rng.uniform(0.5, 5.0, n)
+    lb, ub = -U, U.copy()
+    u0 = rng.uniform(lb, ub)
+    if rng.random() < 0.4:  # put the known feasible point on some bounds: bounds become active
+        idx = rng.random(n) < 0.5
+        u0[idx] = np.where(rng.random(idx.sum()) < 0.5, lb[idx], ub[idx])
+    A = rng.standard_normal((m, n)) * rng.uniform(0.1, 10.0, (m, 1))
+    slack = np.where(rng.random(m) < 0.5, 0.0, rng.exponential(1.0, m))
+    # Rows through u0 keep a common direction w strictly inside them, so the feasible set
+    # stays full-dimensional (not pinched to a point or a segment, where round-off decides).
+    w = rng.standard_normal(n)
+    w = np.where(u0 <= lb, np.abs(w), np.where(u0 >= ub, -np.abs(w), w))  # into the box
+    flip = (slack == 0) & (A @ w < 0)
+    A[flip] *= -1
+    b = A @ u0 - slack
+    u_ref = u0 + rng.standard_normal(n) * 3.0
+    if rng.random() < 0.2:  # reference outside the box
+        u_ref += np.sign(rng.standard_normal(n)) * 2 * U
+    return u_ref, A, b, lb, ub
+
+
+def qp_kernel(u, A, b, lb, ub, closed):
+    """``kernels.qp_exact`` on one QP, with its work arrays: ``(code, answer, rows kept)``."""
+    n, m = len(u), len(b)
+    A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
+    A2[:m], b2[:m] = A, b
+    cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
+    out = np.zeros(n)
+    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
+                                np.zeros(max(m, 1)), out)
+    return code, out, A2[:m2], b2[:m2]
