@@ -1,7 +1,7 @@
 """Output folders: checked before any work, written to a hidden staging folder, published
 atomically, and never put where they would replace something the user did not ask to lose.
 
-The rules are the README's ("Outputs"): what ``--out`` may name (else
+The rules are docs/outputs.md's ("Output folders"): what ``--out`` may name (else
 :class:`InputError`, exit 2, before any work), the marker :data:`MARKER` of every output
 (its kind and every file with its size and SHA-256: only a folder whose contents match
 its marker is ours), publishing by one atomic exchange under a lock on the parent

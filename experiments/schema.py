@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from cbfrrt.experiments.families.base import MAX_SEED
 from cbfrrt.planning.geometry import Circle
 
-# Bounds of every physical quantity (README, "Scenario files"): values outside are input
+# Bounds of every physical quantity (docs/scenarios.md, "Field reference"): values outside are input
 # errors, so that nothing overflows into a silently wrong run.
 LIMIT = 1e6  # positions and obstacle radii [m]
 Pos = Annotated[float, Field(gt=0, le=LIMIT)]

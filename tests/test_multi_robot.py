@@ -144,7 +144,7 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
 def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, overrides, tmp_path):
     """BatchedMPCStep (two compiled calls per step for all robots) gives the per-robot path's
     run bit for bit: trajectory, commands, MPC predictions, statistics.  DAQP throughout:
-    ProxSuite's last bits vary with heap alignment (README, Reproducibility)."""
+    ProxSuite's last bits vary with heap alignment (docs/design.md, "Reproducibility")."""
     scn = scenario.load(name, overrides)
     plans = plan_all(scn, seed, priority_order(scn, seed))
     runs = []

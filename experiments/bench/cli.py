@@ -200,7 +200,7 @@ SUBCOMMANDS: dict[str, Sub] = {
     "revision": Sub("the planner of a git revision against the working tree: times and "
                     "trees", _revision_args, "cbfrrt.experiments.bench.revision:run",
                     {"first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
-    "pictures": Sub("regenerate the README's pictures of the outputs (docs/outputs/)",
+    "pictures": Sub("regenerate the pictures of the outputs in docs/outputs.md (docs/outputs/)",
                     _no_args, "cbfrrt.experiments.bench.pictures:run",
                     {"jobs": 1, "out": "docs/outputs"},
                     {k: "it runs seed 0 of two fixed scenarios" for k in

@@ -1,4 +1,4 @@
-"""``cbfrrt bench pictures``: regenerate the README's pictures of the outputs
+"""``cbfrrt bench pictures``: regenerate the pictures of the outputs in docs/outputs.md
 (``docs/outputs/*.png``).
 
 It runs ``four-robots-moving`` and ``two-link-arm``
