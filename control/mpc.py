@@ -22,7 +22,6 @@ import enum
 import math
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 
@@ -66,19 +65,16 @@ class MPCResult:
     linearised_about: str = ""  # "previous" (shifted previous solution) | "reference"
 
 
-class MPCKernelConstants(NamedTuple):
-    """Arrays of :class:`CBFMPC` that do not change between steps (compiled-step inputs)."""
+@dataclass(frozen=True)
+class MPCOptions:
+    """Solver settings and exact reductions of :class:`CBFMPC` (its docstring)."""
 
-    Gx: np.ndarray  # (2N, 2N): g = Gx (1 p0 - Xref) - Gu Uref
-    Gu: np.ndarray  # (2N, 2N)
-    Hinv: np.ndarray  # (2N, 2N) inverse Hessian: the unconstrained minimiser is -Hinv g
-    ub: np.ndarray  # (2N,) input bound per variable
-    reach: np.ndarray  # (2N,) largest displacement after k steps, per axis
-    step: float  # s = dt |u_max|_2, the longest step [m]
-    S: np.ndarray  # (2N, 2N) X[1:] = p0 + S U
-    bounded: bool  # state bounds given
-    lo: np.ndarray  # (2,) state bounds (zeros when not bounded)
-    hi: np.ndarray
+    eps: float = 1e-9
+    max_iter: int = 30
+    fallback_k: float | None = None
+    exclude_far: bool = True
+    drop_inactive: bool = True
+    shortcut: bool = True
 
 
 @dataclass
@@ -199,14 +195,22 @@ class CBFMPC:
             ``(2, 2)``); defaults ``Q = I``, ``R = 0.1 I``, ``P = Q``.
         gamma: DCBF decay rate in ``(0, 1]``: ``h_{k+1} >= (1 - gamma) h_k``.
         backend: ``"proxsuite"`` (default) or ``"daqp"``.
-        eps: absolute solver tolerance (rows are unit-normalised).
-        max_iter: ProxQP outer and inner iteration limit before DAQP classifies the problem.
-        fallback_k: gain ``k`` of the fallback filter's ``h' + k h >= 0``; default
-            ``-ln(1 - gamma) / dt``, the continuous rate of the same decay (``k = 1/dt``
-            large when ``gamma = 1``).
-        exclude_far: leave out discs that provably cannot matter (exact).
-        drop_inactive: drop rows that hold on the whole input box (exact).
-        shortcut: return the unconstrained minimiser without a solve when it is feasible.
+        options: :class:`MPCOptions`:
+
+            * ``eps``: absolute solver tolerance (rows are unit-normalised).
+            * ``max_iter``: ProxQP outer and inner iteration limit before DAQP classifies
+              the problem.
+            * ``fallback_k``: gain ``k`` of the fallback filter's ``h' + k h >= 0``;
+              default ``-ln(1 - gamma) / dt``, the continuous rate of the same decay
+              (``k = 1/dt`` large when ``gamma = 1``).
+            * ``exclude_far``: leave out discs that provably cannot matter (exact).
+            * ``drop_inactive``: drop rows that hold on the whole input box (exact).
+            * ``shortcut``: return the unconstrained minimiser without a solve when it is
+              feasible.
+
+    The horizon, step, decay rate and every fixed array of the compiled step live in one
+    place, :attr:`config` (:class:`cbfrrt.control.mpc_kernel.MPCConfig`); :attr:`N`,
+    :attr:`dt` and :attr:`gamma` read it.
     """
 
     def __init__(
@@ -221,19 +225,68 @@ class CBFMPC:
         P=None,
         gamma: float = 0.1,
         backend: str = "proxsuite",
-        eps: float = 1e-9,
-        max_iter: int = 30,
-        fallback_k: float | None = None,
-        exclude_far: bool = True,
-        drop_inactive: bool = True,
-        shortcut: bool = True,
+        *,
+        options: MPCOptions | None = None,
     ):
-        self.dt = float(dt)
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be positive, got {dt}")
-        self.N = int(horizon)
-        if self.N < 1:
+        opt = MPCOptions() if options is None else options
+        dt_in, dt = dt, float(dt)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be positive, got {dt_in}")
+        N = int(horizon)
+        if N < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self._set_bounds(u_max, state_lo, state_hi)
+        gamma_in, gamma = gamma, float(gamma)
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma_in}")
+        if backend not in _BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose from {sorted(_BACKENDS)}")
+        self.backend_name = backend
+        self.Q = _as_weight(Q, "Q")
+        self.R = _as_weight(R, "R")
+        self.P = self.Q.copy() if P is None else _as_weight(P, "P")
+        fallback_k = opt.fallback_k
+        if fallback_k is None:
+            fallback_k = 1.0 / dt if gamma >= 1.0 else -math.log1p(-gamma) / dt
+        self.fallback_k = float(fallback_k)
+
+        n = 2 * N
+        self.n_var = n
+        H = self._condense(dt, N)
+        self._ub = np.tile(self.u_max, N)
+        self._lb = -self._ub
+        # CBF row structure: coefficient of u_i in row k (k, i = 0..N-1).
+        self._le = np.tril(np.ones((N, N)))[None, :, :, None]  # i <= k
+        self._lt = np.tril(np.ones((N, N)), -1)[None, :, :, None]  # i < k
+        self._kk = np.arange(N + 1, dtype=float)
+        self._step = dt * float(np.linalg.norm(self.u_max))  # s: longest step [m]
+        self._reach = dt * np.outer(np.arange(1, N + 1), self.u_max).reshape(-1)  # (2N,)
+        bounded = self.state_lo is not None
+        self._lo_arr = self.state_lo if bounded else np.zeros(2)
+        self._hi_arr = self.state_hi if bounded else np.zeros(2)
+        # Buffers of the compiled step (grown when a call brings more discs).
+        self._A_buf = np.empty((8 * N + n, n))
+        self._lo_buf, self._up_buf = np.empty(len(self._A_buf)), np.empty(len(self._A_buf))
+        self._Xbar = np.empty((N + 1, 2))
+        self._no_prev = np.zeros((N, 2))
+        self.config = _k.MPCConfig(
+            N, dt, gamma, self._Gx, self._Gu, self._Hinv, self._ub, self._reach, self._step,
+            self._S, bounded, self._lo_arr, self._hi_arr, opt.exclude_far, opt.drop_inactive,
+            opt.shortcut, SHORTCUT_TOL)
+
+        eps, max_iter = opt.eps, opt.max_iter
+        self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
+        self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
+        self._eps = eps
+        self._checker = (
+            _DAQPBackend(H, self._lb, self._ub, eps, max_iter) if backend != "daqp" else None
+        )
+        self._filter = SafetyFilter(-self.u_max, self.u_max, backend=backend)
+        self.stats = MPCStats()
+        self.reset()
+
+    def _set_bounds(self, u_max, state_lo, state_hi) -> None:
+        """The input box and the state bounds (``None``: not bounded), checked."""
         self.u_max = np.broadcast_to(np.asarray(u_max, float), (2,)).copy()
         if np.any(~np.isfinite(self.u_max)) or np.any(self.u_max <= 0):
             raise ValueError(f"u_max must be positive and finite, got {u_max}")
@@ -246,23 +299,12 @@ class CBFMPC:
                 raise ValueError("state bounds must satisfy state_lo < state_hi")
         else:
             self.state_lo = self.state_hi = None
-        self.gamma = float(gamma)
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must lie in (0, 1], got {gamma}")
-        if backend not in _BACKENDS:
-            raise ValueError(f"unknown backend {backend!r}; choose from {sorted(_BACKENDS)}")
-        self.backend_name = backend
-        self.Q = _as_weight(Q, "Q")
-        self.R = _as_weight(R, "R")
-        self.P = self.Q.copy() if P is None else _as_weight(P, "P")
-        if fallback_k is None:
-            fallback_k = 1.0 / self.dt if self.gamma >= 1.0 else -math.log1p(-self.gamma) / self.dt
-        self.fallback_k = float(fallback_k)
-        self.exclude_far, self.drop_inactive, self.shortcut = exclude_far, drop_inactive, shortcut
 
-        N, n = self.N, 2 * self.N
-        self.n_var = n
-        self._S = self.dt * np.kron(np.tril(np.ones((N, N))), np.eye(2))  # X[1:] = p0 + S U
+    def _condense(self, dt: float, N: int) -> np.ndarray:
+        """The condensed problem in ``U``: ``S``, the cost's ``Gx``, ``Gu``, the Hessian
+        ``H`` (returned, also :attr:`H`) and its inverse."""
+        n = 2 * N
+        self._S = dt * np.kron(np.tril(np.ones((N, N))), np.eye(2))  # X[1:] = p0 + S U
         Qbar = np.zeros((n, n))
         Rbar = np.zeros((n, n))
         for k in range(N):
@@ -280,34 +322,24 @@ class CBFMPC:
         self._Hinv = np.linalg.inv(H)
         self._Gx = 2.0 * self._S.T @ Qbar  # g = Gx (1 p0 - Xref) - Gu Uref
         self._Gu = 2.0 * Rbar
-        self._ub = np.tile(self.u_max, N)
-        self._lb = -self._ub
-        # CBF row structure: coefficient of u_i in row k (k, i = 0..N-1).
-        self._le = np.tril(np.ones((N, N)))[None, :, :, None]  # i <= k
-        self._lt = np.tril(np.ones((N, N)), -1)[None, :, :, None]  # i < k
-        self._kk = np.arange(N + 1, dtype=float)
-        self._step = self.dt * float(np.linalg.norm(self.u_max))  # s: longest step [m]
-        self._reach = self.dt * np.outer(np.arange(1, N + 1), self.u_max).reshape(-1)  # (2N,)
-        bounded = self.state_lo is not None
-        self._lo_arr = self.state_lo if bounded else np.zeros(2)
-        self._hi_arr = self.state_hi if bounded else np.zeros(2)
-        # Buffers of the compiled step (grown when a call brings more discs).
-        self._A_buf = np.empty((8 * N + n, n))
-        self._lo_buf, self._up_buf = np.empty(len(self._A_buf)), np.empty(len(self._A_buf))
-        self._Xbar = np.empty((N + 1, 2))
-        self._no_prev = np.zeros((N, 2))
-
-        self._backend = _BACKENDS[backend](H, self._lb, self._ub, eps, max_iter)
-        self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
-        self._eps = eps
-        self._checker = (
-            _DAQPBackend(H, self._lb, self._ub, eps, max_iter) if backend != "daqp" else None
-        )
-        self._filter = SafetyFilter(-self.u_max, self.u_max, backend=backend)
-        self.stats = MPCStats()
-        self.reset()
+        return H
 
     # ------------------------------------------------------------------ public
+
+    @property
+    def N(self) -> int:
+        """The horizon (:attr:`config`)."""
+        return self.config.horizon
+
+    @property
+    def dt(self) -> float:
+        """The control step [s] (:attr:`config`)."""
+        return self.config.dt
+
+    @property
+    def gamma(self) -> float:
+        """The DCBF decay rate (:attr:`config`)."""
+        return self.config.gamma
 
     def reset(self) -> None:
         """Forget the previous solution (the next call linearises about the reference)."""
@@ -362,7 +394,7 @@ class CBFMPC:
         """
         if t_call is None:
             t_call = time.perf_counter()
-        N, dt = self.N, self.dt
+        N = self.N
         p0 = np.ascontiguousarray(p0, dtype=float).reshape(-1)
         ref_points = np.ascontiguousarray(ref_points, dtype=float)
         ref_inputs = np.ascontiguousarray(ref_inputs, dtype=float)
@@ -381,22 +413,13 @@ class CBFMPC:
             self._A_buf = np.empty((rows, self.n_var))
             self._lo_buf, self._up_buf = np.empty(rows), np.empty(rows)
         A_buf, lo_buf, up_buf = self._A_buf, self._lo_buf, self._up_buf
-        g, Uu = np.empty(self.n_var), np.empty(self.n_var)
-        code, m, n_used = _k.mpc_prepare(
-            p0, ref_points, ref_inputs, centres, radii,
-            self._prev_U if warm else self._no_prev, warm, self._Gx, self._Gu, self._Hinv,
-            self._ub, self.gamma, dt, self._step, self.state_lo is not None, self._lo_arr,
-            self._hi_arr, self._reach, self._S, self.exclude_far, self.drop_inactive,
-            self.shortcut, SHORTCUT_TOL, A_buf, lo_buf, up_buf, g, Uu, self._Xbar)
-        return self.finish(code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g,
-                           Uu, A_buf, lo_buf, up_buf, t_call)
-
-    def kernel_constants(self) -> MPCKernelConstants:
-        """The data-independent arrays the compiled step needs
-        (:func:`cbfrrt.control.mpc_kernel.mpc_prepare`)."""
-        return MPCKernelConstants(self._Gx, self._Gu, self._Hinv, self._ub, self._reach,
-                                  self._step, self._S, self.state_lo is not None,
-                                  self._lo_arr, self._hi_arr)
+        inp = _k.MPCInputs(p0, ref_points, ref_inputs, self._prev_U if warm else self._no_prev,
+                           warm)
+        discs = _k.Discs(centres, radii)
+        out = _k.MPCBuffers(A_buf, lo_buf, up_buf, np.empty(self.n_var), np.empty(self.n_var),
+                            self._Xbar)
+        code, m, n_used = _k.mpc_prepare(self.config, inp, discs, out)
+        return self.finish(code, m, n_used, inp, t0, discs, out, t_call)
 
     @property
     def previous_solution(self) -> np.ndarray | None:
@@ -422,12 +445,16 @@ class CBFMPC:
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
             1.0, abs(t0))
 
-    def finish(self, code, m, n_used, p0, t0, ref_inputs, centres, radii, warm, g, Uu,
-               A_buf, lo_buf, up_buf, t_call) -> MPCResult:
-        """The rest of a step after :func:`cbfrrt.control.mpc_kernel.mpc_prepare`: solver, status,
-        fallback, statistics and the result (shared by :meth:`solve_centres` and
+    def finish(self, code, m, n_used, inp, t0, discs, out, t_call) -> MPCResult:
+        """The rest of a step after :func:`cbfrrt.control.mpc_kernel.mpc_prepare` (its
+        ``(code, m, n_used)`` and bundles ``inp``, ``discs``, ``out``; ``out.U`` becomes the
+        result's ``U`` on the shortcut): solver, status, fallback, statistics and the
+        result (shared by :meth:`solve_centres` and
         :class:`cbfrrt.control.mpc_tracking.BatchedMPCStep`)."""
         N, dt, st = self.N, self.dt, self.stats
+        p0, ref_inputs, warm = inp.p0, inp.ref_inputs, inp.warm
+        centres, radii = discs
+        A_buf, lo_buf, up_buf, g, Uu, _ = out
         st.calls += 1
         if code == _k.NON_FINITE:
             if not np.all(np.isfinite(p0)):
@@ -527,7 +554,7 @@ class CBFMPC:
         radii = np.asarray(radii, float)
         if len(radii) == 0:
             return empty
-        if self.exclude_far:
+        if self.config.exclude_far:
             keep = ~self.far_mask(p0, Cc, radii)
             if not keep.any():
                 return empty
@@ -542,7 +569,7 @@ class CBFMPC:
             A, b, norm = A[~tiny], b[~tiny], norm[~tiny]
         A = A / norm[:, None]
         b = b / norm
-        if self.drop_inactive:
+        if self.config.drop_inactive:
             spread = np.abs(A) @ self._ub  # max of A U over the box (min is its negative)
             if np.any(spread < b):
                 return A[:0], b[:0], M, True

@@ -16,7 +16,7 @@ import numpy as np
 
 from cbfrrt.control import mpc_kernel as _mk
 from cbfrrt.control.lookahead_filter import LookaheadSafetyFilter
-from cbfrrt.control.mpc import CBFMPC, SHORTCUT_TOL
+from cbfrrt.control.mpc import CBFMPC
 from cbfrrt.control.mpc_kernel import sample_reference
 from cbfrrt.control.tracking import PathReference, TimeGovernor
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
@@ -81,49 +81,30 @@ class BatchedMPCStep:
         R = len(ctrls)
         self.R = R
         self.idx = [i for i, (tr, _) in enumerate(ctrls) if tr is not None]
-        self.active = np.array([tr is not None for tr, _ in ctrls])
+        active = np.array([tr is not None for tr, _ in ctrls])
         self.ctrls = ctrls
         tr0 = ctrls[self.idx[0]][0]
-        m0, k0 = tr0.mpc, tr0.mpc.kernel_constants()
-        self.m0, self.k0, self.lookahead = m0, k0, tr0.lookahead
-        N, n = m0.N, m0.n_var
-        self.Gx, self.Gu, self.Hinv = (np.zeros((R, n, n)) for _ in range(3))
-        self.ub, self.reach = np.ones((R, n)), np.ones((R, n))
-        self.step_s = np.zeros(R)
+        self.m0, self.lookahead = tr0.mpc, tr0.lookahead
+        self.stack = self._stack(R)
+        N, n = self.N, self.m0.n_var
         K = max(len(ctrls[i][0].ref.t) for i in self.idx)
-        self.path_t, self.path_x = np.zeros((R, K)), np.zeros((R, K, 2))
-        self.path_dx, self.path_n = np.zeros((R, K - 1, 2)), np.full(R, 2, np.int64)
+        self.paths = _mk.Paths(np.zeros((R, K)), np.zeros((R, K, 2)), np.zeros((R, K - 1, 2)),
+                               np.full(R, 2, np.int64))
         self.v_max, self.w_max = np.ones(R), np.ones(R)
         for i in self.idx:
             tr, filt = ctrls[i]
-            m, kc = tr.mpc, tr.mpc.kernel_constants()
-            same = (m.N == N and m.dt == m0.dt and m.gamma == m0.gamma
-                    and tr.lookahead == self.lookahead
-                    and kc.bounded == k0.bounded and np.array_equal(kc.lo, k0.lo)
-                    and np.array_equal(kc.hi, k0.hi)
-                    and (m.exclude_far, m.drop_inactive, m.shortcut)
-                    == (m0.exclude_far, m0.drop_inactive, m0.shortcut))
-            if not same:
-                raise ValueError("batched MPC needs the same horizon, dt, gamma, look-ahead, "
-                                 "bounds and flags for every robot")
-            self.Gx[i], self.Gu[i], self.Hinv[i] = kc.Gx, kc.Gu, kc.Hinv
-            self.ub[i], self.reach[i], self.step_s[i] = kc.ub, kc.reach, kc.step
-            t_, x_, dx_ = tr.ref.planar_arrays()
-            k_ = len(t_)
-            self.path_t[i, :k_], self.path_x[i, :k_], self.path_dx[i, : k_ - 1] = t_, x_, dx_
-            self.path_n[i] = k_
+            self._set_path(i, tr)
             self.v_max[i], self.w_max[i] = filt.v_max, filt.omega_max
         rows = M * N + n
-        self.p0, self.pts, self.uref = np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
-        self.err, self.codes = np.zeros(R), np.zeros(R, np.int64)
-        self.ms, self.n_used = np.zeros(R, np.int64), np.zeros(R, np.int64)
-        self.A, self.lo, self.up = np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows))
-        self.g, self.U = np.zeros((R, n)), np.zeros((R, n))
-        self.Xbar, self.prev = np.zeros((R, N + 1, 2)), np.zeros((R, N, 2))
-        self.warm = np.zeros(R, bool)
-        self.taus = np.zeros(R)
+        self.robots = _mk.Robots(active, np.zeros((R, 3)), self.lookahead, np.zeros(R),
+                                 np.zeros((R, N, 2)), np.zeros(R, bool))
+        self.out = _mk.BatchBuffers(
+            np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2)), np.zeros(R),
+            np.zeros(R, np.int64), np.zeros(R, np.int64), np.zeros(R, np.int64),
+            _mk.MPCBuffers(np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows)),
+                           np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))))
         self.U0 = np.zeros((R, 2))
-        self.fcodes, self.v_out, self.w_out = np.zeros(R, np.int64), np.zeros(R), np.zeros(R)
+        self.cmd_out = _mk.CommandBuffers(np.zeros(R, np.int64), np.zeros(R), np.zeros(R))
         kinds = {type(ctrls[i][1]) for i in self.idx}
         if len(kinds) != 1:
             raise ValueError("batched MPC needs the same kind of safety filter for every robot")
@@ -131,34 +112,65 @@ class BatchedMPCStep:
         if self.lookahead_filter:
             self._lookahead_buffers(M)
 
+    @property
+    def N(self) -> int:
+        """The horizon: every robot's MPC's (:attr:`cbfrrt.control.mpc.CBFMPC.config`)."""
+        return self.m0.N
+
+    def _stack(self, R: int) -> _mk.MPCStack:
+        """Every robot's MPC configuration (:class:`cbfrrt.control.mpc_kernel.MPCStack`),
+        checked to share the horizon, step, decay, look-ahead, bounds and flags."""
+        c0, n = self.m0.config, self.m0.n_var
+        Gx, Gu, Hinv = (np.zeros((R, n, n)) for _ in range(3))
+        ub, reach, step = np.ones((R, n)), np.ones((R, n)), np.zeros(R)
+        for i in self.idx:
+            tr = self.ctrls[i][0]
+            c = tr.mpc.config
+            same = (c.horizon == c0.horizon and c.dt == c0.dt and c.gamma == c0.gamma
+                    and tr.lookahead == self.lookahead
+                    and c.bounded == c0.bounded and np.array_equal(c.lo, c0.lo)
+                    and np.array_equal(c.hi, c0.hi)
+                    and (c.exclude_far, c.drop_inactive, c.shortcut)
+                    == (c0.exclude_far, c0.drop_inactive, c0.shortcut))
+            if not same:
+                raise ValueError("batched MPC needs the same horizon, dt, gamma, look-ahead, "
+                                 "bounds and flags for every robot")
+            Gx[i], Gu[i], Hinv[i] = c.Gx, c.Gu, c.Hinv
+            ub[i], reach[i], step[i] = c.ub, c.reach, c.step
+        return _mk.MPCStack(c0, Gx, Gu, Hinv, ub, reach, step)
+
     def _lookahead_buffers(self, M: int) -> None:
         """Buffers of :func:`cbfrrt.control.mpc_kernel.lookahead_command_batch` (``2M`` rows: both
         passes) and its control period, the same for every robot."""
         R = self.R
-        self.W_ref, self.W_out = np.zeros((R, 2)), np.zeros((R, 2))
         self.M = M
-        self.fA, self.fb = np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M))
-        self.fh, self.Aw = np.zeros((R, 2 * M)), np.zeros((2 * M, 2))
-        self.bw, self.viol = np.zeros(2 * M), np.zeros(2 * M)
-        self.cons = np.zeros((2 * M + 4, 4))
-        self.lcodes = np.zeros((R, 2), np.int64)
+        self.la_out = _mk.LookaheadBuffers(
+            np.zeros((R, 2), np.int64), np.zeros((R, 2)), np.zeros((R, 2)),
+            np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M)), np.zeros((R, 2 * M)),
+            np.zeros((2 * M, 2)), np.zeros(2 * M), np.zeros((2 * M + 4, 4)), np.zeros(2 * M))
         dts = {self.ctrls[i][1].dt for i in self.idx}
         if len(dts) != 1:
             raise ValueError("batched MPC needs the same filter period for every robot")
         self.filter_dt = dts.pop()
 
+    def _set_path(self, i: int, tracker: MPCTracker) -> None:
+        """Robot ``i``'s row of :attr:`paths`: ``tracker``'s reference, padded."""
+        t_, x_, dx_ = tracker.ref.planar_arrays()
+        k_ = len(t_)
+        P = self.paths
+        P.t[i, :k_], P.x[i, :k_], P.dx[i, : k_ - 1] = t_, x_, dx_
+        P.n[i] = k_
+
     def set_reference(self, i: int, tracker: MPCTracker) -> None:
         """Robot ``i`` follows ``tracker`` (same controller, a new reference: a replan)."""
-        t_, x_, dx_ = tracker.ref.planar_arrays()
-        k_, K = len(t_), self.path_t.shape[1]
-        if k_ > K:  # widen the padded path arrays
-            grow = k_ - K
-            self.path_t = np.pad(self.path_t, ((0, 0), (0, grow)))
-            self.path_x = np.pad(self.path_x, ((0, 0), (0, grow), (0, 0)))
-            self.path_dx = np.pad(self.path_dx, ((0, 0), (0, grow), (0, 0)))
-        self.path_t[i], self.path_x[i], self.path_dx[i] = 0.0, 0.0, 0.0
-        self.path_t[i, :k_], self.path_x[i, :k_], self.path_dx[i, : k_ - 1] = t_, x_, dx_
-        self.path_n[i] = k_
+        k_, P = len(tracker.ref.planar_arrays()[0]), self.paths
+        grow = k_ - P.t.shape[1]
+        if grow > 0:  # widen the padded path arrays
+            self.paths = P = P._replace(t=np.pad(P.t, ((0, 0), (0, grow))),
+                                        x=np.pad(P.x, ((0, 0), (0, grow), (0, 0))),
+                                        dx=np.pad(P.dx, ((0, 0), (0, grow), (0, 0))))
+        P.t[i], P.x[i], P.dx[i] = 0.0, 0.0, 0.0
+        self._set_path(i, tracker)
         self.ctrls[i] = (tracker, self.ctrls[i][1])
 
     def step(self, t: float, poses, centres, radii, fc0, fv, r2, k):
@@ -167,42 +179,40 @@ class BatchedMPCStep:
         ``poses (R, 3)``; ``centres (R, M, N+1, 2)``, ``radii (R, M)``: each robot's MPC
         discs; ``fc0``, ``fv (R, M, 2)``, ``r2 (R, M)``, ``k (R,)``: its filter's discs.
         """
-        ctrls, m0, k0 = self.ctrls, self.m0, self.k0
+        ctrls, out = self.ctrls, self.out
+        rb = self.robots = self.robots._replace(poses=poses)
         for i in self.idx:
             tr = ctrls[i][0]
-            self.taus[i] = tr.clock.tau if tr.governed else t
+            rb.taus[i] = tr.clock.tau if tr.governed else t
             w = tr.mpc.warm_start_ok(t)
-            self.warm[i] = w
+            rb.warm[i] = w
             if w:
-                self.prev[i] = tr.mpc.previous_solution
+                rb.prev_U[i] = tr.mpc.previous_solution
         t0 = time.perf_counter()
-        _mk.mpc_prepare_batch(
-            self.active, poses, self.lookahead, self.taus, m0.dt,
-            self.path_t, self.path_x, self.path_dx, self.path_n, centres, radii, self.prev,
-            self.warm, self.Gx, self.Gu, self.Hinv, self.ub, m0.gamma, self.step_s,
-            k0.bounded, k0.lo, k0.hi, self.reach, k0.S,
-            m0.exclude_far, m0.drop_inactive, m0.shortcut, SHORTCUT_TOL, self.p0, self.pts,
-            self.uref, self.err, self.codes, self.ms, self.n_used, self.A, self.lo, self.up,
-            self.g, self.U, self.Xbar)
+        _mk.mpc_prepare_batch(self.stack, self.paths, rb, _mk.Discs(centres, radii), out)
         share = (time.perf_counter() - t0) / len(self.idx)
-        err, codes, ms, n_used = self.err.tolist(), self.codes.tolist(), self.ms.tolist(), \
-            self.n_used.tolist()
+        err, codes, ms, n_used = (out.err.tolist(), out.codes.tolist(), out.ms.tolist(),
+                                  out.n_used.tolist())
+        q = out.qp
         results = [None] * self.R
         for i in self.idx:
             tr = ctrls[i][0]
             tr.clock.advance(err[i])
-            res = tr.mpc.finish(codes[i], ms[i], n_used[i], self.p0[i], t, self.uref[i],
-                                centres[i], radii[i], bool(self.warm[i]), self.g[i],
-                                self.U[i].copy(), self.A[i], self.lo[i], self.up[i],
+            inp = _mk.MPCInputs(out.p0[i], out.pts[i], out.uref[i], rb.prev_U[i],
+                                bool(rb.warm[i]))
+            bufs = _mk.MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i].copy(), q.Xbar[i])
+            res = tr.mpc.finish(codes[i], ms[i], n_used[i], inp, t,
+                                _mk.Discs(centres[i], radii[i]), bufs,
                                 time.perf_counter() - share)
             self.U0[i] = res.u0
             results[i] = res
+        fd = _mk.FilterDiscs(fc0, fv, r2, k)
+        cmd = _mk.Commands(rb.active, poses, self.U0, self.lookahead, self.v_max, self.w_max)
         if self.lookahead_filter:
-            return self._lookahead_commands(t, poses, fc0, fv, r2, k, results)
-        _mk.command_batch(self.active, poses, self.U0, self.lookahead, t,
-                          fc0, fv, r2, k, self.v_max, self.w_max, FEAS_TOL, POINT_TOL,
-                          self.fcodes, self.v_out, self.w_out)
-        fcodes, v_out, w_out = self.fcodes.tolist(), self.v_out.tolist(), self.w_out.tolist()
+            return self._lookahead_commands(t, cmd, fd, results)
+        _mk.command_batch(cmd, t, fd, FEAS_TOL, POINT_TOL, self.cmd_out)
+        fcodes, v_out, w_out = (self.cmd_out.codes.tolist(), self.cmd_out.v.tolist(),
+                                self.cmd_out.w.tolist())
         out = [None] * self.R
         n_rows = r2.shape[1]
         for i in self.idx:
@@ -211,17 +221,15 @@ class BatchedMPCStep:
             out[i] = (v, w, status, results[i])
         return out
 
-    def _lookahead_commands(self, t, poses, fc0, fv, r2, k, results):
-        _mk.lookahead_command_batch(self.active, poses, self.U0, self.lookahead, t,
-                                    self.filter_dt, fc0, fv, r2, k, self.v_max, self.w_max,
-                                    KERNEL_TOLS, self.lcodes, self.W_ref, self.W_out, self.fA,
-                                    self.fb, self.fh, self.Aw, self.bw, self.cons, self.viol)
-        codes = self.lcodes.tolist()
+    def _lookahead_commands(self, t, cmd, fd, results):
+        lo = self.la_out
+        _mk.lookahead_command_batch(cmd, t, self.filter_dt, fd, KERNEL_TOLS, lo)
+        codes = lo.codes.tolist()
         out = [None] * self.R
         for i in self.idx:
             filt = self.ctrls[i][1]
             v, w, status = filt.record_compiled(codes[i][0], codes[i][1], self.M,
-                                                self.W_ref[i].copy(), self.W_out[i].copy(),
-                                                self.fA[i], self.fb[i], self.fh[i])
+                                                lo.W_ref[i].copy(), lo.W_out[i].copy(),
+                                                lo.A[i], lo.b[i], lo.h[i])
             out[i] = (v, w, status, results[i])
         return out

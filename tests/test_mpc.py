@@ -7,8 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from cbfrrt.control.mpc import CBFMPC, MPCStatus, horizon_discs, predicted_discs
+from cbfrrt.control.mpc import CBFMPC, MPCOptions, MPCStatus, horizon_discs, predicted_discs
 from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
+
+FULL = MPCOptions(exclude_far=False, drop_inactive=False, shortcut=False)  # no reduction
 
 N = 3
 
@@ -53,8 +55,7 @@ def test_straight_reference_reproduced_exactly(backend, shortcut):
         state_lo=(-2, -2),
         state_hi=(8, 8),
         backend=backend,
-        shortcut=shortcut,
-        eps=1e-11,
+        options=MPCOptions(shortcut=shortcut, eps=1e-11),
     )
     v = np.array([0.4, 0.3])
     start = np.array([-1.0, -1.0])
@@ -129,7 +130,7 @@ def test_predicted_horizon_decay_bound_random():
     dt, gamma = 0.05, 0.3
     checked = 0
     for _ in range(60):
-        mpc = CBFMPC(dt=dt, u_max=2.0, gamma=gamma, shortcut=False)
+        mpc = CBFMPC(dt=dt, u_max=2.0, gamma=gamma, options=MPCOptions(shortcut=False))
         M = 4
         centers = rng.uniform(-1.5, 1.5, (M, 2))
         vel = rng.uniform(-0.5, 0.5, (M, 2))
@@ -163,7 +164,7 @@ def test_infeasible_start_inside_margin_falls_back_to_safety_filter():
     dt = 0.05
     # Start inside the disc's margin (h < 0) with tight bounds: the DCBF asks h to recover by
     # gamma |h0| in one step, impossible with |u_i| <= 0.1.  The filter with a small k is not.
-    mpc = CBFMPC(dt=dt, u_max=0.1, gamma=0.5, fallback_k=0.1)
+    mpc = CBFMPC(dt=dt, u_max=0.1, gamma=0.5, options=MPCOptions(fallback_k=0.1))
     discs = ConstantVelocityDiscs([[0.0, 0.0]], [[0.0, 0.0]], [1.0])
     p0 = np.array([0.95, 0.0])
     pts, us = line_reference(p0, [-0.1, 0.0], 0.0, dt)
@@ -186,7 +187,7 @@ def test_infeasible_filter_too_recovers_at_full_speed():
     fallback takes the input that violates it least: straight out at the bound (braking
     would hold the robot inside)."""
     dt = 0.05
-    mpc = CBFMPC(dt=dt, u_max=0.1, gamma=0.5, fallback_k=10.0)
+    mpc = CBFMPC(dt=dt, u_max=0.1, gamma=0.5, options=MPCOptions(fallback_k=10.0))
     discs = ConstantVelocityDiscs([[0.0, 0.0]], [[0.0, 0.0]], [1.0])
     p0 = np.array([0.95, 0.0])
     res = mpc.solve(p0, 0.0, *line_reference(p0, [-0.1, 0.0], 0.0, dt), discs)
@@ -239,7 +240,8 @@ def random_instance(rng):
 
 def test_proxsuite_and_daqp_agree_on_random_instances():
     rng = np.random.default_rng(7)
-    kw = dict(u_max=1.5, gamma=0.4, state_lo=(-1.6, -1.6), state_hi=(1.6, 1.6), shortcut=False)
+    kw = dict(u_max=1.5, gamma=0.4, state_lo=(-1.6, -1.6), state_hi=(1.6, 1.6),
+              options=MPCOptions(shortcut=False))
     agree = active = 0
     for _ in range(50):
         dt, p0, pts, us, discs = random_instance(rng)
@@ -277,7 +279,7 @@ def test_excluded_discs_provably_cannot_matter():
         v = rng.normal(0, 1, 2)
         pts, us = line_reference(p0, v, 0.0, dt)
         reduced = CBFMPC(**mpc_kw)
-        full = CBFMPC(**mpc_kw, exclude_far=False, drop_inactive=False, shortcut=False)
+        full = CBFMPC(**mpc_kw, options=FULL)
         r1 = reduced.solve(p0, 0.0, pts, us, discs)
         r2 = full.solve(p0, 0.0, pts, us, discs)
         assert r1.status == r2.status
@@ -444,7 +446,7 @@ def test_all_far_solution_equals_the_unreduced_one():
             if h_values(p0, discs, t0).min() > 0 and np.all((p0 > -2) & (p0 < 8)):
                 pts, us = line_reference(p0, rng.normal(0, 0.3, 2), t0, dt)
                 r1 = mpc.solve(p0, t0, pts, us, discs)
-                full = CBFMPC(**kw, exclude_far=False, drop_inactive=False, shortcut=False)
+                full = CBFMPC(**kw, options=FULL)
                 r2 = full.solve(p0, t0, pts, us, discs)
                 assert r1.status == r2.status
                 if r1.status is MPCStatus.SOLVED:

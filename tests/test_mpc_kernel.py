@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cbfrrt.control import mpc_kernel as K
-from cbfrrt.control.mpc import CBFMPC, MPCStatus
+from cbfrrt.control.mpc import CBFMPC, MPCOptions, MPCStatus
 from cbfrrt.planning.obstacles import ConstantVelocityDiscs, PathDiscs
 
 N = 3
@@ -60,7 +60,7 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
     rng = np.random.default_rng(7)
     lo, hi = np.array([-2.0, -2.0]), np.array([8.0, 8.0])
     mpc = CBFMPC(dt=DT, u_max=0.5, gamma=0.1, state_lo=lo, state_hi=hi,
-                 drop_inactive=drop_inactive, shortcut=False)
+                 options=MPCOptions(drop_inactive=drop_inactive, shortcut=False))
     n = 2 * N
     counts = {"rows": 0, "impossible": 0, "bounds": 0, "inside": 0}
     for _ in range(600):
@@ -79,10 +79,12 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
         A = np.empty((len(radii) * N + n, n))
         lo_o, up_o = np.empty(len(A)), np.empty(len(A))
         g, Uu, Xb = np.empty(n), np.empty(n), np.empty((N + 1, 2))
+        cfg = mpc.config
+        assert (cfg.bounded, cfg.exclude_far, cfg.drop_inactive, cfg.shortcut) == (
+            True, True, drop_inactive, False)
         code, m, n_used = K.mpc_prepare(
-            p0, pts, U.copy(), Cc, radii, U.copy(), False, mpc._Gx, mpc._Gu, mpc._Hinv, mpc._ub,
-            mpc.gamma, DT, mpc._step, True, lo, hi, reach, mpc._S, True, drop_inactive,
-            False, 0.0, A, lo_o, up_o, g, Uu, Xb)
+            cfg, K.MPCInputs(p0, pts, U.copy(), U.copy(), False), K.Discs(Cc, radii),
+            K.MPCBuffers(A, lo_o, up_o, g, Uu, Xb))
         assert n_used == n_ref
         if imp_ref:
             # rows reported: none when a disc row is impossible, else every row built
@@ -187,7 +189,8 @@ def test_constant_velocity_predictions_are_the_documented_discs():
     C = np.empty((R, Mc + R - 1, N + 1, 2))
     fc0, fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
     lp, lpv = np.empty((R, 2)), np.empty((R, 2))
-    K.constant_velocity_predictions(poses, vel, l, t, kdt, c0, cv, others, C, fc0, fv, lp, lpv)
+    K.constant_velocity_predictions(poses, vel, l, t, kdt, c0, cv, others,
+                                    K.Predictions(C, fc0, fv, lp, lpv))
     e = np.c_[np.cos(poses[:, 2]), np.sin(poses[:, 2])]
     n = np.c_[-e[:, 1], e[:, 0]]
     np.testing.assert_allclose(lp, poses[:, :2] + l * e, rtol=0, atol=1e-15)

@@ -307,19 +307,21 @@ class MPCSteps:
 
     def __init__(self, scn, plans, ctrls, dt_ctrl: float, n_rows: int, batched: bool):
         R, m = len(plans), scn.sim.mpc
-        self.dt, self.l, self.N = dt_ctrl, scn.sim.lookahead, m.horizon
-        self.horizon = np.full((n_rows, R, m.horizon + 1, 2), np.nan)
+        N = next(tr.mpc.N for tr, _ in ctrls if tr is not None)  # the MPCs' (CBFMPC.config)
+        self.dt, self.l, self.N = dt_ctrl, scn.sim.lookahead, N
+        self.horizon = np.full((n_rows, R, N + 1, 2), np.nan)
         self.solve_s = np.full((n_rows, R), np.nan)
         self.infeasible, self.not_conv = np.zeros(R, int), np.zeros(R, int)
         self.fallback = {f: np.zeros(R, int) for f in self.FALLBACKS}
         self.rdiscs = rd = RobotDiscs(scn, plans)
         circ = self.circ = ConstantVelocityDiscs.from_circles(scn.circles())
         Mc = self.Mc = len(circ.radii)
-        self.kdt = dt_ctrl * np.arange(m.horizon + 1)
+        self.kdt = dt_ctrl * np.arange(N + 1)
         self.others = np.array(rd.others, dtype=np.int64).reshape(R, R - 1)
-        self.pred_C = np.empty((R, Mc + R - 1, m.horizon + 1, 2))
+        self.pred_C = np.empty((R, Mc + R - 1, N + 1, 2))
         self.pred_fc0, self.pred_fv = np.empty((R, Mc + R - 1, 2)), np.empty((R, Mc + R - 1, 2))
         self.lp, self.lpv = np.empty((R, 2)), np.empty((R, 2))
+        self.pred = _mk.Predictions(self.pred_C, self.pred_fc0, self.pred_fv, self.lp, self.lpv)
         self.mpc_radii = [np.concatenate([circ.radii + p.spec.radius + self.l + m.margin,
                                           rd.mpc_r[i, rd.others[i]]]) for i, p in enumerate(plans)]
         self.cv_pred = m.robot_prediction == "constant-velocity"
@@ -360,8 +362,7 @@ class MPCSteps:
         poses = np.array(pl).reshape(R, 3)
         constant_velocity_predictions(
             poses, np.array(scene.robot_velocity_list()).reshape(R, 2), self.l, t, self.kdt,
-            self.circ.centers, self.circ.velocities, self.others, self.pred_C, self.pred_fc0,
-            self.pred_fv, self.lp, self.lpv)
+            self.circ.centers, self.circ.velocities, self.others, self.pred)
         self.fresh = {}
         if self.batch is not None:
             self.stepped = self.batch.step(t, poses, self.pred_C, self.radii_arr, self.pred_fc0,
