@@ -20,6 +20,7 @@ from cbfrrt.experiments.errors import (
     Interrupted,
     RendererUnavailable,
 )
+from cbfrrt.sim.gl import gl_backend, has_display
 
 DEFAULT_SCENARIO = "four-robots-moving"
 DESCRIPTION = "CBF-RRT motion planning with CBF-MPC tracking, simulated in MuJoCo."
@@ -41,11 +42,6 @@ exit codes (every command; README "Exit codes" has the details):
 Errors are one line on stderr; CBFRRT_DEBUG=1 shows the traceback of an internal error.
 A bare scenario name (no '/', not ending in .toml) is a bundled scenario, even if a file
 or folder of that name is in the current folder; give a path (./NAME.toml) for a file."""
-# MUJOCO_GL values, normalised (case and blanks): the backend each names. mujoco's 'glx'
-# and its synonyms of glfw are glfw (dm_control knows no 'glx'); empty is unset (egl).
-GL_NAMES = {"egl": "egl", "osmesa": "osmesa", "glfw": "glfw", "glx": "glfw", "enable": "glfw",
-            "enabled": "glfw", "on": "glfw", "true": "glfw", "1": "glfw", "": "egl"}
-GL_DISABLED = ("disable", "disabled", "off", "false", "0")
 RENDERING_BENCHES = ("loop", "pictures")  # bench subcommands that render frames
 
 
@@ -139,20 +135,11 @@ def _renders(args) -> bool:
     return args.command == "bench" and args.subcommand in RENDERING_BENCHES
 
 
-def gl_backend(value: str | None) -> str | None:
-    """The backend a ``MUJOCO_GL`` value names ('egl' when unset or empty, 'disable' for
-    rendering off), case and blanks ignored; None for one mujoco does not know."""
-    v = (value or "").strip().lower()
-    return "disable" if v in GL_DISABLED else GL_NAMES.get(v)
-
-
 def _check_gl(args) -> None:
     """Set ``MUJOCO_GL`` before mujoco is imported. A command that renders nothing gets
     'disable' (no GL library, no context: nothing can abort at exit); one that renders
     gets the normalised backend ('disable': the renderer binds EGL or OSMesa itself), and
     an unknown one, or glfw without a display, stops it before any work (exit 3)."""
-    from cbfrrt.experiments.view import has_display
-
     value = os.environ.get("MUJOCO_GL")
     backend = gl_backend(value)
     if not _renders(args):

@@ -13,18 +13,13 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-# dm_control binds an OpenGL backend at import: sim.video sets MUJOCO_GL first (ensure_gl).
-from cbfrrt.sim.video import ensure_gl  # noqa: I001  (before mujoco)
+import mujoco
+import numpy as np
+from dm_control import mjcf
 
-ensure_gl()
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
-
-from cbfrrt.planning.geometry import Sphere  # noqa: E402
-from cbfrrt.sim import loop  # noqa: E402
-from cbfrrt.sim.monitors import ArmMonitor  # noqa: E402
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.sim import loop
+from cbfrrt.sim.monitors import ArmMonitor
 
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 0.6)
 CAMERA = "workspace"

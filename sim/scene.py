@@ -16,23 +16,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-# MuJoCo and dm_control bind their OpenGL backend at import: sim.video sets MUJOCO_GL to a
-# value both accept (ensure_gl, on its import) before either loads, whichever module is first.
-from cbfrrt.sim.video import ensure_gl  # noqa: I001  (before mujoco)
+import mujoco
+import numpy as np
+from dm_control import mjcf
 
-ensure_gl()
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
-
-from cbfrrt.control.lookahead import (  # noqa: E402
+from cbfrrt.control.lookahead import (
     saturate_wheel_speeds,
     unicycle_from_wheels,
     wheel_speeds,
 )
-from cbfrrt.planning.geometry import Circle  # noqa: E402
-from cbfrrt.sim import clearance_kernel as _ck  # noqa: E402
+from cbfrrt.planning.geometry import Circle
+from cbfrrt.sim import clearance_kernel as _ck
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "assets"
 DIFFDRIVE_XML = ASSETS_DIR / "diffdrive" / "diffdrive.xml"

@@ -1,65 +1,32 @@
 """Off-screen rendering of a scene with line overlays, and atomic H.264 video writing.
 
-:func:`ensure_gl` sets ``MUJOCO_GL`` to a value MuJoCo and dm_control accept before
-``mujoco`` is imported (``egl`` unless set; importing this module calls it, and so do
-:mod:`cbfrrt.sim.scene`, :mod:`cbfrrt.sim.arm_sim` and :func:`cbfrrt.experiments.families.for_type`); if
-``mujoco`` was imported earlier with another backend the renderer binds an EGL or OSMesa
-context itself, and when nothing works raises :class:`RenderingUnavailable` with each
-backend's error. Overlays (plans, tree edges, trails) are ``mjvGeom`` lines added after
-``update_scene``, so robots and obstacles hide them; long polylines are subsampled to
+``MUJOCO_GL`` is set before ``mujoco`` loads by the CLI and the public entry points
+(:func:`cbfrrt.sim.gl.ensure_gl`); if ``mujoco`` was imported earlier with another
+backend the renderer binds an EGL or OSMesa context itself, and when nothing works
+raises :class:`RenderingUnavailable` with each backend's error. Overlays (plans, tree
+edges, trails) are ``mjvGeom`` lines added after ``update_scene``, so robots and obstacles
+hide them; long polylines are subsampled to
 ``max_segments`` (each line is a draw call). The clock (``clock=True``) is stamped into the
 finished frame, top left.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import os
+import uuid
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 
-# MUJOCO_GL values (normalised: case and blanks) and the backend each names: mujoco's
-# 'glx' and its synonyms of glfw are glfw (dm_control knows no 'glx'); empty is unset.
-_GL_NAMES = {"egl": "egl", "osmesa": "osmesa", "glfw": "glfw", "glx": "glfw", "enable": "glfw",
-             "enabled": "glfw", "on": "glfw", "true": "glfw", "1": "glfw", "": "egl"}
-_GL_OFF = ("disable", "disabled", "off", "false", "0")
+import imageio.v2 as imageio
+import imageio_ffmpeg
+import mujoco
+import numpy as np
 
-
-def gl_backend(value: str | None) -> str | None:
-    """The backend a ``MUJOCO_GL`` value names ('egl' when unset or empty, 'disable' for
-    rendering off), case and blanks ignored; None for a value mujoco does not know."""
-    v = (value or "").strip().lower()
-    return "disable" if v in _GL_OFF else _GL_NAMES.get(v)
-
-
-def has_display() -> bool:
-    """Whether an X11 or Wayland display is named (what GLFW needs on Linux)."""
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def ensure_gl() -> str:
-    """Set ``MUJOCO_GL`` to a value MuJoCo and dm_control accept and return it: unset or
-    empty -> ``egl``; case and blanks normalised; an unknown value, or glfw without a
-    display, -> ``disable`` (no GL context at import, nothing to abort at exit; a
-    renderer binds EGL or OSMesa itself). Effective before ``mujoco`` is imported."""
-    backend = gl_backend(os.environ.get("MUJOCO_GL"))
-    if backend is None or (backend == "glfw" and not has_display()):
-        backend = "disable"
-    os.environ["MUJOCO_GL"] = backend
-    return backend
-
-
-ensure_gl()
-
-import functools  # noqa: E402
-import math  # noqa: E402
-import uuid  # noqa: E402
-import warnings  # noqa: E402
-from collections.abc import Iterable, Sequence  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import imageio.v2 as imageio  # noqa: E402
-import imageio_ffmpeg  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+from cbfrrt.sim.gl import ensure_gl, gl_backend, has_display  # noqa: F401 (public here too)
 
 _FALLBACK_BACKENDS = ("egl", "osmesa")
 _LINE = mujoco.mjtGeom.mjGEOM_LINE
