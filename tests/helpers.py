@@ -5,8 +5,11 @@ Test modules import from here, never from each other.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from cbfrrt.experiments import scenario
 from cbfrrt.planning import kernels
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
 
@@ -45,3 +48,15 @@ def qp_kernel(u, A, b, lb, ub, closed):
     code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
                                 np.zeros(max(m, 1)), out)
     return code, out, A2[:m2], b2[:m2]
+
+
+def short_single_robot(folder: Path) -> Path:
+    """``single-robot`` with its start 1.1 m from the goal, written to ``folder``: the same
+    scene, robot and options, executed in a few seconds of simulated time (for tests of
+    what a run does around its execution, not of the motion)."""
+    text = (scenario.SCENARIO_DIR / "single-robot.toml").read_bytes().decode("utf-8")
+    start = "\nstart = [-1.0, -1.0]\n"
+    assert text.count(start) == 1, "single-robot.toml's start moved: update this helper"
+    path = Path(folder) / "short-single-robot.toml"
+    path.write_bytes(text.replace(start, "\nstart = [6.2, 6.2]\n").encode("utf-8"))
+    return path

@@ -13,7 +13,6 @@ from cbfrrt.experiments import cli
 from cbfrrt.experiments.bench import campaign
 from cbfrrt.experiments.bench.campaign import REPORT_TAG
 from cbfrrt.experiments.bench.sweep import LEGACY_MEASURE
-from cbfrrt.experiments.errors import InputError
 
 
 def test_campaign_report_resume_and_refusal(tmp_path, capsys):
@@ -147,7 +146,7 @@ def test_a_report_that_cannot_be_written_is_exit_2_before_any_run(name, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir", "file"]
 
 
-def test_a_report_beyond_the_file_size_limit_is_refused_before_the_work(tmp_path):
+def test_a_report_beyond_the_file_size_limit_is_refused_before_the_work(tmp_path, capsys):
     import resource
     import signal
 
@@ -155,35 +154,41 @@ def test_a_report_beyond_the_file_size_limit_is_refused_before_the_work(tmp_path
     old = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (campaign.PROBE_BYTES // 2, hard))
     try:
-        with pytest.raises(InputError, match="cannot write in"):
-            campaign._check_report(tmp_path / "r.md")
+        code = _code(_campaign(tmp_path, tmp_path / "r.md", "-q"))
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, old)
-    assert list(tmp_path.iterdir()) == []  # the probe is gone
+    assert code == 2
+    (line,) = _lines(capsys.readouterr().err)
+    assert "cannot write in" in line, line
+    assert list(tmp_path.iterdir()) == []  # the probe is gone, and no campaign folder
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
-def test_a_read_only_folder_is_refused(tmp_path):
+def test_a_read_only_folder_is_refused(tmp_path, capsys):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
     try:
-        with pytest.raises(InputError, match="cannot write in"):
-            campaign._check_report(ro / "r.md")
+        assert _code(_campaign(tmp_path, ro / "r.md", "-q")) == 2
     finally:
         ro.chmod(0o755)
+    (line,) = _lines(capsys.readouterr().err)
+    assert "cannot write in" in line, line
+    assert not (tmp_path / "camp").exists()
 
 
-def test_a_read_only_earlier_report_is_kept(tmp_path, monkeypatch):
+def test_a_read_only_earlier_report_is_kept(tmp_path, monkeypatch, capsys):
     mine = tmp_path / "campaign.md"
     mine.write_text(REPORT_TAG + "\n")
     mine.chmod(0o444)
     if os.geteuid() == 0:  # root may write anything: what a user would see
         monkeypatch.setattr(campaign.os, "access", lambda path, mode: False)
-    with pytest.raises(InputError, match="read-only"):
-        campaign._check_report(mine)
+    assert _code(_campaign(tmp_path, mine, "-q")) == 2
+    (line,) = _lines(capsys.readouterr().err)
+    assert "read-only" in line, line
     assert mine.read_text() == REPORT_TAG + "\n"
+    assert not (tmp_path / "camp").exists()
 
 
 def test_too_many_robustness_jobs_are_exit_2_before_any_run(tmp_path, capsys):

@@ -138,7 +138,8 @@ def _scene(n_robots=4):
 
 def _pose(scene, i, x, y, yaw=0.0, tilt=0.0, azimuth=0.0, z=0.0) -> None:
     """Robot ``i`` at ``(x, y, z)``, yawed, then tilted towards ``azimuth``; recomputed."""
-    q = scene._qadr[i]
+    m = scene.model  # robot i's free joint, on its attachment frame "robot{i}/"
+    q = m.jnt_qposadr[m.body_jntadr[m.body(f"robot{i}/").id]]
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, _axes(tilt, azimuth, yaw))
     scene.data.qpos[q:q + 7] = [x, y, z, *quat]

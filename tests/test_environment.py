@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from cbfrrt.experiments import cli, scenario
 from cbfrrt.experiments.cli import main
 from cbfrrt.sim import video
+from tests.helpers import short_single_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = Path(sys.executable).parent / "cbfrrt"
@@ -61,8 +62,11 @@ def leftovers(folder: Path) -> list[str]:
 
 # --------------------------------------------------------------------------- MUJOCO_GL
 
-# values that work without a display for a run that renders nothing; "" is unset (egl)
-ANY_GL = ["", "EGL", " egl ", "glx", "glfw", "bogus"]
+# values that work without a display for a run that renders nothing; "" is unset (egl).
+# A command that renders nothing replaces any value by 'disable' before mujoco loads, so
+# one of each kind is enough: unset, a spelling of egl, one that needs a display (glx is
+# glfw's alias: test_cli_and_sim_video_read_mujoco_gl_alike) and an unknown one.
+ANY_GL = ["", " EGL ", "glfw", "bogus"]
 
 
 @pytest.mark.parametrize("value", ANY_GL, ids=repr)
@@ -72,11 +76,12 @@ def test_plan_only_never_fails_for_the_renderer(value, tmp_path):
     assert (tmp_path / "o" / "summary.json").is_file() and leftovers(tmp_path) == []
 
 
-@pytest.mark.parametrize("value", ["", "glfw", "glx"], ids=repr)
+@pytest.mark.parametrize("value", ["", "glfw"], ids=repr)
 def test_execution_without_video_exits_cleanly(value, tmp_path):
-    """These aborted natively at exit (libc++abi, 134) once a GLFW context was tried."""
-    r = cbfrrt(["run", "single-robot", "--no-video", "--no-recording", "-q", "--out",
-                str(tmp_path / "o")], tmp_path, MUJOCO_GL=value)
+    """These aborted natively at exit (libc++abi, 134) once a GLFW context was tried
+    (glx too: it is glfw's alias, and the run replaces either by 'disable')."""
+    r = cbfrrt(["run", str(short_single_robot(tmp_path)), "--no-video", "--no-recording", "-q",
+                "--out", str(tmp_path / "o")], tmp_path, MUJOCO_GL=value)
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert (tmp_path / "o" / "trajectory.npz").is_file() and leftovers(tmp_path) == []
 
@@ -102,7 +107,8 @@ def test_bench_loop_renders_so_it_checks_the_backend(tmp_path):
 
 
 def test_video_with_a_spelling_of_egl(tmp_path):
-    r = cbfrrt([*TINY_VIDEO, "--out", str(tmp_path / "o")], tmp_path, MUJOCO_GL=" EGL ")
+    argv = [TINY_VIDEO[0], str(short_single_robot(tmp_path)), *TINY_VIDEO[2:]]
+    r = cbfrrt([*argv, "--out", str(tmp_path / "o")], tmp_path, MUJOCO_GL=" EGL ")
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert (tmp_path / "o" / "video.mp4").stat().st_size > 0 and leftovers(tmp_path) == []
 

@@ -3,6 +3,8 @@ wrong): each class of failure is tried for real, in subprocesses where a process
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import multiprocessing as mp
 import os
@@ -21,6 +23,7 @@ from hypothesis import strategies as st
 from cbfrrt.experiments import cli, outputs, scenario, schema
 from cbfrrt.experiments.bench import sweep
 from cbfrrt.experiments.errors import InputError, OutputWriteError
+from tests.helpers import short_single_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 CBFRRT = [sys.executable, "-m", "cbfrrt.experiments.cli"]
@@ -41,6 +44,16 @@ def snapshot(folder: Path) -> dict:
 def leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.rglob("*") if outputs.STAGING_TAG in p.name
                   or p.name.endswith(".tmp") or p.name.endswith(".tmp.mp4"))
+
+
+def earlier_output(out: Path) -> dict:
+    """A complete run output at ``out`` (plan only), written in this process (what a
+    later run must keep is an output, not a process), and its :func:`snapshot`."""
+    with contextlib.redirect_stderr(io.StringIO()) as err:
+        rc = cli.main(["run", "single-robot", "--plan-only", "--no-recording", "--out", str(out),
+                       "-q"])
+    assert rc == 0, err.getvalue()
+    return snapshot(out)
 
 
 def one_line(stderr: str) -> str:
@@ -310,10 +323,7 @@ def _wait_for(pred, timeout=120.0, step=0.02):
                                       (signal.SIGINT, 130)])
 def test_signal_mid_run_leaves_nothing_and_keeps_earlier(sig, code, tmp_path):
     out = tmp_path / "runs" / "o"
-    first = cbfrrt(["run", "single-robot", "--plan-only", "--no-recording", "--out", str(out),
-                    "-q"], tmp_path)
-    assert first.returncode == 0, first.stderr
-    before = snapshot(out)
+    before = earlier_output(out)
     p = subprocess.Popen(CBFRRT + ["run", "single-robot", "--no-recording", "--out", str(out),
                                    "-q"], cwd=tmp_path, env=ENV, stderr=subprocess.PIPE,
                          text=True)
@@ -385,10 +395,7 @@ def test_second_sweep_on_same_folder_is_refused(tmp_path):
 ])
 def test_file_size_limit_is_exit_1_and_keeps_earlier(args, limit_kb, tmp_path):
     out = tmp_path / "o"
-    first = cbfrrt(["run", "single-robot", "--plan-only", "--no-recording", "--out", str(out),
-                    "-q"], tmp_path)
-    assert first.returncode == 0, first.stderr
-    before = snapshot(out)
+    before = earlier_output(out)
     cmd = " ".join(CBFRRT + ["run", "single-robot", "--seed", "2", "--out", str(out), "-q",
                              *args])
     r = subprocess.run(["bash", "-c", f"ulimit -f {limit_kb}; exec {cmd}"], cwd=tmp_path,
@@ -509,8 +516,8 @@ def test_deep_nesting_is_exit_2(where, tmp_path, capsys):
 
 def test_unknown_gl_backend(tmp_path):
     env = {**ENV, "MUJOCO_GL": "nonsense"}
-    r = subprocess.run(CBFRRT + ["run", "single-robot", "--no-video", "--no-recording",
-                                 "--out", str(tmp_path / "a"), "-q"],
+    r = subprocess.run(CBFRRT + ["run", str(short_single_robot(tmp_path)), "--no-video",
+                                 "--no-recording", "--out", str(tmp_path / "a"), "-q"],
                        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr  # no rendering needed: the run goes on
     t0 = time.perf_counter()
