@@ -364,8 +364,8 @@ def _alive(pid: int) -> bool:
 
 def test_sigterm_stops_sweep_and_its_workers(tmp_path):
     out = tmp_path / "sw"
-    p = subprocess.Popen(CBFRRT + ["sweep", "single-robot", "--seeds", "40", "--workers", "2",
-                                   "--execute", "--out", str(out), "-q"],
+    p = subprocess.Popen(CBFRRT + ["sweep", str(short_single_robot(tmp_path)), "--seeds", "40",
+                                   "--workers", "2", "--execute", "--out", str(out), "-q"],
                          cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True)
     assert _wait_for(lambda: (out / "jobs").is_dir() and any((out / "jobs").glob("*.json")))

@@ -114,7 +114,7 @@ def test_ray_init_that_does_not_answer_is_cut_short(tmp_path):
         srv.listen(8)
         port = srv.getsockname()[1]
         code = ("import sys; from cbfrrt.experiments.bench import sweep; "
-                "sweep.RAY_CONNECT_TIMEOUT_S = 3; from cbfrrt.experiments.cli import main; "
+                "sweep.RAY_CONNECT_TIMEOUT_S = 1; from cbfrrt.experiments.cli import main; "
                 f"sys.exit(main(['sweep', 'single-robot', '--seeds', '1', '--ray', "
                 f"'127.0.0.1:{port}', '--out', {str(tmp_path / 'sw')!r}, '-q']))")
         t0 = time.monotonic()
@@ -123,7 +123,7 @@ def test_ray_init_that_does_not_answer_is_cut_short(tmp_path):
     assert time.monotonic() - t0 < 20
     assert r.returncode == 2, r.stderr
     (line,) = _lines(r.stderr)
-    assert "no Ray cluster answered within 3 s" in line
+    assert "no Ray cluster answered within 1 s" in line
     assert not (tmp_path / "sw").exists()
 
 
