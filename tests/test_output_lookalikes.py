@@ -80,6 +80,19 @@ def own_run(out: Path, *flags) -> None:
     assert cli.main([*RUN, "--out", str(out), *flags]) == 0
 
 
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> Path:
+    """One output of ``cbfrrt run`` (:data:`RUN`), written once for the module's tests."""
+    out = tmp_path_factory.mktemp("written") / "o"
+    own_run(out)
+    return out
+
+
+def own_copy(written: Path, out: Path) -> None:
+    """A byte-for-byte copy of ``written`` at ``out``: what :func:`own_run` would write."""
+    shutil.copytree(written, out, symlinks=True)
+
+
 # --------------------------------------------------------------------------- look-alikes
 
 
@@ -197,9 +210,9 @@ def _forge(folder: Path, how: str) -> str:
 
 @pytest.mark.parametrize("how", ["edited", "symlink", "subfolder", "added", "old-format",
                                  "marker-link", "no-checksums"])
-def test_output_whose_files_do_not_match_its_marker_is_kept(how, tmp_path, capsys):
+def test_output_whose_files_do_not_match_its_marker_is_kept(how, written, tmp_path, capsys):
     out = tmp_path / "o"
-    own_run(out)
+    own_copy(written, out)
     words = _forge(out, how)
     before = sentinel(tmp_path)
     line = refused([*RUN, "--seed", "1", "--out", str(out)], capsys)
@@ -208,9 +221,9 @@ def test_output_whose_files_do_not_match_its_marker_is_kept(how, tmp_path, capsy
     assert leftovers(tmp_path) == []
 
 
-def test_own_output_with_a_file_deleted_is_still_replaced(tmp_path):
+def test_own_output_with_a_file_deleted_is_still_replaced(written, tmp_path):
     out = tmp_path / "o"
-    own_run(out)
+    own_copy(written, out)  # a copy of an own output is recognised as one
     (out / "plot.png").unlink()
     own_run(out, "--seed", "1")
     assert json.loads((out / "summary.json").read_text())["seed"] == 1
