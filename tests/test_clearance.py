@@ -91,8 +91,8 @@ _cylinder = st.tuples(
     st.floats(-math.pi, math.pi))  # tilt azimuth
 
 
-@settings(max_examples=150, deadline=None)
-@given(_cylinder, _cylinder, st.booleans())
+@settings(max_examples=75, deadline=None)  # generic pairs: also every pair of the random
+@given(_cylinder, _cylinder, st.booleans())  # scenes above; the degenerate ones: closed forms below
 def test_any_pair_equals_the_reference(a, b, coincident):
     if coincident:  # the same centre: no centre line to start from
         b = a[:3] + b[3:]
@@ -174,20 +174,29 @@ def test_planar_equals_mj_geomDistance_when_separated(max_tilt):
     rng = np.random.default_rng(7)
     chassis, obst = scene.chassis_geom_ids, scene.obstacle_geom_ids
     seen = 0
-    for _ in range(15):
+    for k in range(15):
         _random_state(scene, rng, max_tilt)
-        for a in chassis:
-            for b in list(obst) + [g for g in chassis if g != a]:
+        pairs = np.full((len(chassis), len(obst) + len(chassis)), np.inf)
+        for i, a in enumerate(chassis):
+            for j, b in enumerate(list(obst) + list(chassis)):
+                if b == a:
+                    continue
                 planar, mj = ck.pair_clearance(d.geom_xpos, d.geom_xmat, m.geom_size, a, b), _mj(scene, a, b)
+                pairs[i, j] = planar
                 if mj > 1e-4:
                     seen += 1
                     if b in obst or max_tilt == 0.0:
                         assert planar == pytest.approx(mj, abs=1e-6)
                     assert planar <= mj + 1e-6
-        ro, rr = planar_clearances_reference(d.geom_xpos, d.geom_xmat, m.geom_size, chassis, obst)
         to_obst, to_robot = measure()
-        np.testing.assert_allclose(to_obst, ro.min(axis=1), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(to_robot, rr.min(axis=1), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(to_obst, pairs[:, :len(obst)].min(axis=1), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(to_robot, pairs[:, len(obst):].min(axis=1), rtol=0, atol=1e-9)
+        if k % 5 == 0:  # the numpy reference is slow; the kernel equals it on every pair of
+            # test_kernel_equals_reference_on_random_scenes, and here on these states
+            ro, rr = planar_clearances_reference(d.geom_xpos, d.geom_xmat, m.geom_size, chassis,
+                                                 obst)
+            np.testing.assert_allclose(to_obst, ro.min(axis=1), rtol=0, atol=1e-9)
+            np.testing.assert_allclose(to_robot, rr.min(axis=1), rtol=0, atol=1e-9)
     assert seen > 100
 
 
