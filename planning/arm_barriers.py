@@ -85,6 +85,7 @@ import pinocchio as pin
 from cbfrrt.planning.arm_kinematics import ArmKinematics, find_frame
 from cbfrrt.planning.barriers import Barrier
 from cbfrrt.planning.geometry import Sphere
+from cbfrrt.planning.kernels import CapsuleTables, ChainTables
 
 INACTIVE_B = -1e30  # right-hand side of an excluded row: 0 . u >= -1e30 always holds
 
@@ -175,12 +176,12 @@ class BatchedCapsuleKinematics:
                 if jj > 0:
                     self._support[r, model.joints[jj].idx_v] = 1.0
 
-    def kernel_tables(self, cols: np.ndarray) -> tuple:
-        """The arrays the compiled arm rows read, for the planned joint columns ``cols``:
+    def kernel_data(self, cols: np.ndarray) -> ChainTables:
+        """The chain the compiled arm rows read, for the planned joint columns ``cols``:
         joint parents, joint ``q`` indices, the axis-aligned placements ``M'_j``, each
         capsule point's joint slot and local position, the joint slot of each planned
         column and the support mask (point, column)."""
-        return (
+        return ChainTables(
             np.array(self._parent_slot, np.int64), np.asarray(self._qidx, np.int64),
             np.ascontiguousarray(self._M, float), np.asarray(self._pt_slot, np.int64),
             np.ascontiguousarray(self._local[:, :3, 0], float),
@@ -280,6 +281,8 @@ class CapsuleSphereBarrier(Barrier):
     Rows are ordered capsule-major: row ``j * S + i`` is capsule ``j`` vs sphere ``i``.
     """
 
+    kernel_kind = "capsules"
+
     def __init__(
         self,
         kin: ArmKinematics,
@@ -335,19 +338,21 @@ class CapsuleSphereBarrier(Barrier):
     def labels(self) -> list[str]:
         return self._labels
 
-    def kernel_tables(self) -> tuple:
-        """The arrays of :func:`cbfrrt.planning.kernels.edge_arm`'s rows, from the Pinocchio model
-        this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed``, the
-        planned joints, joint parents, joint ``q`` indices, the axis-aligned placements
-        ``M'_j``, each capsule point's joint slot and local position, the joint slot of
-        each planned column, the support mask (point, column), sphere centres,
-        activation thresholds and radius sums squared, and the gain ``k``."""
+    def kernel_data(self) -> CapsuleTables:
+        """The tables of :func:`cbfrrt.planning.kernels.arm_rows`, from the Pinocchio model
+        this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed`` (a
+        copy, the kernel's scratch), the planned joints, the chain, sphere centres,
+        activation thresholds and radius sums squared, the gain ``k``, and the forward
+        pass's scratch."""
         cols = np.asarray(self.active_dofs, np.int64)
-        return (
-            self.q_fixed.copy(), cols, *self.batched.kernel_tables(cols),
+        chain = self.batched.kernel_data(cols)
+        nJ, P = len(chain.parent), len(chain.pt_slot)
+        return CapsuleTables(
+            self.q_fixed.copy(), cols, chain,
             np.ascontiguousarray(self.centers, float).reshape(-1, 3),
             np.ascontiguousarray(self._act1, float), np.ascontiguousarray(self._act2, float),
             np.ascontiguousarray(self._rsum2, float), self.k,
+            np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, self.n_u)), self.n_rows,
         )
 
     def full_q(self, X: np.ndarray) -> np.ndarray:

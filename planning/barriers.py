@@ -32,13 +32,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cbfrrt.planning.obstacles import DiscSet
+from cbfrrt.planning import kernels as K
+from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion, PathDiscs
 
 
 class Barrier(ABC):
-    """A stack of barrier functions with their CBF rows ``A u >= b``."""
+    """A stack of barrier functions with their CBF rows ``A u >= b``.
+
+    A barrier the compiled edges cover names its rows' kind (:attr:`kernel_kind`, which
+    :mod:`cbfrrt.planning.compiled_steer` looks up in its edge layouts) and builds its
+    tables itself (:meth:`kernel_data`).  A subclass that changes the rows sets
+    ``kernel_kind = None`` (or its own kind, with its kernel function).
+    """
 
     n_u: int
+    kernel_kind: str | None = None  # the compiled rows of this class, or None (numpy only)
 
     @property
     @abstractmethod
@@ -63,6 +71,15 @@ class Barrier(ABC):
     @property
     def n_rows(self) -> int:
         return len(self.labels)
+
+    def kernel_data(self):
+        """This barrier's tables for its compiled rows (a :mod:`cbfrrt.planning.kernels`
+        bundle), or ``None`` where the kernels do not cover this instance."""
+        return None
+
+    def kernel_fits(self, model) -> bool:
+        """Whether the compiled rows of this barrier serve ``model`` (same input size)."""
+        return self.n_u == model.n_u
 
 
 class BarrierStack(Barrier):
@@ -98,6 +115,54 @@ class BarrierStack(Barrier):
 # --------------------------------------------------------------------------- single integrator
 
 
+def _disc_tables(discs: DiscSet, gains: np.ndarray) -> K.DiscTables | None:
+    """Constant-velocity discs then path discs as kernel tables, or ``None`` (another order
+    or another kind of disc set)."""
+    parts = discs.parts if isinstance(discs, DiscUnion) else [discs]
+    cv, paths, seen_path = [], [], False
+    for p in parts:
+        if isinstance(p, ConstantVelocityDiscs):
+            if seen_path:
+                return None
+            cv.append(p)
+        elif isinstance(p, PathDiscs):
+            seen_path = True
+            paths.append(p)
+        else:
+            return None
+    c = np.concatenate([p.centers for p in cv]) if cv else np.zeros((0, 2))
+    v = np.concatenate([p.velocities for p in cv]) if cv else np.zeros((0, 2))
+    r = np.concatenate([p.radii for p in cv]) if cv else np.zeros(0)
+    ts, xs, off, pr = [], [], [0], []
+    for p in paths:
+        for (t, x), rad in zip(p.paths, p.radii.tolist(), strict=True):
+            ts.append(t)
+            xs.append(x[:, :2])
+            off.append(off[-1] + len(t))
+            pr.append(rad)
+    cv_r2, p_r2 = r ** 2, np.array(pr, float) ** 2
+    return K.DiscTables(np.ascontiguousarray(c, float), np.ascontiguousarray(v, float), cv_r2,
+                        np.concatenate(ts) if ts else np.zeros(0),
+                        np.ascontiguousarray(np.concatenate(xs), float) if xs else np.zeros((0, 2)),
+                        np.array(off, np.int64), p_r2, gains, len(cv_r2) + len(p_r2))
+
+
+def no_discs() -> K.DiscTables:
+    """The disc tables of a stack without discs (no rows)."""
+    return K.DiscTables(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
+                        np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0), np.zeros(2), 0)
+
+
+def no_box() -> K.BoxTables:
+    """The bounds of a stack without state bounds (no rows)."""
+    return K.BoxTables(np.zeros(2), np.zeros(2), np.zeros(2), False, 0)
+
+
+def _box_tables(lo: np.ndarray, hi: np.ndarray, gains: np.ndarray) -> K.BoxTables:
+    return K.BoxTables(np.ascontiguousarray(lo, float).copy(),
+                       np.ascontiguousarray(hi, float).copy(), gains, True, 2 * len(lo))
+
+
 class _DiscRows(Barrier):
     """Shared set-up of the disc barriers: labels and squared radii."""
 
@@ -125,10 +190,17 @@ class DiscBarrier(_DiscRows):
     includes the robot's radius.
     """
 
+    kernel_kind = "discs"
+
     def __init__(self, discs: DiscSet, k: float, n_u: int = 2, names: Sequence[str] | None = None):
         self.k = float(k)
         self.n_u = n_u
         self._init_discs(discs, names)
+
+    def kernel_data(self) -> K.DiscTables | None:
+        """:class:`~cbfrrt.planning.kernels.DiscTables` (gains ``(k,)``), or ``None`` for
+        disc sets other than constant-velocity discs followed by path discs."""
+        return _disc_tables(self.discs, np.array([self.k]))
 
     def _d(self, X, T):
         pos, vel = self.discs.state_batch(T)
@@ -159,6 +231,8 @@ class BoxBarrier(Barrier):
     :math:`u_i \ge -k (x_i - lo_i)` and :math:`-u_i \ge -k (hi_i - x_i)`.
     """
 
+    kernel_kind = "box"
+
     def __init__(self, lo: np.ndarray, hi: np.ndarray, k: float, names: Sequence[str] | None = None):
         self.lo = np.asarray(lo, float).reshape(-1)
         self.hi = np.asarray(hi, float).reshape(-1)
@@ -186,6 +260,10 @@ class BoxBarrier(Barrier):
         h = self.values_batch(X, T)
         return np.broadcast_to(self._A, (len(h),) + self._A.shape), -self.k * h
 
+    def kernel_data(self) -> K.BoxTables:
+        """:class:`~cbfrrt.planning.kernels.BoxTables` (gains ``(k,)``)."""
+        return _box_tables(self.lo, self.hi, np.array([self.k]))
+
 
 # --------------------------------------------------------------------------- unicycle
 
@@ -198,10 +276,19 @@ class UnicycleDiscECBF(_DiscRows):
     """
 
     n_u = 1
+    kernel_kind = "unicycle_discs"
 
     def __init__(self, discs: DiscSet, v: float, k1: float, k2: float, names=None):
         self.v, self.k1, self.k2 = float(v), float(k1), float(k2)
         self._init_discs(discs, names)
+
+    def kernel_data(self) -> K.DiscTables | None:
+        """:class:`~cbfrrt.planning.kernels.DiscTables` (gains ``(k1, k2)``; the kernel
+        takes ``v`` from the model, :meth:`kernel_fits`)."""
+        return _disc_tables(self.discs, np.array([self.k1, self.k2]))
+
+    def kernel_fits(self, model) -> bool:
+        return self.v == model.v
 
     def _terms(self, X, T):
         X = np.asarray(X, float)
@@ -240,6 +327,7 @@ class UnicycleBoxECBF(Barrier):
     """
 
     n_u = 1
+    kernel_kind = "unicycle_box"
 
     def __init__(self, lo, hi, v: float, k1: float, k2: float):
         self.lo = np.asarray(lo, float).reshape(2)
@@ -272,3 +360,10 @@ class UnicycleBoxECBF(Barrier):
         h = self.values_batch(X, T)
         hd, gain = self._derivs(X)
         return gain[..., None], -(self.k2 * hd + self.k1 * h)
+
+    def kernel_data(self) -> K.BoxTables:
+        """:class:`~cbfrrt.planning.kernels.BoxTables` (gains ``(k1, k2)``)."""
+        return _box_tables(self.lo, self.hi, np.array([self.k1, self.k2]))
+
+    def kernel_fits(self, model) -> bool:
+        return self.v == model.v

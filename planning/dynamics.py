@@ -8,7 +8,8 @@ Each model knows how to
 * ``reference(x, steer)``: the reference input ``u_ref`` at state ``x``.
 
 The compiled edges (:mod:`cbfrrt.planning.kernels`) repeat ``step`` and ``reference`` operation
-by operation.
+by operation; a model names its kind there (``kernel_kind``) and builds its parameters
+(``kernel_data``, a :class:`cbfrrt.planning.kernels.ModelTables`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from cbfrrt.planning.kernels import ModelTables
 
 _EPS = float(np.finfo(float).eps)
 
@@ -41,9 +44,15 @@ class SingleIntegrator:
     normalised; uniform directions are normalised standard Gaussians.
     """
 
+    kernel_kind = "single_integrator"
+
     def __init__(self, n: int, v_ref: float):
         self.n_x = self.n_u = n
         self.v_ref = float(v_ref)
+
+    def kernel_data(self) -> ModelTables:
+        """Kind 0, ``par = (v_ref,)``."""
+        return ModelTables(0, np.array([self.v_ref]))
 
     def position(self, X: np.ndarray) -> np.ndarray:
         return X[..., :2]
@@ -78,11 +87,16 @@ class ConstantSpeedUnicycle:
     """
 
     n_x, n_u = 3, 1
+    kernel_kind = "unicycle"
 
     def __init__(self, v: float, heading_gain: float, omega_max: float):
         self.v = float(v)
         self.heading_gain = float(heading_gain)
         self.omega_max = float(omega_max)
+
+    def kernel_data(self) -> ModelTables:
+        """Kind 1, ``par = (v, heading_gain, omega_max)``."""
+        return ModelTables(1, np.array([self.v, self.heading_gain, self.omega_max]))
 
     def position(self, X):
         return X[..., :2]

@@ -1,9 +1,11 @@
 """Compiled (numba) inner loops: the planner's SafeSteer edges and the chassis filter.
 
 :func:`edge_planar` and :func:`edge_arm` integrate one planner edge per call (rows, the
-exact QP forms of :func:`qp_exact`, step, goal test, truncation); the Python side that
-builds their arguments and solves the QPs they hand back is
-:mod:`cbfrrt.planning.compiled_steer`.
+exact QP forms of :func:`qp_exact`, step, goal test, truncation).  They take a few bundles
+(:class:`ModelTables`, :class:`DiscTables`, :class:`BoxTables`, :class:`CapsuleTables`,
+:class:`QPTables`, :class:`EdgeQuery`, :class:`EdgeWork`), each built by the object that
+owns its data; the Python side that composes them and solves the QPs the kernels hand
+back is :mod:`cbfrrt.planning.compiled_steer`.
 
 :func:`disc_interval_1d` is the rows of :class:`cbfrrt.planning.barriers.DiscBarrier` over
 :class:`~cbfrrt.planning.obstacles.ConstantVelocityDiscs`, projected on a unit heading, followed
@@ -19,6 +21,7 @@ Pure computation, no I/O.  ``cache=True`` keeps the compiled code in ``__pycache
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -115,6 +118,129 @@ QP_FALLBACK = 3
 # counters: calls, skipped, closed forms, infeasible, last-solution state (0 unchanged,
 # 1 ``last_u`` holds the latest closed-form answer, 2 cleared by an infeasible interval)
 C_CALLS, C_SKIP, C_CLOSED, C_INFEAS, C_LAST = 0, 1, 2, 3, 4
+
+
+# --------------------------------------------------------------------------- kernel data
+#
+# What the edge kernels read, as a few bundles (numba takes a NamedTuple of arrays and
+# scalars as one typed argument).  Each object that owns the data builds its bundle: the
+# model (:meth:`~cbfrrt.planning.dynamics.SingleIntegrator.kernel_data`), every barrier the
+# kernels cover (``Barrier.kernel_data``), the planner (:class:`EdgeQuery`) and the safety
+# filter's bounds (:class:`QPTables`); :mod:`cbfrrt.planning.compiled_steer` composes them.
+# The edge kernels unpack ModelTables, QPTables, EdgeQuery and EdgeWork by position at
+# their top: a new field goes at the end, and into those unpackings.
+
+
+class ModelTables(NamedTuple):
+    """A planning model: ``kind`` 0 single integrator (``par = (v_ref,)``), 1 constant-speed
+    unicycle (``par = (v, heading_gain, omega_max)``)."""
+
+    kind: int
+    par: np.ndarray
+
+
+class DiscTables(NamedTuple):
+    """A disc barrier: constant-velocity discs (centres, velocities, squared radii), then
+    time-stamped path discs (times, positions, per-path offsets into them, squared radii);
+    ``gains``: ``(k,)`` (single integrator) or ``(k1, k2)`` (unicycle ECBF)."""
+
+    cv_c: np.ndarray
+    cv_v: np.ndarray
+    cv_r2: np.ndarray
+    p_t: np.ndarray
+    p_x: np.ndarray
+    p_off: np.ndarray
+    p_r2: np.ndarray
+    gains: np.ndarray
+    n_rows: int
+
+
+class BoxTables(NamedTuple):
+    """State bounds ``lo <= x <= hi``; ``gains``: ``(k,)`` or ``(k1, k2)`` (unicycle ECBF);
+    ``present``: False for a stack without bounds (no rows)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    gains: np.ndarray
+    present: bool
+    n_rows: int
+
+
+class ChainTables(NamedTuple):
+    """The forward pass of an arm (``BatchedCapsuleKinematics``) for its planned columns:
+    joint parents, joint ``q`` indices, axis-aligned placements ``M'_j``, each capsule
+    point's joint slot and local position, each planned column's joint slot, the support
+    mask (point, column)."""
+
+    parent: np.ndarray
+    qidx: np.ndarray
+    Mj: np.ndarray
+    pt_slot: np.ndarray
+    local: np.ndarray
+    colslot: np.ndarray
+    supp: np.ndarray
+
+
+class CapsuleTables(NamedTuple):
+    """A capsule-sphere barrier: the full configuration (``q``, scratch: the planned joints
+    ``dofs`` are written into it), the chain, sphere centres, activation thresholds and
+    radius sums squared ``(L, S)``, the gain ``k``, and the forward pass's scratch
+    (joint poses ``T``, points ``pts``, point Jacobians ``J``)."""
+
+    q: np.ndarray
+    dofs: np.ndarray
+    chain: ChainTables
+    centers: np.ndarray
+    act1: np.ndarray
+    act2: np.ndarray
+    rsum2: np.ndarray
+    k: float
+    T: np.ndarray
+    pts: np.ndarray
+    J: np.ndarray
+    n_rows: int
+
+
+class QPTables(NamedTuple):
+    """The safety filter as the exact forms read it: input bounds, ``closed_form`` and the
+    tolerances (``compiled_steer.KERNEL_TOLS``)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    closed: bool
+    tols: np.ndarray
+
+
+class EdgeQuery(NamedTuple):
+    """One edge: sub-steps, their length, the start time, the steering parameter, the goal
+    (its first components) and the goal radius squared."""
+
+    n_sub: int
+    dt: float
+    t0: float
+    steer: np.ndarray
+    goal: np.ndarray
+    r_goal2: float
+
+
+class EdgeWork(NamedTuple):
+    """Buffers of one edge: states ``X``, rows ``A``, ``b``, the reference ``u_ref``, the
+    QP's scratch ``cons`` and ``viol``, its answer ``out``, the latest closed-form answer
+    ``last_u``, the counters (``C_*``), every row's ``h`` at this and the previous sub-node
+    (``hb``, ``hp``) and the solver's answer to resume with (``u_given``)."""
+
+    X: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    u_ref: np.ndarray
+    cons: np.ndarray
+    viol: np.ndarray
+    out: np.ndarray
+    last_u: np.ndarray
+    counters: np.ndarray
+    hb: np.ndarray
+    hp: np.ndarray
+    u_given: np.ndarray
 
 
 @njit(cache=True)
@@ -499,73 +625,81 @@ def _path_state(t, pt, px, lo, hi):
 
 
 @njit(cache=True, inline="always")
-def _disc_row(kind, j, dx, dy, vx, vy, r2, kk, k1, k2, ex, ey, c, s, g, A, b, hb):
+def _disc_row(kind, j, dx, dy, vx, vy, r2, gains, head, A, b, hb):
     """Row ``j`` of a disc at offset ``d = p - c(t)`` moving at ``(vx, vy)``; its ``h``
-    into ``hb[j]``."""
+    into ``hb[j]``.  ``gains``: the disc barrier's; ``head``: ``(ex, ey, c, s, g)`` of the
+    unicycle (``v e``, ``cos th``, ``sin th``, ``2 v``)."""
     h = (dx * dx + dy * dy) - r2
     hb[j] = h
     if kind == 1:
+        ex, ey, c, s, g = head
+        k1, k2 = gains[0], gains[1]
         wx, wy = ex - vx, ey - vy
         hd = 2.0 * (dx * wx + dy * wy)
         drift2 = 2.0 * (wx * wx + wy * wy)
         A[j, 0] = g * (dx * -s + dy * c)
         b[j] = -(drift2 + k2 * hd + k1 * h)
     else:
+        kk = gains[0]
         A[j, 0] = 2.0 * dx
         A[j, 1] = 2.0 * dy
         b[j] = 2.0 * (dx * vx + dy * vy) - kk * h
 
 
-@njit(cache=True)
-def _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
-                 A, b, hb):
-    """Rows of the disc barrier (constant-velocity discs, then path discs) and the state
-    bounds at ``(x, t)``: ``DiscBarrier`` + ``BoxBarrier`` (``kind`` 0, single integrator)
-    or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``kind`` 1), and their ``h`` (``hb``,
-    the order of ``Barrier.values``).  Returns the row count.
-    ``gains``: ``k`` of the discs and of the bounds (kind 0) or ``v`` and ``k1, k2`` of the
-    discs and of the bounds (kind 1); ``box``: ``lo_x, lo_y, hi_x, hi_y``."""
-    px, py = x[0], x[1]
-    M = cv_c.shape[0]
-    P = p_r2.shape[0]
-    v = k1 = k2 = bk1 = bk2 = kk = bk = c = s = ex = ey = g = 0.0
+@njit(cache=True, inline="always")
+def _box_rows(kind, m, px, py, v, c, s, box, A, b, hb):
+    """The four rows of the state bounds from row ``m``: ``BoxBarrier`` (``kind`` 0) or
+    ``UnicycleBoxECBF`` (``kind`` 1, speed ``v``, heading ``(c, s)``)."""
+    lx, ly, hx, hy = box.lo[0], box.lo[1], box.hi[0], box.hi[1]
+    hb[m], hb[m + 1], hb[m + 2], hb[m + 3] = px - lx, py - ly, hx - px, hy - py
     if kind == 1:
-        v, k1, k2 = gains[0], gains[1], gains[2]
-        bk1, bk2 = gains[3], gains[4]
-        c, s = math.cos(x[2]), math.sin(x[2])
-        ex, ey = v * c, v * s
-        g = 2.0 * v
+        bk1, bk2 = box.gains[0], box.gains[1]
+        cv, sv = v * c, v * s
+        A[m, 0], A[m + 1, 0], A[m + 2, 0], A[m + 3, 0] = -sv, cv, sv, -cv
+        b[m] = -(bk2 * cv + bk1 * (px - lx))
+        b[m + 1] = -(bk2 * sv + bk1 * (py - ly))
+        b[m + 2] = -(bk2 * -cv + bk1 * (hx - px))
+        b[m + 3] = -(bk2 * -sv + bk1 * (hy - py))
     else:
-        kk, bk = gains[0], gains[1]
+        nk = -box.gains[0]
+        A[m, 0], A[m, 1] = 1.0, 0.0
+        A[m + 1, 0], A[m + 1, 1] = 0.0, 1.0
+        A[m + 2, 0], A[m + 2, 1] = -1.0, -0.0
+        A[m + 3, 0], A[m + 3, 1] = -0.0, -1.0
+        b[m] = nk * (px - lx)
+        b[m + 1] = nk * (py - ly)
+        b[m + 2] = nk * (hx - px)
+        b[m + 3] = nk * (hy - py)
+
+
+@njit(cache=True, inline="always")
+def planar_rows(model, x, t, discs, box, A, b, hb):
+    """Rows of the disc barrier (constant-velocity discs, then path discs) and the state
+    bounds at ``(x, t)``: ``DiscBarrier`` + ``BoxBarrier`` (``model.kind`` 0, single
+    integrator) or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``model.kind`` 1), and their
+    ``h`` (``hb``, the order of ``Barrier.values``).  Returns the row count."""
+    kind = model.kind
+    px, py = x[0], x[1]
+    M = discs.cv_c.shape[0]
+    P = discs.p_r2.shape[0]
+    v = c = s = 0.0
+    head = (0.0, 0.0, 0.0, 0.0, 0.0)
+    if kind == 1:
+        v = model.par[0]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        head = (v * c, v * s, c, s, 2.0 * v)
+    cv_c, cv_v, gains = discs.cv_c, discs.cv_v, discs.gains
     for j in range(M):
         vx, vy = cv_v[j, 0], cv_v[j, 1]
         _disc_row(kind, j, px - (cv_c[j, 0] + vx * t), py - (cv_c[j, 1] + vy * t), vx, vy,
-                  cv_r2[j], kk, k1, k2, ex, ey, c, s, g, A, b, hb)
+                  discs.cv_r2[j], gains, head, A, b, hb)
     for q in range(P):
-        cx, cy, vx, vy = _path_state(t, p_t, p_x, p_off[q], p_off[q + 1])
-        _disc_row(kind, M + q, px - cx, py - cy, vx, vy, p_r2[q], kk, k1, k2, ex, ey, c, s,
-                  g, A, b, hb)
+        cx, cy, vx, vy = _path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
+                                     discs.p_off[q + 1])
+        _disc_row(kind, M + q, px - cx, py - cy, vx, vy, discs.p_r2[q], gains, head, A, b, hb)
     m = M + P
-    if has_box:
-        lx, ly, hx, hy = box[0], box[1], box[2], box[3]
-        hb[m], hb[m + 1], hb[m + 2], hb[m + 3] = px - lx, py - ly, hx - px, hy - py
-        if kind == 1:
-            cv, sv = v * c, v * s
-            A[m, 0], A[m + 1, 0], A[m + 2, 0], A[m + 3, 0] = -sv, cv, sv, -cv
-            b[m] = -(bk2 * cv + bk1 * (px - lx))
-            b[m + 1] = -(bk2 * sv + bk1 * (py - ly))
-            b[m + 2] = -(bk2 * -cv + bk1 * (hx - px))
-            b[m + 3] = -(bk2 * -sv + bk1 * (hy - py))
-        else:
-            nk = -bk
-            A[m, 0], A[m, 1] = 1.0, 0.0
-            A[m + 1, 0], A[m + 1, 1] = 0.0, 1.0
-            A[m + 2, 0], A[m + 2, 1] = -1.0, -0.0
-            A[m + 3, 0], A[m + 3, 1] = -0.0, -1.0
-            b[m] = nk * (px - lx)
-            b[m + 1] = nk * (py - ly)
-            b[m + 2] = nk * (hx - px)
-            b[m + 3] = nk * (hy - py)
+    if box.present:
+        _box_rows(kind, m, px, py, v, c, s, box, A, b, hb)
         m += 4
     return m
 
@@ -599,16 +733,14 @@ def _goal_hit(x, goal, r_goal2):
 
 
 @njit(cache=True, inline="always")
-def _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out, counters, last_u):
-    """One sub-step's QP by its exact forms (:func:`qp_exact`); a decided answer is counted
-    and, when ``u_ref`` already holds, copied into ``out``. Returns ``(code, m)``."""
-    code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+def _settle(code, u_ref, out, counters, last_u):
+    """After :func:`qp_exact`: a decided answer is counted (:func:`_record`) and, when
+    ``u_ref`` already holds, copied into ``out``."""
     if code != QP_FALLBACK:
         _record(code, counters, out, last_u)
         if code == QP_SKIP:
-            for i in range(u_min.shape[0]):
+            for i in range(u_ref.shape[0]):
                 out[i] = u_ref[i]
-    return code, m
 
 
 @njit(cache=True)
@@ -642,19 +774,17 @@ def _crossed(hb, hp, m, first):
 
 
 @njit(cache=True)
-def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
-                cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains, box, has_box,
-                u_min, u_max, closed, tols, u_given, use_given,
-                A, b, u_ref, cons, viol, out, last_u, counters, hb, hp):
-    """Sub-steps ``k .. n_sub - 1`` of one edge of a planar robot; ``X[k]`` is the state.
+def edge_planar(model, discs, box, qp, edge, work, k, use_given):
+    """Sub-steps ``k .. edge.n_sub - 1`` of one edge of a planar robot; ``work.X[k]`` is
+    the state.
 
-    ``kind`` 0: single integrator in the plane, ``u_ref = v_ref * steer``
-    (``model_par = (v_ref,)``); ``kind`` 1: constant-speed unicycle, ``omega_ref =
-    sat(gain * wrap(steer[0] - th))`` (``model_par = (v, gain, omega_max)``).
-    ``use_given``: the first sub-step applies ``u_given`` (the solver's answer to the
-    QP the previous call handed back).  Returns ``(code, k, m)``: EDGE_* and the sub-step
-    reached (``X[:k + 1]`` are the edge's states); for FALLBACK the ``m`` rows of that
-    sub-step are ``A[:m]``, ``b[:m]`` and its reference ``u_ref``.
+    ``model.kind`` 0: single integrator in the plane, ``u_ref = v_ref * steer``;
+    ``model.kind`` 1: constant-speed unicycle, ``omega_ref = sat(gain * wrap(steer[0] -
+    th))`` (:class:`ModelTables`).  ``use_given``: the first sub-step applies
+    ``work.u_given`` (the solver's answer to the QP the previous call handed back).
+    Returns ``(code, k, m)``: EDGE_* and the sub-step reached (``X[:k + 1]`` are the edge's
+    states); for FALLBACK the ``m`` rows of that sub-step are ``A[:m]``, ``b[:m]`` and its
+    reference ``u_ref``.
 
     Every sub-node's rows give its ``h`` (``hb``; ``hp`` the previous sub-node's, kept
     across calls): a sub-node where some ``h`` turns negative is not accepted, the edge
@@ -663,6 +793,12 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
     sub-step; the single integrator among constant-velocity discs and bounds cannot
     (``h`` convex: ``h(x + dt u, t + dt) >= (1 - k dt) h``) but for round-off.
     """
+    # Every array out of its bundle once, here, not in the loop (measured: taking them
+    # out every sub-step cost ~0.1 us of ~0.5 us).
+    X, A, b, u_ref, cons, viol, out, last_u, counters, hb, hp, u_given = work
+    u_min, u_max, closed, tols = qp
+    n_sub, dt, t0, steer, goal, r_goal2 = edge
+    kind, par = model
     n_u = u_min.shape[0]
     hit = False
     while True:
@@ -674,26 +810,25 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
         else:
             t = t0 + dt * k
             if kind == 1:
-                u_ref[0] = _omega_ref(x[2], steer[0], model_par[1], model_par[2])
+                u_ref[0] = _omega_ref(x[2], steer[0], par[1], par[2])
             else:
                 for i in range(n_u):
-                    u_ref[i] = model_par[0] * steer[i]
-            m = _planar_rows(kind, x, t, cv_c, cv_v, cv_r2, p_t, p_x, p_off, p_r2, gains,
-                             box, has_box, A, b, hb)
+                    u_ref[i] = par[0] * steer[i]
+            m = planar_rows(model, x, t, discs, box, A, b, hb)
             if _crossed(hb, hp, m, k == 0):
                 return EDGE_UNSAFE, k - 1, 0
             if hit:
                 return EDGE_GOAL, k, 0
             if k >= n_sub:
                 return EDGE_DONE, k, 0
-            code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
-                              counters, last_u)
+            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            _settle(code, u_ref, out, counters, last_u)
             if code == QP_FALLBACK:
                 return EDGE_FALLBACK, k, m
             if code == QP_INFEASIBLE:
                 return EDGE_INFEASIBLE, k, m
         if kind == 1:
-            _unicycle_step(x, out[0], dt, model_par[0], X[k + 1])
+            _unicycle_step(x, out[0], dt, par[0], X[k + 1])
         else:
             for i in range(X.shape[1]):
                 X[k + 1, i] = x[i] + dt * out[i]
@@ -701,21 +836,16 @@ def edge_planar(kind, X, k, n_sub, dt, t0, steer, model_par, goal, r_goal2,
         hit = _goal_hit(X[k], goal, r_goal2)
 
 
-@njit(cache=True)
-def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, centers,
-              act1, act2, rsum2, k, box_lo, box_hi, box_k, T, pts, J, A, b, hb):
-    """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
-    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``, and every row's
-    ``h`` (``hb``, active or not); returns the count.
-
-    The forward pass is the one of
-    :class:`cbfrrt.planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
-    Pinocchio model (joint placements, axes, parents): ``T_j = T_parent (M'_j Rz(q_j))``,
-    points ``T_slot p_local``, Jacobian columns ``w x (p - o)`` on the supporting joints.
-    """
+@njit(cache=True, inline="always")
+def _forward(x, caps):
+    """Joint poses ``caps.T``, capsule points ``caps.pts`` and their Jacobians ``caps.J``
+    over the planned joints at ``x``."""
+    ch, q, T, pts, J = caps.chain, caps.q, caps.T, caps.pts, caps.J
+    parent, qidx, Mj, local, colslot, supp = (ch.parent, ch.qidx, ch.Mj, ch.local,
+                                              ch.colslot, ch.supp)
     n_u = x.shape[0]
     for a in range(n_u):
-        q[dofs[a]] = x[a]
+        q[caps.dofs[a]] = x[a]
     for j in range(parent.shape[0]):
         c, s = math.cos(q[qidx[j]]), math.sin(q[qidx[j]])
         p = parent[j]
@@ -732,8 +862,8 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
                     if cc == 3:
                         v += T[p, r, 3]
                     T[j, r, cc] = v
-    for r in range(pt_slot.shape[0]):
-        sl = pt_slot[r]
+    for r in range(ch.pt_slot.shape[0]):
+        sl = ch.pt_slot[r]
         for i in range(3):
             pts[r, i] = (T[sl, i, 0] * local[r, 0] + T[sl, i, 1] * local[r, 1]
                          + T[sl, i, 2] * local[r, 2] + T[sl, i, 3])
@@ -747,9 +877,26 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
             J[r, 0, a] = wy * vz - wz * vy
             J[r, 1, a] = wz * vx - wx * vz
             J[r, 2, a] = wx * vy - wy * vx
+
+
+@njit(cache=True)
+def arm_rows(x, caps, box, A, b, hb):
+    """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
+    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``, and every row's
+    ``h`` (``hb``, active or not); returns the count.
+
+    The forward pass (:func:`_forward`) is the one of
+    :class:`cbfrrt.planning.arm_barriers.BatchedCapsuleKinematics`, whose tables come from the
+    Pinocchio model (joint placements, axes, parents): ``T_j = T_parent (M'_j Rz(q_j))``,
+    points ``T_slot p_local``, Jacobian columns ``w x (p - o)`` on the supporting joints.
+    """
+    n_u = x.shape[0]
+    _forward(x, caps)
+    pts, J, centers, rsum2 = caps.pts, caps.J, caps.centers, caps.rsum2
+    act1, act2 = caps.act1, caps.act2
     L, S = act1.shape[0], act1.shape[1]
     m = 0
-    nk = -k
+    nk = -caps.k
     for j in range(L):
         i0, i1 = 2 * j, 2 * j + 1
         p0x, p0y, p0z = pts[i0, 0], pts[i0, 1], pts[i0, 2]
@@ -777,7 +924,8 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
                     A[m, a] = 0.0
                 b[m] = -1e30
             m += 1
-    nbk = -box_k
+    nbk = -box.gains[0]
+    box_lo, box_hi = box.lo, box.hi
     for i in range(n_u):
         for a in range(n_u):
             A[m + i, a] = 1.0 if a == i else 0.0
@@ -790,16 +938,18 @@ def _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp, cente
 
 
 @njit(cache=True)
-def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, qidx, Mj,
-             pt_slot, local, colslot, supp, centers, act1, act2, rsum2, kk, box_lo, box_hi,
-             box_k, u_min, u_max, closed, tols, u_given, use_given, T, pts, J,
-             A, b, u_ref, cons, viol, out, last_u, counters, hb, hp):
+def edge_arm(model, caps, box, qp, edge, work, k, use_given):
     """:func:`edge_planar` for a joint-space single integrator ``q' = u`` among spheres
-    (capsule-sphere rows with activation, joint limits), ``u_ref = speed * steer``.
+    (capsule-sphere rows with activation, joint limits: :func:`arm_rows`),
+    ``u_ref = v_ref * steer``.
 
     The capsule-sphere ``h`` is not convex in ``q``: an Euler sub-step can overshoot
     (baxter-7dof seed 15: 20 sub-nodes down to ``h = -2.6e-4``), so the edge ends before
     a sub-node where some ``h`` turns negative (UNSAFE), as in :func:`edge_planar`."""
+    X, A, b, u_ref, cons, viol, out, last_u, counters, hb, hp, u_given = work
+    u_min, u_max, closed, tols = qp
+    n_sub, dt, t0, steer, goal, r_goal2 = edge
+    speed = model.par[0]
     n_u = u_min.shape[0]
     hit = False
     while True:
@@ -811,17 +961,15 @@ def edge_arm(X, k, n_sub, dt, t0, steer, speed, goal, r_goal2, q, dofs, parent, 
         else:
             for i in range(n_u):
                 u_ref[i] = speed * steer[i]
-            m = _arm_rows(x, q, dofs, parent, qidx, Mj, pt_slot, local, colslot, supp,
-                          centers, act1, act2, rsum2, kk, box_lo, box_hi, box_k, T, pts, J,
-                          A, b, hb)
+            m = arm_rows(x, caps, box, A, b, hb)
             if _crossed(hb, hp, m, k == 0):
                 return EDGE_UNSAFE, k - 1, 0
             if hit:
                 return EDGE_GOAL, k, 0
             if k >= n_sub:
                 return EDGE_DONE, k, 0
-            code, m = _decide(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out,
-                              counters, last_u)
+            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            _settle(code, u_ref, out, counters, last_u)
             if code == QP_FALLBACK:
                 return EDGE_FALLBACK, k, m
             if code == QP_INFEASIBLE:

@@ -1,8 +1,8 @@
-"""The compiled arm rows (``cbfrrt.planning.kernels._arm_rows``) against the numpy barrier and the
+"""The compiled arm rows (``cbfrrt.planning.kernels.arm_rows``) against the numpy barrier and the
 two kinematics libraries.
 
 The kernel's forward kinematics is built from the Pinocchio model at load time
-(:meth:`CapsuleSphereBarrier.kernel_tables`: joint placements, axes, parents; no
+(:meth:`CapsuleSphereBarrier.kernel_data`: joint placements, axes, parents; no
 hand-typed numbers).  Checked on random configurations, for the two-link arm, the
 7-joint Baxter arm and its 4-joint subset:
 
@@ -39,15 +39,14 @@ def arms():
 
 
 def _kernel_rows(bar, box, x):
-    tables = bar.kernel_tables()
-    nJ, P, n_u = len(tables[2]), len(tables[5]), bar.n_u
-    T, pts, J = np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n_u))
+    caps, n_u = bar.kernel_data(), bar.n_u
     m_max = bar.n_rows + 2 * n_u
+    assert caps.n_rows == bar.n_rows
     A, b = np.zeros((m_max, n_u)), np.zeros(m_max)
     hb = np.zeros(m_max)
-    m = kernels._arm_rows(np.asarray(x, float), *tables, box.lo, box.hi, box.k, T, pts, J, A, b,
-                          hb)
+    m = kernels.arm_rows(np.asarray(x, float), caps, box.kernel_data(), A, b, hb)
     assert m == m_max
+    pts = caps.pts
     # every row's h, active or not, is the barrier's value
     h = np.concatenate([bar.values_batch(np.asarray(x, float)[None])[0],
                         box.values_batch(np.asarray(x, float)[None], None)[0]])

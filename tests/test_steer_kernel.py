@@ -32,8 +32,8 @@ from cbfrrt.experiments.runs.mobile import (
     planner_options,
 )
 from cbfrrt.planning import kernels
-from cbfrrt.planning.barriers import BarrierStack, DiscBarrier
-from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
+from cbfrrt.planning.compiled_steer import KERNEL_TOLS, find_layout
 from cbfrrt.planning.dynamics import SingleIntegrator
 from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 from cbfrrt.planning.rrt import SteeringCBFRRT
@@ -323,3 +323,27 @@ def test_partial_stacks(name, parts):
             np.array(robot.goal)
 
     assert _compare(build, seeds=range(5)) == 0.0
+
+
+def test_layouts_found_by_kernel_kind():
+    """The kernel of a stack follows its barriers' ``kernel_kind`` slot by slot: discs and
+    bounds, bounds alone, no rows; a subclass whose rows differ (``kernel_kind = None``),
+    discs in an order the kernels do not read, or barriers out of order: the numpy path."""
+    discs = ConstantVelocityDiscs(np.array([[1.0, 1.0], [2.0, 0.0]]), np.zeros((2, 2)),
+                                  np.array([0.3, 0.2]))
+    si = SingleIntegrator(2, 0.5)
+    box = BoxBarrier(-np.ones(2), np.ones(2), 1.0)
+    disc = DiscBarrier(discs, 1.0)
+    layout, data = find_layout(si, BarrierStack([disc, box]))
+    assert layout.fn is kernels.edge_planar and [d.n_rows for d in data] == [2, 4]
+    _, data = find_layout(si, BarrierStack([box]))
+    assert [d.n_rows for d in data] == [0, 4] and not data[0].cv_c.size
+    assert find_layout(si, BarrierStack([])) is not None
+
+    class Reweighted(DiscBarrier):
+        kernel_kind = None
+
+    assert find_layout(si, BarrierStack([Reweighted(discs, 1.0), box])) is None
+    assert find_layout(si, BarrierStack([box, disc])) is None
+    paths_first = DiscUnion([_paths(), discs])  # the kernel reads path discs last
+    assert find_layout(si, BarrierStack([DiscBarrier(paths_first, 1.0), box])) is None
