@@ -390,14 +390,16 @@ def test_second_sweep_on_same_folder_is_refused(tmp_path):
 
 @pytest.mark.parametrize("args,limit_kb", [
     (["--plan-only"], 20),  # the plan files or the figure
-    (["--no-recording"], 60),  # the video, while it is encoded
+    # an execution's files (the video, then the trajectory): the short single-robot's
+    # are 8 KB and more, written in 4 s instead of 20
+    (["--no-recording"], 5),
     (["--plan-only"], 150),  # the Rerun recording
 ])
 def test_file_size_limit_is_exit_1_and_keeps_earlier(args, limit_kb, tmp_path):
     out = tmp_path / "o"
     before = earlier_output(out)
-    cmd = " ".join(CBFRRT + ["run", "single-robot", "--seed", "2", "--out", str(out), "-q",
-                             *args])
+    name = str(short_single_robot(tmp_path)) if "--plan-only" not in args else "single-robot"
+    cmd = " ".join(CBFRRT + ["run", name, "--seed", "2", "--out", str(out), "-q", *args])
     r = subprocess.run(["bash", "-c", f"ulimit -f {limit_kb}; exec {cmd}"], cwd=tmp_path,
                        env=ENV, capture_output=True, text=True, timeout=240)
     assert r.returncode == 1, r.stderr
