@@ -1,78 +1,17 @@
-r"""Capsule-sphere control barrier functions for manipulators (paper §7.2-7.3).
+"""Capsule-sphere control barrier functions for manipulators (paper §7.2-7.3).
 
-Geometry
---------
-Every link is a capsule: the points within ``r_j`` of a segment ``[p0_j(q), p1_j(q)]``
-(:class:`cbfrrt.planning.arm_kinematics.LinkCapsule`). Every obstacle is a sphere with centre
-``c_i`` and radius ``R_i``. With ``e = p1 - p0`` the closest point of the segment to the
-centre is
+Every link is a capsule (a segment ``[p0_j(q), p1_j(q)]`` of radius ``r_j``), every
+obstacle a sphere ``(c_i, R_i)``; with ``p`` the segment point closest to ``c`` (from
+:func:`segment_closest`) and ``d = p - c`` the barrier is ``h_ij(q) = |d|^2 - (R_i + r_j)^2``
+(exact for the capsule, ends included, not the paper's infinite cylinder), its gradient
+``2 d^T ((1-s) J0 + s J1)``, and the row for ``q' = u`` is ``grad h . u >= -k h``. A row is
+active while the surface clearance ``|d| - (R_i + r_j)`` is below ``delta_1`` (the centre
+projects inside the segment) or ``delta_2`` (beyond an end); inactive rows are excluded
+exactly (``A = 0``, ``b = INACTIVE_B``). :class:`CapsuleSphereBarrier` holds the rows (on a
+subset ``active_dofs`` of the joints, the others at ``q_fixed``) and its kernel tables,
+:class:`BatchedCapsuleKinematics` the vectorised forward kinematics.
 
-.. math::  s^* = \frac{(c - p_0)\cdot e}{e\cdot e},\quad s = \mathrm{clip}(s^*, 0, 1),
-           \quad p = p_0 + s\,e,\quad d = p - c,
-
-and the barrier is
-
-.. math::  h_{ij}(q) = |d|^2 - (R_i + r_j)^2 .
-
-**Capsule, not the paper's infinite cylinder.** The paper (eq. 21-22) measures the
-distance from the centre to the link's *axis line*, i.e. an infinite cylinder, and
-patches the link ends with the activation rule. Here ``|d|`` is the exact distance to
-the axis *segment*: for ``0 <= s* <= 1`` it equals the paper's axis distance, outside
-it is the distance to the nearer endpoint (the capsule's hemispherical cap). So
-``h >= 0`` is exactly "sphere and capsule do not overlap", ends included.
-
-Gradient (derived here, checked against finite differences in the tests)
-----------------------------------------------------------------------
-With ``J0 = dp0/dq`` and ``J1 = dp1/dq`` (world translational Jacobians of the segment
-ends), ``dh/dq = 2 d^T dp/dq`` and
-
-.. math::  \frac{dp}{dq} = (1 - s) J_0 + s J_1 + e\,\frac{ds}{dq}.
-
-* Interior (``0 < s* < 1``, ``s = s*``): ``d . e = (p0 - c).e + s* e.e = 0`` by the
-  definition of ``s*``, so the ``ds/dq`` term drops out: ``d`` is orthogonal to the
-  axis.
-* Clamped (``s* < 0`` or ``s* > 1``): ``s`` is locally constant (0 or 1), ``ds/dq = 0``.
-
-Both cases give :math:`\nabla_q h = 2\,d^\top\big((1-s)J_0 + sJ_1\big)`; the two
-expressions agree at ``s* = 0`` and ``s* = 1``, so ``h`` is C^1 (not C^2 there).
-(If ``d = 0`` the centre lies on the axis, ``h = -(R + r)^2 < 0`` and the gradient is
-zero; such a state is already unsafe.)
-
-The code evaluates exactly this, as one product ``[(1-s) d, s d] @ [J0; J1]``. (For
-revolute joints, where column ``i`` of a point Jacobian is ``w_i x (p - o_i)``, it also
-equals ``2 d . (w_i x (c - o_i))`` because ``p = c + d`` and ``d . (w_i x d) = 0``: the
-derivative depends on the closest point only through ``d``.)
-
-For ``q' = u`` (paper eq. 19) the CBF condition ``h' + k h >= 0`` is the row
-
-.. math::  \nabla_q h \cdot u \ge -k\,h .
-
-Activation (paper §7.3, Fig. 16-17)
------------------------------------
-The thresholds ``delta_1`` (case 1: the centre projects inside the segment,
-``0 <= s* <= 1``) and ``delta_2`` (case 2: it projects beyond an end) are compared with
-the **surface clearance** ``g = |d| - (R_i + r_j)`` (the gap between the capsule and the
-sphere), not with the centre-to-axis distance: with the paper's 2-link numbers
-(``delta_2 = 0.5 m``, obstacle radii up to 3 m) a centre distance below 0.5 m would
-already be deep inside the obstacle. A row is active iff ``g < delta_1`` (case 1) or
-``g < delta_2`` (case 2); hence every pair with clearance below ``min(delta_1,
-delta_2)`` is always active, and a row can only switch on while ``h > 0``.
-
-Inactive rows are **excluded exactly**: ``A = 0`` and ``b = -1e30`` (:data:`INACTIVE_B`),
-a row that every input satisfies and that the safety filter drops; they are not
-weakened versions of the active rows. ``values_batch`` returns ``h`` for every pair,
-active or not.
-
-Joint subsets
--------------
-``active_dofs`` (indices into the arm's ``q``) are the planner's state; the other joints
-are held at ``q_fixed``. The state ``x`` then has ``len(active_dofs)`` entries and the
-rows keep only the Jacobian columns of the active joints.
-
-Kinematics are evaluated for all ``K`` states at once (:class:`BatchedCapsuleKinematics`,
-a vectorised forward pass over the Pinocchio model; it agrees with
-:class:`~cbfrrt.planning.arm_kinematics.ArmKinematics` to round-off, tested), because the
-planner asks for up to ``n_sub`` states per call.
+Derivation: docs/derivations.md ("Arm barriers").
 """
 
 from __future__ import annotations

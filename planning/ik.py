@@ -12,7 +12,8 @@ builds (the arm plus its obstacle geoms, e.g. :func:`cbfrrt.sim.arm_sim.build_ar
 
 Each iteration takes one full Gauss-Newton step (``dt = 1``, so the QP variable is
 the joint displacement) with Levenberg-Marquardt ``damping``, which also keeps the
-solution near the seed. Pure computation, no file I/O.
+solution near the seed. The tolerances, budget, clearance, damping and solver are the
+fields of :class:`IKOptions`. Pure computation, no file I/O.
 
 Errors: :class:`UnreachableTargetError` (a ``ValueError``) when the target is farther
 from the shoulder than the arm's reach (no configuration can reach it, by
@@ -83,6 +84,107 @@ def _quat_angle(q1: np.ndarray, q2: np.ndarray) -> float:
     return 2.0 * float(np.arccos(min(1.0, dot)))
 
 
+@dataclass(frozen=True)
+class IKOptions:
+    """Tolerances, budget and solver settings of :func:`solve_ee_ik`."""
+
+    position_tolerance: float = 1e-3  # converged once |ee - target| <= this [m]
+    orientation_tolerance: float = 1e-2  # and the orientation error <= this [rad]
+    max_iterations: int = 500  # Gauss-Newton steps at most
+    min_clearance: float = 0.02  # capsule-obstacle distance the collision limit keeps [m]
+    detection_distance: float = 0.2  # pairs closer than this get a collision row [m]
+    damping: float = 1e-3  # Levenberg-Marquardt damping of every step
+    solver: str = "daqp"  # QP solver name passed to ``mink.solve_ik``
+
+
+def _check_reach(model: mujoco.MjModel, ee_site: str, target_pos: np.ndarray, q0: np.ndarray):
+    shoulder, bound = reach(model, ee_site, q0)
+    dist = float(np.linalg.norm(target_pos - shoulder))
+    if dist > bound:
+        raise UnreachableTargetError(
+            f"target {target_pos.tolist()} is {dist:.3f} m from the shoulder, beyond the "
+            f"arm's reach {bound:.3f} m"
+        )
+
+
+def _frame_task(ee_site: str, target_pos: np.ndarray, target_quat):
+    """The end-effector task and the unit target quaternion (wxyz; None: position only)."""
+    has_rot = target_quat is not None
+    task = mink.FrameTask(ee_site, "site", position_cost=1.0,
+                          orientation_cost=1.0 if has_rot else 0.0)
+    wxyz = None
+    if has_rot:
+        wxyz = np.asarray(target_quat, float).reshape(4)
+        wxyz = wxyz / np.linalg.norm(wxyz)
+        rot = mink.SO3(wxyz)
+    else:
+        rot = mink.SO3.identity()
+    task.set_target(mink.SE3.from_rotation_and_translation(rot, target_pos))
+    return task, wxyz
+
+
+def _limits(model: mujoco.MjModel, capsule_geoms: Sequence[str], obstacle_geoms: Sequence[str],
+            opts: IKOptions) -> list:
+    limits: list = [mink.ConfigurationLimit(model)]
+    if capsule_geoms and obstacle_geoms:
+        limits.append(mink.CollisionAvoidanceLimit(
+            model, [(list(capsule_geoms), list(obstacle_geoms))],
+            minimum_distance_from_collisions=opts.min_clearance,
+            collision_detection_distance=opts.detection_distance,
+        ))
+    return limits
+
+
+def _errors(data: mujoco.MjData, site: int, target_pos: np.ndarray, wxyz) -> tuple[float, float]:
+    """Position error [m] and orientation error [rad] (0 without a target orientation)."""
+    pe = float(np.linalg.norm(data.site_xpos[site] - target_pos))
+    oe = 0.0
+    if wxyz is not None:
+        cur = np.empty(4)
+        mujoco.mju_mat2Quat(cur, data.site_xmat[site])
+        oe = _quat_angle(cur, wxyz)
+    return pe, oe
+
+
+def _iterate(cfg: mink.Configuration, task, limits: list, constraints: list, errors,
+             opts: IKOptions):
+    """Gauss-Newton steps on ``cfg`` until converged, stalled or out of budget.
+
+    Returns ``(position_error, orientation_error, converged, iterations)``.
+    """
+    def done(pe, oe):
+        return pe <= opts.position_tolerance and oe <= opts.orientation_tolerance
+
+    it = 0
+    pe, oe = errors()
+    converged = done(pe, oe)
+    while not converged and it < opts.max_iterations:
+        try:
+            v = mink.solve_ik(cfg, [task], 1.0, opts.solver, damping=opts.damping, limits=limits,
+                              constraints=constraints or None)
+        except mink.NoSolutionFound:
+            break
+        cfg.integrate_inplace(v, 1.0)
+        it += 1
+        pe, oe = errors()
+        converged = done(pe, oe)
+        if np.linalg.norm(v) < 1e-10:
+            break
+    return pe, oe, converged, it
+
+
+def _clearance(model: mujoco.MjModel, data: mujoco.MjData, cap_ids: list[int],
+               obs_ids: list[int]) -> float:
+    """Smallest capsule-obstacle distance [m] (inf without pairs)."""
+    if not (cap_ids and obs_ids):
+        return float("inf")
+    ft = np.empty(6)
+    return min(
+        float(mujoco.mj_geomDistance(model, data, a, b, 10.0, ft))
+        for a in cap_ids for b in obs_ids
+    )
+
+
 def solve_ee_ik(
     model: mujoco.MjModel,
     joint_names: Sequence[str],
@@ -94,13 +196,7 @@ def solve_ee_ik(
     capsule_geoms: Sequence[str] = (),
     obstacle_geoms: Sequence[str] = (),
     frozen_joints: Sequence[str] = (),
-    position_tolerance: float = 1e-3,
-    orientation_tolerance: float = 1e-2,
-    max_iterations: int = 500,
-    min_clearance: float = 0.02,
-    detection_distance: float = 0.2,
-    damping: float = 1e-3,
-    solver: str = "daqp",
+    options: IKOptions = IKOptions(),
 ) -> IKResult:
     """Joint angles that put ``ee_site`` at ``target_pos`` (and ``target_quat``, wxyz).
 
@@ -112,6 +208,7 @@ def solve_ee_ik(
         seed_q: starting configuration [rad], inside the joint limits.
         capsule_geoms, obstacle_geoms: geom names; every pair gets a collision limit.
         frozen_joints: joints held at their seed value.
+        options: tolerances, iteration budget, clearance and solver (:class:`IKOptions`).
 
     Raises:
         UnreachableTargetError: the target is beyond the arm's reach from the shoulder.
@@ -120,33 +217,12 @@ def solve_ee_ik(
     adr = _qadr(model, joint_names)
     q0 = model.qpos0.copy()
     q0[adr] = np.asarray(seed_q, float)
-    shoulder, bound = reach(model, ee_site, q0)
-    dist = float(np.linalg.norm(target_pos - shoulder))
-    if dist > bound:
-        raise UnreachableTargetError(
-            f"target {target_pos.tolist()} is {dist:.3f} m from the shoulder, beyond the "
-            f"arm's reach {bound:.3f} m"
-        )
+    _check_reach(model, ee_site, target_pos, q0)
 
     cfg = mink.Configuration(model)
     cfg.update(q0)
-    has_rot = target_quat is not None
-    task = mink.FrameTask(ee_site, "site", position_cost=1.0,
-                          orientation_cost=1.0 if has_rot else 0.0)
-    if has_rot:
-        wxyz = np.asarray(target_quat, float).reshape(4)
-        wxyz = wxyz / np.linalg.norm(wxyz)
-        rot = mink.SO3(wxyz)
-    else:
-        rot = mink.SO3.identity()
-    task.set_target(mink.SE3.from_rotation_and_translation(rot, target_pos))
-    limits: list = [mink.ConfigurationLimit(model)]
-    if capsule_geoms and obstacle_geoms:
-        limits.append(mink.CollisionAvoidanceLimit(
-            model, [(list(capsule_geoms), list(obstacle_geoms))],
-            minimum_distance_from_collisions=min_clearance,
-            collision_detection_distance=detection_distance,
-        ))
+    task, wxyz = _frame_task(ee_site, target_pos, target_quat)
+    limits = _limits(model, capsule_geoms, obstacle_geoms, options)
     constraints = []
     if frozen_joints:
         constraints.append(mink.DofFreezingTask(model, _dofadr(model, frozen_joints)))
@@ -154,36 +230,8 @@ def solve_ee_ik(
     cap_ids = [model.geom(g).id for g in capsule_geoms]
     obs_ids = [model.geom(g).id for g in obstacle_geoms]
 
-    def errors():
-        pe = float(np.linalg.norm(cfg.data.site_xpos[site] - target_pos))
-        oe = 0.0
-        if has_rot:
-            cur = np.empty(4)
-            mujoco.mju_mat2Quat(cur, cfg.data.site_xmat[site])
-            oe = _quat_angle(cur, wxyz)
-        return pe, oe
-
-    it = 0
-    pe, oe = errors()
-    converged = pe <= position_tolerance and oe <= orientation_tolerance
-    while not converged and it < max_iterations:
-        try:
-            v = mink.solve_ik(cfg, [task], 1.0, solver, damping=damping, limits=limits,
-                              constraints=constraints or None)
-        except mink.NoSolutionFound:
-            break
-        cfg.integrate_inplace(v, 1.0)
-        it += 1
-        pe, oe = errors()
-        converged = pe <= position_tolerance and oe <= orientation_tolerance
-        if np.linalg.norm(v) < 1e-10:
-            break
+    pe, oe, converged, it = _iterate(
+        cfg, task, limits, constraints, lambda: _errors(cfg.data, site, target_pos, wxyz), options)
     q = cfg.q[adr].copy()
-    clearance = float("inf")
-    if cap_ids and obs_ids:
-        ft = np.empty(6)
-        clearance = min(
-            float(mujoco.mj_geomDistance(model, cfg.data, a, b, 10.0, ft))
-            for a in cap_ids for b in obs_ids
-        )
+    clearance = _clearance(model, cfg.data, cap_ids, obs_ids)
     return IKResult(q, pe, oe, bool(converged), it, clearance)

@@ -26,7 +26,7 @@ from cbfrrt.experiments.runs.arm import plan_arm
 from cbfrrt.experiments.scenario import SCENARIO_DIR, load, parse
 from cbfrrt.planning.arm_barriers import capsule_clearances, min_capsule_clearance
 from cbfrrt.planning.geometry import Sphere
-from cbfrrt.planning.ik import UnreachableTargetError, solve_ee_ik
+from cbfrrt.planning.ik import IKOptions, UnreachableTargetError, solve_ee_ik
 from cbfrrt.sim.arm_model import robot_model
 from cbfrrt.sim.arm_sim import build_arm_scene
 
@@ -174,7 +174,7 @@ def test_ik_unreachable_raises_and_nonconvergence_is_reported():
     assert issubclass(UnreachableTargetError, ValueError)
     # Within the reach bound but off the arm's plane: no configuration reaches it.
     res = solve_ee_ik(scene.mj_model, scene.joint_names, [3.0, 0.0, 1.0], [0.1, 0.1],
-                      ee_site=scene.ee_site, max_iterations=50)
+                      ee_site=scene.ee_site, options=IKOptions(max_iterations=50))
     assert not res.converged and res.position_error > 0.9
 
 

@@ -22,7 +22,7 @@ from cbfrrt.planning.arm_barriers import BatchedCapsuleKinematics, CapsuleSphere
 from cbfrrt.planning.barriers import BarrierStack, BoxBarrier
 from cbfrrt.planning.dynamics import SingleIntegrator
 from cbfrrt.planning.geometry import Sphere
-from cbfrrt.planning.ik import IKResult, UnreachableTargetError, solve_ee_ik
+from cbfrrt.planning.ik import IKOptions, IKResult, UnreachableTargetError, solve_ee_ik
 from cbfrrt.planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
 from cbfrrt.planning.safety_filter import SafetyFilter
 from cbfrrt.sim.arm_model import robot_model
@@ -82,10 +82,11 @@ def ik_goal(scn: ArmScenario, spheres: list[Sphere]) -> IKResult:
             scene.mj_model, scene.joint_names, scn.ee_goal, seed,
             target_quat=scn.ee_goal_quat, ee_site=scene.ee_site,
             capsule_geoms=scene.capsule_geoms, obstacle_geoms=scene.obstacle_geoms,
-            frozen_joints=frozen, position_tolerance=scn.ik.position_tolerance,
-            orientation_tolerance=scn.ik.orientation_tolerance,
-            max_iterations=scn.ik.max_iterations, min_clearance=scn.ik.min_clearance,
-            solver=scn.ik.solver,
+            frozen_joints=frozen, options=IKOptions(
+                position_tolerance=scn.ik.position_tolerance,
+                orientation_tolerance=scn.ik.orientation_tolerance,
+                max_iterations=scn.ik.max_iterations, min_clearance=scn.ik.min_clearance,
+                solver=scn.ik.solver),
         )
     except UnreachableTargetError as err:
         raise InputError(f"{scn.name}: ee_goal: {err}") from None
