@@ -88,18 +88,17 @@ class LookaheadSafetyFilter:
         ``velocities``, squared radii ``r2``): rows and exact forms compiled."""
         M = len(r2)
         if M != self._buf_m:
-            self._A, self._b, self._h = np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M)
-            self._Aw, self._bw, self._viol = np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M)
-            self._cons, self._out = np.empty((2 * M + 4, 4)), np.empty(2)
+            self._work = _fk.filter_work(M)
+            self._qp = _fk.QPTables(self.lo, self.hi, True, KERNEL_TOLS)
             self._buf_m = M
         yaw = float(pose[2])
         w_ref = self.reference(v, omega)
-        code1, code2 = _fk.lookahead_filter(
-            float(pose[0]), float(pose[1]), math.cos(yaw), math.sin(yaw), self.l, float(t),
-            self.dt, centers, velocities, r2, float(k), w_ref, self.lo, self.hi, KERNEL_TOLS,
-            self._A, self._b, self._h, self._Aw, self._bw, self._cons, self._viol, self._out)
-        return self.record_compiled(code1, code2, M, w_ref, self._out, self._A, self._b,
-                                    self._h)
+        work = self._work
+        pose4 = (float(pose[0]), float(pose[1]), math.cos(yaw), math.sin(yaw))
+        code1, code2 = _fk.lookahead_filter(pose4, self.l, float(t), self.dt,
+                                            _fk.MovingDiscs(centers, velocities, r2, float(k)),
+                                            w_ref, self._qp, work)
+        return self.record_compiled(code1, code2, M, w_ref, work.out, work.A, work.b, work.h)
 
     def record_compiled(self, code1: int, code2: int, M: int, w_ref, out, A, b,
                         h) -> tuple[float, float, QPStatus]:

@@ -32,7 +32,14 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cbfrrt.planning.kernels import disc_interval_1d, lookahead_filter, polish_active_set
+from cbfrrt.planning.kernels import (
+    FilterWork,
+    MovingDiscs,
+    QPTables,
+    disc_interval_1d,
+    lookahead_filter,
+    polish_active_set,
+)
 
 INF_ROW = 1e20  # upper bound of a one-sided row (ProxQP's infinity)
 
@@ -644,8 +651,8 @@ def command_batch(cmd, t, fd, feas_tol, point_tol, out):
         vm, wm = cmd.v_max[i], cmd.w_max[i]
         v_ref = min(max(v, -vm), vm)
         out.w[i] = min(max(w, -wm), wm)
-        code, u = disc_interval_1d(x, y, c, sn, t, fd.c0[i], fd.v[i], fd.r2[i], fd.k[i], v_ref,
-                                   -vm, vm, feas_tol, point_tol)
+        discs = MovingDiscs(fd.c0[i], fd.v[i], fd.r2[i], fd.k[i])
+        code, u = disc_interval_1d(x, y, c, sn, t, discs, v_ref, -vm, vm, feas_tol, point_tol)
         out.codes[i], out.v[i] = code, u
 
 
@@ -659,6 +666,7 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
     :class:`LookaheadBuffers`;
     :meth:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter.record_compiled` goes on)."""
     lo, hi = np.empty(2), np.empty(2)
+    qp = QPTables(lo, hi, True, tols)
     l, W_ref = cmd.lookahead, out.W_ref
     for i in range(cmd.poses.shape[0]):
         if not cmd.active[i]:
@@ -668,7 +676,8 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
         W_ref[i, 0] = min(max(v, -vm), vm)
         W_ref[i, 1] = l * min(max(w, -wm), wm)
         lo[0], lo[1], hi[0], hi[1] = -vm, -l * wm, vm, l * wm
-        c1, c2 = lookahead_filter(x, y, c, sn, l, t, dt, fd.c0[i], fd.v[i], fd.r2[i], fd.k[i],
-                                  W_ref[i], lo, hi, tols, out.A[i], out.b[i], out.h[i], out.Aw,
-                                  out.bw, out.cons, out.viol, out.W_out[i])
+        discs = MovingDiscs(fd.c0[i], fd.v[i], fd.r2[i], fd.k[i])
+        work = FilterWork(out.A[i], out.b[i], out.h[i], out.Aw, out.bw, out.cons, out.viol,
+                          out.W_out[i])
+        c1, c2 = lookahead_filter((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work)
         out.codes[i, 0], out.codes[i, 1] = c1, c2

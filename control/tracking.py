@@ -18,8 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfrrt.planning import kernels as _fk
-from cbfrrt.planning.barriers import Barrier, DiscBarrier
-from cbfrrt.planning.obstacles import ConstantVelocityDiscs
+from cbfrrt.planning.barriers import Barrier
 from cbfrrt.planning.safety_filter import FEAS_TOL, POINT_TOL, FilterResult, QPStatus, SafetyFilter
 
 
@@ -160,12 +159,15 @@ class UnicycleTracker:
 
 
 def constant_velocity_disc_arrays(barrier):
-    """``(centers, velocities, squared radii, k)`` of a :class:`DiscBarrier` over
-    :class:`ConstantVelocityDiscs` (what the compiled filters take), else ``None``."""
-    discs = getattr(barrier, "discs", None)
-    if type(barrier) is DiscBarrier and type(discs) is ConstantVelocityDiscs:
-        return discs.centers, discs.velocities, barrier.squared_radii, barrier.k
-    return None
+    """``(centers, velocities, squared radii, k)`` of a disc barrier over constant-velocity
+    discs only (what the compiled filters take: ``kernel_kind == "discs"`` and its
+    :class:`~cbfrrt.planning.kernels.DiscTables` without path discs), else ``None``."""
+    if getattr(barrier, "kernel_kind", None) != "discs":
+        return None
+    tables = barrier.kernel_data()
+    if tables is None or len(tables.p_r2) or len(tables.gains) != 1:
+        return None
+    return tables.cv_c, tables.cv_v, tables.cv_r2, float(tables.gains[0])
 
 
 class UnicycleSafetyFilter:
@@ -219,8 +221,9 @@ class UnicycleSafetyFilter:
         ``t = 0``, ``velocities``, squared radii ``r2``), compiled: the same rows and
         interval bit for bit (:mod:`cbfrrt.planning.kernels`)."""
         x, y, c, s, v_ref, w = self._inputs(pose, v, omega)
-        code, u = _fk.disc_interval_1d(x, y, c, s, float(t), centers, velocities, r2, float(k),
-                                       v_ref, -self.v_max, self.v_max, FEAS_TOL, POINT_TOL)
+        discs = _fk.MovingDiscs(centers, velocities, r2, float(k))
+        code, u = _fk.disc_interval_1d(x, y, c, s, float(t), discs, v_ref, -self.v_max,
+                                       self.v_max, FEAS_TOL, POINT_TOL)
         return self.record_compiled(code, u, len(r2), w)
 
     def record_compiled(self, code: int, u: float, n_rows: int,

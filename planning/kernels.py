@@ -49,16 +49,43 @@ def _tighten(a, b, lo, hi):
     return lo, hi
 
 
+class MovingDiscs(NamedTuple):
+    """The execution filters' discs: constant-velocity discs (centres at ``t = 0``,
+    velocities, squared radii, as :class:`DiscTables`' ``cv_*``) and the barrier's gain
+    ``k``.  One robot's slice of :class:`cbfrrt.control.mpc_kernel.FilterDiscs`."""
+
+    c0: np.ndarray
+    v: np.ndarray
+    r2: np.ndarray
+    k: float
+
+
+class FilterWork(NamedTuple):
+    """Buffers of :func:`lookahead_filter`: its ``2M`` rows ``A``, ``b`` and barrier values
+    ``h``, the copies ``Aw``, ``bw`` that :func:`qp_exact` compacts, its scratch ``cons``
+    (``2M + 4`` rows of 4) and ``viol``, and the answer ``out``."""
+
+    A: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+    Aw: np.ndarray
+    bw: np.ndarray
+    cons: np.ndarray
+    viol: np.ndarray
+    out: np.ndarray
+
+
 @njit(cache=True)
-def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_max,
-                     feas_tol, point_tol):
+def disc_interval_1d(px, py, ex, ey, t, discs, w, w_min, w_max, feas_tol, point_tol):
     """Filter ``w`` for the rows ``(a_j . e) w >= b_j`` of the disc barrier at ``(p, t)``.
 
-    Row ``j`` (:class:`~cbfrrt.planning.barriers.DiscBarrier`): ``d = p - c_j(t)``,
-    ``a_j = 2 d``, ``b_j = 2 d . c_j' - k h_j``, ``h_j = |d|^2 - R_j^2``.  Returns
-    ``(code, w_filtered)``: :data:`SKIPPED`, :data:`SOLVED` (projection onto the interval)
-    or :data:`INFEASIBLE` (``w`` clipped to the box).
+    Row ``j`` (:class:`~cbfrrt.planning.barriers.DiscBarrier`, ``discs`` a
+    :class:`MovingDiscs`): ``d = p - c_j(t)``, ``a_j = 2 d``, ``b_j = 2 d . c_j' - k h_j``,
+    ``h_j = |d|^2 - R_j^2``.  Returns ``(code, w_filtered)``: :data:`SKIPPED`,
+    :data:`SOLVED` (projection onto the interval) or :data:`INFEASIBLE` (``w`` clipped to
+    the box).
     """
+    centers, velocities, r2, k = discs.c0, discs.v, discs.r2, discs.k
     M = centers.shape[0]
     in_box = w_min <= w <= w_max
     skip = in_box
@@ -81,16 +108,21 @@ def disc_interval_1d(px, py, ex, ey, t, centers, velocities, r2, k, w, w_min, w_
     return SOLVED, 0.5 * (lo + hi)
 
 
+def filter_work(M: int) -> FilterWork:
+    """:class:`FilterWork` for ``M`` discs."""
+    return FilterWork(np.empty((2 * M, 2)), np.empty(2 * M), np.empty(2 * M),
+                      np.empty((2 * M, 2)), np.empty(2 * M), np.empty((2 * M + 4, 4)),
+                      np.empty(2 * M), np.empty(2))
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels now, outside any timed loop."""
     z = np.zeros((1, 2))
-    disc_interval_1d(1.0, 1.0, 1.0, 0.0, 0.0, z, z, np.array([0.25]), 1.0, 0.1, -1.0, 1.0,
-                     1e-10, 1e-12)
-    lookahead_filter(1.0, 1.0, 1.0, 0.0, 0.1, 0.0, 0.02, z, z, np.array([0.25]), 1.0,
-                     np.array([0.5, 0.1]), -np.ones(2), np.ones(2),
-                     np.array([1e-10, 1e-12, 1e-12, 48.0, 1e-12]), np.empty((2, 2)),
-                     np.empty(2), np.empty(2), np.empty((2, 2)), np.empty(2), np.empty((6, 4)),
-                     np.empty(2), np.empty(2))
+    discs = MovingDiscs(z, z, np.array([0.25]), 1.0)
+    disc_interval_1d(1.0, 1.0, 1.0, 0.0, 0.0, discs, 0.1, -1.0, 1.0, 1e-10, 1e-12)
+    qp = QPTables(-np.ones(2), np.ones(2), True, np.array([1e-10, 1e-12, 1e-12, 48.0, 1e-12]))
+    lookahead_filter((1.0, 1.0, 1.0, 0.0), 0.1, 0.0, 0.02, discs, np.array([0.5, 0.1]), qp,
+                     filter_work(1))
 
 
 # =========================================================================== SafeSteer edges
@@ -411,44 +443,32 @@ def _unit_row(A, b, j, n):
 
 
 @njit(cache=True)
-def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
-    """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
-
-    :meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve` step by step: one input with
-    ``closed``: the interval (SKIP, CLOSED or INFEASIBLE, always decided); otherwise the
-    rows that can never be active (``a = 0``, ``b <= 0``) are dropped (``A``, ``b`` and
-    ``m`` compacted in place; returned), then the skip test, and with ``closed`` the
-    projection onto the most violated row and, for at most ``tols[3]`` rows, the
-    enumeration of active sets of one or two constraints (rows or box faces).  Anything
-    else: FALLBACK.  Kept rows are scaled to unit normals in place (:func:`_unit_row`)
-    before any test.  ``cons``: ``m + 2 n`` rows of ``n + 2`` (at least 3) columns.
-    ``tols``: FEAS_TOL, PROJ_TOL, KKT_TOL, KKT_2D_MAX_ROWS, POINT_TOL.
-    Returns ``(code, m)``; ``out`` holds the answer of CLOSED and INFEASIBLE.
-    """
-    n = u.shape[0]
-    feas_tol, proj_tol = tols[0], tols[1]
-    if n == 1 and closed:
-        w, w_min, w_max = u[0], u_min[0], u_max[0]
-        skip = w_min <= w <= w_max
-        if skip:
-            for j in range(m):
-                if not b[j] - A[j, 0] * w <= feas_tol * abs(A[j, 0]):
-                    skip = False
-                    break
-        if skip:
-            return QP_SKIP, m
-        lo, hi = w_min, w_max
+def _interval_exact(u, A, b, m, u_min, u_max, tols, out):
+    """One input with ``closed``: the interval of :func:`qp_exact` (SKIP, CLOSED or
+    INFEASIBLE, always decided)."""
+    w, w_min, w_max = u[0], u_min[0], u_max[0]
+    skip = w_min <= w <= w_max
+    if skip:
         for j in range(m):
-            lo, hi = _tighten(A[j, 0], b[j], lo, hi)
-        if lo > hi + tols[4] * (1.0 + abs(hi)):
-            out[0] = min(max(w, w_min), w_max)
-            return QP_INFEASIBLE, m
-        out[0] = min(max(w, lo), hi) if lo <= hi else 0.5 * (lo + hi)
-        return QP_CLOSED, m
-    in_box = True
-    for i in range(n):
-        if not (u_min[i] <= u[i] <= u_max[i]):
-            in_box = False
+            if not b[j] - A[j, 0] * w <= tols[0] * abs(A[j, 0]):
+                skip = False
+                break
+    if skip:
+        return QP_SKIP
+    lo, hi = w_min, w_max
+    for j in range(m):
+        lo, hi = _tighten(A[j, 0], b[j], lo, hi)
+    if lo > hi + tols[4] * (1.0 + abs(hi)):
+        out[0] = min(max(w, w_min), w_max)
+        return QP_INFEASIBLE
+    out[0] = min(max(w, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+    return QP_CLOSED
+
+
+@njit(cache=True)
+def _compact_rows(A, b, m, n):
+    """Drop the rows that can never be active (``a = 0``, ``b <= 0``), scale the others to
+    unit normals (:func:`_unit_row`), in place; the number kept."""
     r = 0
     for j in range(m):
         keep = b[j] > 0.0
@@ -464,7 +484,13 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
                 b[r] = b[j]
             _unit_row(A, b, r, n)
             r += 1
-    m = r
+    return r
+
+
+@njit(cache=True)
+def _violations(u, A, b, m, viol):
+    """``viol[j] = b_j - a_j u`` and their maximum (NaN: a NaN row, the rest not filled)."""
+    n = u.shape[0]
     vmax = -math.inf
     for j in range(m):
         s = 0.0
@@ -472,14 +498,18 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
             s += A[j, i] * u[i]
         v = b[j] - s
         if v != v:
-            return QP_FALLBACK, m
+            return v
         viol[j] = v
         if v > vmax:
             vmax = v
-    if in_box and (m == 0 or vmax <= feas_tol):
-        return QP_SKIP, m
-    if not (closed and in_box):
-        return QP_FALLBACK, m
+    return vmax
+
+
+@njit(cache=True)
+def _projection_exact(u, A, b, m, u_min, u_max, proj_tol, viol, out):
+    """The projection onto the most violated row into ``out``; True if it is feasible
+    (every row within ``proj_tol (1 + |b_j|)``, the box exactly)."""
+    n = u.shape[0]
     best, jb, sq_j = -math.inf, -1, 0.0
     for j in range(m):
         v = viol[j]
@@ -491,25 +521,57 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
         score = v / math.sqrt(sq if sq > 1e-300 else 1e-300)
         if score > best:
             best, jb, sq_j = score, j, sq
-    if jb >= 0 and sq_j > 1e-24:
-        c = viol[jb] / sq_j
+    if not (jb >= 0 and sq_j > 1e-24):
+        return False
+    c = viol[jb] / sq_j
+    for i in range(n):
+        out[i] = u[i] + c * A[jb, i]
+    tol = proj_tol * (1.0 + abs(b[jb]))
+    for i in range(n):
+        if not (u_min[i] <= out[i] <= u_max[i]):
+            return False
+    for j in range(m):
+        s = 0.0
         for i in range(n):
-            out[i] = u[i] + c * A[jb, i]
-        tol = proj_tol * (1.0 + abs(b[jb]))
-        ok = True
-        for i in range(n):
-            if not (u_min[i] <= out[i] <= u_max[i]):
-                ok = False
-        if ok:
-            for j in range(m):
-                s = 0.0
-                for i in range(n):
-                    s += A[j, i] * out[i]
-                if not s >= b[j] - tol:
-                    ok = False
-                    break
-        if ok:
-            return QP_CLOSED, m
+            s += A[j, i] * out[i]
+        if not s >= b[j] - tol:
+            return False
+    return True
+
+
+@njit(cache=True)
+def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
+    """The safety filter's decision for ``A[:m] u >= b[:m]`` and the box, without a solver.
+
+    :meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve` step by step: one input with
+    ``closed``: the interval (:func:`_interval_exact`: SKIP, CLOSED or INFEASIBLE, always
+    decided); otherwise the rows that can never be active (``a = 0``, ``b <= 0``) are
+    dropped (``A``, ``b`` and ``m`` compacted in place, :func:`_compact_rows`; returned),
+    then the skip test, and with ``closed`` the projection onto the most violated row
+    (:func:`_projection_exact`) and, for at most ``tols[3]`` rows, the enumeration of
+    active sets of one or two constraints (rows or box faces).  Anything else: FALLBACK.
+    Kept rows are scaled to unit normals in place (:func:`_unit_row`) before any test.
+    ``cons``: ``m + 2 n`` rows of ``n + 2`` (at least 3) columns.
+    ``tols``: FEAS_TOL, PROJ_TOL, KKT_TOL, KKT_2D_MAX_ROWS, POINT_TOL.
+    Returns ``(code, m)``; ``out`` holds the answer of CLOSED and INFEASIBLE.
+    """
+    n = u.shape[0]
+    if n == 1 and closed:
+        return _interval_exact(u, A, b, m, u_min, u_max, tols, out), m
+    in_box = True
+    for i in range(n):
+        if not (u_min[i] <= u[i] <= u_max[i]):
+            in_box = False
+    m = _compact_rows(A, b, m, n)
+    vmax = _violations(u, A, b, m, viol)
+    if vmax != vmax:
+        return QP_FALLBACK, m
+    if in_box and (m == 0 or vmax <= tols[0]):
+        return QP_SKIP, m
+    if not (closed and in_box):
+        return QP_FALLBACK, m
+    if _projection_exact(u, A, b, m, u_min, u_max, tols[1], viol, out):
+        return QP_CLOSED, m
     if m <= tols[3]:
         if n == 2:
             found = _kkt_2d(u[0], u[1], A, b, m, u_min[0], u_min[1], u_max[0], u_max[1],
@@ -522,12 +584,15 @@ def qp_exact(u, A, b, m, u_min, u_max, closed, tols, cons, viol, out):
 
 
 @njit(cache=True)
-def lookahead_rows(x, y, c, s, l, t, centers, velocities, r2, k, A, b, h):
-    """Rows of the disc barrier at the look-ahead point ``p_l = p + l e(psi)`` in the
-    inputs ``w = (v, l omega)``: ``p_l' = R(psi) w``, so row ``j`` is
-    ``(R(psi)^T a_j) w >= b_j`` with ``d = p_l - c_j(t)``, ``a_j = 2 d``,
-    ``b_j = 2 d . c_j' - k h_j``, ``h_j = |d|^2 - R_j^2`` (into ``A (M, 2)``, ``b``, ``h``).
-    The arithmetic of :class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`'s reference."""
+def lookahead_rows(pose, l, t, discs, A, b, h):
+    """Rows of the disc barrier (``discs`` a :class:`MovingDiscs`) at the look-ahead point
+    ``p_l = p + l e(psi)``, ``pose = (x, y, cos psi, sin psi)``, in the inputs
+    ``w = (v, l omega)``: ``p_l' = R(psi) w``, so row ``j`` is ``(R(psi)^T a_j) w >= b_j``
+    with ``d = p_l - c_j(t)``, ``a_j = 2 d``, ``b_j = 2 d . c_j' - k h_j``,
+    ``h_j = |d|^2 - R_j^2`` (into ``A (M, 2)``, ``b``, ``h``).  The arithmetic of
+    :class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`'s reference."""
+    x, y, c, s = pose
+    centers, velocities, r2, k = discs.c0, discs.v, discs.r2, discs.k
     px, py = x + l * c, y + l * s
     for j in range(centers.shape[0]):
         vx, vy = velocities[j, 0], velocities[j, 1]
@@ -553,36 +618,41 @@ def turned_rows(A, b, h, M, theta):
 
 
 @njit(cache=True)
-def _exact_on_copy(w_ref, A, b, m, lo, hi, tols, Aw, bw, cons, viol, out):
+def _exact_on_copy(w_ref, m, qp, work):
+    """:func:`qp_exact` on a copy (``work.Aw``, ``work.bw``) of ``work``'s first ``m`` rows."""
+    A, b, Aw, bw = work.A, work.b, work.Aw, work.bw
     for j in range(m):
         Aw[j, 0], Aw[j, 1], bw[j] = A[j, 0], A[j, 1], b[j]
-    code, _ = qp_exact(w_ref, Aw, bw, m, lo, hi, True, tols, cons, viol, out)
+    code, _ = qp_exact(w_ref, Aw, bw, m, qp.u_min, qp.u_max, True, qp.tols, work.cons,
+                       work.viol, work.out)
     return code
 
 
 @njit(cache=True)
-def lookahead_filter(x, y, c, s, l, t, dt, centers, velocities, r2, k, w_ref, lo, hi, tols,
-                     A, b, h, Aw, bw, cons, viol, out):
+def lookahead_filter(pose, l, t, dt, discs, w_ref, qp, work):
     """The look-ahead point filter's exact forms, in two passes
-    (:class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`): :func:`lookahead_rows` into
-    ``A[:M]``, ``b[:M]``, ``h[:M]`` and :func:`qp_exact` on a copy; then, when ``dt > 0``
-    and the answer turns (``theta = omega dt != 0``), the same rows at the heading
-    turned by ``theta`` as well (:func:`turned_rows`, ``A[M:2M]``) and :func:`qp_exact`
-    on all ``2M``.  Returns ``(code1, code2)``: ``QP_SKIP`` (``w_ref`` feasible),
-    ``QP_CLOSED`` (the minimiser in ``out``) or ``QP_FALLBACK`` (undecided: the caller
-    solves from there); ``code2 = -1``: no second pass (``code1`` undecided, or no turn).
-    ``A``, ``b``, ``h``, ``Aw``, ``bw``, ``viol``: ``2M`` rows; ``cons``: ``2M + 4``."""
-    M = centers.shape[0]
-    lookahead_rows(x, y, c, s, l, t, centers, velocities, r2, k, A, b, h)
-    code1 = _exact_on_copy(w_ref, A, b, M, lo, hi, tols, Aw, bw, cons, viol, out)
+    (:class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter`): :func:`lookahead_rows`
+    into ``work.A[:M]``, ``work.b[:M]``, ``work.h[:M]`` and :func:`qp_exact` on a copy
+    (the box ``qp.u_min``, ``qp.u_max`` and ``qp.tols`` of the :class:`QPTables`
+    ``qp``; always with the closed forms); then, when ``dt > 0`` and the answer turns
+    (``theta = omega dt != 0``), the same rows at the heading turned by ``theta`` as well
+    (:func:`turned_rows`, ``A[M:2M]``) and :func:`qp_exact` on all ``2M``.  Returns
+    ``(code1, code2)``: ``QP_SKIP`` (``w_ref`` feasible), ``QP_CLOSED`` (the minimiser in
+    ``work.out``) or ``QP_FALLBACK`` (undecided: the caller solves from there);
+    ``code2 = -1``: no second pass (``code1`` undecided, or no turn).  ``pose``:
+    ``(x, y, cos psi, sin psi)``; ``discs``: :class:`MovingDiscs`; ``work``:
+    :class:`FilterWork` for ``M`` discs (:func:`filter_work`)."""
+    M = discs.c0.shape[0]
+    lookahead_rows(pose, l, t, discs, work.A, work.b, work.h)
+    code1 = _exact_on_copy(w_ref, M, qp, work)
     if code1 == QP_FALLBACK or not dt > 0.0:
         return code1, -1
-    w1 = w_ref[1] if code1 == QP_SKIP else out[1]
+    w1 = w_ref[1] if code1 == QP_SKIP else work.out[1]
     theta = w1 / l * dt
     if theta == 0.0:
         return code1, -1
-    turned_rows(A, b, h, M, theta)
-    return code1, _exact_on_copy(w_ref, A, b, 2 * M, lo, hi, tols, Aw, bw, cons, viol, out)
+    turned_rows(work.A, work.b, work.h, M, theta)
+    return code1, _exact_on_copy(w_ref, 2 * M, qp, work)
 
 
 @njit(cache=True)
@@ -981,17 +1051,13 @@ def edge_arm(model, caps, box, qp, edge, work, k, use_given):
 
 
 @njit(cache=True)
-def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
-    """Compiled :func:`cbfrrt.planning.safety_filter.polish` (the numpy reference): writes the exact
-    minimiser on the active set of ``x`` into ``z`` and returns True, or returns False
-    when it fails the KKT test. Gaussian elimination with partial pivoting, in index
-    order, so the answer depends only on the inputs."""
-    n, m = g.shape[0], C.shape[0]
-    nr = n + m
-    rows = np.empty(nr, np.int64)
-    upper_side = np.empty(nr, np.bool_)
+def _tight_set(C, lo, up, lb, ub, x, tol, rows, upper_side):
+    """The bounds, then rows of ``C``, within ``tol`` of a side at ``x``, in index order,
+    into ``rows`` (their indices, bounds first) and ``upper_side``; their number, or -1
+    when more than ``n`` are tight (degenerate)."""
+    n, m = x.shape[0], C.shape[0]
     k = 0
-    for i in range(nr):
+    for i in range(n + m):
         if i < n:
             r, lower, upper = x[i], lb[i], ub[i]
         else:
@@ -1001,10 +1067,75 @@ def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
             lower, upper = lo[i - n], up[i - n]
         if r >= upper - tol or r <= lower + tol:
             if k == n:
-                return False  # more tight rows than inputs: degenerate
+                return -1  # more tight rows than inputs: degenerate
             rows[k] = i
             upper_side[k] = r >= upper - tol
             k += 1
+    return k
+
+
+@njit(cache=True)
+def _eliminate(K, sol):
+    """Solve ``K[:, :-1] sol = K[:, -1]`` in place, Gaussian elimination with partial
+    pivoting in index order; False on an exactly zero pivot."""
+    d = K.shape[0]
+    for c in range(d):  # elimination with partial pivoting
+        p = c
+        for r in range(c + 1, d):
+            if abs(K[r, c]) > abs(K[p, c]):
+                p = r
+        if K[p, c] == 0.0:
+            return False
+        if p != c:
+            for j in range(d + 1):
+                K[c, j], K[p, j] = K[p, j], K[c, j]
+        for r in range(c + 1, d):
+            f = K[r, c] / K[c, c]
+            if f != 0.0:
+                for j in range(c, d + 1):
+                    K[r, j] -= f * K[c, j]
+    for c in range(d - 1, -1, -1):
+        acc = K[c, d]
+        for j in range(c + 1, d):
+            acc -= K[c, j] * sol[j]
+        sol[c] = acc / K[c, c]
+    return True
+
+
+@njit(cache=True)
+def _primal_ok(C, lo, up, lb, ub, sol, tol):
+    """Whether ``sol[:n]`` is finite and within ``tol`` of every bound and row."""
+    n, m = lb.shape[0], C.shape[0]
+    for j in range(n):
+        if not math.isfinite(sol[j]):
+            return False
+        if sol[j] > ub[j] + tol or sol[j] < lb[j] - tol:
+            return False
+    for i in range(m):
+        r = 0.0
+        for j in range(n):
+            r += C[i, j] * sol[j]
+        if r > up[i] + tol or r < lo[i] - tol:
+            return False
+    return True
+
+
+@njit(cache=True)
+def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
+    """Compiled :func:`cbfrrt.planning.safety_filter.polish` (the numpy reference, which
+    takes the same decisions with the same operations): writes the minimiser on the
+    active set of ``x`` (the bounds and rows within ``tol`` of a side, more than ``n``:
+    False) into ``z`` and returns True, or returns False when it fails the KKT test to
+    ``tol`` (multipliers ``>= -tol``, every bound and row within ``tol``) or the
+    elimination meets an exactly zero pivot.  The answer is exact for the active set
+    found, within ``tol`` (an absolute tolerance: see ``polish``).  Gaussian elimination
+    with partial pivoting, in index order, so the answer depends only on the inputs."""
+    n, m = g.shape[0], C.shape[0]
+    rows = np.empty(n + m, np.int64)
+    upper_side = np.empty(n + m, np.bool_)
+    k = _tight_set(C, lo, up, lb, ub, x, tol, rows, upper_side)
+    if k < 0:
+        return False
     d = n + k
     K = np.zeros((d, d + 1))
     for i in range(n):
@@ -1021,42 +1152,15 @@ def polish_active_set(H, g, C, lo, up, lb, ub, x, tol, z):
             K[n + a, d] = ub[i] if upper_side[a] else lb[i]
         else:
             K[n + a, d] = up[i - n] if upper_side[a] else lo[i - n]
-    for c in range(d):  # elimination with partial pivoting
-        p = c
-        for r in range(c + 1, d):
-            if abs(K[r, c]) > abs(K[p, c]):
-                p = r
-        if K[p, c] == 0.0:
-            return False
-        if p != c:
-            for j in range(d + 1):
-                K[c, j], K[p, j] = K[p, j], K[c, j]
-        for r in range(c + 1, d):
-            f = K[r, c] / K[c, c]
-            if f != 0.0:
-                for j in range(c, d + 1):
-                    K[r, j] -= f * K[c, j]
     sol = np.empty(d)
-    for c in range(d - 1, -1, -1):
-        acc = K[c, d]
-        for j in range(c + 1, d):
-            acc -= K[c, j] * sol[j]
-        sol[c] = acc / K[c, c]
+    if not _eliminate(K, sol):
+        return False
     for a in range(k):
         mu = sol[n + a] if upper_side[a] else -sol[n + a]
         if not mu >= -tol:
             return False
-    for j in range(n):
-        if not math.isfinite(sol[j]):
-            return False
-        if sol[j] > ub[j] + tol or sol[j] < lb[j] - tol:
-            return False
-    for i in range(m):
-        r = 0.0
-        for j in range(n):
-            r += C[i, j] * sol[j]
-        if r > up[i] + tol or r < lo[i] - tol:
-            return False
+    if not _primal_ok(C, lo, up, lb, ub, sol, tol):
+        return False
     for j in range(n):
         z[j] = sol[j]
     return True

@@ -24,9 +24,11 @@ call costs more than the arithmetic).  The planner's compiled edges
 (:mod:`cbfrrt.planning.kernels`) repeat these exact forms and call :meth:`SafetyFilter.solve`
 only for the QPs they leave undecided.  The QP objects are built once per row count and
 reused (``update`` + ``solve``).
-Every solver answer is polished: the rows and bounds it holds tight are solved as
-equalities and the result kept when it passes the KKT test (:func:`polish`), so answers
-are exact and do not follow the last bits of ProxQP's iterates (heap alignment).
+Every solver answer is polished: the rows and bounds it holds tight within the polish
+tolerance (``max(1e3 eps, 1e-7)``, 1e-6 at the default ``eps``, on unit-normal rows) are
+solved as equalities and the result kept when it passes the KKT test to that tolerance
+(:func:`polish`), so answers are exact for the active set found, within that tolerance,
+and do not follow the last bits of ProxQP's iterates (heap alignment).
 Backends: ``proxsuite`` (default, dense ProxQP) and ``daqp`` (dual active set, used
 for cross-checks and to classify ProxQP runs that stop without converging:
 ProxQP 0.8 does not detect primal infeasibility of these small box-constrained
@@ -133,7 +135,7 @@ class FilterStats:
     infeasible: int = 0
     not_converged: int = 0
     closed_form: int = 0  # exact closed-form solutions returned without the solver
-    polish_rejected: int = 0  # no exact active-set answer passed the KKT test
+    polish_rejected: int = 0  # no polished active-set answer passed the KKT test (to its tolerance)
     solve_time_s: float = 0.0
 
     def as_dict(self) -> dict:
@@ -248,7 +250,10 @@ class SafetyFilter:
         self._backend = BACKENDS[backend](self.n, eps, max_iter)
         self._checker = _DAQPBackend(self.n, eps, max_iter) if backend != "daqp" else None
         self._H = 2.0 * np.eye(self.n)
-        self._polish_tol = max(1e3 * eps, 1e-7)  # tight-row test on the solver's answer
+        # The polish's tolerance (polish, polish_active_set): a row or bound within it of a
+        # side at the solver's answer is held as an equality, and the KKT test allows it.
+        # Absolute, on the unit-normal rows the filter passes: a distance in input units.
+        self._polish_tol = max(1e3 * eps, 1e-7)
         self.stats = FilterStats()
         self._last_u: np.ndarray | None = None
         self.closed_form = closed_form
@@ -454,26 +459,7 @@ class SafetyFilter:
         st = self.stats
         lo, hi = self._lo_list, self._hi_list
         in_box = all(l <= x <= h for l, x, h in zip(lo, u, hi, strict=True))
-        # A zero row with b <= 0 holds for every u and is never active: left out (the
-        # array path below drops it too), e.g. the exactly inactive arm-barrier rows.
-        # The others are scaled to unit normals (_unit_row): every tolerance below is
-        # then independent of a row's scale.
-        scale = (lambda a, bj: (a, bj)) if unit else _unit_row
-        if self.n == 2:
-            u0, u1 = u
-            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
-                    if bj > 0.0 or a[0] != 0.0 or a[1] != 0.0]
-            viol = [bj - (a[0] * u0 + a[1] * u1) for a, bj in rows]
-        else:
-            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
-                    if bj > 0.0 or any(a)]
-            viol = []
-            for a, bj in rows:
-                s = 0.0
-                for ai, ui in zip(a, u, strict=True):
-                    s += ai * ui
-                viol.append(bj - s)
-        A, b = [r[0] for r in rows], [r[1] for r in rows]
+        A, b, viol = self._kept_rows(u, A, b, unit)
         A_arr = b_arr = None
         if any(v != v for v in viol):  # NaN rows: the array path decides
             return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, None)
@@ -481,41 +467,12 @@ class SafetyFilter:
             st.skipped += 1
             return FilterResult(u_arr if u_arr is not None else np.array(u, float),
                                 QPStatus.SKIPPED, 0)
-        p = None
-        if in_box:
-            # One violated row whose projection is feasible (the usual case).
-            best, j, sq_j = -math.inf, -1, 0.0
-            for i, (a, v) in enumerate(zip(A, viol, strict=True)):
-                if v <= 0.0:  # a satisfied row is never the most violated one here
-                    continue
-                sq = 0.0
-                for ai in a:
-                    sq += ai * ai
-                score = v / math.sqrt(sq if sq > 1e-300 else 1e-300)
-                if score > best:
-                    best, j, sq_j = score, i, sq
-            if j >= 0 and sq_j > 1e-24:
-                c, a_j = viol[j] / sq_j, A[j]
-                p = [ui + c * ai for ui, ai in zip(u, a_j, strict=True)]
-                tol = PROJ_TOL * (1.0 + abs(b[j]))
-                ok = all(l <= x <= h for l, x, h in zip(lo, p, hi, strict=True))
-                if ok and self.n == 2:
-                    p0, p1 = p
-                    ok = all(a[0] * p0 + a[1] * p1 >= bj - tol for a, bj in rows)
-                elif ok:
-                    for a, bj in zip(A, b, strict=True):
-                        s = 0.0
-                        for ai, pi in zip(a, p, strict=True):
-                            s += ai * pi
-                        if not s >= bj - tol:
-                            ok = False
-                            break
-                if not ok:
-                    p = None
-                elif self.closed_form:
-                    st.closed_form += 1
-                    self._last_u = np.array(p, float)
-                    return FilterResult(self._last_u, QPStatus.SOLVED, 1)
+        # One violated row whose projection is feasible (the usual case).
+        p = self._projection(u, A, b, viol) if in_box else None
+        if p is not None and self.closed_form:
+            st.closed_form += 1
+            self._last_u = np.array(p, float)
+            return FilterResult(self._last_u, QPStatus.SOLVED, 1)
         if (self.closed_form and self.n >= 2 and in_box and p is None
                 and len(b) <= KKT_2D_MAX_ROWS):
             found = self._kkt_2d(u, A, b) if self.n == 2 else self._kkt_pairs(u, A, b)
@@ -525,6 +482,52 @@ class SafetyFilter:
                 self._last_u = np.array(q, float)
                 return FilterResult(self._last_u, QPStatus.SOLVED, n_active)
         return self._solve_arrays(*self._as_arrays(u, A, b, u_arr, A_arr, b_arr), in_box, p)
+
+    def _kept_rows(self, u, A, b, unit: bool):
+        """The rows that can be active, as lists, and their violations ``b_j - a_j u``.
+
+        A zero row with ``b <= 0`` holds for every ``u`` and is never active: left out (the
+        array path drops it too), e.g. the exactly inactive arm-barrier rows.  The others
+        are scaled to unit normals (:func:`_unit_row`; not again with ``unit``): every
+        tolerance after it is then independent of a row's scale."""
+        scale = (lambda a, bj: (a, bj)) if unit else _unit_row
+        if self.n == 2:
+            u0, u1 = u
+            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
+                    if bj > 0.0 or a[0] != 0.0 or a[1] != 0.0]
+            viol = [bj - (a[0] * u0 + a[1] * u1) for a, bj in rows]
+        else:
+            rows = [scale(a, bj) for a, bj in zip(A, b, strict=True)
+                    if bj > 0.0 or any(a)]
+            viol = [bj - _dot(a, u) for a, bj in rows]
+        return [r[0] for r in rows], [r[1] for r in rows], viol
+
+    def _projection(self, u, A, b, viol):
+        """The projection of ``u`` (in the box) onto the most violated row when it is
+        feasible (the box exactly, every row within ``PROJ_TOL (1 + |b_j|)``), else None."""
+        best, j, sq_j = -math.inf, -1, 0.0
+        for i, (a, v) in enumerate(zip(A, viol, strict=True)):
+            if v <= 0.0:  # a satisfied row is never the most violated one here
+                continue
+            sq = 0.0
+            for ai in a:
+                sq += ai * ai
+            score = v / math.sqrt(sq if sq > 1e-300 else 1e-300)
+            if score > best:
+                best, j, sq_j = score, i, sq
+        if not (j >= 0 and sq_j > 1e-24):
+            return None
+        c, a_j = viol[j] / sq_j, A[j]
+        p = [ui + c * ai for ui, ai in zip(u, a_j, strict=True)]
+        tol = PROJ_TOL * (1.0 + abs(b[j]))
+        if not all(l <= x <= h for l, x, h in zip(self._lo_list, p, self._hi_list, strict=True)):
+            return None
+        if self.n == 2:
+            p0, p1 = p
+            ok = all(a[0] * p0 + a[1] * p1 >= bj - tol for a, bj in zip(A, b, strict=True))
+        else:
+            ok = all(_dot(a, p) >= bj - tol for a, bj in zip(A, b, strict=True))
+        return p if ok else None
 
     def _as_arrays(self, u, A, b, u_arr, A_arr, b_arr):
         if A_arr is None:
@@ -613,9 +616,23 @@ class SafetyFilter:
         the order of :func:`cbfrrt.planning.kernels._kkt_pairs`.  ``None``: the solver decides
         (three or more active constraints, degenerate or infeasible instances).
         """
-        n = self.n
         if not all(math.isfinite(x) for x in u):
             return None
+        cons = self._unit_constraints(A, b)
+        if cons is None:
+            return None
+        res = [d - _dot(c, u) for c, d in cons]
+        for (c, _), r in zip(cons, res, strict=True):
+            if r > 0.0:
+                p = [uk + r * ck for uk, ck in zip(u, c, strict=True)]
+                if _feasible_nd(cons, p):
+                    return p, 1
+        return _pair_point(u, cons, res)
+
+    def _unit_constraints(self, A, b):
+        """The rows as unit normals ``(c, d)``, then the box faces (``e_k u >= lo_k``,
+        ``-e_k u >= -hi_k``); None for a zero, huge or non-finite row."""
+        n = self.n
         cons = []
         for a, bj in zip(A, b, strict=True):
             sq = 0.0
@@ -634,57 +651,7 @@ class SafetyFilter:
             f = [0.0] * n
             f[k] = -1.0
             cons += [(e, lo), (f, -hi)]
-        res = []
-        for c, d in cons:
-            s = 0.0
-            for ck, uk in zip(c, u, strict=True):
-                s += ck * uk
-            res.append(d - s)
-
-        def feasible(p):
-            if not all(math.isfinite(x) for x in p):
-                return False
-            for c, d in cons:
-                s = sa = 0.0
-                for ck, pk in zip(c, p, strict=True):
-                    t = ck * pk
-                    s += t
-                    sa += abs(t)
-                if not s >= d - KKT_TOL * (1.0 + abs(d) + sa):
-                    return False
-            return True
-
-        for (c, _), r in zip(cons, res, strict=True):
-            if r > 0.0:
-                p = [uk + r * ck for uk, ck in zip(u, c, strict=True)]
-                if feasible(p):
-                    return p, 1
-        bound = 2.0 * math.sqrt(n)
-        nc = len(cons)
-        for i in range(nc):
-            ci, ri = cons[i][0], res[i]
-            for j in range(i + 1, nc):
-                cj, rj = cons[j][0], res[j]
-                g = 0.0
-                for a1, a2 in zip(ci, cj, strict=True):
-                    g += a1 * a2
-                det = 1.0 - g * g
-                if det <= 1e-9:
-                    continue
-                li = (ri - g * rj) / det
-                lj = (rj - g * ri) / det
-                pre = -KKT_TOL * (1.0 + bound * (abs(li) + abs(lj)))
-                if 2.0 * li < pre or 2.0 * lj < pre:
-                    continue
-                p, s_abs = [], 0.0
-                for uk, a1, a2 in zip(u, ci, cj, strict=True):
-                    pk = uk + li * a1 + lj * a2
-                    p.append(pk)
-                    s_abs += abs(2.0 * (pk - uk))
-                scale = KKT_TOL * (1.0 + s_abs)
-                if 2.0 * li >= -scale and 2.0 * lj >= -scale and feasible(p):
-                    return p, 2
-        return None
+        return cons
 
     def _solve_arrays(self, u_ref, A, b, in_box: bool, p) -> FilterResult:
         """The rest of :meth:`_solve`: row reduction, closed forms, then the QP solver.
@@ -737,8 +704,10 @@ class SafetyFilter:
         return FilterResult(u, status, len(br))
 
     def _polished(self, u_ref, A, b, u):
-        """The solver's answer made exact and reproducible: the rows and bounds it holds
-        tight are solved as equalities (:func:`polish`, compiled), so the answer does not
+        """The solver's answer made reproducible: the rows and bounds it holds tight within
+        ``self._polish_tol`` are solved as equalities (:func:`polish`, compiled), so the
+        answer is exact for that active set, within that tolerance (a row forced tight at
+        a slack below it moves the answer by up to about the tolerance), and does not
         depend on the last bits of the iterates (ProxQP's follow heap alignment).  If that
         fails the KKT test, DAQP's answer polished the same way; else the solver's own
         (counted, ``polish_rejected``)."""
@@ -757,41 +726,152 @@ class SafetyFilter:
         return u
 
 
-def polish(H, g, C, lo, up, lb, ub, x, tol):
-    """The exact minimiser on the active set of ``x``, or None when it fails the KKT test
-    (numpy reference of :func:`cbfrrt.planning.kernels.polish_active_set`).
+def _dot(a, x) -> float:
+    """``a . x`` summed in index order (as the compiled kernels sum)."""
+    s = 0.0
+    for ai, xi in zip(a, x, strict=True):
+        s += ai * xi
+    return s
 
-    QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``. Rows within
-    ``tol`` of a bound at ``x`` are taken as equalities; the KKT system
-    ``[H A'; A 0] [z; y] = [-g; b]`` is solved; the answer is returned when every row
-    holds to ``tol`` and every multiplier (``y`` signed by the bound it sits on) is
-    ``>= -tol`` (then it is the QP's unique minimiser, ``H`` being positive definite).
+
+def _feasible_nd(cons, p) -> bool:
+    """Whether ``p`` satisfies every constraint ``c . p >= d`` to ``KKT_TOL`` (relative)."""
+    if not all(math.isfinite(x) for x in p):
+        return False
+    for c, d in cons:
+        s = sa = 0.0
+        for ck, pk in zip(c, p, strict=True):
+            t = ck * pk
+            s += t
+            sa += abs(t)
+        if not s >= d - KKT_TOL * (1.0 + abs(d) + sa):
+            return False
+    return True
+
+
+def _pair_point(u, cons, res):
+    """:meth:`SafetyFilter._kkt_pairs` for two active constraints: the first feasible
+    candidate with non-negative multipliers, ``(p, 2)``, or None."""
+    bound = 2.0 * math.sqrt(len(u))
+    nc = len(cons)
+    for i in range(nc):
+        ci, ri = cons[i][0], res[i]
+        for j in range(i + 1, nc):
+            cj, rj = cons[j][0], res[j]
+            g = _dot(ci, cj)
+            det = 1.0 - g * g
+            if det <= 1e-9:
+                continue
+            li = (ri - g * rj) / det
+            lj = (rj - g * ri) / det
+            pre = -KKT_TOL * (1.0 + bound * (abs(li) + abs(lj)))
+            if 2.0 * li < pre or 2.0 * lj < pre:
+                continue
+            p, s_abs = [], 0.0
+            for uk, a1, a2 in zip(u, ci, cj, strict=True):
+                pk = uk + li * a1 + lj * a2
+                p.append(pk)
+                s_abs += abs(2.0 * (pk - uk))
+            scale = KKT_TOL * (1.0 + s_abs)
+            if 2.0 * li >= -scale and 2.0 * lj >= -scale and _feasible_nd(cons, p):
+                return p, 2
+    return None
+
+
+def _tight_rows(C, lo, up, lb, ub, x, tol):
+    """The constraints tight at ``x`` (within ``tol``), bounds first then the rows of ``C``,
+    in index order: ``[(normal, value it is held at, on its upper side)]``, or ``None``
+    when more than ``n`` are tight (degenerate: :func:`polish` gives up)."""
+    n = len(x)
+    eye = np.eye(n)
+    cons = [(eye[i], x[i], lb[i], ub[i]) for i in range(n)]
+    cons += [(C[i], _dot(C[i], x), lo[i], up[i]) for i in range(len(C))]
+    tight = []
+    for a, r, lower, upper in cons:
+        if r >= upper - tol or r <= lower + tol:
+            if len(tight) == n:
+                return None
+            on_up = bool(r >= upper - tol)
+            tight.append((a, upper if on_up else lower, on_up))
+    return tight
+
+
+def _solve_pivoting(K):
+    """Solve ``K[:, :-1] s = K[:, -1]`` in place by Gaussian elimination with partial
+    pivoting in index order (the first largest pivot), or ``None`` on an exactly zero
+    pivot: the operations of :func:`cbfrrt.planning.kernels.polish_active_set`, so both
+    decide alike on singular and nearly singular systems (duplicate or near-parallel
+    tight rows), where LAPACK's blocked LU would not."""
+    d = K.shape[0]
+    for c in range(d):
+        p = c
+        for r in range(c + 1, d):
+            if abs(K[r, c]) > abs(K[p, c]):
+                p = r
+        if K[p, c] == 0.0:
+            return None
+        if p != c:
+            K[[c, p]] = K[[p, c]]
+        for r in range(c + 1, d):
+            f = K[r, c] / K[c, c]
+            if f != 0.0:
+                K[r, c:] -= f * K[c, c:]
+    sol = np.empty(d)
+    for c in range(d - 1, -1, -1):
+        acc = K[c, d]
+        for j in range(c + 1, d):
+            acc -= K[c, j] * sol[j]
+        sol[c] = acc / K[c, c]
+    return sol
+
+
+def polish(H, g, C, lo, up, lb, ub, x, tol):
+    """The minimiser on the active set of ``x``, exact for that active set within ``tol``,
+    or None when it fails the KKT test (numpy reference of
+    :func:`cbfrrt.planning.kernels.polish_active_set`, which takes the same decisions and
+    returns the same bits).
+
+    QP: ``min 0.5 z'Hz + g'z`` s.t. ``lb <= z <= ub``, ``lo <= C z <= up``.  The bounds
+    and rows within ``tol`` of a side at ``x`` are taken as equalities (more than ``n``:
+    None); the KKT system ``[H A'; A 0] [z; y] = [-g; b]`` is solved by elimination with
+    partial pivoting (:func:`_solve_pivoting`; an exactly zero pivot: None); the answer is
+    returned when every multiplier (``y`` signed by the side it sits on) is ``>= -tol``
+    and every bound and row holds to ``tol`` (then, ``H`` being positive definite, it is
+    the unique minimiser of the QP with each constraint relaxed by ``tol``: a row forced
+    to equality at slack below ``tol`` can move the answer by about ``tol``; a QP
+    infeasible by more than ``tol`` is refused).
+
+    ``tol`` is absolute.  The safety filter hands it rows scaled to unit normals, so there
+    it is a distance in input units (``max(1e3 eps, 1e-7)``, 1e-6 by default).  It stays
+    absolute: a tolerance relative to the rows' and bounds' magnitudes would take other
+    rows as tight on the MPC's unnormalised rows (and at large bounds), and the executed
+    motion's digests follow the polished answers bit for bit.
     """
     n = len(g)
-    A = np.vstack([np.eye(n), C]) if len(C) else np.eye(n)
-    lower = np.concatenate([lb, lo])
-    upper = np.concatenate([ub, up])
-    r = A @ x
-    at_up = r >= upper - tol
-    at_lo = (r <= lower + tol) & ~at_up
-    act = at_up | at_lo
-    k = int(act.sum())
-    if k > n:
+    tight = _tight_rows(C, lo, up, lb, ub, x, tol)
+    if tight is None:
         return None  # degenerate: more tight rows than inputs
-    Aa = A[act]
-    K = np.zeros((n + k, n + k))
+    k = len(tight)
+    K = np.zeros((n + k, n + k + 1))
     K[:n, :n] = H
-    K[:n, n:] = Aa.T
-    K[n:, :n] = Aa
-    rhs = np.concatenate([-g, np.where(at_up, upper, lower)[act]])
-    try:
-        sol = np.linalg.solve(K, rhs)
-    except np.linalg.LinAlgError:
+    K[:n, -1] = -g
+    for i, (a, value, _) in enumerate(tight):
+        K[n + i, :n] = a
+        K[:n, n + i] = a
+        K[n + i, -1] = value
+    sol = _solve_pivoting(K)
+    if sol is None:
         return None
-    z, y = sol[:n], sol[n:]
-    mu = np.where(at_up[act], y, -y)
-    rz = A @ z
-    if not (np.all(np.isfinite(z)) and np.all(rz <= upper + tol) and np.all(rz >= lower - tol)
-            and np.all(mu >= -tol)):
+    z = sol[:n]
+    for (_, _, on_up), y in zip(tight, sol[n:], strict=True):
+        if not (y if on_up else -y) >= -tol:
+            return None
+    if not np.all(np.isfinite(z)):
         return None
+    if np.any(z > ub + tol) or np.any(z < lb - tol):
+        return None
+    for c, lower, upper in zip(C, lo, up, strict=True):
+        r = _dot(c, z)
+        if r > upper + tol or r < lower - tol:
+            return None
     return z
