@@ -145,3 +145,36 @@ def test_importing_every_module_leaves_the_environment_alone():
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().splitlines()[-1] == "[]"
     assert "MUJOCO_GL" not in env
+
+
+def _functions():
+    for m, tree in MODULES.items():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield m, node
+
+
+def _parameters(fn: ast.FunctionDef) -> int:
+    a = fn.args
+    n = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + bool(a.vararg) + bool(a.kwarg)
+    return n - bool(a.args and a.args[0].arg in ("self", "cls"))
+
+
+def test_no_function_is_over_80_lines():
+    long = [(m, f.name, f.end_lineno - f.lineno + 1) for m, f in _functions()
+            if f.end_lineno - f.lineno + 1 > 80]
+    assert long == []
+
+
+def test_no_function_takes_more_than_12_parameters():
+    """Kernels take a few bundles (NamedTuples built by the objects owning the data), not
+    dozens of positional arrays."""
+    many = [(m, f.name, _parameters(f)) for m, f in _functions() if _parameters(f) > 12]
+    assert many == []
+
+
+def test_no_module_docstring_is_over_40_lines():
+    """Derivations live in docs/derivations.md, not in module docstrings."""
+    long = [(m, len(d.splitlines())) for m, tree in MODULES.items()
+            if (d := ast.get_docstring(tree)) and len(d.splitlines()) > 40]
+    assert long == []
