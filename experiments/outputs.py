@@ -482,11 +482,19 @@ def _staging_is_stale(folder: Path) -> bool:
     lock = folder / _STAGING_LOCK
     if _read_regular(lock, 256) != _lock_text(*ident):
         return False
+    return lock_is_free(lock)
+
+
+def lock_is_free(lock: Path) -> bool:
+    """Whether ``lock`` is a regular file (a link is not followed) on which no process
+    holds an ``flock``: the process that made it and held it is gone."""
     try:
         fd = os.open(lock, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError:
         return False
     try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         return False  # its process holds the lock: it is alive

@@ -53,7 +53,6 @@ import select
 import shutil
 import signal
 import socket
-import stat
 import sys
 import tempfile
 import threading
@@ -74,6 +73,7 @@ from cbfrrt.experiments.errors import (
 )
 from cbfrrt.experiments.outputs import (
     incremental_output_dir,
+    lock_is_free,
     remove_stale_temporaries,
     write_json_atomic,
     write_text_atomic,
@@ -374,18 +374,9 @@ def _owner_gone(entry: os.DirEntry) -> bool:
             return False
         if entry.stat(follow_symlinks=False).st_uid != os.getuid():
             return False
-        fd = os.open(Path(entry.path) / OWNER_LOCK, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
     except OSError:
-        return False  # not ours (no owner lock), or being made
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            return False
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False  # its process holds the lock: it is alive
-    finally:
-        os.close(fd)
-    return True
+        return False
+    return lock_is_free(Path(entry.path) / OWNER_LOCK)  # no owner lock: not ours
 
 
 # --------------------------------------------------------------------------- job files
