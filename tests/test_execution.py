@@ -205,7 +205,7 @@ def test_campaign_misses_reach_the_goal(name, seed, overrides, reaches, tmp_path
 def test_unicycle_goal_extension_heads_along_the_segment():
     from types import SimpleNamespace
 
-    from cbfrrt.experiments.runs.execute import reference_to_goal
+    from cbfrrt.control.mobile_control import reference_to_goal
 
     t = np.array([0.0, 1.0])
     x = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])  # heading ~ pi, goal straight ahead (+x)

@@ -94,3 +94,33 @@ def test_an_mpc_robot_held_by_a_robot_replans_around_it(tmp_path, prediction):
     assert yes["robots_exec"][0]["replans"] >= 1
     for s in results:
         assert s["robot_collisions"] == 0 and s["min_robot_clearance_m"] > 0.0
+
+
+def test_replanner_decides_without_mujoco():
+    """The decisions live in cbfrrt.control.replan: fed poses only, a stalled robot is
+    planned again once its window is full, through the planning passed in, and a robot
+    near a moving one waits for it to pass."""
+    from cbfrrt.control.replan import Replanner
+
+    scn = _scenario([ROBOT, {**ROBOT, "name": "r1", "start": [0.0, 2.0], "goal": [4.0, 2.0]}],
+                    [], replan_after_s=0.1, max_replans=1)
+    plans = [_straight_plan(scn, i) for i in range(2)]
+    asked = []
+
+    def plan_again(p, x0, t, others_xy, others_r, attempt):
+        asked.append((p.spec.name, list(x0), t, attempt))
+        return p.result
+
+    rp = Replanner(scn, plans, 0.02, plan_again, lambda p, res: ("adopted", p.spec.name))
+    still = [(0.0, 0.0, 0.0), (0.0, 2.0, 0.0)]
+    window = rp.window
+    assert [rp.due(still, [0, 1]) for _ in range(window - 1)] == [[]] * (window - 1)
+    assert rp.due(still, [0, 1]) == [0, 1]  # both stalled, neither near the other
+    assert rp.replan(0, 1.5, still, plans) == ("adopted", "r0")
+    assert asked == [("r0", [0.0, 0.0], 1.5, 0)] and rp.left == [0, 1]
+    assert rp.events[0]["robot"] == "r0" and rp.events[0]["success"]
+    # r1 beside a robot on its way that still moves: it waits for that one to pass
+    rp2 = Replanner(scn, plans, 0.02, plan_again, lambda p, res: p)
+    for k in range(window):
+        due = rp2.due([(0.0, 0.5 + 0.1 * k, 0.0), (0.0, 2.0, 0.0)], [0, 1])
+    assert due == []
