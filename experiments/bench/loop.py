@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cbfrrt.control.mobile_control import control_period
 from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
 
 FRAMES = 60  # rendered frames per pass
@@ -50,7 +51,7 @@ def replay(scn, scene, res) -> float:
     """Real-time factor of the executed commands replayed through ``scene`` alone."""
     scene.reset()
     cmd, sim_t = res["trajectory"]["command"], res["summary"]["sim_time_s"]
-    n_phys = max(1, round(scn.sim.control_dt / scn.sim.physics_dt))
+    n_phys, _ = control_period(scn.sim)
     t0 = time.perf_counter()
     for row in cmd[:-1].tolist():
         for i, (v, w) in enumerate(row):
