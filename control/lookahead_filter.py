@@ -48,6 +48,10 @@ class LookaheadSafetyFilter:
     ``psi + theta_1`` the first pass's answer turns to as well, so that they hold at the
     end of the period too, not only at its start (at the final answer's own end heading
     within ``|a| |w| |theta - theta_1|``).
+
+    ``barrier`` is the default; :meth:`filter` and :meth:`apply` (the
+    :class:`~cbfrrt.planning.safety_filter.CBFFilter` interface) take the obstacles of a
+    call as an argument, and the filter keeps no obstacles between calls.
     """
 
     def __init__(self, barrier: Barrier, lookahead: float, v_max: float, omega_max: float,
@@ -68,9 +72,10 @@ class LookaheadSafetyFilter:
         return np.array([min(max(float(v), -self.v_max), self.v_max),
                          self.l * min(max(float(omega), -self.omega_max), self.omega_max)])
 
-    def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
+    def filter(self, t: float, pose, v: float, omega: float,
+               barrier: Barrier | None = None) -> tuple[float, float, QPStatus]:
         """Filtered ``(v, omega)`` and the status (INFEASIBLE: the :meth:`recover` answer)."""
-        bar = self.barrier
+        bar = self.barrier if barrier is None else barrier
         arrays = constant_velocity_disc_arrays(bar)
         if arrays is not None:
             return self.filter_discs(t, pose, v, omega, *arrays)
@@ -80,6 +85,12 @@ class LookaheadSafetyFilter:
         A_pt, b = bar.rows(p_l, t)
         A = np.column_stack([A_pt[:, 0] * c + A_pt[:, 1] * s, -A_pt[:, 0] * s + A_pt[:, 1] * c])
         return self.decide(self.reference(v, omega), A, b, bar.values(p_l, t))
+
+    def apply(self, t: float, state, u_ref, barrier: Barrier) -> tuple[np.ndarray, QPStatus]:
+        """:class:`~cbfrrt.planning.safety_filter.CBFFilter`: :meth:`filter` of
+        ``u_ref = (v, omega)`` at the pose ``state`` among ``barrier``'s obstacles."""
+        v, w, status = self.filter(t, state, u_ref[0], u_ref[1], barrier)
+        return np.array([v, w]), status
 
     def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
                      k: float) -> tuple[float, float, QPStatus]:

@@ -129,7 +129,7 @@ class MPCSteps:
                         for i, (_, filt) in enumerate(ctrls)]
         self.k_filt = [filt.barrier.k for _, filt in ctrls]
         # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
-        # its `filter` with the barrier swapped in, per robot.
+        # the CBFFilter interface (`apply`), the circles and the other robots passed in.
         self.plain_filter = [type(filt) in (UnicycleSafetyFilter, LookaheadSafetyFilter)
                              for _, filt in ctrls]
         self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
@@ -180,10 +180,11 @@ class MPCSteps:
             return filt.filter_discs(t, pose, v, w, self.pred_fc0[i], self.pred_fv[i],
                                      self.filt_r2[i], self.k_filt[i])
         o, Mc = self.rdiscs.others[i], self.Mc
-        filt.barrier = DiscBarrier(DiscUnion([self.filt_circles[i], ConstantVelocityDiscs(
+        barrier = DiscBarrier(DiscUnion([self.filt_circles[i], ConstantVelocityDiscs(
             self.pred_fc0[i, Mc:], self.pred_fv[i, Mc:], self.filt_rr[i, o])]),
             self.k_filt[i])
-        return filt.filter(t, pose, v, w)
+        u, status = filt.apply(t, pose, (v, w), barrier)
+        return float(u[0]), float(u[1]), status
 
     def end_step(self) -> None:
         self.stale = self.fresh

@@ -187,6 +187,10 @@ class UnicycleSafetyFilter:
     interval the rows leave in ``[-v_max, v_max]``, which
     :class:`~cbfrrt.planning.safety_filter.SafetyFilter` solves exactly for one input
     (``closed_form=True``: no solver call, the same statuses).
+
+    ``barrier`` is the default; :meth:`filter` and :meth:`apply` (the
+    :class:`~cbfrrt.planning.safety_filter.CBFFilter` interface) take the obstacles of a
+    call as an argument, and the filter keeps no obstacles between calls.
     """
 
     def __init__(self, barrier: Barrier, v_max: float, omega_max: float,
@@ -203,9 +207,10 @@ class UnicycleSafetyFilter:
                 min(max(float(v), -self.v_max), self.v_max),
                 min(max(float(omega), -self.omega_max), self.omega_max))
 
-    def filter(self, t: float, pose, v: float, omega: float) -> tuple[float, float, QPStatus]:
+    def filter(self, t: float, pose, v: float, omega: float,
+               barrier: Barrier | None = None) -> tuple[float, float, QPStatus]:
         """Filtered ``(v, omega)`` and the status."""
-        bar = self.barrier
+        bar = self.barrier if barrier is None else barrier
         arrays = constant_velocity_disc_arrays(bar)
         if arrays is not None:
             return self.filter_discs(t, pose, v, omega, *arrays)
@@ -213,6 +218,12 @@ class UnicycleSafetyFilter:
         A_pt, b = bar.rows(np.array([x, y]), t)
         a = A_pt[:, 0] * c + A_pt[:, 1] * s
         return self._finish(self.qp.solve(np.array([v_ref]), a[:, None], b), w)
+
+    def apply(self, t: float, state, u_ref, barrier: Barrier) -> tuple[np.ndarray, QPStatus]:
+        """:class:`~cbfrrt.planning.safety_filter.CBFFilter`: :meth:`filter` of
+        ``u_ref = (v, omega)`` at the pose ``state`` among ``barrier``'s obstacles."""
+        v, w, status = self.filter(t, state, u_ref[0], u_ref[1], barrier)
+        return np.array([v, w]), status
 
     def filter_discs(self, t: float, pose, v: float, omega: float, centers, velocities, r2,
                      k: float) -> tuple[float, float, QPStatus]:

@@ -41,10 +41,14 @@ import enum
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from cbfrrt.planning import kernels as _kernels
+
+if TYPE_CHECKING:
+    from cbfrrt.planning.barriers import Barrier
 
 FEAS_TOL = 1e-10  # slack allowed when testing whether u_ref already satisfies a row
 PROJ_TOL = 1e-12  # rounding slack for a projection that lands exactly on its row
@@ -125,6 +129,26 @@ class FilterResult:
     u: np.ndarray
     status: QPStatus
     n_rows: int  # rows handed to the solver
+
+
+@runtime_checkable
+class CBFFilter(Protocol):
+    """The one safety-filter interface: the admissible input nearest ``u_ref`` that keeps
+    ``barrier``'s rows at ``state`` and time ``t``.
+
+    The obstacles (and the other robots) are the ``barrier`` argument of each call, not
+    state swapped in between calls.  Implemented by :class:`SafetyFilter` (``state`` the
+    point, ``u_ref`` its velocity; the QP of the planner's steering and of the CBF-MPC's
+    fallback, which hand it rows through :meth:`SafetyFilter.solve`), the
+    execution filters :class:`cbfrrt.control.tracking.UnicycleSafetyFilter` and
+    :class:`cbfrrt.control.lookahead_filter.LookaheadSafetyFilter` (``state`` the pose,
+    ``u_ref = (v, omega)``) and perturbations that wrap one of them
+    (:class:`cbfrrt.experiments.bench.robustness.NoisyFilter`).  Returns the filtered
+    input and the status.
+    """
+
+    def apply(self, t: float, state, u_ref, barrier: Barrier) -> tuple[np.ndarray, QPStatus]:
+        ...
 
 
 @dataclass
@@ -410,6 +434,13 @@ class SafetyFilter:
         if self.n == 1 and self.closed_form:
             return self._solve_interval(u_ref, A, b)
         return self._solve(u_ref.tolist(), A.tolist(), b.tolist(), u_ref, A, b)
+
+    def apply(self, t: float, state, u_ref, barrier: Barrier) -> tuple[np.ndarray, QPStatus]:
+        """:class:`CBFFilter`: :meth:`solve` on ``barrier``'s rows at the point ``state`` and
+        time ``t`` (when the status is not ``ok``, ``u`` is no admissible input)."""
+        A, b = barrier.rows(np.asarray(state, float), t)
+        res = self.solve(u_ref, A, b)
+        return res.u, res.status
 
     def solve_undecided(self, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray) -> FilterResult:
         """:meth:`solve` for a QP whose exact forms were already tried and did not decide

@@ -141,7 +141,11 @@ def perturb_model(scene, pert: dict) -> None:
 
 class NoisyFilter:
     """A safety filter whose obstacle circles are seen with Gaussian position noise, drawn
-    anew at every call (the MPC, if any, and the clearance checks see the true ones)."""
+    anew at every call (the MPC, if any, and the clearance checks see the true ones).
+
+    A :class:`~cbfrrt.planning.safety_filter.CBFFilter` over a chassis filter ``inner``:
+    it perturbs the circles of the barrier it is given (``inner``'s own by default), then
+    calls ``inner`` with them.  ``inner`` is never modified."""
 
     def __init__(self, inner, sigma: float, rng: np.random.Generator):
         self.inner = inner
@@ -151,16 +155,24 @@ class NoisyFilter:
 
     @property
     def barrier(self):
+        """The inner filter's default barrier (the true circles)."""
         return self.inner.barrier
 
-    @barrier.setter
-    def barrier(self, b):  # the MPC path swaps in circles + other robots each step
-        self.inner.barrier = b
+    @property
+    def last(self):
+        return self.inner.last
 
-    def __getattr__(self, name):  # the rest (last, recovered, l, ...) is the inner filter's
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
+    @property
+    def recovered(self) -> int:
+        return getattr(self.inner, "recovered", 0)
+
+    @property
+    def v_max(self) -> float:
+        return self.inner.v_max
+
+    @property
+    def omega_max(self) -> float:
+        return self.inner.omega_max
 
     def _noisy(self, b):
         nom = self.nominal
@@ -175,13 +187,16 @@ class NoisyFilter:
             return DiscBarrier(DiscUnion([seen, *b.discs.parts[1:]]), b.k)
         return b
 
-    def filter(self, t, pose, v, omega):
-        b = self.inner.barrier
-        self.inner.barrier = self._noisy(b)
-        try:
-            return self.inner.filter(t, pose, v, omega)
-        finally:
-            self.inner.barrier = b
+    def filter(self, t, pose, v, omega, barrier=None):
+        """The inner filter's ``(v, omega, status)`` among the noisy circles of ``barrier``
+        (default: the inner filter's)."""
+        b = self.inner.barrier if barrier is None else barrier
+        return self.inner.filter(t, pose, v, omega, self._noisy(b))
+
+    def apply(self, t, state, u_ref, barrier):
+        """:class:`~cbfrrt.planning.safety_filter.CBFFilter`: the inner filter's answer
+        among the noisy circles of ``barrier``."""
+        return self.inner.apply(t, state, u_ref, self._noisy(barrier))
 
 
 class Perturbation:
