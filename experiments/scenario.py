@@ -118,7 +118,28 @@ def parse_value(text: str, what: str):
     value = doc["v"]
     if _depth(value) > MAX_DEPTH:
         raise InputError(f"{what}: nested more than {MAX_DEPTH} levels deep")
+    if _drops_text(text.strip(), value):
+        raise InputError(f"{what}: the value must be one TOML value on one line, with no "
+                         f"comment ({_one_line(text)!r})")
     return value
+
+
+def _strings(value) -> list[str]:
+    if isinstance(value, str):
+        return [value]
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else []
+    return [s for v in items for s in _strings(v)]
+
+
+def _drops_text(body: str, value) -> bool:
+    """Whether TOML read ``body`` as ``value`` but dropped some of it (a comment, or what
+    follows a line break): a string must end with its quote; anything else is one line
+    and holds ``#`` only inside its strings."""
+    if isinstance(value, str) and body[:1] in "\"'":
+        return body[-1:] != body[:1]
+    if "\n" in body or "\r" in body:
+        return True
+    return "#" in body and not any("#" in s for s in _strings(value))
 
 
 def _one_line(text: str, limit: int = 60) -> str:

@@ -215,3 +215,17 @@ def test_run_with_pathlike_out_and_numpy_seed(scn, tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert code in (0, 1) and summary["seed"] == 5 and type(summary["seed"]) is int
     assert not math.isnan(summary["plan_time_s"]) and os.listdir(tmp_path) == ["run"]
+
+
+@pytest.mark.parametrize("text", ['"s"\r\n#', "1 # c", "[1, 2] # x", '"s" # c', "[1,\n2]"])
+def test_a_set_value_that_toml_would_cut_is_refused(text):
+    """TOML drops a comment and reads past a line break: a ``--set`` value is one value on
+    one line, so nothing the user typed is silently dropped."""
+    with pytest.raises(InputError, match="one TOML value on one line"):
+        scenario.parse_value(text, "--set planner.k")
+
+
+@pytest.mark.parametrize(("text", "value"), [("1\n", 1), ('"a#b"', "a#b"),
+                                             ('["a#b", 2]', ["a#b", 2]), ('"""a\nb"""', "a\nb")])
+def test_a_set_value_with_nothing_dropped_is_kept(text, value):
+    assert scenario.parse_value(text, "--set planner.k") == value

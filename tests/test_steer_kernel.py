@@ -33,12 +33,12 @@ from cbfrrt.experiments.runs.mobile import (
 )
 from cbfrrt.planning import kernels
 from cbfrrt.planning.barriers import BarrierStack, BoxBarrier, DiscBarrier
-from cbfrrt.planning.compiled_steer import KERNEL_TOLS, find_layout
+from cbfrrt.planning.compiled_steer import find_layout
 from cbfrrt.planning.dynamics import SingleIntegrator
 from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 from cbfrrt.planning.rrt import SteeringCBFRRT
 from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
-from tests.test_safety_filter import random_instance
+from tests.helpers import qp_kernel, random_instance
 
 SEEDS = range(20)
 TOL = 1e-9
@@ -183,17 +183,6 @@ def test_path_state_is_numpy_interp():
         got = kernels._path_state(ti, single.paths[0][0], single.paths[0][1], 0, 1)
         p, v = single.state_batch(np.array([ti]))
         assert got == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
-
-
-def qp_kernel(u, A, b, lb, ub, closed):
-    n, m = len(u), len(b)
-    A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
-    A2[:m], b2[:m] = A, b
-    cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
-    out = np.zeros(n)
-    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
-                                np.zeros(max(m, 1)), out)
-    return code, out, A2[:m2], b2[:m2]
 
 
 @pytest.mark.parametrize("closed", [True, False])
