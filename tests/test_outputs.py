@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from cbfrrt.experiments import cli, outputs, scenario, schema
 from cbfrrt.experiments.bench import sweep
 from cbfrrt.experiments.errors import InputError, OutputWriteError
-from tests.helpers import short_single_robot
+from tests.helpers import descendants, short_single_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 CBFRRT = [sys.executable, "-m", "cbfrrt.experiments.cli"]
@@ -337,23 +337,6 @@ def test_signal_mid_run_leaves_nothing_and_keeps_earlier(sig, code, tmp_path):
     assert snapshot(out) == before
 
 
-def _descendants(pid: int) -> set[int]:
-    kids: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            kids.setdefault(ppid, []).append(int(d.name))
-    out, todo = set(), [pid]
-    while todo:
-        for c in kids.get(todo.pop(), []):
-            out.add(c)
-            todo.append(c)
-    return out
-
-
 def _alive(pid: int) -> bool:
     try:
         state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -369,7 +352,7 @@ def test_sigterm_stops_sweep_and_its_workers(tmp_path):
                          cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True)
     assert _wait_for(lambda: (out / "jobs").is_dir() and any((out / "jobs").glob("*.json")))
-    family = _descendants(p.pid)
+    family = descendants(p.pid)
     assert len(family) >= 2  # the workers (and the forkserver)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)

@@ -30,8 +30,8 @@ from cbfrrt.experiments import scenario
 from cbfrrt.experiments.runs.arm import plan_arm
 from cbfrrt.experiments.runs.mobile import plan_all
 from cbfrrt.planning import kernels, rrt
-from cbfrrt.planning.compiled_steer import KERNEL_TOLS
 from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
+from tests.helpers import qp_kernel
 
 PRIMAL_TOL = 1e-9  # unit-normal rows and bounds
 # Solver answers are polished on their active set (SafetyFilter._polished): ProxQP alone
@@ -136,17 +136,6 @@ def check_answer(u, u_ref, G, h, u_star, what):
     assert d <= AGREE_TOL * (1.0 + float(np.max(np.abs(u_star)))), f"{what}: {d:.3g} from LDP"
 
 
-def _kernel_answer(u_ref, A, b, lb, ub, closed):
-    n, m = len(u_ref), len(b)
-    A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
-    A2[:m], b2[:m] = A, b
-    cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
-    out = np.zeros(n)
-    code, _ = kernels.qp_exact(np.array(u_ref, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
-                               np.zeros(max(m, 1)), out)
-    return code, out
-
-
 # --------------------------------------------------------------------------- tests
 
 @pytest.mark.parametrize("name", ["single-robot", "unicycle", "baxter-4dof"])
@@ -171,7 +160,7 @@ def test_recorded_answers_satisfy_kkt(recorded, name):
                 check_answer(res.u, u_ref, G, h, u_star, what)
                 counts["solved"] += 1
         for closed in (True, False):
-            code, out = _kernel_answer(u_ref, A, b, lb, ub, closed)
+            code, out, _, _ = qp_kernel(u_ref, A, b, lb, ub, closed)
             if code == kernels.QP_CLOSED:
                 assert u_star is not None, f"{name} #{i}: kernel answered an infeasible QP"
                 check_answer(out, u_ref, G, h, u_star, f"{name} #{i} kernel closed={closed}")

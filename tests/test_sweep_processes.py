@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from cbfrrt.experiments.bench import sweep
+from tests.helpers import descendants
 
 ROOT = Path(__file__).resolve().parents[1]
 CBFRRT = [sys.executable, "-m", "cbfrrt.experiments.cli"]
@@ -35,18 +36,6 @@ def _stat(pid: int) -> list[str] | None:
 def _processes() -> dict[int, list[str]]:
     return {int(d.name): f for d in Path("/proc").iterdir()
             if d.name.isdigit() and (f := _stat(int(d.name))) is not None}
-
-
-def _descendants(pid: int) -> set[int]:
-    kids: dict[int, list[int]] = {}
-    for p, f in _processes().items():
-        kids.setdefault(int(f[1]), []).append(p)
-    out, todo = set(), [pid]
-    while todo:
-        for c in kids.get(todo.pop(), []):
-            out.add(c)
-            todo.append(c)
-    return out
 
 
 def _living(pids) -> set[int]:
@@ -146,7 +135,7 @@ def test_stopped_sweep_leaves_no_process_and_no_job_folder(sig, tmp_path):
     try:
         assert _wait_for(lambda: _job_dirs(tmp) or p.poll() is not None, 120)
         assert p.poll() is None, p.communicate()[1]
-        family = _descendants(p.pid)
+        family = descendants(p.pid)
         assert len(family) >= 3  # the workers, the forkserver, the resource tracker
         p.send_signal(sig)
         _, err = p.communicate(timeout=30)
