@@ -20,18 +20,9 @@ import tempfile
 from pathlib import Path
 
 from cbfrrt.experiments.errors import EXIT_FAILED, InputError, RunFailed
+from cbfrrt.sim.gl import has_display
 
 EXIT_NO_DISPLAY = 4
-
-
-def has_display(env=None, platform: str | None = None) -> bool:
-    """Whether a viewer window can open: always on macOS and Windows, elsewhere only with
-    an X11 (``DISPLAY``) or Wayland (``WAYLAND_DISPLAY``) display."""
-    env = os.environ if env is None else env
-    platform = sys.platform if platform is None else platform
-    if platform == "darwin" or platform.startswith("win"):
-        return True
-    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
 def viewer_binary() -> str | None:

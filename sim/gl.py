@@ -9,6 +9,7 @@ no environment variable.
 from __future__ import annotations
 
 import os
+import sys
 
 # MUJOCO_GL values (normalised: case and blanks) and the backend each names: mujoco's
 # 'glx' and its synonyms of glfw are glfw (dm_control knows no 'glx'); empty is unset.
@@ -24,9 +25,15 @@ def gl_backend(value: str | None) -> str | None:
     return "disable" if v in GL_DISABLED else GL_NAMES.get(v)
 
 
-def has_display() -> bool:
-    """Whether an X11 or Wayland display is named (what GLFW needs on Linux)."""
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+def has_display(env=None, platform: str | None = None) -> bool:
+    """Whether a window (a GLFW context, the Rerun viewer) can open: always on macOS and
+    Windows, elsewhere only with an X11 (``DISPLAY``) or Wayland (``WAYLAND_DISPLAY``)
+    display."""
+    env = os.environ if env is None else env
+    platform = sys.platform if platform is None else platform
+    if platform == "darwin" or platform.startswith("win"):
+        return True
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
 def ensure_gl() -> str:
