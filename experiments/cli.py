@@ -48,7 +48,7 @@ RENDERING_BENCHES = ("loop", "pictures")  # bench subcommands that render frames
 def _cmd_run(args) -> int:
     from cbfrrt.experiments import scenario
     from cbfrrt.experiments.families.base import RunOptions
-    from cbfrrt.experiments.runs.run import run
+    from cbfrrt.experiments.run import run
 
     scn = scenario.load(args.scenario, scenario.parse_overrides(args.set))
     opts = RunOptions(seed=args.seed, out=Path(args.out) if args.out else None,

@@ -3,7 +3,7 @@
 A scenario is loaded by name (``experiments/scenarios/<name>.toml``) or by path.
 Any problem is raised as :class:`~cbfrrt.experiments.errors.InputError` with one line
 naming the file, the field and the reason. The schema checks the data
-(:mod:`cbfrrt.experiments.schema`, :mod:`cbfrrt.experiments.arm_scenario`); the robot family then
+(:mod:`cbfrrt.experiments.mobile.schema`, :mod:`cbfrrt.experiments.arm.schema`); the robot family then
 checks what needs a robot model (:meth:`cbfrrt.experiments.families.base.Family.validate`).
 """
 

@@ -1,7 +1,7 @@
 """The scenario field reference (``docs/scenarios.md``), generated from the schema.
 
 Every table, field, type, default and bound comes from the pydantic models of
-:mod:`cbfrrt.experiments.schema` (mobile robots) and :mod:`cbfrrt.experiments.arm_scenario`
+:mod:`cbfrrt.experiments.mobile.schema` (mobile robots) and :mod:`cbfrrt.experiments.arm.schema`
 (arms); a field's description is the comment beside it or above it in the source, and a
 table's text is its model's docstring. So the reference cannot drift from the schema:
 ``tests/test_docs.py`` checks that the committed page is what this module writes.
@@ -27,7 +27,8 @@ import annotated_types as at
 from pydantic import BaseModel
 from pydantic_core import PydanticUndefined
 
-from cbfrrt.experiments import arm_scenario, schema
+from cbfrrt.experiments.arm import schema as arm_scenario
+from cbfrrt.experiments.mobile import schema
 
 MARKER = ("<!-- Generated below by `python -m cbfrrt.experiments.schema_doc --write "
           "docs/scenarios.md`: do not edit by hand. -->")

@@ -1,7 +1,7 @@
 """``cbfrrt view RUN_DIR``: open a run's ``recording.rrd`` in the Rerun viewer.
 
 The viewer is the ``rerun`` binary that ``rerun-sdk`` installs beside the Python
-interpreter; the recording carries its own layout (``cbfrrt.experiments.artifacts.recording``).  The
+interpreter; the recording carries its own layout (``cbfrrt.experiments.mobile.recording``).  The
 command waits until the viewer window is closed.
 
 Exit codes: 0 the viewer ran and closed; 2 no recording at ``RUN_DIR`` (bad input);

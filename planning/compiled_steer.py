@@ -1,18 +1,20 @@
-"""SafeSteer edges through the compiled kernels of :mod:`cbfrrt.planning.kernels`.
+"""SafeSteer edges through the compiled kernels of :mod:`cbfrrt.planning.mobile.edge_kernel` and
+:mod:`cbfrrt.planning.arm.edge_kernel`.
 
 :func:`compile_steer` reads a planner's model, barrier stack and safety filter into the
 arrays of one kernel, or returns ``None`` when the kernels do not cover them (the planner
 then runs its numpy reference).  Covered:
 
 * a :class:`~cbfrrt.planning.dynamics.SingleIntegrator` in the plane or a
-  :class:`~cbfrrt.planning.dynamics.ConstantSpeedUnicycle` with the disc barrier of its model
-  (:class:`~cbfrrt.planning.barriers.DiscBarrier` / :class:`~cbfrrt.planning.barriers.UnicycleDiscECBF`)
+  :class:`~cbfrrt.planning.dynamics.ConstantSpeedUnicycle` with the disc barrier of its
+  model (:class:`~cbfrrt.planning.mobile.barriers.DiscBarrier` /
+  :class:`~cbfrrt.planning.mobile.barriers.UnicycleDiscECBF`)
   over constant-velocity discs and time-stamped paths (higher-priority robots), optionally
-  followed by its state bounds (:class:`~cbfrrt.planning.barriers.BoxBarrier` /
-  :class:`~cbfrrt.planning.barriers.UnicycleBoxECBF`);
+  followed by its state bounds (:class:`~cbfrrt.planning.cbf.barriers.BoxBarrier` /
+  :class:`~cbfrrt.planning.mobile.barriers.UnicycleBoxECBF`);
 * a joint-space :class:`~cbfrrt.planning.dynamics.SingleIntegrator` with a
-  :class:`~cbfrrt.planning.arm_barriers.CapsuleSphereBarrier` (tables of its Pinocchio model)
-  followed by joint limits (:class:`~cbfrrt.planning.barriers.BoxBarrier`).
+  :class:`~cbfrrt.planning.arm.barriers.CapsuleSphereBarrier` (tables of its Pinocchio model)
+  followed by joint limits (:class:`~cbfrrt.planning.cbf.barriers.BoxBarrier`).
 
 Each of these is an :class:`EdgeLayout` of :data:`LAYOUTS`: the model's ``kernel_kind``
 and the barrier kinds (each barrier's ``kernel_kind``) in row order.  The model and every
@@ -21,7 +23,7 @@ its class (``kernel_kind``, ``kernel_data``), its rows in the kernel, and its sl
 layout.
 
 Every QP that the exact forms do not decide is handed back here and solved by the
-filter's configured backend (:meth:`cbfrrt.planning.safety_filter.SafetyFilter.solve`); the
+filter's configured backend (:meth:`cbfrrt.planning.cbf.safety_filter.SafetyFilter.solve`); the
 kernel then resumes the edge with that answer.
 """
 
@@ -34,9 +36,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from cbfrrt.planning import kernels as K
-from cbfrrt.planning.barriers import BarrierStack, no_box, no_discs
-from cbfrrt.planning.safety_filter import (
+from cbfrrt.planning.arm.edge_kernel import edge_arm
+from cbfrrt.planning.cbf.barriers import BarrierStack, no_box, no_discs
+from cbfrrt.planning.cbf.safety_filter import (
     FEAS_TOL,
     KKT_2D_MAX_ROWS,
     KKT_TOL,
@@ -44,8 +46,21 @@ from cbfrrt.planning.safety_filter import (
     PROJ_TOL,
     QPStatus,
 )
+from cbfrrt.planning.kernel_data import CapsuleTables, ChainTables, EdgeQuery, EdgeWork, QPTables
+from cbfrrt.planning.mobile.edge_kernel import edge_planar
+from cbfrrt.planning.steer_kernel import (
+    C_CALLS,
+    C_CLOSED,
+    C_INFEAS,
+    C_LAST,
+    C_SKIP,
+    EDGE_FALLBACK,
+    EDGE_GOAL,
+    EDGE_INFEASIBLE,
+    EDGE_UNSAFE,
+)
 
-# The tolerances the compiled QP reads, in the order of planning.kernels.qp_exact
+# The tolerances the compiled QP reads, in the order of planning.cbf.qp_kernel.qp_exact
 KERNEL_TOLS = np.array([FEAS_TOL, PROJ_TOL, KKT_TOL, float(KKT_2D_MAX_ROWS), POINT_TOL])
 
 
@@ -102,11 +117,11 @@ class EdgeLayout:
 
 # Tried in order; the first that covers the model and stack is the kernel.
 LAYOUTS = (
-    EdgeLayout(K.edge_planar, "single_integrator", (Slot("discs", no_discs), Slot("box", no_box)),
+    EdgeLayout(edge_planar, "single_integrator", (Slot("discs", no_discs), Slot("box", no_box)),
                n_x=2),
-    EdgeLayout(K.edge_planar, "unicycle",
+    EdgeLayout(edge_planar, "unicycle",
                (Slot("unicycle_discs", no_discs), Slot("unicycle_box", no_box))),
-    EdgeLayout(K.edge_arm, "single_integrator", (Slot("capsules"), Slot("box"))),
+    EdgeLayout(edge_arm, "single_integrator", (Slot("capsules"), Slot("box"))),
 )
 
 
@@ -116,10 +131,10 @@ def _parts(barrier):
     return [barrier] if barrier.n_rows else []
 
 
-def _edge_query(n_sub, dt, t0, steer, goal, r_goal2) -> K.EdgeQuery:
+def _edge_query(n_sub, dt, t0, steer, goal, r_goal2) -> EdgeQuery:
     """One edge's query, always of the same types (the compiled overload's)."""
     f64 = np.float64
-    return K.EdgeQuery(int(n_sub), float(dt), float(t0),
+    return EdgeQuery(int(n_sub), float(dt), float(t0),
                        np.ascontiguousarray(steer, f64).reshape(-1),
                        np.ascontiguousarray(goal, f64).reshape(-1), float(r_goal2))
 
@@ -134,7 +149,7 @@ class CompiledSteer:
         self.qp = qp
         n_u, n_x = model.n_u, model.n_x
         rows = max(sum(t.n_rows for t in tables), 1)
-        self.work = K.EdgeWork(
+        self.work = EdgeWork(
             X=np.empty((n_sub + 1, n_x)), A=np.zeros((rows, n_u)), b=np.zeros(rows),
             u_ref=np.zeros(n_u), cons=np.zeros((rows + 2 * n_u + 4, n_u + 3)),
             viol=np.zeros(rows), out=np.zeros(n_u), last_u=np.zeros(n_u),
@@ -146,7 +161,7 @@ class CompiledSteer:
         self.last_cut = False  # the latest edge ended before a sub-node with some h < 0
         self.kernel_time_s = 0.0  # wall time inside the kernel calls (not their fallbacks)
         # The filter's bounds and closed_form are fixed when it is built.
-        self.qp_tables = K.QPTables(np.ascontiguousarray(qp.u_min, np.float64),
+        self.qp_tables = QPTables(np.ascontiguousarray(qp.u_min, np.float64),
                                     np.ascontiguousarray(qp.u_max, np.float64),
                                     bool(qp.closed_form), KERNEL_TOLS)
         self.static = (*self.tables, self.qp_tables)
@@ -173,7 +188,7 @@ class CompiledSteer:
             code, k, m = entry(*static, edge, w, k, use_given)
             self.kernel_time_s += time.perf_counter() - t_in
             use_given = False
-            if code == K.EDGE_FALLBACK:
+            if code == EDGE_FALLBACK:
                 self.flush()
                 args = (w.u_ref.copy(), w.A[:m].copy(), w.b[:m].copy())
                 res = qp.solve_undecided(*args)  # rows already scaled by the kernel
@@ -183,24 +198,24 @@ class CompiledSteer:
                 w.u_given[:] = res.u
                 use_given = True
                 continue
-            if code == K.EDGE_INFEASIBLE:
+            if code == EDGE_INFEASIBLE:
                 status = QPStatus.INFEASIBLE
-            reached = code == K.EDGE_GOAL
+            reached = code == EDGE_GOAL
             break
-        self.last_cut = code == K.EDGE_UNSAFE
+        self.last_cut = code == EDGE_UNSAFE
         return X[: k + 1].copy(), reached, status
 
     def flush(self):
         """The kernel's QP decisions so far into the filter's statistics and its last
         answer (before the filter solves a QP itself, and at the end of a plan)."""
         cnt, st = self.counters, self.qp.stats
-        st.calls += int(cnt[K.C_CALLS])
-        st.skipped += int(cnt[K.C_SKIP])
-        st.closed_form += int(cnt[K.C_CLOSED])
-        st.infeasible += int(cnt[K.C_INFEAS])
-        if cnt[K.C_LAST] == 1:
+        st.calls += int(cnt[C_CALLS])
+        st.skipped += int(cnt[C_SKIP])
+        st.closed_form += int(cnt[C_CLOSED])
+        st.infeasible += int(cnt[C_INFEAS])
+        if cnt[C_LAST] == 1:
             self.qp.set_last_solution(self.work.last_u.copy())
-        elif cnt[K.C_LAST] == 2:
+        elif cnt[C_LAST] == 2:
             self.qp.set_last_solution(None)
         cnt[:] = 0
 
@@ -241,10 +256,11 @@ def warm_up() -> None:
     of real calls, outside any timed loop."""
     global _warm
     _warm = True
-    from cbfrrt.planning.barriers import BoxBarrier, DiscBarrier
+    from cbfrrt.planning.cbf.barriers import BoxBarrier
+    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
     from cbfrrt.planning.dynamics import SingleIntegrator
-    from cbfrrt.planning.obstacles import ConstantVelocityDiscs
-    from cbfrrt.planning.safety_filter import SafetyFilter
+    from cbfrrt.planning.mobile.barriers import DiscBarrier
+    from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs
 
     discs = ConstantVelocityDiscs(np.array([[1.0, 1.0]]), np.zeros((1, 2)), np.array([0.3]))
     box = BoxBarrier(-np.ones(2) * 5, np.ones(2) * 5, 1.0)
@@ -256,13 +272,13 @@ def warm_up() -> None:
     Mj = np.zeros((nJ, 4, 4))
     Mj[:] = np.eye(4)
     i64 = np.int64
-    chain = K.ChainTables(np.array([-1, 0], i64), np.arange(nJ, dtype=i64), Mj,
+    chain = ChainTables(np.array([-1, 0], i64), np.arange(nJ, dtype=i64), Mj,
                           np.array([1, 1], i64), np.zeros((P, 3)), np.arange(n, dtype=i64),
                           np.ones((P, n)))
-    caps = K.CapsuleTables(np.zeros(n), np.arange(n, dtype=i64), chain, np.full((S, 3), 9.0),
+    caps = CapsuleTables(np.zeros(n), np.arange(n, dtype=i64), chain, np.full((S, 3), 9.0),
                            np.ones((1, S)), np.ones((1, S)), np.ones((1, S)), 1.0,
                            np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n)), S)
-    arm = CompiledSteer(K.edge_arm, SingleIntegrator(n, 0.5), (caps, box.kernel_data()), qp, 2)
+    arm = CompiledSteer(edge_arm, SingleIntegrator(n, 0.5), (caps, box.kernel_data()), qp, 2)
     arm.steer(np.zeros(n), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
     arm.counters[:] = 0
     planar.counters[:] = 0

@@ -7,9 +7,10 @@ Each model knows how to
   an edge (a heading angle, or a unit direction in joint space);
 * ``reference(x, steer)``: the reference input ``u_ref`` at state ``x``.
 
-The compiled edges (:mod:`cbfrrt.planning.kernels`) repeat ``step`` and ``reference`` operation
+The compiled edges (:mod:`cbfrrt.planning.mobile.edge_kernel`,
+:mod:`cbfrrt.planning.arm.edge_kernel`) repeat ``step`` and ``reference`` operation
 by operation; a model names its kind there (``kernel_kind``) and builds its parameters
-(``kernel_data``, a :class:`cbfrrt.planning.kernels.ModelTables`).
+(``kernel_data``, a :class:`cbfrrt.planning.kernel_data.ModelTables`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import math
 
 import numpy as np
 
-from cbfrrt.planning.kernels import ModelTables
+from cbfrrt.planning.kernel_data import ModelTables
 
 _EPS = float(np.finfo(float).eps)
 

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from cbfrrt.planning.barriers import Barrier
+from cbfrrt.planning.cbf.barriers import Barrier
+from cbfrrt.planning.cbf.safety_filter import QPStatus, SafetyFilter
 from cbfrrt.planning.compiled_steer import compile_steer
-from cbfrrt.planning.safety_filter import QPStatus, SafetyFilter
 
 
 @dataclass(frozen=True)

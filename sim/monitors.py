@@ -2,7 +2,7 @@
 MuJoCo's own geometry (geom poses and sizes, ``mj_geomDistance``, contacts), never with a
 planner's barrier.
 
-Mobile robots report planar clearances (:func:`cbfrrt.sim.clearance_kernel.planar_clearances`:
+Mobile robots report planar clearances (:func:`cbfrrt.sim.mobile.clearance_kernel.planar_clearances`:
 the signed distance between footprints, whose depth ``mj_geomDistance`` under-reports for
 a chassis inside a tall cylinder), arms MuJoCo's 3-D ``mj_geomDistance``.  The summaries
 state which, in these words (:data:`MOBILE_CLEARANCE_MEASURE`, :data:`ARM_CLEARANCE_MEASURE`).
@@ -13,7 +13,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from cbfrrt.sim import clearance_kernel as _ck
+from cbfrrt.sim.mobile import clearance_kernel as _ck
 
 DIST_MAX = 10.0  # [m] mj_geomDistance search radius (clearances beyond it read as 10)
 _PLANAR = ("planar signed distance between the {} footprints (m): vertical projections of "
@@ -51,7 +51,7 @@ def link_clearances(scene, data: mujoco.MjData) -> np.ndarray:
 class MobileMonitor:
     """Poses, the planar clearance of every chassis to the nearest obstacle and to the
     nearest other robot (:func:`planar_clearances`), and the number of steps with a contact
-    (:class:`cbfrrt.sim.scene.MobileScene`)."""
+    (:class:`cbfrrt.sim.mobile.scene.MobileScene`)."""
 
     def __init__(self, scene):
         self.scene = scene
@@ -102,7 +102,7 @@ def _cylinder_ids(m: mujoco.MjModel, ids) -> np.ndarray:
 def planar_clearances(scene):
     """A function of no argument that returns, for the scene's current MuJoCo state,
     ``(to_obstacles, to_robots)``: per robot the smallest planar clearance
-    (:func:`cbfrrt.sim.clearance_kernel.planar_clearances`) to any obstacle and to any other robot,
+    (:func:`cbfrrt.sim.mobile.clearance_kernel.planar_clearances`) to any obstacle and to any other robot,
     as lists of floats (``inf`` where there is nothing to measure against)."""
     m, d = scene.model, scene.data
     chassis = _cylinder_ids(m, scene.chassis_geom_ids)
@@ -121,7 +121,7 @@ def planar_clearances(scene):
 
 
 def planar_clearances_reference(xpos, xmat, size, chassis, obst, cells: int = 256):
-    """The numpy reference of :func:`cbfrrt.sim.clearance_kernel.planar_clearances`, every pair by
+    """The numpy reference of :func:`cbfrrt.sim.mobile.clearance_kernel.planar_clearances`, every pair by
     brute force: ``(robot_obstacle (R, M), robot_robot (R, R))`` [m], ``inf`` diagonal.
 
     The footprint distance is the largest separation found by a golden-section search on
@@ -179,7 +179,7 @@ def _golden_max(f, lo, hi, steps: int = 60) -> np.ndarray:
 class ArmMonitor:
     """Joint angles and their reference, each capsule's clearance to the nearest obstacle
     sphere, arm-obstacle contacts, the capsule axes and the end effector
-    (:class:`cbfrrt.sim.arm_sim.ArmScene`)."""
+    (:class:`cbfrrt.sim.arm.scene.ArmScene`)."""
 
     def __init__(self, scene, data: mujoco.MjData, qadr: np.ndarray, reference):
         m = scene.mj_model

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from cbfrrt.experiments import scenario
-from cbfrrt.planning import kernels
+from cbfrrt.planning.cbf.qp_kernel import qp_exact
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+from cbfrrt.planning.geometry import Sphere
 
 
 def random_instance(rng, n: int, m: int):
@@ -39,13 +40,13 @@ def random_instance(rng, n: int, m: int):
 
 
 def qp_kernel(u, A, b, lb, ub, closed):
-    """``kernels.qp_exact`` on one QP, with its work arrays: ``(code, answer, rows kept)``."""
+    """``qp_exact`` on one QP, with its work arrays: ``(code, answer, rows kept)``."""
     n, m = len(u), len(b)
     A2, b2 = np.zeros((max(m, 1), n)), np.zeros(max(m, 1))
     A2[:m], b2[:m] = A, b
     cons = np.zeros((max(m, 1) + 2 * n + 4, n + 3))
     out = np.zeros(n)
-    code, m2 = kernels.qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
+    code, m2 = qp_exact(np.array(u, float), A2, b2, m, lb, ub, closed, KERNEL_TOLS, cons,
                                 np.zeros(max(m, 1)), out)
     return code, out, A2[:m2], b2[:m2]
 
@@ -77,4 +78,19 @@ def descendants(pid: int) -> set[int]:
         for c in kids.get(todo.pop(), []):
             out.add(c)
             todo.append(c)
+    return out
+
+
+def spheres_near(arm, rng, n=4):
+    """Spheres scattered around the arm's links at a random configuration (some close,
+    some far)."""
+    kin = arm.kinematics()
+    q = rng.uniform(arm.lower, arm.upper)
+    p0, p1 = kin.segments(q)
+    scale = 0.5 * max(c.length for c in arm.capsules)
+    out = []
+    for _ in range(n):
+        j = rng.integers(len(p0))
+        base = p0[j] + rng.uniform(-0.5, 1.5) * (p1[j] - p0[j])
+        out.append(Sphere(base + rng.normal(size=3) * scale, rng.uniform(0.05, 0.3) * scale))
     return out

@@ -90,7 +90,7 @@ def _anchors(page: Path) -> set[str]:
 
 def _cites(heading: str, cited: str) -> bool:
     """A heading answers a citation when it is the cited text, or the cited text followed by
-    a parenthesised qualifier (``Look-ahead point (`control/lookahead.py`)``)."""
+    a parenthesised qualifier (``Look-ahead point (`control/mobile/lookahead.py`)``)."""
     return heading == cited or heading.startswith(cited + " (")
 
 

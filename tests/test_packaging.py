@@ -70,7 +70,7 @@ def test_the_installed_wheel_imports_cbfrrt_planning_but_not_control(wheel, tmp_
         z.extractall(site)
     code = (
         "import importlib.util, sys\n"
-        "import cbfrrt.planning, cbfrrt.sim.scene as sc\n"
+        "import cbfrrt.planning, cbfrrt.sim.mobile.scene as sc\n"
         "from cbfrrt.experiments import scenario\n"
         "print(cbfrrt.planning.__file__)\n"
         "print(sc.ASSETS_DIR.is_dir() and 'single-robot' in scenario.available())\n"

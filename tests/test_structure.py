@@ -1,6 +1,7 @@
 """The package structure: layers import one way (experiments -> sim -> control -> planning),
-no import cycles between modules, no private names imported across modules, and no module
-that sets an environment variable when it is imported."""
+no import cycles between modules, no private names imported across modules, the robot
+families side by side (``<layer>/mobile/`` and ``<layer>/arm/``, neither importing the
+other), and no module that sets an environment variable when it is imported."""
 
 from __future__ import annotations
 
@@ -45,6 +46,24 @@ def test_no_module_imports_a_layer_above_its_own():
     upward = [(m, target) for m, tree in MODULES.items() for target, _ in _imports(tree)
               if _layer(target) is not None and _layer(target) > _layer(m)]
     assert upward == []
+
+
+FAMILIES = ("mobile", "arm")
+
+
+def _family(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[2] if len(parts) > 3 and parts[2] in FAMILIES else None
+
+
+def test_each_robot_family_has_its_own_folder_and_imports_no_other_family():
+    crossing = [(m, target) for m, tree in MODULES.items() for target, _ in _imports(tree)
+                if _family(m) and _family(target) and _family(m) != _family(target)]
+    assert crossing == []
+    # no family-named module outside its folder (``sim/arm_sim.py`` beside ``sim/mobile/``)
+    stray = [m for m in MODULES if _family(m) is None
+             and any(m.rsplit(".", 1)[-1].startswith(f + "_") for f in FAMILIES)]
+    assert stray == []
 
 
 def test_no_private_name_is_imported_across_modules():

@@ -17,7 +17,7 @@ def bench(names, seeds: int = 20, first_seed: int = 0, overrides: dict | None = 
     Plan time is the planner's own ``plan_time_s`` (wall clock); the IK and the scene
     build for an ``ee_goal`` are the rest of the call. One dict per scenario.
     """
-    from cbfrrt.experiments.runs.arm import plan_arm
+    from cbfrrt.experiments.arm.plan import plan_arm
     from cbfrrt.experiments.scenario import load
 
     out = []

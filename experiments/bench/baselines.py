@@ -120,7 +120,7 @@ class DiscScene:
     """Inflated circles (radii ``r + robot.radius + margin``) and bounds of a mobile scene."""
 
     def __init__(self, scn, robot, start_xy=None):
-        from cbfrrt.experiments.runs.mobile import circle_discs
+        from cbfrrt.experiments.mobile.plan import circle_discs
 
         discs = circle_discs(scn, robot)
         self.centers = discs.centers.copy()
@@ -236,8 +236,8 @@ class ArmProblem:
     """Joint-space validity of an arm scenario from the planner's capsule-sphere barrier."""
 
     def __init__(self, scn):
-        from cbfrrt.experiments.runs.arm import build_barrier, ik_goal
-        from cbfrrt.sim.arm_model import robot_model
+        from cbfrrt.experiments.arm.plan import build_barrier, ik_goal
+        from cbfrrt.sim.arm.model import robot_model
 
         arm = robot_model(scn.robot)
         self.dofs = scn.active_dofs

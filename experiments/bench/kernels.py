@@ -30,9 +30,9 @@ def substep_microbench(edges: int = 300, repeats: int = 5) -> dict:
     ``n_sub`` from random safe states along random headings, each call timed; per edge the
     fastest of ``repeats`` passes (the VM is shared), then the median over edges."""
     from cbfrrt.experiments import scenario
-    from cbfrrt.experiments.runs import mobile
+    from cbfrrt.experiments.mobile import plan as mobile
+    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
     from cbfrrt.planning.compiled_steer import compile_steer
-    from cbfrrt.planning.safety_filter import SafetyFilter
 
     scn = scenario.load("single-robot")
     robot = scn.robots[0]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbfrrt.control.mobile_control import control_period
+from cbfrrt.control.mobile.controllers import control_period
 from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
 
 FRAMES = 60  # rendered frames per pass
@@ -26,8 +26,8 @@ def closed_loop(scn, plans, repeats: int):
     through a fresh scene; real-time factors, the largest position difference to the
     first of each repeat that moved differently, the last execution and its scene."""
     from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.mobile.execute import build_scene, execute_mobile
     from cbfrrt.experiments.outputs import OutputDir
-    from cbfrrt.experiments.runs.execute import build_scene, execute_mobile
 
     opts = RunOptions(video=False, recording=False, quiet=True)
     runs, replays, first_xy, differ = [], [], None, []
@@ -85,7 +85,7 @@ def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
 
 def measure(scn, seeds, repeats: int) -> dict:
     """Per executed seed: the fastest of the repeats; and every repeat."""
-    from cbfrrt.experiments.runs.mobile import plan_all
+    from cbfrrt.experiments.mobile.plan import plan_all
 
     m = {"rtf": [], "phys": [], "fps": [], "rtf_all": [], "phys_all": [], "fps_all": [],
          "differ": []}

@@ -1,4 +1,4 @@
-"""``cbfrrt bench mpc``: CBF-MPC (control/mpc.py) solve times in closed loop on the point
+"""``cbfrrt bench mpc``: CBF-MPC (control/mobile/mpc.py) solve times in closed loop on the point
 robot ``p_{k+1} = p_k + dt u_k`` (the paper's Part I numbers), one robot and then four
 crossing among the circles of ``single-robot``; prints times, solve paths, fallbacks, the
 smallest barrier value and clearance. What it measures: docs/performance.md.
@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from cbfrrt.control.mpc import CBFMPC, predicted_discs
+from cbfrrt.control.mobile.mpc import CBFMPC, predicted_discs
 from cbfrrt.experiments.bench.report import check_outputs, publish_text, tee_stdout
-from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion
 
 DT = 0.02
 N = 3

@@ -21,9 +21,9 @@ def one(task):
     name, seed, overrides = task
     from cbfrrt.experiments import scenario
     from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.mobile.execute import execute_mobile
+    from cbfrrt.experiments.mobile.plan import plan_all, priority_order
     from cbfrrt.experiments.outputs import OutputDir
-    from cbfrrt.experiments.runs.execute import execute_mobile
-    from cbfrrt.experiments.runs.mobile import plan_all, priority_order
 
     scn = scenario.load(name, overrides)
     t0 = time.perf_counter()

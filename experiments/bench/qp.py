@@ -31,7 +31,7 @@ def recording_qp():
     themselves) and the calls whose ``u_ref`` satisfies every row and the box (returned
     unchanged, no QP) are left out."""
     from cbfrrt.planning import rrt
-    from cbfrrt.planning import safety_filter as sf
+    from cbfrrt.planning.cbf import safety_filter as sf
 
     original, compile_steer = sf.SafetyFilter.solve, rrt.compile_steer
     recorded: list[tuple] = []
@@ -71,7 +71,7 @@ def compare_qp_instances(instances: list[tuple], max_instances: int = MAX_QP_INS
     ProxSuite and DAQP get the full row set, rows scaled to unit normals and rows with a
     zero normal dropped (the feasible set is unchanged; the filter does the same), with
     the filter's settings (``eps = 1e-9``, ProxQP ``max_iter = 50``).  The closed form is
-    :class:`~cbfrrt.planning.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
+    :class:`~cbfrrt.planning.cbf.safety_filter.SafetyFilter` with ``closed_form=True`` and no warm
     hint; it *applies* when it answers without a solver call (the one-active-row
     projection, the exact interval for one input, the active-set enumeration for two).
     Disagreement: ``max |u - u_daqp|`` (infinity norm) over the instances both solvers
@@ -112,7 +112,7 @@ class _Tally:
         self.rows: list[int] = []
 
     def _backends(self, n: int, lb, ub):
-        from cbfrrt.planning.safety_filter import BACKENDS, SafetyFilter
+        from cbfrrt.planning.cbf.safety_filter import BACKENDS, SafetyFilter
 
         key = (n, tuple(lb), tuple(ub))
         if key not in self.solvers:
@@ -122,7 +122,7 @@ class _Tally:
         return self.solvers[key], self.filters[key]
 
     def add(self, u_ref, A, b, lb, ub) -> None:
-        from cbfrrt.planning.safety_filter import QPStatus
+        from cbfrrt.planning.cbf.safety_filter import QPStatus
 
         scaled = _normalised(A, b)
         if scaled is None:

@@ -55,7 +55,7 @@ def _worker(args) -> int:
     if os.environ.get(PLANNING_ENV):
         _use_planning_from(os.environ[PLANNING_ENV])
     from cbfrrt.experiments import scenario
-    from cbfrrt.experiments.runs.mobile import (
+    from cbfrrt.experiments.mobile.plan import (
         barrier_for,
         circle_discs,
         initial_state,
@@ -63,8 +63,8 @@ def _worker(args) -> int:
         model_for,
         planner_options,
     )
+    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
     from cbfrrt.planning.rrt import SteeringCBFRRT
-    from cbfrrt.planning.safety_filter import SafetyFilter
 
     over = scenario.parse_overrides(args.set)
     if args.closed_form:

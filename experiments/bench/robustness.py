@@ -4,7 +4,7 @@ the planner does not know, for ``cbfrrt sweep SCENARIO --robustness``.
 A level is ``KIND-VALUE`` (:data:`KINDS`; the README's robustness table says what each
 changes), levels combine with ``+`` (``mass-1.3+noise-0.05``), ``nominal`` is none. A
 level becomes a :class:`Perturbation` passed to
-:func:`cbfrrt.experiments.runs.execute.execute_mobile`: it changes the scenario executed, the compiled
+:func:`cbfrrt.experiments.mobile.execute.execute_mobile`: it changes the scenario executed, the compiled
 scene's physics and the safety filters, nothing else; its randomness comes from the job's
 seed.
 """
@@ -17,9 +17,9 @@ import mujoco
 import numpy as np
 
 from cbfrrt.experiments.errors import InputError
-from cbfrrt.experiments.schema import ObstacleSpec
-from cbfrrt.planning.barriers import DiscBarrier
-from cbfrrt.planning.obstacles import ConstantVelocityDiscs, DiscUnion
+from cbfrrt.experiments.mobile.schema import ObstacleSpec
+from cbfrrt.planning.mobile.barriers import DiscBarrier
+from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion
 
 KINDS = {
     "mass": "robot mass and inertia x F",
@@ -143,7 +143,7 @@ class NoisyFilter:
     """A safety filter whose obstacle circles are seen with Gaussian position noise, drawn
     anew at every call (the MPC, if any, and the clearance checks see the true ones).
 
-    A :class:`~cbfrrt.planning.safety_filter.CBFFilter` over a chassis filter ``inner``:
+    A :class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter` over a chassis filter ``inner``:
     it perturbs the circles of the barrier it is given (``inner``'s own by default), then
     calls ``inner`` with them.  ``inner`` is never modified."""
 
@@ -194,7 +194,7 @@ class NoisyFilter:
         return self.inner.filter(t, pose, v, omega, self._noisy(b))
 
     def apply(self, t, state, u_ref, barrier):
-        """:class:`~cbfrrt.planning.safety_filter.CBFFilter`: the inner filter's answer
+        """:class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter`: the inner filter's answer
         among the noisy circles of ``barrier``."""
         return self.inner.apply(t, state, u_ref, self._noisy(barrier))
 

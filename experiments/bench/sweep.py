@@ -456,8 +456,8 @@ def _mp_context():
     methods = mp.get_all_start_methods()
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["cbfrrt.experiments.bench.sweep", "cbfrrt.experiments.runs.mobile",
-                                    "cbfrrt.experiments.runs.execute"])
+        ctx.set_forkserver_preload(["cbfrrt.experiments.bench.sweep", "cbfrrt.experiments.mobile.plan",
+                                    "cbfrrt.experiments.mobile.execute"])
     return ctx
 
 

@@ -1,5 +1,5 @@
-"""Arms among spheres: the joint-space plan (:func:`cbfrrt.experiments.runs.arm.plan_arm`), executed
-with the arm's position servos (:func:`cbfrrt.sim.arm_sim.execute_arm`).
+"""Arms among spheres: the joint-space plan (:func:`cbfrrt.experiments.arm.plan.plan_arm`), executed
+with the arm's position servos (:func:`cbfrrt.sim.arm.scene.execute_arm`).
 
 The servos lag a moving reference: for ``tau = kp (q_ref - q) - kv q' - damping q'`` a
 ramp of speed ``v`` is followed with a steady lag of ``v (kv + damping) / kp``. The
@@ -15,14 +15,14 @@ from __future__ import annotations
 import numpy as np
 
 from cbfrrt.control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
-from cbfrrt.experiments.arm_scenario import ArmScenario
+from cbfrrt.experiments.arm.plan import ArmPlan, path_segments, plan_arm
+from cbfrrt.experiments.arm.schema import ArmScenario
 from cbfrrt.experiments.artifacts.video import close_video, open_video
 from cbfrrt.experiments.errors import RunFailed
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
-from cbfrrt.experiments.runs.arm import ArmPlan, path_segments, plan_arm
-from cbfrrt.planning.arm_barriers import capsule_clearances
-from cbfrrt.sim.arm_model import reach_bound, robot_kinematics, robot_model
-from cbfrrt.sim.arm_sim import CAMERA, build_arm_scene, execute_arm
+from cbfrrt.planning.arm.barriers import capsule_clearances
+from cbfrrt.sim.arm.model import reach_bound, robot_kinematics, robot_model
+from cbfrrt.sim.arm.scene import CAMERA, build_arm_scene, execute_arm
 from cbfrrt.sim.monitors import ARM_CLEARANCE_MEASURE
 from cbfrrt.sim.video import Polyline
 
@@ -388,12 +388,12 @@ class ArmFamily(Family):
         od.write_npz("tree.npz", **{f"robot0_{k}": v for k, v in r.tree.as_arrays().items()})
 
     def plot(self, path, plan: ArmPlan, executed: dict | None, title: str) -> None:
-        from cbfrrt.experiments.artifacts.arm_plots import plot_arm  # matplotlib: only when drawing
+        from cbfrrt.experiments.arm.plots import plot_arm  # matplotlib: only when drawing
 
         plot_arm(path, plan, executed["trajectory"] if executed else None, title=title)
 
     def record(self, path, plan: ArmPlan, executed: dict | None) -> None:
-        from cbfrrt.experiments.artifacts.arm_recording import record_arm  # rerun: only when recording
+        from cbfrrt.experiments.arm.recording import record_arm  # rerun: only when recording
 
         record_arm(path, plan, robot_model(plan.scenario.robot), executed)
 

@@ -1,6 +1,6 @@
 """The interface of a robot family, and what every run shares (options, progress lines).
 
-A family serves one scenario ``type``. :func:`cbfrrt.experiments.runs.run.run` drives it through
+A family serves one scenario ``type``. :func:`cbfrrt.experiments.run.run` drives it through
 the pipeline: validate (checks against the robot model) -> plan -> execute (the closed
 loop of :mod:`cbfrrt.sim.loop`) -> summary and artifacts.
 """

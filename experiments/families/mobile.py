@@ -1,6 +1,6 @@
 """Mobile robots among circles: plans every robot in priority order
-(:func:`cbfrrt.experiments.runs.mobile.plan_all`), executes them together
-(:func:`cbfrrt.experiments.runs.execute.execute_mobile`), writes their figures and recording."""
+(:func:`cbfrrt.experiments.mobile.plan.plan_all`), executes them together
+(:func:`cbfrrt.experiments.mobile.execute.execute_mobile`), writes their figures and recording."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 
 from cbfrrt.control.reference import path_length
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
-from cbfrrt.experiments.runs.execute import execute_mobile
-from cbfrrt.experiments.runs.mobile import RobotPlan, plan_all, priority_order
-from cbfrrt.experiments.schema import MobileScenario
+from cbfrrt.experiments.mobile.execute import execute_mobile
+from cbfrrt.experiments.mobile.plan import RobotPlan, plan_all, priority_order
+from cbfrrt.experiments.mobile.schema import MobileScenario
 
 
 @dataclass
@@ -137,13 +137,13 @@ class MobileFamily(Family):
                                     for k, v in p.result.tree.as_arrays().items()})
 
     def plot(self, path, plan: MobilePlans, executed: dict | None, title: str) -> None:
-        from cbfrrt.experiments.artifacts.plots import plot_mobile  # matplotlib: only when drawing
+        from cbfrrt.experiments.mobile.plots import plot_mobile  # matplotlib: only when drawing
 
         plot_mobile(path, plan.scenario, plan.robots,
                     executed["trajectory"] if executed else None, title=title)
 
     def record(self, path, plan: MobilePlans, executed: dict | None) -> None:
-        from cbfrrt.experiments.artifacts.recording import record_mobile  # rerun: only when recording
+        from cbfrrt.experiments.mobile.recording import record_mobile
 
         record_mobile(path, plan.scenario, plan.robots, plan.seed, executed)
 

@@ -1,0 +1,136 @@
+"""The bundles the compiled kernels read (numba takes a NamedTuple of arrays and scalars as
+one typed argument).
+
+Each object that owns the data builds its bundle: the model
+(:meth:`~cbfrrt.planning.dynamics.SingleIntegrator.kernel_data`), every barrier the
+kernels cover (``Barrier.kernel_data``), the planner (:class:`EdgeQuery`) and the safety
+filter's bounds (:class:`QPTables`); :mod:`cbfrrt.planning.compiled_steer` composes them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+# --------------------------------------------------------------------------- kernel data
+#
+# What the edge kernels read, as a few bundles (numba takes a NamedTuple of arrays and
+# scalars as one typed argument).  Each object that owns the data builds its bundle: the
+# model (:meth:`~cbfrrt.planning.dynamics.SingleIntegrator.kernel_data`), every barrier the
+# kernels cover (``Barrier.kernel_data``), the planner (:class:`EdgeQuery`) and the safety
+# filter's bounds (:class:`QPTables`); :mod:`cbfrrt.planning.compiled_steer` composes them.
+# The edge kernels unpack ModelTables, QPTables, EdgeQuery and EdgeWork by position at
+# their top: a new field goes at the end, and into those unpackings.
+
+
+class ModelTables(NamedTuple):
+    """A planning model: ``kind`` 0 single integrator (``par = (v_ref,)``), 1 constant-speed
+    unicycle (``par = (v, heading_gain, omega_max)``)."""
+
+    kind: int
+    par: np.ndarray
+
+
+class DiscTables(NamedTuple):
+    """A disc barrier: constant-velocity discs (centres, velocities, squared radii), then
+    time-stamped path discs (times, positions, per-path offsets into them, squared radii);
+    ``gains``: ``(k,)`` (single integrator) or ``(k1, k2)`` (unicycle ECBF)."""
+
+    cv_c: np.ndarray
+    cv_v: np.ndarray
+    cv_r2: np.ndarray
+    p_t: np.ndarray
+    p_x: np.ndarray
+    p_off: np.ndarray
+    p_r2: np.ndarray
+    gains: np.ndarray
+    n_rows: int
+
+
+class BoxTables(NamedTuple):
+    """State bounds ``lo <= x <= hi``; ``gains``: ``(k,)`` or ``(k1, k2)`` (unicycle ECBF);
+    ``present``: False for a stack without bounds (no rows)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    gains: np.ndarray
+    present: bool
+    n_rows: int
+
+
+class ChainTables(NamedTuple):
+    """The forward pass of an arm (``BatchedCapsuleKinematics``) for its planned columns:
+    joint parents, joint ``q`` indices, axis-aligned placements ``M'_j``, each capsule
+    point's joint slot and local position, each planned column's joint slot, the support
+    mask (point, column)."""
+
+    parent: np.ndarray
+    qidx: np.ndarray
+    Mj: np.ndarray
+    pt_slot: np.ndarray
+    local: np.ndarray
+    colslot: np.ndarray
+    supp: np.ndarray
+
+
+class CapsuleTables(NamedTuple):
+    """A capsule-sphere barrier: the full configuration (``q``, scratch: the planned joints
+    ``dofs`` are written into it), the chain, sphere centres, activation thresholds and
+    radius sums squared ``(L, S)``, the gain ``k``, and the forward pass's scratch
+    (joint poses ``T``, points ``pts``, point Jacobians ``J``)."""
+
+    q: np.ndarray
+    dofs: np.ndarray
+    chain: ChainTables
+    centers: np.ndarray
+    act1: np.ndarray
+    act2: np.ndarray
+    rsum2: np.ndarray
+    k: float
+    T: np.ndarray
+    pts: np.ndarray
+    J: np.ndarray
+    n_rows: int
+
+
+class QPTables(NamedTuple):
+    """The safety filter as the exact forms read it: input bounds, ``closed_form`` and the
+    tolerances (``compiled_steer.KERNEL_TOLS``)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    closed: bool
+    tols: np.ndarray
+
+
+class EdgeQuery(NamedTuple):
+    """One edge: sub-steps, their length, the start time, the steering parameter, the goal
+    (its first components) and the goal radius squared."""
+
+    n_sub: int
+    dt: float
+    t0: float
+    steer: np.ndarray
+    goal: np.ndarray
+    r_goal2: float
+
+
+class EdgeWork(NamedTuple):
+    """Buffers of one edge: states ``X``, rows ``A``, ``b``, the reference ``u_ref``, the
+    QP's scratch ``cons`` and ``viol``, its answer ``out``, the latest closed-form answer
+    ``last_u``, the counters (``C_*``), every row's ``h`` at this and the previous sub-node
+    (``hb``, ``hp``) and the solver's answer to resume with (``u_given``)."""
+
+    X: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    u_ref: np.ndarray
+    cons: np.ndarray
+    viol: np.ndarray
+    out: np.ndarray
+    last_u: np.ndarray
+    counters: np.ndarray
+    hb: np.ndarray
+    hp: np.ndarray
+    u_given: np.ndarray

@@ -1,0 +1,227 @@
+"""The compiled SafeSteer edge of the planar robots (single integrator, constant-speed
+unicycle) among moving discs, time-stamped paths and a box.
+
+:func:`edge_planar` integrates one planner edge per call (rows, the exact QP forms of
+:func:`cbfrrt.planning.cbf.qp_kernel.qp_exact`, step, goal test, truncation).  The numpy
+reference is ``SteeringCBFRRT`` with ``compiled=False``; trees agree to round-off
+(``tests/planning/test_steer_kernel.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from cbfrrt.planning.cbf.qp_kernel import QP_FALLBACK, QP_INFEASIBLE, qp_exact
+from cbfrrt.planning.steer_kernel import (
+    EDGE_DONE,
+    EDGE_FALLBACK,
+    EDGE_GOAL,
+    EDGE_INFEASIBLE,
+    EDGE_UNSAFE,
+    crossed,
+    goal_hit,
+    settle,
+)
+
+
+@njit(cache=True)
+def path_state(t, pt, px, lo, hi):
+    """Centre and velocity at ``t`` of a disc on the polyline ``pt[lo:hi]``, ``px[lo:hi]``:
+    ``np.interp`` per coordinate and the segment slope (``PathDiscs.state_batch``)."""
+    n = hi - lo
+    vx = vy = 0.0
+    if n == 1 or t < pt[lo]:
+        return px[lo, 0], px[lo, 1], vx, vy
+    if t > pt[hi - 1]:
+        return px[hi - 1, 0], px[hi - 1, 1], vx, vy
+    # j: the last sample with pt[j] <= t (searchsorted side="right" - 1)
+    a, c = lo, hi
+    while c - a > 1:
+        mid = (a + c) // 2
+        if pt[mid] <= t:
+            a = mid
+        else:
+            c = mid
+    j = a
+    if j == hi - 1:
+        return px[j, 0], px[j, 1], vx, vy
+    dt = pt[j + 1] - pt[j]
+    sx = (px[j + 1, 0] - px[j, 0]) / dt
+    sy = (px[j + 1, 1] - px[j, 1]) / dt
+    if pt[j] == t:
+        return px[j, 0], px[j, 1], sx, sy
+    cx = sx * (t - pt[j]) + px[j, 0]
+    if cx != cx:
+        cx = sx * (t - pt[j + 1]) + px[j + 1, 0]
+        if cx != cx and px[j, 0] == px[j + 1, 0]:
+            cx = px[j, 0]
+    cy = sy * (t - pt[j]) + px[j, 1]
+    if cy != cy:
+        cy = sy * (t - pt[j + 1]) + px[j + 1, 1]
+        if cy != cy and px[j, 1] == px[j + 1, 1]:
+            cy = px[j, 1]
+    return cx, cy, sx, sy
+
+
+@njit(cache=True, inline="always")
+def _disc_row(kind, j, dx, dy, vx, vy, r2, gains, head, A, b, hb):
+    """Row ``j`` of a disc at offset ``d = p - c(t)`` moving at ``(vx, vy)``; its ``h``
+    into ``hb[j]``.  ``gains``: the disc barrier's; ``head``: ``(ex, ey, c, s, g)`` of the
+    unicycle (``v e``, ``cos th``, ``sin th``, ``2 v``)."""
+    h = (dx * dx + dy * dy) - r2
+    hb[j] = h
+    if kind == 1:
+        ex, ey, c, s, g = head
+        k1, k2 = gains[0], gains[1]
+        wx, wy = ex - vx, ey - vy
+        hd = 2.0 * (dx * wx + dy * wy)
+        drift2 = 2.0 * (wx * wx + wy * wy)
+        A[j, 0] = g * (dx * -s + dy * c)
+        b[j] = -(drift2 + k2 * hd + k1 * h)
+    else:
+        kk = gains[0]
+        A[j, 0] = 2.0 * dx
+        A[j, 1] = 2.0 * dy
+        b[j] = 2.0 * (dx * vx + dy * vy) - kk * h
+
+
+@njit(cache=True, inline="always")
+def _box_rows(kind, m, px, py, v, c, s, box, A, b, hb):
+    """The four rows of the state bounds from row ``m``: ``BoxBarrier`` (``kind`` 0) or
+    ``UnicycleBoxECBF`` (``kind`` 1, speed ``v``, heading ``(c, s)``)."""
+    lx, ly, hx, hy = box.lo[0], box.lo[1], box.hi[0], box.hi[1]
+    hb[m], hb[m + 1], hb[m + 2], hb[m + 3] = px - lx, py - ly, hx - px, hy - py
+    if kind == 1:
+        bk1, bk2 = box.gains[0], box.gains[1]
+        cv, sv = v * c, v * s
+        A[m, 0], A[m + 1, 0], A[m + 2, 0], A[m + 3, 0] = -sv, cv, sv, -cv
+        b[m] = -(bk2 * cv + bk1 * (px - lx))
+        b[m + 1] = -(bk2 * sv + bk1 * (py - ly))
+        b[m + 2] = -(bk2 * -cv + bk1 * (hx - px))
+        b[m + 3] = -(bk2 * -sv + bk1 * (hy - py))
+    else:
+        nk = -box.gains[0]
+        A[m, 0], A[m, 1] = 1.0, 0.0
+        A[m + 1, 0], A[m + 1, 1] = 0.0, 1.0
+        A[m + 2, 0], A[m + 2, 1] = -1.0, -0.0
+        A[m + 3, 0], A[m + 3, 1] = -0.0, -1.0
+        b[m] = nk * (px - lx)
+        b[m + 1] = nk * (py - ly)
+        b[m + 2] = nk * (hx - px)
+        b[m + 3] = nk * (hy - py)
+
+
+@njit(cache=True, inline="always")
+def planar_rows(model, x, t, discs, box, A, b, hb):
+    """Rows of the disc barrier (constant-velocity discs, then path discs) and the state
+    bounds at ``(x, t)``: ``DiscBarrier`` + ``BoxBarrier`` (``model.kind`` 0, single
+    integrator) or ``UnicycleDiscECBF`` + ``UnicycleBoxECBF`` (``model.kind`` 1), and their
+    ``h`` (``hb``, the order of ``Barrier.values``).  Returns the row count."""
+    kind = model.kind
+    px, py = x[0], x[1]
+    M = discs.cv_c.shape[0]
+    P = discs.p_r2.shape[0]
+    v = c = s = 0.0
+    head = (0.0, 0.0, 0.0, 0.0, 0.0)
+    if kind == 1:
+        v = model.par[0]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        head = (v * c, v * s, c, s, 2.0 * v)
+    cv_c, cv_v, gains = discs.cv_c, discs.cv_v, discs.gains
+    for j in range(M):
+        vx, vy = cv_v[j, 0], cv_v[j, 1]
+        _disc_row(kind, j, px - (cv_c[j, 0] + vx * t), py - (cv_c[j, 1] + vy * t), vx, vy,
+                  discs.cv_r2[j], gains, head, A, b, hb)
+    for q in range(P):
+        cx, cy, vx, vy = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
+                                     discs.p_off[q + 1])
+        _disc_row(kind, M + q, px - cx, py - cy, vx, vy, discs.p_r2[q], gains, head, A, b, hb)
+    m = M + P
+    if box.present:
+        _box_rows(kind, m, px, py, v, c, s, box, A, b, hb)
+        m += 4
+    return m
+
+
+@njit(cache=True)
+def _omega_ref(th, steer, gain, omega_max):
+    e = ((steer - th) + math.pi) % (2.0 * math.pi) - math.pi
+    return min(omega_max, max(-omega_max, gain * e))
+
+
+@njit(cache=True)
+def _unicycle_step(x, om, dt, v, out):
+    half = 0.5 * om * dt
+    y = math.pi * (half / math.pi)
+    if y == 0.0:
+        y = 2.220446049250313e-16
+    chord = v * dt * (math.sin(y) / y)
+    mid = x[2] + half
+    out[0] = x[0] + chord * math.cos(mid)
+    out[1] = x[1] + chord * math.sin(mid)
+    out[2] = x[2] + om * dt
+
+
+@njit(cache=True)
+def edge_planar(model, discs, box, qp, edge, work, k, use_given):
+    """Sub-steps ``k .. edge.n_sub - 1`` of one edge of a planar robot; ``work.X[k]`` is
+    the state.
+
+    ``model.kind`` 0: single integrator in the plane, ``u_ref = v_ref * steer``;
+    ``model.kind`` 1: constant-speed unicycle, ``omega_ref = sat(gain * wrap(steer[0] -
+    th))`` (:class:`ModelTables`).  ``use_given``: the first sub-step applies
+    ``work.u_given`` (the solver's answer to the QP the previous call handed back).
+    Returns ``(code, k, m)``: EDGE_* and the sub-step reached (``X[:k + 1]`` are the edge's
+    states); for FALLBACK the ``m`` rows of that sub-step are ``A[:m]``, ``b[:m]`` and its
+    reference ``u_ref``.
+
+    Every sub-node's rows give its ``h`` (``hb``; ``hp`` the previous sub-node's, kept
+    across calls): a sub-node where some ``h`` turns negative is not accepted, the edge
+    ends before it (UNSAFE).  The sampled step can overshoot: the unicycle's exponential
+    CBF holds in continuous time only, and a path disc's velocity changes inside a
+    sub-step; the single integrator among constant-velocity discs and bounds cannot
+    (``h`` convex: ``h(x + dt u, t + dt) >= (1 - k dt) h``) but for round-off.
+    """
+    # Every array out of its bundle once, here, not in the loop (measured: taking them
+    # out every sub-step cost ~0.1 us of ~0.5 us).
+    X, A, b, u_ref, cons, viol, out, last_u, counters, hb, hp, u_given = work
+    u_min, u_max, closed, tols = qp
+    n_sub, dt, t0, steer, goal, r_goal2 = edge
+    kind, par = model
+    n_u = u_min.shape[0]
+    hit = False
+    while True:
+        x = X[k]
+        if use_given:
+            use_given = False
+            for i in range(n_u):
+                out[i] = u_given[i]
+        else:
+            t = t0 + dt * k
+            if kind == 1:
+                u_ref[0] = _omega_ref(x[2], steer[0], par[1], par[2])
+            else:
+                for i in range(n_u):
+                    u_ref[i] = par[0] * steer[i]
+            m = planar_rows(model, x, t, discs, box, A, b, hb)
+            if crossed(hb, hp, m, k == 0):
+                return EDGE_UNSAFE, k - 1, 0
+            if hit:
+                return EDGE_GOAL, k, 0
+            if k >= n_sub:
+                return EDGE_DONE, k, 0
+            code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            settle(code, u_ref, out, counters, last_u)
+            if code == QP_FALLBACK:
+                return EDGE_FALLBACK, k, m
+            if code == QP_INFEASIBLE:
+                return EDGE_INFEASIBLE, k, m
+        if kind == 1:
+            _unicycle_step(x, out[0], dt, par[0], X[k + 1])
+        else:
+            for i in range(X.shape[1]):
+                X[k + 1, i] = x[i] + dt * out[i]
+        k += 1
+        hit = goal_hit(X[k], goal, r_goal2)

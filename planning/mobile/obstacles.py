@@ -1,0 +1,125 @@
+"""Moving discs as barrier sources: circles at constant velocity and time-stamped paths.
+
+Every disc collection answers one question, vectorised over times: where are the
+discs and how fast do they move at time ``t``.  The barriers in
+:mod:`cbfrrt.planning.mobile.barriers` only talk to this interface, so a static circle, a circle
+moving at constant velocity and a higher-priority robot's planned path are the
+same thing to the planner and to the MPC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+
+from cbfrrt.planning.geometry import Circle
+
+
+class DiscSet(Protocol):
+    """``M`` discs whose centres move in the plane."""
+
+    radii: np.ndarray  # (M,) [m]
+
+    def state_batch(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centres ``(K, M, 2)`` and velocities ``(K, M, 2)`` at the ``K`` times [s]."""
+        ...
+
+
+class ConstantVelocityDiscs:
+    """Discs ``c_j(t) = c_j + v_j t``; radii already include any inflation."""
+
+    def __init__(self, centers: np.ndarray, velocities: np.ndarray, radii: np.ndarray):
+        self.centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+        self.velocities = np.asarray(velocities, dtype=float).reshape(-1, 2)
+        self.radii = np.asarray(radii, dtype=float).reshape(-1)
+        if not (len(self.centers) == len(self.velocities) == len(self.radii)):
+            raise ValueError("centers, velocities and radii must have the same length")
+        self.static = not np.any(self.velocities)
+
+    @classmethod
+    def from_circles(cls, circles: Sequence[Circle], inflate: float = 0.0) -> ConstantVelocityDiscs:
+        """Discs of the circles grown by ``inflate`` (the robot's radius)."""
+        if not circles:
+            return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+        return cls(
+            np.array([c.center for c in circles]),
+            np.array([c.velocity for c in circles]),
+            np.array([c.radius + inflate for c in circles]),
+        )
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    def state_batch(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        times = np.asarray(times, dtype=float).reshape(-1, 1, 1)
+        pos = self.centers[None] + self.velocities[None] * times
+        vel = np.broadcast_to(self.velocities[None], pos.shape)
+        return pos, vel
+
+
+class PathDiscs:
+    """Discs that follow time-stamped polylines (planned paths of other robots).
+
+    Between samples the centre is linearly interpolated, so its velocity is the
+    piecewise-constant slope of the segment.  Before the first sample and after the
+    last the disc rests at the end point (a robot waits at its start, then parks at
+    its goal).
+    """
+
+    def __init__(self, paths: Sequence[tuple[np.ndarray, np.ndarray]], radii: Sequence[float]):
+        self.paths = [(np.asarray(t, float), np.asarray(x, float)[:, :2]) for t, x in paths]
+        self.radii = np.asarray(radii, dtype=float).reshape(-1)
+        if len(self.paths) != len(self.radii):
+            raise ValueError("one radius per path")
+        for t, x in self.paths:
+            if len(t) < 1 or len(t) != len(x) or np.any(np.diff(t) <= 0):
+                raise ValueError("path times must be strictly increasing and match the states")
+        self._slopes = [self._segment_slopes(t, x) for t, x in self.paths]
+
+    @staticmethod
+    def _segment_slopes(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+        if len(t) < 2:
+            return np.zeros((0, 2))
+        return np.diff(x, axis=0) / np.diff(t)[:, None]
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    def state_batch(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        times = np.asarray(times, dtype=float).reshape(-1)
+        k, m = len(times), len(self.paths)
+        pos = np.empty((k, m, 2))
+        vel = np.zeros((k, m, 2))
+        for j, ((t, x), slope) in enumerate(zip(self.paths, self._slopes, strict=True)):
+            pos[:, j, 0] = np.interp(times, t, x[:, 0])
+            pos[:, j, 1] = np.interp(times, t, x[:, 1])
+            if len(slope):
+                seg = np.searchsorted(t, times, side="right") - 1
+                inside = (seg >= 0) & (seg < len(slope))
+                vel[inside, j] = slope[seg[inside]]
+        return pos, vel
+
+
+class DiscUnion:
+    """Several disc sets seen as one (circles plus other robots' paths)."""
+
+    def __init__(self, parts: Sequence[DiscSet]):
+        self.parts = [p for p in parts if len(p.radii)]
+        self.radii = (
+            np.concatenate([p.radii for p in self.parts]) if self.parts else np.zeros(0)
+        )
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    def state_batch(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = len(np.asarray(times).reshape(-1))
+        if not self.parts:
+            return np.zeros((k, 0, 2)), np.zeros((k, 0, 2))
+        states = [p.state_batch(times) for p in self.parts]
+        return (
+            np.concatenate([s[0] for s in states], axis=1),
+            np.concatenate([s[1] for s in states], axis=1),
+        )

@@ -1,0 +1,232 @@
+"""Compiled (numba) clearance kernels of :class:`cbfrrt.sim.mobile.scene.MobileScene`.  Pure computation.
+
+:func:`planar_clearances` is what the closed loop reports for mobile robots
+(:class:`cbfrrt.sim.monitors.MobileMonitor`): per robot, the smallest *planar signed distance*
+between its chassis footprint and any obstacle's, and any other robot's.  A footprint is
+the vertical projection of a MuJoCo cylinder geom, posed as MuJoCo has it (``geom_xpos``,
+``geom_xmat``, ``geom_size``), never a planner's barrier.  Why planar: MuJoCo's
+``mj_geomDistance`` of two overlapping cylinders is the smallest separating translation in
+3-D, for a chassis deep inside a tall cylinder the vertical one (push it through the
+floor), so it under-reports how deep a planar robot is in an obstacle.
+
+The figure of a pair of geoms ``a``, ``b`` (centre offset ``D``, horizontal unit ``u``):
+
+- footprint signed distance ``sd = max_u  D.u - rho_a(u) - rho_b(u)``, where
+  ``rho(u) = r |u x n| + h |u.n|`` is the support of a cylinder (radius ``r``,
+  half-height ``h``, axis ``n``) about its centre; the footprint is an ellipse plus a
+  segment, a disc when the axis is vertical.  Negative: the depth of the overlap in the
+  plane (the shortest horizontal translation that separates the footprints);
+- upright pairs (every obstacle, a chassis not tilted): ``sd = |D|_xy - r_a - r_b``;
+- a pair that does not overlap in height (``|z_a - z_b| >= zeta_a + zeta_b``, ``zeta`` the
+  half vertical extent) is not in contact: its figure is ``hypot(max(sd, 0), gap_z) >= 0``,
+  the 3-D distance of the two upright cylinders (a lower bound when tilted).
+
+For a chassis whose height lies within the obstacle's (always so here: 0.3 m obstacles), the
+footprint distance of separated geoms *is* the 3-D distance, so the figure equals
+``mj_geomDistance`` there (``tests/sim/test_clearance.py``).  The maximum over ``u`` is exact
+(to ~1e-12 m) for upright pairs, and for tilted ones wherever the search window is provably
+concave (:func:`footprint_distance`); otherwise (a chassis tipped far over, or two robots
+whose centres nearly coincide) it is the best of a cell-wise search: a lower bound, so a
+clearance is never over-reported.  Every figure is at most MuJoCo's 3-D distance, so the
+contact screen (``MobileScene.contact_screen_m``) stays valid on it.
+
+:func:`pair_lower_bounds` screens the 3-D queries of ``MobileScene.min_clearances``: a
+pair's distance is at least ``|c_1 - c_2|_xy - rbound_1 - rbound_2`` (each geom lies in its
+bounding sphere); it sorts each robot's obstacles by these bounds so that only pairs that
+can still be the closest are measured with ``mj_geomDistance``.
+
+The numpy reference of :func:`planar_clearances`, every pair by brute force, is
+:func:`cbfrrt.sim.monitors.planar_clearances_reference`; the tests compare the two.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+FLAT = 1e-12  # [m] bounds this close: the centre-line value is the footprint distance
+REFINE = 60  # golden-section steps (the bracket shrinks by 0.618**60 ~ 3e-13)
+CELLS = 16  # cells of the search window where it is not provably concave
+_GOLD = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+@njit(cache=True)
+def _support(ux, uy, nx, ny, nz, r, h):
+    """Support of a cylinder's footprint about its centre in the horizontal unit ``u``
+    (``sqrt(1 - (u.n)^2) = |u x n|``, which keeps its precision near ``u = n``)."""
+    return r * math.hypot(nz, ux * ny - uy * nx) + h * abs(ux * nx + uy * ny)
+
+
+@njit(cache=True)
+def _gap(phi, dx, dy, ga, gb):
+    """Separation of the two footprints along the horizontal direction at angle ``phi``;
+    ``ga``, ``gb``: :func:`_shape` of each cylinder."""
+    ux, uy = math.cos(phi), math.sin(phi)
+    return (ux * dx + uy * dy - _support(ux, uy, ga[0], ga[1], ga[2], ga[3], ga[4])
+            - _support(ux, uy, gb[0], gb[1], gb[2], gb[3], gb[4]))
+
+
+@njit(cache=True)
+def _shape(xmat, size, g):
+    """``(nx, ny, nz, r, h, tilt)``: the axis, radius, half-height and ``|n_xy|`` (the sine
+    of the tilt) of cylinder geom ``g``."""
+    nx, ny, nz = xmat[g, 2], xmat[g, 5], xmat[g, 8]
+    return nx, ny, nz, size[g, 0], size[g, 1], math.hypot(nx, ny)
+
+
+@njit(cache=True)
+def _min_support(s):
+    """Smallest horizontal support of a footprint (concave in ``u.n``: at an end)."""
+    return min(s[3], s[3] * abs(s[2]) + s[4] * s[5])
+
+
+@njit(cache=True)
+def _bend(s):
+    """Bound on ``-rho''`` (``rho`` minus the smallest radius of curvature ``r cos^2``)."""
+    return s[3] * s[5] * s[5] + s[4] * s[5]
+
+
+@njit(cache=True)
+def _golden(lo, hi, dx, dy, ga, gb):
+    """Largest ``_gap`` a golden-section search finds on ``[lo, hi]`` (the maximum when the
+    function is unimodal there)."""
+    c, d = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
+    fc, fd = _gap(c, dx, dy, ga, gb), _gap(d, dx, dy, ga, gb)
+    best = max(fc, fd)
+    for _ in range(REFINE):
+        if fc >= fd:
+            hi, d, fd = d, c, fc
+            c = hi - _GOLD * (hi - lo)
+            fc = _gap(c, dx, dy, ga, gb)
+        else:
+            lo, c, fc = c, d, fd
+            d = lo + _GOLD * (hi - lo)
+            fd = _gap(d, dx, dy, ga, gb)
+        best = max(best, fc, fd)
+    return best
+
+
+@njit(cache=True)
+def footprint_distance(xpos, xmat, size, a, b):
+    """Planar signed distance [m] between the footprints of cylinder geoms ``a`` and ``b``.
+
+    The centre line gives ``lo <= sd``, the smallest supports ``sd <= hi``; equal bounds
+    (upright pairs) end here.  Otherwise the maximiser lies where ``|D| cos(phi - phi_D) -
+    min rho_a - min rho_b >= lo``, a window of half-width ``w`` about the centre line, on
+    which the separation is concave when ``|D| cos w`` exceeds the bends of both supports:
+    one golden-section search; else the best of :data:`CELLS` searches.
+    """
+    dx, dy = xpos[b, 0] - xpos[a, 0], xpos[b, 1] - xpos[a, 1]
+    ga, gb = _shape(xmat, size, a), _shape(xmat, size, b)
+    dist, phi0 = math.hypot(dx, dy), math.atan2(dy, dx)
+    lo = _gap(phi0, dx, dy, ga, gb)
+    slack = lo - dist + _min_support(ga) + _min_support(gb)  # lo - hi <= 0
+    if -slack <= FLAT:
+        return lo
+    w = math.pi if -slack >= 2.0 * dist else 2.0 * math.asin(math.sqrt(-slack / (2.0 * dist)))
+    w = min(math.pi, w * (1.0 + 1e-9) + 1e-12)
+    if w < 0.5 * math.pi and dist * math.cos(w) >= _bend(ga) + _bend(gb):
+        return max(lo, _golden(phi0 - w, phi0 + w, dx, dy, ga, gb))
+    best, cell = lo, 2.0 * w / CELLS
+    for k in range(CELLS):
+        start = phi0 - w + k * cell
+        best = max(best, _golden(start, start + cell, dx, dy, ga, gb))
+    return best
+
+
+@njit(cache=True)
+def _vertical_gap(xpos, xmat, size, a, b):
+    """``|z_a - z_b|`` minus both half vertical extents (negative: they overlap in height)."""
+    return abs(xpos[a, 2] - xpos[b, 2]) - _half_height(xmat, size, a) - _half_height(xmat, size, b)
+
+
+@njit(cache=True)
+def _half_height(xmat, size, g):
+    """Half the vertical extent of cylinder geom ``g`` (its support along z)."""
+    return size[g, 0] * math.hypot(xmat[g, 2], xmat[g, 5]) + size[g, 1] * abs(xmat[g, 8])
+
+
+@njit(cache=True)
+def _with_height(sd, gz):
+    """The figure: ``sd`` for a pair that overlaps in height, else their 3-D gap."""
+    return sd if gz < 0.0 else math.hypot(max(sd, 0.0), gz)
+
+
+@njit(cache=True)
+def pair_clearance(xpos, xmat, size, a, b):
+    """The figure of geoms ``a``, ``b`` (module docstring) [m]."""
+    return _with_height(footprint_distance(xpos, xmat, size, a, b),
+                        _vertical_gap(xpos, xmat, size, a, b))
+
+
+@njit(cache=True)
+def _pair_bound(xpos, xmat, size, a, b):
+    """A lower bound on :func:`pair_clearance`: the centre-line separation."""
+    dx, dy = xpos[b, 0] - xpos[a, 0], xpos[b, 1] - xpos[a, 1]
+    sd = _gap(math.atan2(dy, dx), dx, dy, _shape(xmat, size, a), _shape(xmat, size, b))
+    return _with_height(sd, _vertical_gap(xpos, xmat, size, a, b))
+
+
+@njit(cache=True)
+def planar_clearances(xpos, xmat, size, chassis, obst, rr_i, rr_k, to_obst, to_robot):
+    """Per robot the smallest :func:`pair_clearance` to any obstacle (``to_obst (R,)``) and
+    to any other robot of the pairs ``(rr_i[p], rr_k[p])`` (``to_robot (R,)``); ``inf``
+    where there is none.  Pairs are measured by increasing lower bound until the bound
+    reaches the smallest figure so far: exactly the minima over every pair."""
+    R, M, P = chassis.shape[0], obst.shape[0], rr_i.shape[0]
+    bound = np.empty(M)
+    for i in range(R):
+        a = chassis[i]
+        for j in range(M):
+            bound[j] = _pair_bound(xpos, xmat, size, a, obst[j])
+        best = math.inf
+        for j in np.argsort(bound):
+            if bound[j] >= best:
+                break
+            best = min(best, pair_clearance(xpos, xmat, size, a, obst[j]))
+        to_obst[i] = best
+    to_robot[:] = math.inf
+    bound_rr = np.empty(P)
+    for p in range(P):
+        bound_rr[p] = _pair_bound(xpos, xmat, size, chassis[rr_i[p]], chassis[rr_k[p]])
+    for p in np.argsort(bound_rr):
+        i, k = rr_i[p], rr_k[p]
+        if bound_rr[p] >= to_robot[i] and bound_rr[p] >= to_robot[k]:
+            continue
+        c = pair_clearance(xpos, xmat, size, chassis[i], chassis[k])
+        to_robot[i], to_robot[k] = min(to_robot[i], c), min(to_robot[k], c)
+
+
+@njit(cache=True)
+def pair_lower_bounds(xpos, chassis, rb_r, obst, rb_o, rr_i, rr_k, lb_o, order_o, lb_rr,
+                      order_rr):
+    """Bounds ``lb_o (R, M)`` with ``order_o`` each row's indices by increasing bound, and
+    ``lb_rr (P,)`` for the robot pairs ``(rr_i[p], rr_k[p])`` with ``order_rr``."""
+    R, M = chassis.shape[0], obst.shape[0]
+    for i in range(R):
+        px, py = xpos[chassis[i], 0], xpos[chassis[i], 1]
+        for j in range(M):
+            ox, oy = xpos[obst[j], 0], xpos[obst[j], 1]
+            lb_o[i, j] = math.hypot(px - ox, py - oy) - rb_r[i] - rb_o[j]
+        order_o[i, :] = np.argsort(lb_o[i])
+    for p in range(rr_i.shape[0]):
+        a, b = chassis[rr_i[p]], chassis[rr_k[p]]
+        lb_rr[p] = (math.hypot(xpos[a, 0] - xpos[b, 0], xpos[a, 1] - xpos[b, 1])
+                    - rb_r[rr_i[p]] - rb_r[rr_k[p]])
+    order_rr[:] = np.argsort(lb_rr)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) now, outside any timed loop."""
+    x = np.zeros((3, 3))
+    x[1, 0], x[2, 0] = 1.0, 2.0
+    one, two = np.array([0]), np.array([1, 2])
+    pair_lower_bounds(x, two, np.ones(2), one, np.ones(1), one, np.array([1]),
+                      np.empty((2, 1)), np.empty((2, 1), np.int64), np.empty(1),
+                      np.empty(1, np.int64))
+    tilted = np.tile(np.eye(3).ravel(), (3, 1))
+    tilted[1, [2, 8]] = 0.1, math.sqrt(0.99)
+    planar_clearances(x, tilted, np.ones((3, 3)), two, one, np.array([0]), np.array([1]),
+                      np.empty(2), np.empty(2))
