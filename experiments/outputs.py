@@ -39,7 +39,7 @@ MARKER = ".cbfrrt-output.json"
 MARKER_KEY = "cbfrrt_output"  # the marker's format number is stored under this key
 MARKER_FORMAT = 2
 STAGING_TAG = ".cbfrrt-staging-"
-_STAGING_LOCK = ".cbfrrt-staging.lock"
+STAGING_LOCK = ".cbfrrt-staging.lock"
 _LOCK_MAGIC = "cbfrrt staging lock"
 _TMP_TAG = ".cbfrrt-"  # in the names of our temporary files: .NAME.cbfrrt-XXXXXXXX.tmp
 _TMP_RE = re.compile(r"\..*\.cbfrrt-[0-9a-f]{8}\.tmp")
@@ -452,7 +452,7 @@ def _mismatch(folder: Path, marker: dict) -> str | None:
 # --------------------------------------------------------------------------- staging
 
 
-def _staging_name(name: str, pid: int, token: str) -> str:
+def staging_name(name: str, pid: int, token: str) -> str:
     """The staging folder's name for the output ``name``: at most about 100 bytes (a long
     name is cut and completed by a hash of it)."""
     raw = os.fsencode(name)
@@ -461,11 +461,11 @@ def _staging_name(name: str, pid: int, token: str) -> str:
     return f".{name}{STAGING_TAG}{pid}-{token}"
 
 
-def _lock_text(pid: int, token: str) -> bytes:
+def lock_text(pid: int, token: str) -> bytes:
     return f"{_LOCK_MAGIC} {pid} {token}\n".encode()
 
 
-def _staging_id(folder: Path) -> tuple[int, str] | None:
+def staging_id(folder: Path) -> tuple[int, str] | None:
     """(pid, token) from a staging folder's name, or None."""
     m = re.fullmatch(r"([0-9]{1,10})-([0-9a-f]{8})", folder.name.rsplit(STAGING_TAG, 1)[-1])
     if not folder.name.startswith(".") or STAGING_TAG not in folder.name or m is None:
@@ -476,11 +476,11 @@ def _staging_id(folder: Path) -> tuple[int, str] | None:
 def _staging_is_stale(folder: Path) -> bool:
     """``folder`` is a staging folder of ours (its lock file, a regular file, says so)
     whose process is gone (the lock is free). A folder without it is never ours."""
-    ident = _staging_id(folder)
+    ident = staging_id(folder)
     if ident is None:
         return False
-    lock = folder / _STAGING_LOCK
-    if _read_regular(lock, 256) != _lock_text(*ident):
+    lock = folder / STAGING_LOCK
+    if _read_regular(lock, 256) != lock_text(*ident):
         return False
     return lock_is_free(lock)
 
@@ -503,12 +503,12 @@ def lock_is_free(lock: Path) -> bool:
     return True
 
 
-def _remove_staging(folder: Path) -> bool:
+def remove_staging(folder: Path) -> bool:
     """Remove a staging folder of ours: its contents, then its lock file, then the folder;
     the lock file stays while anything else does (so it is still known as ours)."""
     with contextlib.suppress(OSError):
         for e in os.scandir(folder):
-            if e.name == _STAGING_LOCK:
+            if e.name == STAGING_LOCK:
                 continue
             if e.is_dir(follow_symlinks=False):
                 shutil.rmtree(e.path, ignore_errors=True)
@@ -516,10 +516,10 @@ def _remove_staging(folder: Path) -> bool:
                 with contextlib.suppress(OSError):
                     os.unlink(e.path)
     try:
-        if set(os.listdir(folder)) - {_STAGING_LOCK}:
+        if set(os.listdir(folder)) - {STAGING_LOCK}:
             return False
         with contextlib.suppress(FileNotFoundError):
-            os.unlink(folder / _STAGING_LOCK)
+            os.unlink(folder / STAGING_LOCK)
         os.rmdir(folder)
     except FileNotFoundError:
         pass
@@ -541,26 +541,26 @@ def clean_stale_staging(parent: Path) -> list[Path]:
         if not e.is_dir(follow_symlinks=False):
             continue
         folder = Path(e.path)
-        if _staging_is_stale(folder) and _remove_staging(folder):
+        if _staging_is_stale(folder) and remove_staging(folder):
             removed.append(folder)
     return removed
 
 
-def _make_staging(dest: Path) -> tuple[Path, int]:
+def make_staging(dest: Path) -> tuple[Path, int]:
     """Create the staging folder of ``dest``, holding its lock file (locked; returns the
     descriptor) and ``out/``, the output being written."""
     token = secrets.token_hex(4)
-    root = dest.with_name(_staging_name(dest.name, os.getpid(), token))
+    root = dest.with_name(staging_name(dest.name, os.getpid(), token))
     os.mkdir(root, 0o700)
     fd = -1
     try:
         # The lock file appears under its name only once locked and written, so another
         # process never finds it unlocked while this one lives (it would take it for stale).
-        tmp = root / (_STAGING_LOCK + ".new")
+        tmp = root / (STAGING_LOCK + ".new")
         fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_RDWR | os.O_CLOEXEC, 0o600)
         fcntl.flock(fd, fcntl.LOCK_EX)
-        os.write(fd, _lock_text(os.getpid(), token))
-        os.rename(tmp, root / _STAGING_LOCK)
+        os.write(fd, lock_text(os.getpid(), token))
+        os.rename(tmp, root / STAGING_LOCK)
         os.mkdir(root / "out")
     except BaseException:
         if fd >= 0:
@@ -726,7 +726,7 @@ def atomic_output_dir(dest: str | os.PathLike, kind: str = "run"):
         raise _creation_error(err, dest) from None
     clean_stale_staging(dest.parent)
     try:
-        root, lock_fd = _make_staging(dest)
+        root, lock_fd = make_staging(dest)
     except OSError as err:
         _remove_empty(created)
         raise _creation_error(err, dest) from None
@@ -744,7 +744,7 @@ def atomic_output_dir(dest: str | os.PathLike, kind: str = "run"):
             raise werr from None
         raise
     finally:
-        _remove_staging(root)  # the unpublished output, or the earlier one
+        remove_staging(root)  # the unpublished output, or the earlier one
         os.close(lock_fd)
         if not published:
             _remove_empty(created)

@@ -210,18 +210,18 @@ def _default(field) -> str:
     return f"`{_toml(d)}`"
 
 
-def _tables(model: type[BaseModel], path: str, array: bool) -> list[tuple[str, type, bool]]:
+def field_tables(model: type[BaseModel], path: str, array: bool) -> list[tuple[str, type, bool]]:
     """This model's table and, depth first, the tables it holds."""
     out = [(path, model, array)]
     for name, field in model.model_fields.items():
         base, _ = _split(field.annotation)
         sub = f"{path}.{name}" if path else name
         if isinstance(base, type) and issubclass(base, BaseModel):
-            out += _tables(base, sub, False)
+            out += field_tables(base, sub, False)
         elif typing.get_origin(base) is list:
             (item,) = typing.get_args(base)
             if isinstance(item, type) and issubclass(item, BaseModel):
-                out += _tables(item, sub, True)
+                out += field_tables(item, sub, True)
     return out
 
 
@@ -254,7 +254,7 @@ def reference() -> str:
     parts = []
     for title, root, what in ROOTS:
         parts.append(f"### {title}\n\n{what}")
-        parts += [_table(p, m, a, 4) for p, m, a in _tables(root, "", False)]
+        parts += [_table(p, m, a, 4) for p, m, a in field_tables(root, "", False)]
     return "\n\n".join(parts) + "\n"
 
 

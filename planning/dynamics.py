@@ -119,10 +119,10 @@ class ConstantSpeedUnicycle:
     def sample_steer(self, rng, x, goal, sigma2, biased):
         return goal_biased_heading(rng, x, goal, sigma2, biased)
 
-    def _omega_ref(self, th, steer):
+    def omega_ref(self, th, steer):
         # wrap_angle with Python floats: ``%`` on floats has numpy's floor semantics.
         e = (float(steer - th) + math.pi) % (2.0 * math.pi) - math.pi
         return min(self.omega_max, max(-self.omega_max, self.heading_gain * e))
 
     def reference(self, x, steer):
-        return np.array([self._omega_ref(x[2], steer)])
+        return np.array([self.omega_ref(x[2], steer)])

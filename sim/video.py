@@ -173,7 +173,7 @@ def _bound_backend() -> str | None:
     return None if cls is None else cls.__module__.rsplit(".", 1)[-1]
 
 
-def _attempts(requested: str) -> list[str | None]:
+def gl_attempts(requested: str) -> list[str | None]:
     """The backends to try in turn (None: the one bound at import, tried only when
     ``requested`` is not EGL or OSMesa). A GLFW context attempted without a display
     fails and makes the process abort at exit (libc++abi), so it is never tried then."""
@@ -186,7 +186,7 @@ def _attempts(requested: str) -> list[str | None]:
 
 def _new_renderer(model: mujoco.MjModel, height: int, width: int, max_geom: int):
     errors, tried = [], []
-    for backend in _attempts(ensure_gl()):
+    for backend in gl_attempts(ensure_gl()):
         if backend is not None:
             if backend in tried:
                 continue

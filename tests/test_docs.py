@@ -122,7 +122,7 @@ def test_scenario_reference_is_generated_from_the_schema():
 def test_reference_covers_every_field():
     ref = schema_doc.reference()
     models = [m for _, root, _ in schema_doc.ROOTS
-              for _, m, _ in schema_doc._tables(root, "", False)]
+              for _, m, _ in schema_doc.field_tables(root, "", False)]
     for model in models:
         for name in model.model_fields:
             assert f"| `{name}` |" in ref, f"{model.__name__}.{name} missing from the reference"

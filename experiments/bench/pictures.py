@@ -122,7 +122,7 @@ def check_pictures_folder(out: Path) -> dict[str, list[str]]:
     return known
 
 
-def _save(img, path: Path, width: int, known: dict[str, list[str]]) -> None:
+def save_picture(img, path: Path, width: int, known: dict[str, list[str]]) -> None:
     """Write ``img`` shrunk to ``width`` with 256 colours at ``path``, atomically, if the
     file there is absent or ours; the marker lists the new file before it appears."""
     from PIL import Image
@@ -198,7 +198,7 @@ def _screenshot(rrd: Path, out: Path, env, known: dict[str, list[str]]) -> bool:
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         with Image.open(shot) as img:
-            _save(img, out, 1280, known)
+            save_picture(img, out, 1280, known)
     finally:
         shot.unlink(missing_ok=True)
     return True
@@ -220,8 +220,8 @@ def run(args) -> int:
                 print(f"cbfrrt run {name} exited with {code}", file=sys.stderr)
                 return code
             with Image.open(folder / "plot.png") as img:
-                _save(img, out / f"{kind}-plot.png", 720, known)
-            _save(_video_frame(folder / "video.mp4", t_still), out / f"{kind}-video.png", 640,
+                save_picture(img, out / f"{kind}-plot.png", 720, known)
+            save_picture(_video_frame(folder / "video.mp4", t_still), out / f"{kind}-video.png", 640,
                   known)
             _screenshot(folder / "recording.rrd", out / f"{kind}-rerun.png", env, known)
     return 0

@@ -174,7 +174,7 @@ class NoisyFilter:
     def omega_max(self) -> float:
         return self.inner.omega_max
 
-    def _noisy(self, b):
+    def perturbed(self, b):
         nom = self.nominal
         if not len(nom.radii):
             return b
@@ -191,12 +191,12 @@ class NoisyFilter:
         """The inner filter's ``(v, omega, status)`` among the noisy circles of ``barrier``
         (default: the inner filter's)."""
         b = self.inner.barrier if barrier is None else barrier
-        return self.inner.filter(t, pose, v, omega, self._noisy(b))
+        return self.inner.filter(t, pose, v, omega, self.perturbed(b))
 
     def apply(self, t, state, u_ref, barrier):
         """:class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter`: the inner filter's answer
         among the noisy circles of ``barrier``."""
-        return self.inner.apply(t, state, u_ref, self._noisy(barrier))
+        return self.inner.apply(t, state, u_ref, self.perturbed(barrier))
 
 
 class Perturbation:

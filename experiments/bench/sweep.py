@@ -438,7 +438,7 @@ def run_local(specs: Iterable[dict], workers: int, on_done) -> None:
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
                                initargs=(alive_r,))
     try:
-        _drain(pool, iter(specs), 2 * workers, on_done)
+        drain(pool, iter(specs), 2 * workers, on_done)
     except BaseException:  # a signal: drop the queued jobs (finished ones are on disk)
         pool.shutdown(wait=False, cancel_futures=True)
         _stop_workers()
@@ -461,7 +461,7 @@ def _mp_context():
     return ctx
 
 
-def _drain(pool, specs: Iterator[dict], window: int, on_done) -> None:
+def drain(pool, specs: Iterator[dict], window: int, on_done) -> None:
     from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 

@@ -57,7 +57,7 @@ QP_FALLBACK = 3
 
 @njit(cache=True)
 def _kkt_2d(u0, u1, A, b, m, lo0, lo1, hi0, hi1, kkt_tol, cons, out):
-    """:meth:`cbfrrt.planning.cbf.safety_filter.SafetyFilter._kkt_2d` on ``m`` rows; True if found."""
+    """:meth:`cbfrrt.planning.cbf.safety_filter.SafetyFilter.kkt_2d` on ``m`` rows; True if found."""
     if not (math.isfinite(u0) and math.isfinite(u1)):
         return False
     for i in range(m):
@@ -115,7 +115,7 @@ def _kkt_feasible(p0, p1, cons, n, kkt_tol):
 
 @njit(cache=True)
 def kkt_pairs(u, A, b, m, u_min, u_max, kkt_tol, cons, out):
-    """:meth:`cbfrrt.planning.cbf.safety_filter.SafetyFilter._kkt_pairs` (three or more inputs) on
+    """:meth:`cbfrrt.planning.cbf.safety_filter.SafetyFilter.kkt_pairs` (three or more inputs) on
     ``m`` rows; True if found.  ``cons`` (``m + 2n`` rows): unit normals, ``d``, residual."""
     n = u.shape[0]
     for k in range(n):

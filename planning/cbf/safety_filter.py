@@ -13,7 +13,7 @@ Exact shortcuts keep the answer identical to a full solve (up to the solver's to
   :meth:`SafetyFilter._solve_interval`);
 * (optional, ``closed_form=True``) an enumeration of the active sets of at most two
   constraints (rows or bounds) returns the first KKT point, the minimiser (see
-  :meth:`SafetyFilter._kkt_2d`, two inputs, and :meth:`SafetyFilter._kkt_pairs`, more);
+  :meth:`SafetyFilter.kkt_2d`, two inputs, and :meth:`SafetyFilter.kkt_pairs`, more);
   when none passes, the solver decides;
 * a row with :math:`\min_{u \in [u_{min}, u_{max}]} a^\top u \ge b` holds for every
   admissible ``u`` and can never be active, so it is left out.  Conversely a row with
@@ -506,7 +506,7 @@ class SafetyFilter:
             return FilterResult(self._last_u, QPStatus.SOLVED, 1)
         if (self.closed_form and self.n >= 2 and in_box and p is None
                 and len(b) <= KKT_2D_MAX_ROWS):
-            found = self._kkt_2d(u, A, b) if self.n == 2 else self._kkt_pairs(u, A, b)
+            found = self.kkt_2d(u, A, b) if self.n == 2 else self.kkt_pairs(u, A, b)
             if found is not None:
                 q, n_active = found
                 st.closed_form += 1
@@ -566,7 +566,7 @@ class SafetyFilter:
                     np.array(A, float).reshape(len(b), self.n), np.array(b, float))
         return u_arr, A_arr, b_arr
 
-    def _kkt_2d(self, u, A, b):
+    def kkt_2d(self, u, A, b):
         r"""Two inputs: the exact minimiser by enumerating active sets, or ``None``.
 
         With the four box faces written as rows too, the minimiser of
@@ -631,8 +631,8 @@ class SafetyFilter:
                     return [p0, p1], 2
         return None
 
-    def _kkt_pairs(self, u, A, b):
-        r"""Three or more inputs: :meth:`_kkt_2d`'s enumeration for active sets of one or
+    def kkt_pairs(self, u, A, b):
+        r"""Three or more inputs: :meth:`kkt_2d`'s enumeration for active sets of one or
         two constraints, or ``None``.
 
         Constraints :math:`c_i^\top u \ge d_i`: the rows scaled to unit normals, then the
@@ -643,7 +643,7 @@ class SafetyFilter:
         (1 - g^2)` and :math:`u = u_{ref} + \lambda_i c_i + \lambda_j c_j` (the multipliers
         of :math:`2 (u - u_{ref})` are :math:`2 \lambda`, they must be non-negative).  The
         first candidate that satisfies every constraint is a KKT point of the strictly
-        convex QP, hence the minimiser.  Tolerances as :meth:`_kkt_2d`; the operations in
+        convex QP, hence the minimiser.  Tolerances as :meth:`kkt_2d`; the operations in
         the order of :func:`cbfrrt.planning.cbf.qp_kernel.kkt_pairs`.  ``None``: the solver decides
         (three or more active constraints, degenerate or infeasible instances).
         """
@@ -781,7 +781,7 @@ def _feasible_nd(cons, p) -> bool:
 
 
 def _pair_point(u, cons, res):
-    """:meth:`SafetyFilter._kkt_pairs` for two active constraints: the first feasible
+    """:meth:`SafetyFilter.kkt_pairs` for two active constraints: the first feasible
     candidate with non-negative multipliers, ``(p, 2)``, or None."""
     bound = 2.0 * math.sqrt(len(u))
     nc = len(cons)

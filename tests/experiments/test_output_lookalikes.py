@@ -134,7 +134,7 @@ def test_folder_that_looks_like_an_output_is_kept(build, argv, tmp_path, capsys)
 
 USER_NAMES = ["summary.json", "results.json", "results.md", "plot.png", "path.npz",
               "tree.npz", "video.mp4", "recording.rrd", "jobs", outputs.MARKER, "notes.txt",
-              "figure.png", "paper.tex", outputs._STAGING_LOCK]
+              "figure.png", "paper.tex", outputs.STAGING_LOCK]
 
 
 @given(names=st.lists(st.one_of(st.sampled_from(USER_NAMES),
@@ -383,13 +383,13 @@ def _fake_staging(parent: Path, lock: str) -> Path:
     folder = parent / f".o{outputs.STAGING_TAG}999999999-deadbeef"
     folder.mkdir()
     (folder / "thesis.tex").write_text("mine")
-    path = folder / outputs._STAGING_LOCK
+    path = folder / outputs.STAGING_LOCK
     if lock == "text":
         path.write_text("my lock\n")
     elif lock == "other-pid":
-        path.write_bytes(outputs._lock_text(1, "deadbeef"))
+        path.write_bytes(outputs.lock_text(1, "deadbeef"))
     elif lock == "symlink":
-        (parent / "real.lock").write_bytes(outputs._lock_text(999999999, "deadbeef"))
+        (parent / "real.lock").write_bytes(outputs.lock_text(999999999, "deadbeef"))
         path.symlink_to(parent / "real.lock")
     elif lock == "fifo":
         os.mkfifo(path)
@@ -413,7 +413,7 @@ def test_staging_of_a_killed_process_is_removed_with_the_earlier_output(tmp_path
     """Killed between the exchange and the removal: the staging folder holds the earlier
     output and its unlocked lock file; the next output beside it removes it."""
     dest = tmp_path / "o"
-    root, fd = outputs._make_staging(dest)
+    root, fd = outputs.make_staging(dest)
     (root / "out" / "old.txt").write_text("the earlier output")
     os.close(fd)  # as if the process died
     assert outputs.clean_stale_staging(tmp_path) == [root]
@@ -421,13 +421,13 @@ def test_staging_of_a_killed_process_is_removed_with_the_earlier_output(tmp_path
 
 
 def test_live_staging_is_kept(tmp_path):
-    root, fd = outputs._make_staging(tmp_path / "o")
+    root, fd = outputs.make_staging(tmp_path / "o")
     try:
         assert outputs.clean_stale_staging(tmp_path) == []
         assert root.is_dir()
     finally:
         os.close(fd)
-        outputs._remove_staging(root)
+        outputs.remove_staging(root)
 
 
 @given(st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="/\0"),
@@ -436,9 +436,9 @@ def test_live_staging_is_kept(tmp_path):
 def test_staging_names_are_short_and_parse_back(name):
     if len(os.fsencode(name)) > outputs.NAME_MAX:
         return
-    staging = outputs._staging_name(name, 4194304, "0123abcd")
+    staging = outputs.staging_name(name, 4194304, "0123abcd")
     assert len(os.fsencode(staging)) <= 120
-    assert outputs._staging_id(Path(staging)) == (4194304, "0123abcd")
+    assert outputs.staging_id(Path(staging)) == (4194304, "0123abcd")
 
 
 # --------------------------------------------------------------------------- long names
@@ -634,10 +634,10 @@ def test_pictures_replace_only_their_own_files(tmp_path):
     assert pictures.check_pictures_folder(docs) == {}
     docs.mkdir()
     known: dict = {}
-    pictures._save(_image(), docs / "arm-plot.png", 720, known)
+    pictures.save_picture(_image(), docs / "arm-plot.png", 720, known)
     (docs / "notes.md").write_text("mine")
     known = pictures.check_pictures_folder(docs)  # ours: listed with its hash
-    pictures._save(_image((10, 200, 10)), docs / "arm-plot.png", 720, known)
+    pictures.save_picture(_image((10, 200, 10)), docs / "arm-plot.png", 720, known)
     assert set(pictures.read_marker(docs)) == {"arm-plot.png"}
     assert (docs / "notes.md").read_text() == "mine"
     assert sorted(p.name for p in docs.iterdir()) == [pictures.MARKER, "arm-plot.png",
@@ -647,7 +647,7 @@ def test_pictures_replace_only_their_own_files(tmp_path):
     with pytest.raises(InputError, match="arm-plot.png was not written"):
         pictures.check_pictures_folder(docs)
     with pytest.raises(InputError):
-        pictures._save(_image(), docs / "arm-plot.png", 720, known)
+        pictures.save_picture(_image(), docs / "arm-plot.png", 720, known)
     assert (docs / "arm-plot.png").read_bytes() == b"edited"
 
 

@@ -269,7 +269,7 @@ def test_noisy_filter_perturbs_the_circles_only():
     ((_, filt),) = execute.make_controllers(scn, plans, scene, 0.02)
     noisy = robustness.NoisyFilter(filt, 0.05, np.random.default_rng(0))
     pose = np.array([-1.0, -1.0, 0.7])
-    seen = noisy._noisy(filt.barrier).discs
+    seen = noisy.perturbed(filt.barrier).discs
     assert seen.centers.shape == filt.barrier.discs.centers.shape
     assert not np.array_equal(seen.centers, filt.barrier.discs.centers)
     np.testing.assert_array_equal(seen.radii, filt.barrier.discs.radii)
@@ -393,5 +393,5 @@ def test_the_pool_is_fed_a_window_of_jobs_at_a_time():
         seen.append(rec["key"])
         assert len(pulled) - len(seen) <= 4
 
-    sweep._drain(Pool(), specs(), 4, on_done)
+    sweep.drain(Pool(), specs(), 4, on_done)
     assert sorted(seen, key=int) == [str(i) for i in range(50)]

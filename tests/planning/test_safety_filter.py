@@ -251,7 +251,7 @@ def test_two_input_active_set_closed_form_is_exact():
             b = A @ v - np.r_[0.0, 0.0, rng.exponential(1.0, len(A) - 2)]
             u_ref = v - 2.0 * (A[0] / np.linalg.norm(A[0]) + A[1] / np.linalg.norm(A[1]))
         f = SafetyFilter(lb, ub, closed_form=True, backend="daqp")
-        found = f._kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
+        found = f.kkt_2d(u_ref.tolist(), A.tolist(), b.tolist())
         ud, sd = DAQP(2, 1e-9, 200).solve(u_ref, *normalise(A, b), lb, ub)
         assert sd is QPStatus.SOLVED
         if found is None:
@@ -268,7 +268,7 @@ def test_two_input_active_set_closed_form_is_exact():
     assert n_vertex >= 300 and n_single >= 50, (n_vertex, n_single, n_none)
     for u_ref, A, b in INFEASIBLE.values():
         f = SafetyFilter([-5, -5], [5, 5], closed_form=True)
-        assert f._kkt_2d(list(u_ref), [list(r) for r in A], list(b)) is None
+        assert f.kkt_2d(list(u_ref), [list(r) for r in A], list(b)) is None
 
 
 def test_two_input_closed_form_edge_cases():
@@ -276,9 +276,9 @@ def test_two_input_closed_form_edge_cases():
     (regressions found in review: NaN / inf candidates passed the feasibility test, and
     the multiplier test depended on the row norm)."""
     f = SafetyFilter([-1.0, -1.0], [1.0, 1.0], closed_form=True)
-    assert f._kkt_2d([-math.inf, 0.0], [], []) is None
-    assert f._kkt_2d([0.5, 0.0], [[1.0, 1.0]], [math.inf]) is None
-    assert f._kkt_2d([0.5, 0.0], [[math.nan, 1.0]], [0.0]) is None
+    assert f.kkt_2d([-math.inf, 0.0], [], []) is None
+    assert f.kkt_2d([0.5, 0.0], [[1.0, 1.0]], [math.inf]) is None
+    assert f.kkt_2d([0.5, 0.0], [[math.nan, 1.0]], [0.0]) is None
     res = f.solve(np.array([0.5, 0.0]), np.array([[1.0, 1.0]]), np.array([math.inf]))
     assert res.status is QPStatus.INFEASIBLE
     for S in (1.0, 1e4, 1e8):

@@ -42,7 +42,7 @@ def test_omega_ref_matches_wrap_angle():
     for th, s in rng.uniform(-20, 20, (2000, 2)):
         e = float(wrap_angle(s - th))
         ref = min(model.omega_max, max(-model.omega_max, model.heading_gain * e))
-        assert model._omega_ref(th, s) == ref
+        assert model.omega_ref(th, s) == ref
 
 
 # --------------------------------------------------------------------------- 1-D QP

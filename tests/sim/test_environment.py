@@ -142,10 +142,10 @@ def test_renderer_never_tries_glfw_without_a_display(monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setattr(video, "_bound_backend", lambda: "glfw")
-    assert video._attempts("disable") == ["egl", "osmesa"]
-    assert video._attempts("osmesa") == ["osmesa", "egl"]
+    assert video.gl_attempts("disable") == ["egl", "osmesa"]
+    assert video.gl_attempts("osmesa") == ["osmesa", "egl"]
     monkeypatch.setenv("DISPLAY", ":0")
-    assert video._attempts("glfw") == [None, "egl", "osmesa"]
+    assert video.gl_attempts("glfw") == [None, "egl", "osmesa"]
 
 
 # --------------------------------------------------------------------------- locale, pipes
