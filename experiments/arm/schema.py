@@ -93,6 +93,10 @@ class IKSpec(StrictModel):
 class ArmSimSpec(PhysicsSpec):
     """MuJoCo execution (closed loop with the position actuators)."""
 
+    # "servo": the planned path fed to the position servos; "cbf": the closed-loop
+    # CBF-QP filter on joint velocities (sim/arm/loop.py, control/arm/filter.py).
+    controller: Literal["servo", "cbf"] = "servo"
+
 
 class ArmScenario(StrictModel):
     """A manipulator among static spheres, planned in joint space."""

@@ -12,8 +12,10 @@ plays the execution back ``s`` times faster, on the plan's clock.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
+from cbfrrt.control.arm.filter import ArmCBFFilter, ArmFilterConfig
 from cbfrrt.control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
 from cbfrrt.experiments.arm.plan import ArmPlan, path_segments, plan_arm
 from cbfrrt.experiments.arm.schema import ArmScenario
@@ -21,6 +23,7 @@ from cbfrrt.experiments.artifacts.video import close_video, open_video
 from cbfrrt.experiments.errors import RunFailed
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
 from cbfrrt.planning.arm.barriers import capsule_clearances
+from cbfrrt.sim.arm.loop import PathReference, execute_arm_cbf
 from cbfrrt.sim.arm.model import reach_bound, robot_kinematics, robot_model
 from cbfrrt.sim.arm.scene import CAMERA, build_arm_scene, execute_arm
 from cbfrrt.sim.monitors import ARM_CLEARANCE_MEASURE
@@ -28,6 +31,10 @@ from cbfrrt.sim.video import Polyline
 
 TRACKING_LAG_RAD = 0.05  # steady servo lag allowed per joint when choosing the time scale
 SETTLE_S = 1.0  # simulated time after the reference ends [s]
+# The CBF controller (sim.controller = "cbf", docs/design.md "Arm closed loop"):
+CBF_MARGIN_M = 0.01  # clearance the filter adds to every capsule-sphere radius sum [m]
+CBF_KP = 3.0  # proportional gain of the reference [1/s]
+ACCEL_LAG_RAD = 0.01  # servo lag allowed under the acceleration bound, per joint [rad]
 VIDEO_WIDTH, VIDEO_HEIGHT, VIDEO_FPS = 480, 360, 30.0
 PLAN_CLEARANCE_MEASURE = {  # the summary's planned clearance figures (planning geometry)
     "min_capsule_clearance_m": "smallest capsule-sphere surface distance at the planned "
@@ -192,6 +199,51 @@ def plan_summary(plan) -> dict:
 
 
 # ---------------------------------------------------------------------------- execution
+def acceleration_bound(arm, path_q, lag: float = ACCEL_LAG_RAD) -> np.ndarray:
+    """Per joint, the acceleration ``a`` whose servo lag ``M_jj a / kp_j`` stays within
+    ``lag`` at every configuration of ``path_q`` (``M_jj``: the diagonal of MuJoCo's
+    mass matrix, armature included): ``lag kp_j / max M_jj`` [rad/s^2]."""
+    m = arm.mj_model
+    d = mujoco.MjData(m)
+    jids = [m.joint(n).id for n in arm.joint_names]
+    acts = [[a for a in range(m.nu) if m.actuator_trnid[a, 0] == j][0] for j in jids]
+    kp = np.array([float(m.actuator_gainprm[a, 0]) for a in acts])
+    dof = np.array([m.jnt_dofadr[j] for j in jids])
+    qadr = np.array([m.jnt_qposadr[j] for j in jids])
+    inertia = np.zeros(len(jids))
+    full = np.zeros((m.nv, m.nv))
+    for q in np.asarray(path_q, float):
+        d.qpos[qadr] = q
+        mujoco.mj_forward(m, d)
+        mujoco.mj_fullM(m, d, full)
+        inertia = np.maximum(inertia, full[dof, dof])
+    return lag * kp / inertia
+
+
+def cbf_filter(plan: ArmPlan, arm, scene):
+    """The closed loop's filter factory (``radii -> ArmCBFFilter``, the radii being the
+    scene's obstacle geoms' as MuJoCo has them): the planner's gain ``k`` and speed bound,
+    :data:`CBF_MARGIN_M`, :data:`CBF_KP`, the acceleration bound of
+    :func:`acceleration_bound`; DAQP for the steps the exact forms leave (deterministic)."""
+    scn, dofs = plan.scenario, plan.active_dofs
+    a_max = acceleration_bound(arm, plan.path_q)[dofs]
+    cfg = ArmFilterConfig(k=scn.planner.k, margin=CBF_MARGIN_M, kp=CBF_KP,
+                          u_max=scn.planner.u_max, a_max=tuple(a_max.tolist()),
+                          dt=scn.sim.control_dt)
+
+    def make(radii):
+        return ArmCBFFilter(arm.kinematics(), radii, arm.lower[dofs], arm.upper[dofs], dofs,
+                            plan.q_start, cfg, backend="daqp")
+
+    make.a_max = a_max
+    return make
+
+
+def move_obstacles(plan: ArmPlan, scene):
+    """How the obstacle spheres move in the CBF loop (``(data, t)``), or ``None``: static."""
+    return None
+
+
 def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
     """Time-scale the plan, run it with the position servos, write ``trajectory.npz``
     (and ``video.mp4``); returns the summary additions and the trajectory."""
@@ -207,10 +259,17 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
               f"{TRACKING_LAG_RAD} rad), {ref_t[-1] - ref_t[0] + SETTLE_S:.1f} s simulated")
     video = open_video(od.path("video.mp4"), scene.mj_model, width=VIDEO_WIDTH,
                        height=VIDEO_HEIGHT, fps=VIDEO_FPS, camera=CAMERA) if opts.video else None
+    frames = _frames(video, plan, arm, scale) if video else None
+    make = cbf_filter(plan, arm, scene) if scn.sim.controller == "cbf" else None
     try:
-        ex = execute_arm(arm, plan.spheres, ref_t, path_q, scn.sim.physics_dt,
-                         scn.sim.control_dt, settle_s=SETTLE_S, scene=scene,
-                         on_step=_frames(video, plan, arm, scale) if video else None)
+        if make is not None:
+            ex = execute_arm_cbf(scene, PathReference(ref_t, path_q), make,
+                                 plan.active_dofs, scn.sim.physics_dt, scn.sim.control_dt,
+                                 settle_s=SETTLE_S, move_obstacles=move_obstacles(plan, scene),
+                                 on_step=frames)
+        else:
+            ex = execute_arm(arm, plan.spheres, ref_t, path_q, scn.sim.physics_dt,
+                             scn.sim.control_dt, settle_s=SETTLE_S, scene=scene, on_step=frames)
     except BaseException as err:
         close_video(video, err)
         if isinstance(err, RuntimeError):
@@ -220,6 +279,10 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
     traj = _trajectory(plan, arm, ex, scale)
     od.write_npz("trajectory.npz", **traj)
     summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s)
+    if "filter" in ex:
+        summary["filter"] = {**ex["filter"].as_dict(), "servo_error_rad": ex["servo_error_rad"],
+                             "margin_m": CBF_MARGIN_M, "kp": CBF_KP,
+                             "a_max_rad_s2": make.a_max.tolist()}
     if video is not None:
         summary["video"] = {"frames": video.frames_written, "fps": VIDEO_FPS,
                             "width": VIDEO_WIDTH, "height": VIDEO_HEIGHT, "camera": CAMERA,
@@ -249,7 +312,11 @@ def _frames(video, plan: ArmPlan, arm, scale: float):
 
 def _trajectory(plan: ArmPlan, arm, ex: dict, scale: float) -> dict:
     spheres = plan.spheres
-    return {
+    extra = {k: ex[k] for k in ("filter_t", "filter_u", "filter_u_ref", "filter_h",
+                                "filter_status") if k in ex}
+    if extra:
+        extra["filter_labels"] = np.array(ex["filter_labels"])
+    return {**extra,
         "t": ex["t"],
         "qpos": ex["qpos"],
         "qref": ex["qref"],

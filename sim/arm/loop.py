@@ -1,0 +1,180 @@
+"""The arm's CBF-controlled closed loop in MuJoCo (the other path, :func:`cbfrrt.sim.arm.scene.execute_arm`,
+feeds the planned path to the position servos without looking at the obstacles).
+
+Every control period :class:`CBFServo` measures the joint angles (``qpos``) and every
+obstacle sphere's centre (``geom_xpos`` of the scene's obstacle geoms, radii from
+``geom_size``): the spheres, known to the planner or not, moving or not, are seen only
+through MuJoCo, and the filter (:class:`cbfrrt.control.arm.filter.ArmCBFFilter`) is built
+here from those radii and given positions only, so it cannot read a velocity from a
+scenario file.  The filtered joint velocity ``u`` drives the position servos on its
+integral, ``q_cmd += u dt``, with the target led by ``tau u`` (``tau = (kv + damping) /
+kp`` of each joint's servo), which removes the steady lag of a ramp
+(``docs/design.md``, "Arm closed loop"). The obstacles move by ``move_obstacles(data, t)``
+before every physics step (default: they stay).  Physics steps are split as in the
+mobile loop (``mj_step2`` of the pending step, plain ``mj_step``s, ``mj_step1`` at the
+new time), so what a control step measures, and the monitor logs, is the current state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from cbfrrt.sim import loop
+from cbfrrt.sim.monitors import ArmMonitor
+
+
+def servo_constants(m: mujoco.MjModel, joint_ids) -> tuple[np.ndarray, np.ndarray]:
+    """Actuator ids and ``tau = (kv + damping) / kp`` [s] of each joint's position servo."""
+    acts, tau = [], []
+    for jid in joint_ids:
+        a = [i for i in range(m.nu) if m.actuator_trnid[i, 0] == jid]
+        if not a:
+            raise ValueError(f"joint {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, jid)} "
+                             "has no actuator")
+        kp, kv = float(m.actuator_gainprm[a[0], 0]), -float(m.actuator_biasprm[a[0], 2])
+        acts.append(a[0])
+        tau.append((kv + float(m.dof_damping[m.jnt_dofadr[jid]])) / kp)
+    return np.array(acts), np.array(tau)
+
+
+class PathReference:
+    """The time-indexed reference: a joint path ``(t (K,), q (K, nq))`` interpolated
+    linearly (held at its ends), its velocity the slope of the segment at ``t``."""
+
+    def __init__(self, t, q):
+        self.t, self.q = np.asarray(t, float), np.asarray(q, float)
+        dt = np.diff(self.t)
+        self.slope = np.divide(np.diff(self.q, axis=0), dt[:, None],
+                               out=np.zeros((len(dt), self.q.shape[1])), where=dt[:, None] > 0)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(q_ref, v_ref)`` at ``t``, full configurations."""
+        i = int(np.searchsorted(self.t, t, side="right")) - 1
+        if i < 0:
+            return self.q[0].copy(), np.zeros(self.q.shape[1])
+        if i >= len(self.t) - 1:
+            return self.q[-1].copy(), np.zeros(self.q.shape[1])
+        return self.q[i] + (t - self.t[i]) * self.slope[i], self.slope[i].copy()
+
+
+class CBFServo:
+    """A :class:`cbfrrt.sim.loop.Controller`: every period the filter's command at the
+    measured state, integrated into the servo targets (module docstring).
+
+    Args:
+        scene: :class:`cbfrrt.sim.arm.scene.ArmScene`; ``d`` its data.
+        make_filter: ``radii -> filter`` with ``step(t, q, centers, q_ref, v_ref) -> u``
+            over ``dofs``, built from the radii of the scene's obstacle geoms.
+        reference: :class:`PathReference` (full configurations).
+        dofs: the filtered (planned) joints; the others hold their start.
+        physics_dt, control_dt, settle_s: step sizes [s], time after the reference ends.
+        move_obstacles: ``(data, t)`` sets the obstacles' poses for time ``t``.
+    """
+
+    def __init__(self, scene, d: mujoco.MjData, make_filter, reference: PathReference,
+                 dofs, physics_dt: float, control_dt: float, settle_s: float,
+                 move_obstacles: Callable[[mujoco.MjData, float], None] | None = None):
+        m = scene.mj_model
+        self.m, self.d, self.ref = m, d, reference
+        jids = [m.joint(n).id for n in scene.joint_names]
+        self.qadr = np.array([m.jnt_qposadr[j] for j in jids])
+        self.act, self.tau = servo_constants(m, jids)
+        self.obs = np.array([m.geom(g).id for g in scene.obstacle_geoms], int)
+        self.filter = make_filter(m.geom_size[self.obs, 0].copy())
+        self.dofs = np.asarray(dofs, int)
+        self.move = move_obstacles or (lambda data, t: None)
+        self.n_sub = max(1, int(round(control_dt / physics_dt)))
+        self.period = self.n_sub * physics_dt
+        span = reference.t[-1] - reference.t[0] + settle_s
+        self.n_steps = int(np.ceil(span / self.period))
+        self.q_cmd = reference.q[0].copy()
+        self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status")}
+        d.qpos[self.qadr] = self.q_cmd
+        d.ctrl[self.act] = self.q_cmd
+        self.move(d, d.time)
+        mujoco.mj_forward(m, d)
+
+    def reference(self, k: int) -> np.ndarray:
+        """The reference configuration at the time of period ``k``'s state (the monitor's)."""
+        return self.ref.at(self.ref.t[0] + k * self.period)[0]
+
+    def command(self, k: int) -> None:
+        d, f = self.d, self.filter
+        t = d.time
+        q = d.qpos[self.qadr].copy()
+        q_ref, v_ref = self.ref.at(self.ref.t[0] + t)
+        dofs = self.dofs
+        u = f.step(t, q, d.geom_xpos[self.obs], q_ref[dofs], v_ref[dofs])
+        self.q_cmd[dofs] += u * self.period
+        ctrl = self.q_cmd.copy()
+        ctrl[dofs] += self.tau[dofs] * u
+        d.ctrl[self.act] = ctrl
+        log = self.logs
+        log["t"].append(t)
+        log["u"].append(u)
+        log["u_ref"].append(f.work.u_ref.copy())
+        log["h"].append(f.h.copy())
+        log["status"].append(f.stats.status[-1])
+
+    def advance(self) -> str | None:
+        m, d = self.m, self.d
+        mujoco.mj_step2(m, d)
+        for _ in range(self.n_sub - 1):
+            self.move(d, d.time)
+            mujoco.mj_step(m, d)
+        self.move(d, d.time)
+        mujoco.mj_step1(m, d)
+        if not np.all(np.isfinite(d.qpos)):
+            return f"simulation became unstable at t = {d.time:.3f} s"
+        return None
+
+    def after_step(self, k: int) -> bool:
+        return False
+
+    def filter_log(self) -> dict:
+        """The filter's record, one row per control step (at the measurement's time):
+        ``filter_t``, command ``filter_u``, reference ``filter_u_ref``, every barrier
+        value ``filter_h`` and the status ``filter_status`` (0 reference kept, 1 changed,
+        2 infeasible)."""
+        n, r = self.filter.n, self.filter.n_rows
+        log = self.logs
+        return {"filter_t": np.array(log["t"], float),
+                "filter_u": np.array(log["u"], float).reshape(-1, n),
+                "filter_u_ref": np.array(log["u_ref"], float).reshape(-1, n),
+                "filter_h": np.array(log["h"], float).reshape(-1, r),
+                "filter_status": np.array(log["status"], np.int64)}
+
+
+def execute_arm_cbf(scene, reference: PathReference, make_filter, dofs, physics_dt: float,
+                    control_dt: float, settle_s: float = 1.0,
+                    move_obstacles: Callable[[mujoco.MjData, float], None] | None = None,
+                    on_step: Callable[[mujoco.MjData], None] | None = None) -> dict:
+    """Run the CBF loop (:class:`CBFServo`) on ``scene`` and log it with
+    :class:`cbfrrt.sim.monitors.ArmMonitor`; returns the monitor's arrays (as
+    :func:`cbfrrt.sim.arm.scene.execute_arm`), the filter's record
+    (:meth:`CBFServo.filter_log`), ``filter`` (its statistics object), ``filter_labels``
+    (one per barrier row),
+    ``servo_error_rad`` (largest ``|q_cmd - q|`` over the steps), ``wall_time_s`` and
+    ``callback_time_s``."""
+    m = scene.mj_model
+    m.opt.timestep = float(physics_dt)
+    d = mujoco.MjData(m)
+    ctl = CBFServo(scene, d, make_filter, reference, dofs, physics_dt, control_dt, settle_s,
+                   move_obstacles)
+    monitor = ArmMonitor(scene, d, ctl.qadr, ctl.reference)
+    err = [0.0]
+
+    def servo_error(k: int) -> None:
+        err[0] = max(err[0], float(np.abs(ctl.q_cmd - d.qpos[ctl.qadr]).max()))
+
+    observers = [servo_error] + ([lambda k: on_step(d)] if on_step is not None else [])
+    res = loop.run(ctl.advance, ctl, [monitor], observers)
+    if res.unstable:
+        raise RuntimeError(res.unstable)
+    return {**res.trajectory, **ctl.filter_log(), "filter": ctl.filter.stats,
+            "filter_labels": list(ctl.filter.labels),
+            "servo_error_rad": err[0], "wall_time_s": res.wall_time_s,
+            "callback_time_s": res.observer_time_s}
