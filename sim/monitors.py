@@ -34,13 +34,14 @@ ARM_CLEARANCE_MEASURE = {
 }
 
 
-def link_clearances(scene, data: mujoco.MjData) -> np.ndarray:
+def link_clearances(scene, data: mujoco.MjData, ids=None) -> np.ndarray:
     """Signed distance of every capsule geom to every obstacle geom of an arm scene:
-    ``(L, S)`` [m]."""
+    ``(L, S)`` [m]. ``ids``: the geoms' ids ``(capsules, obstacles)``, looked up by name
+    when not given."""
     m = scene.mj_model
     ft = np.empty(6)
-    caps = [m.geom(g).id for g in scene.capsule_geoms]
-    obs = [m.geom(g).id for g in scene.obstacle_geoms]
+    caps, obs = ids if ids is not None else (
+        [m.geom(g).id for g in scene.capsule_geoms], [m.geom(g).id for g in scene.obstacle_geoms])
     out = np.full((len(caps), len(obs)), DIST_MAX)
     for a, ga in enumerate(caps):
         for b, gb in enumerate(obs):
@@ -186,7 +187,8 @@ class ArmMonitor:
         self.scene, self.data, self.qadr, self.reference = scene, data, qadr, reference
         self.cap_list = [m.geom(g).id for g in scene.capsule_geoms]
         self.cap_ids = set(self.cap_list)
-        self.obs_ids = {m.geom(g).id for g in scene.obstacle_geoms}
+        self.obs_list = [m.geom(g).id for g in scene.obstacle_geoms]
+        self.obs_ids = set(self.obs_list)
         self.ee_id = m.site(scene.ee_site).id
         self.half = m.geom_size[self.cap_list, 1]
         self.logs: dict[str, list] = {k: [] for k in ("t", "qpos", "qref", "link_clearance",
@@ -198,21 +200,26 @@ class ArmMonitor:
         log["qpos"].append(d.qpos[self.qadr].copy())
         log["qref"].append(self.reference(k))
         log["link_clearance"].append(
-            link_clearances(scene, d).min(axis=1) if scene.obstacle_geoms
+            link_clearances(scene, d, (self.cap_list, self.obs_list)).min(axis=1)
+            if scene.obstacle_geoms
             else np.full(len(scene.capsule_geoms), np.inf))
-        axis = d.geom_xmat[self.cap_list].reshape(-1, 3, 3)[:, :, 2] * self.half[:, None]
-        centre = d.geom_xpos[self.cap_list]
-        log["segments"].append(np.stack([centre + axis, centre - axis], axis=1))
+        log["segments"].append((d.geom_xmat[self.cap_list], d.geom_xpos[self.cap_list]))
         log["ee"].append(d.site_xpos[self.ee_id].copy())
         nc = 0
-        for i in range(d.ncon):
-            g1, g2 = d.contact[i].geom1, d.contact[i].geom2
-            if (g1 in self.cap_ids and g2 in self.obs_ids) or (g2 in self.cap_ids
-                                                               and g1 in self.obs_ids):
-                nc += 1
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            cap, obs = self.cap_list, self.obs_list
+            nc = int(((np.isin(g[:, 0], cap) & np.isin(g[:, 1], obs))
+                      | (np.isin(g[:, 1], cap) & np.isin(g[:, 0], obs))).sum())
         log["contacts"].append(nc)
 
     def trajectory(self, n: int) -> dict:
-        out = {k: np.array(v[:n]) for k, v in self.logs.items()}
+        out = {k: np.array(v[:n]) for k, v in self.logs.items() if k != "segments"}
         out["contacts"] = np.array(self.logs["contacts"][:n], dtype=int)
+        # Capsule axis endpoints ``(n, L, 2, 3)``: centre +- half-length along the local z.
+        segs = self.logs["segments"][:n]
+        xmat = np.array([s[0] for s in segs]).reshape(len(segs), -1, 3, 3)
+        centre = np.array([s[1] for s in segs]).reshape(len(segs), -1, 3)
+        axis = xmat[:, :, :, 2] * self.half[None, :, None]
+        out["segments"] = np.stack([centre + axis, centre - axis], axis=2)
         return out

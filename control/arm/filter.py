@@ -193,6 +193,7 @@ class ArmCBFFilter:
         eye = np.eye(n)
         A_all = np.concatenate([A, eye, -eye])
         b_all = np.concatenate([b, lo, -hi])
+        self.work.A[:], self.work.b[:] = A_all, b_all  # as the compiled step leaves them
         calls = self.qp.stats.calls
         closed, skipped = self.qp.stats.closed_form, self.qp.stats.skipped
         res = self.qp.solve(u_ref, A_all, b_all)

@@ -17,6 +17,8 @@ new time), so what a control step measures, and the monitor logs, is the current
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections.abc import Callable
 
 import mujoco
@@ -46,13 +48,14 @@ class PathReference:
 
     def __init__(self, t, q):
         self.t, self.q = np.asarray(t, float), np.asarray(q, float)
+        self._times = self.t.tolist()
         dt = np.diff(self.t)
         self.slope = np.divide(np.diff(self.q, axis=0), dt[:, None],
                                out=np.zeros((len(dt), self.q.shape[1])), where=dt[:, None] > 0)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(q_ref, v_ref)`` at ``t``, full configurations."""
-        i = int(np.searchsorted(self.t, t, side="right")) - 1
+        i = bisect.bisect_right(self._times, t) - 1
         if i < 0:
             return self.q[0].copy(), np.zeros(self.q.shape[1])
         if i >= len(self.t) - 1:
@@ -91,21 +94,28 @@ class CBFServo:
         span = reference.t[-1] - reference.t[0] + settle_s
         self.n_steps = int(np.ceil(span / self.period))
         self.q_cmd = reference.q[0].copy()
-        self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status")}
+        self._ref_k, self._ref = -1, None
+        self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status", "q_cmd")}
         d.qpos[self.qadr] = self.q_cmd
         d.ctrl[self.act] = self.q_cmd
         self.move(d, d.time)
         mujoco.mj_forward(m, d)
 
+    def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(q_ref, v_ref)`` at the time of period ``k``'s state, ``k`` periods in."""
+        if self._ref_k != k:
+            self._ref_k, self._ref = k, self.ref.at(self.ref.t[0] + k * self.period)
+        return self._ref
+
     def reference(self, k: int) -> np.ndarray:
-        """The reference configuration at the time of period ``k``'s state (the monitor's)."""
-        return self.ref.at(self.ref.t[0] + k * self.period)[0]
+        """The reference configuration at period ``k``'s state (the monitor's ``qref``)."""
+        return self.reference_at(k)[0]
 
     def command(self, k: int) -> None:
         d, f = self.d, self.filter
         t = d.time
-        q = d.qpos[self.qadr].copy()
-        q_ref, v_ref = self.ref.at(self.ref.t[0] + t)
+        q = d.qpos[self.qadr]
+        q_ref, v_ref = self.reference_at(k - 1)
         dofs = self.dofs
         u = f.step(t, q, d.geom_xpos[self.obs], q_ref[dofs], v_ref[dofs])
         self.q_cmd[dofs] += u * self.period
@@ -118,6 +128,7 @@ class CBFServo:
         log["u_ref"].append(f.work.u_ref.copy())
         log["h"].append(f.h.copy())
         log["status"].append(f.stats.status[-1])
+        log["q_cmd"].append(self.q_cmd.copy())
 
     def advance(self) -> str | None:
         m, d = self.m, self.d
@@ -127,7 +138,8 @@ class CBFServo:
             mujoco.mj_step(m, d)
         self.move(d, d.time)
         mujoco.mj_step1(m, d)
-        if not np.all(np.isfinite(d.qpos)):
+        v = float(d.qpos @ d.qpos)  # NaN or inf when some coordinate is (cheaper than isfinite)
+        if not math.isfinite(v):
             return f"simulation became unstable at t = {d.time:.3f} s"
         return None
 
@@ -157,7 +169,8 @@ def execute_arm_cbf(scene, reference: PathReference, make_filter, dofs, physics_
     :func:`cbfrrt.sim.arm.scene.execute_arm`), the filter's record
     (:meth:`CBFServo.filter_log`), ``filter`` (its statistics object), ``filter_labels``
     (one per barrier row),
-    ``servo_error_rad`` (largest ``|q_cmd - q|`` over the steps), ``wall_time_s`` and
+    ``servo_error_rad`` (largest ``|q_cmd - q|``, the servo target before its lead against
+    the state it led to), ``wall_time_s`` and
     ``callback_time_s``."""
     m = scene.mj_model
     m.opt.timestep = float(physics_dt)
@@ -165,16 +178,12 @@ def execute_arm_cbf(scene, reference: PathReference, make_filter, dofs, physics_
     ctl = CBFServo(scene, d, make_filter, reference, dofs, physics_dt, control_dt, settle_s,
                    move_obstacles)
     monitor = ArmMonitor(scene, d, ctl.qadr, ctl.reference)
-    err = [0.0]
-
-    def servo_error(k: int) -> None:
-        err[0] = max(err[0], float(np.abs(ctl.q_cmd - d.qpos[ctl.qadr]).max()))
-
-    observers = [servo_error] + ([lambda k: on_step(d)] if on_step is not None else [])
-    res = loop.run(ctl.advance, ctl, [monitor], observers)
+    res = loop.run(ctl.advance, ctl, [monitor], [lambda k: on_step(d)] if on_step else [])
     if res.unstable:
         raise RuntimeError(res.unstable)
+    q_cmd = np.array(ctl.logs["q_cmd"][: res.steps], float).reshape(res.steps, -1)
+    err = np.abs(q_cmd - res.trajectory["qpos"][1:]).max() if res.steps else 0.0
     return {**res.trajectory, **ctl.filter_log(), "filter": ctl.filter.stats,
             "filter_labels": list(ctl.filter.labels),
-            "servo_error_rad": err[0], "wall_time_s": res.wall_time_s,
+            "servo_error_rad": float(err), "wall_time_s": res.wall_time_s,
             "callback_time_s": res.observer_time_s}
