@@ -1,0 +1,143 @@
+"""The arm's CBF closed loop (sim/arm/loop.py): a sphere the planner was not told about,
+on the planned path, is avoided without contact (MuJoCo's mj_geomDistance and contact
+list) where the bare servos hit it; the filter sees the spheres only through MuJoCo
+(radii from the geoms, velocities estimated from geom_xpos); same run bit for bit in
+fresh processes with different PYTHONHASHSEED."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.arm.plan import plan_arm
+from cbfrrt.experiments.families import arm as fam
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.sim.arm import loop as arm_loop
+from cbfrrt.sim.arm.loop import CBFServo, PathReference, execute_arm_cbf
+from cbfrrt.sim.arm.model import robot_model
+from cbfrrt.sim.arm.scene import build_arm_scene, execute_arm
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def baxter():
+    """The baxter-7dof plan (seed 0), its time-scaled reference and an unseen sphere on
+    the hand's planned route (clear of the arm at the start)."""
+    plan = plan_arm(scenario.load("baxter-7dof"), 0)
+    arm = robot_model("baxter")
+    t, q, _ = fam.reference_to_goal(plan)
+    s = fam.time_scale(arm, t, q)
+    kin = arm.kinematics()
+    p0, p1 = kin.segments(plan.path_q[len(plan.path_q) // 2])
+    unseen = Sphere(0.5 * (p0[-1] + p1[-1]), 0.06)  # the hand's middle, half-way along
+    return plan, arm, PathReference(t[0] + s * (t - t[0]), q), unseen
+
+
+def _run_cbf(plan, arm, ref, spheres, move=None):
+    scene = build_arm_scene(arm, spheres)
+    scn = plan.scenario
+    return execute_arm_cbf(scene, ref, fam.cbf_filter(plan, arm, scene), plan.active_dofs,
+                           scn.sim.physics_dt, scn.sim.control_dt, settle_s=1.0,
+                           move_obstacles=move)
+
+
+def test_unseen_sphere_on_the_path_is_avoided(baxter):
+    plan, arm, ref, unseen = baxter
+    spheres = plan.spheres + [unseen]
+    bare = execute_arm(arm, spheres, ref.t, ref.q, 0.002, 0.02, settle_s=1.0)
+    assert bare["contacts"].sum() > 0  # the servos alone go through it
+    ex = _run_cbf(plan, arm, ref, spheres)
+    assert ex["contacts"].sum() == 0
+    assert ex["link_clearance"].min() > 0.0
+    assert ex["filter"].active > 0
+    # The unseen sphere's rows are in the filter (capsule-major: last of each capsule).
+    S = len(spheres)
+    assert ex["filter_h"].shape[1] == 3 * S + 14
+    assert ex["filter_h"][:, S - 1 :: S][:, :3].min() >= -1e-3
+
+
+def test_filter_is_given_mujoco_geometry_only(baxter):
+    """The loop builds the filter from the obstacle geoms' radii and hands it positions
+    only: a sphere moved by ``move_obstacles`` (a file could give it any velocity) is
+    seen through ``geom_xpos``, its velocity the backward difference of those."""
+    plan, arm, ref, unseen = baxter
+    params = set(inspect.signature(execute_arm_cbf).parameters)
+    assert not params & {"spheres", "obstacles", "velocities"}
+    scene = build_arm_scene(arm, plan.spheres + [unseen])
+    m = scene.mj_model
+    m.opt.timestep = 0.002
+    d = mujoco.MjData(m)
+    got = {}
+
+    def make(radii):
+        got["radii"] = radii
+        return fam.cbf_filter(plan, arm, scene)(radii)
+
+    body = m.body("obstacle3").mocapid[0]
+    c0 = d.mocap_pos[body].copy()
+
+    def move(data, t):
+        data.mocap_pos[body] = c0 + [0.0, 0.0, 0.3 * np.sin(3.0 * t)]
+
+    ctl = CBFServo(scene, d, make, ref, plan.active_dofs, 0.002, 0.02, 0.0, move)
+    obs = [m.geom(g).id for g in scene.obstacle_geoms]
+    np.testing.assert_array_equal(got["radii"], m.geom_size[obs, 0])
+    prev, fastest = None, 0.0
+    for k in range(1, 30):
+        pos = d.geom_xpos[obs].copy()
+        ctl.command(k)
+        if prev is not None:
+            np.testing.assert_allclose(ctl.filter.velocities, (pos - prev) / 0.02, atol=1e-9)
+        assert ctl.filter.velocities[:3].tolist() == [[0.0] * 3] * 3  # the static ones
+        prev = pos
+        fastest = max(fastest, abs(ctl.filter.velocities[3, 2]))
+        assert ctl.advance() is None
+    assert fastest > 0.8  # the sphere's speed peaks at 0.9 m/s
+
+
+SCRIPT = r"""
+import hashlib
+import numpy as np
+from cbfrrt.experiments import cli
+cli.main(["run", "baxter-7dof", "--set", "sim.controller=cbf", "--no-video", "--no-recording",
+          "-q", "--out", __import__("sys").argv[1]])
+h = hashlib.sha256()
+with np.load(__import__("sys").argv[1] + "/trajectory.npz") as z:
+    for k in sorted(z.files):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(z[k]).tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_cbf_run_is_bit_identical_across_hash_seeds(tmp_path):
+    out = []
+    for seed in ("0", "777"):
+        env = {**os.environ, "PYTHONHASHSEED": seed, "MUJOCO_GL": "egl"}
+        r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / seed)], cwd=ROOT,
+                           env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out.append(r.stdout.split()[-1])
+    assert out[0] == out[1]
+
+
+def test_path_reference_interpolates_and_holds():
+    ref = PathReference([0.0, 1.0, 3.0], [[0.0, 0.0], [1.0, 2.0], [1.0, 0.0]])
+    q, v = ref.at(0.5)
+    np.testing.assert_allclose(q, [0.5, 1.0])
+    np.testing.assert_allclose(v, [1.0, 2.0])
+    q, v = ref.at(2.0)
+    np.testing.assert_allclose(q, [1.0, 1.0])
+    np.testing.assert_allclose(v, [0.0, -1.0])
+    for t in (-1.0, 3.0, 9.0):
+        assert not ref.at(t)[1].any()
+    assert arm_loop.servo_constants  # public: the lag constants the loop leads by
