@@ -136,9 +136,12 @@ class ArmCBFFilter:
         # The compiled overload for exactly these argument types (compiled or loaded from
         # numba's cache now): calling it skips the dispatcher's typing of the bundles.
         z = np.zeros(n)
-        sample = (0.0, np.zeros(kin.nq), np.zeros((self.n_spheres, 3)), z, z, self.tables,
-                  self.work)
+        sample = (0.0, self.barrier.q_fixed.copy(), np.zeros((self.n_spheres, 3)), z, z,
+                  self.tables, self.work)
         self._entry = arm_filter_step.compile(tuple(numba.typeof(a) for a in sample))
+        self._entry(*sample)  # the first call links the code: not a control step's cost
+        self.work.clock[:] = 0.0
+        self.work.u_prev[:] = 0.0
         self.h = self.work.h  # every row's barrier value at the latest step
         self.stats = ArmFilterStats()
 

@@ -21,8 +21,8 @@ import numpy as np
 from numba import njit
 
 from cbfrrt.planning.arm.edge_kernel import arm_rows
-from cbfrrt.planning.kernel_data import BoxTables, CapsuleTables, QPTables
 from cbfrrt.planning.cbf.qp_kernel import qp_exact
+from cbfrrt.planning.kernel_data import BoxTables, CapsuleTables, QPTables
 
 INACTIVE_B = -1e30  # an excluded capsule row's right-hand side (planning.arm.barriers)
 

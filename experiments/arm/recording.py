@@ -52,6 +52,8 @@ class ArmRecorder(Recorder):
     * ``joints/plan/<joint>`` (``path_time``), ``joints/executed/<joint>`` and
       ``joints/reference/<joint>`` (``sim_time``);
     * ``clearance/<capsule>``: MuJoCo ``mj_geomDistance`` clearance (``sim_time``);
+    * CBF loop only: ``filter/barriers/...``, ``filter/active``, ``filter/command/<joint>``
+      and ``filter/reference/<joint>`` (:meth:`ArmRecorder.filter_record`, ``sim_time``);
     * 2-link arm: ``cspace/obstacles`` (colliding grid cells, ``Points2D``), ``cspace/tree/
       edge_<i>`` (``LineStrips2D``, each at its ``iteration``, and at 0 on the time
       timelines), ``cspace/plan``, ``cspace/start``, ``cspace/goal``, ``cspace/configuration``
@@ -61,12 +63,14 @@ class ArmRecorder(Recorder):
     Layout (:meth:`ArmRecorder.blueprint`): the 3-D workspace view (and, for the planar arm,
     the C-space view under it) on the left; on the right two tabs, "executed" (joints with
     their reference, barrier values, MuJoCo clearance per link, on ``sim_time``) and "plan"
-    (joints and barrier values along the plan, ``path_time``).  The time panel opens on
+    (joints and barrier values along the plan, ``path_time``), and with the CBF loop
+    "filter" (its barriers, when it was active, its command).  The time panel opens on
     ``sim_time`` (``path_time`` without execution).
     """
 
     FLIP_Y = ("cspace",)
     has_cspace = False
+    has_filter = False
 
     def obstacles3d(self, centers: np.ndarray, radii: np.ndarray) -> None:
         if not len(radii):
@@ -157,6 +161,8 @@ class ArmRecorder(Recorder):
             X = traj["qpos"][:, plan.active_dofs]
             self.scalars("barriers/executed", "sim_time", t,
                          [entity_name(lb) for lb in plan.labels], plan.barrier.values_batch(X, t))
+            if "filter_h" in traj:
+                self.filter_record(traj, [names[j] for j in plan.active_dofs])
             ee = traj["ee_xyz"]
             stride = max(1, len(t) // 60)
             for k in range(0, len(t), stride):
@@ -166,6 +172,22 @@ class ArmRecorder(Recorder):
                                              radii=0.004))
             self.rec.reset_time()
 
+
+    def filter_record(self, traj: dict, joints: list[str]) -> None:
+        """The CBF loop's filter (``sim.controller = "cbf"``) on ``sim_time``, at its
+        measurement times: every barrier it held (``filter/barriers/...``: the spheres as
+        MuJoCo had them, unseen ones included), ``filter/active`` (0 the reference kept,
+        1 changed by the filter, 2 no admissible command: the least-violating one) and the
+        command with its reference per planned joint (``filter/command``,
+        ``filter/reference``)."""
+        t = traj["filter_t"]
+        self.has_filter = True
+        labels = [entity_name(str(lb)) for lb in traj["filter_labels"]]
+        self.scalars("filter/barriers", "sim_time", t, labels, traj["filter_h"])
+        self.scalars("filter", "sim_time", t, ["active"],
+                     traj["filter_status"].astype(float)[:, None])
+        self.scalars("filter/command", "sim_time", t, joints, traj["filter_u"])
+        self.scalars("filter/reference", "sim_time", t, joints, traj["filter_u_ref"])
 
     def blueprint(self) -> rrb.Blueprint:
         """The viewer layout (module docstring) of what was logged."""
@@ -187,6 +209,16 @@ class ArmRecorder(Recorder):
                 rrb.TimeSeriesView(origin="/clearance",
                                    name="MuJoCo clearance per link [m] (sim_time)"),
                 name="executed"))
+        if self.has_filter:
+            tabs.append(rrb.Vertical(
+                rrb.TimeSeriesView(origin="/filter/barriers",
+                                   name="barrier h held by the filter (sim_time)"),
+                rrb.TimeSeriesView(origin="/filter", contents=["/filter/active"],
+                                   name="filter: 0 reference kept, 1 active, 2 infeasible"),
+                rrb.TimeSeriesView(origin="/filter", contents=["/filter/command/**",
+                                                               "/filter/reference/**"],
+                                   name="joint velocity [rad/s]: command and reference"),
+                name="filter"))
         if self.planned:
             tabs.append(rrb.Vertical(
                 rrb.TimeSeriesView(origin="/joints/plan", name="joints [rad] along the plan "

@@ -279,10 +279,8 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
     traj = _trajectory(plan, arm, ex, scale)
     od.write_npz("trajectory.npz", **traj)
     summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s)
-    if "filter" in ex:
-        summary["filter"] = {**ex["filter"].as_dict(), "servo_error_rad": ex["servo_error_rad"],
-                             "margin_m": CBF_MARGIN_M, "kp": CBF_KP,
-                             "a_max_rad_s2": make.a_max.tolist()}
+    if make is not None:
+        summary.update(_filter_summary(ex, make))
     if video is not None:
         summary["video"] = {"frames": video.frames_written, "fps": VIDEO_FPS,
                             "width": VIDEO_WIDTH, "height": VIDEO_HEIGHT, "camera": CAMERA,
@@ -294,6 +292,25 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
               f"tracking error max {summary['tracking_error_rad']['max']:.3f} rad, path "
               f"deviation max {summary['path_deviation_rad']['max']:.3f} rad")
     return {"summary": summary, "trajectory": traj}
+
+
+def _filter_summary(ex: dict, make) -> dict:
+    """The CBF loop's figures, named as the mobile filter's where they mean the same."""
+    st = ex["filter"].as_dict()
+    return {
+        "controller": "cbf",
+        "filter_steps": st["steps"],
+        "filter_active_steps": st["active_steps"],  # the command differs from the reference
+        # no admissible command: the least-violating one (filter_recovered_steps) or braking
+        "filter_infeasible_steps": st["infeasible_steps"],
+        "filter_recovered_steps": st["recovered_steps"],
+        "filter_solver_calls": st["solver_calls"],  # steps the exact forms left to DAQP
+        "filter_solve_time_s": st["solve_time_s"],
+        "filter_step_time_us": {"mean": st["mean_step_time_us"], "max": st["max_step_time_us"]},
+        "servo_error_rad": ex["servo_error_rad"],  # largest |q_cmd - q|
+        "cbf": {"margin_m": CBF_MARGIN_M, "kp": CBF_KP, "a_max_rad_s2": make.a_max.tolist(),
+                "accel_lag_rad": ACCEL_LAG_RAD},
+    }
 
 
 def _frames(video, plan: ArmPlan, arm, scale: float):
