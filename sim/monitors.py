@@ -190,6 +190,7 @@ class ArmMonitor:
         self.obs_list = [m.geom(g).id for g in scene.obstacle_geoms]
         self.obs_ids = set(self.obs_list)
         self.ee_id = m.site(scene.ee_site).id
+        self._ft = np.empty(6)
         self.half = m.geom_size[self.cap_list, 1]
         self.logs: dict[str, list] = {k: [] for k in ("t", "qpos", "qref", "link_clearance",
                                                        "contacts", "segments", "ee")}
@@ -199,10 +200,11 @@ class ArmMonitor:
         log["t"].append(d.time)
         log["qpos"].append(d.qpos[self.qadr].copy())
         log["qref"].append(self.reference(k))
+        # Per capsule the nearest obstacle (the minimum of link_clearances' rows, in floats).
+        m, ft, dist = scene.mj_model, self._ft, mujoco.mj_geomDistance
         log["link_clearance"].append(
-            link_clearances(scene, d, (self.cap_list, self.obs_list)).min(axis=1)
-            if scene.obstacle_geoms
-            else np.full(len(scene.capsule_geoms), np.inf))
+            [min(dist(m, d, ga, gb, DIST_MAX, ft) for gb in self.obs_list) for ga in self.cap_list]
+            if self.obs_list else [np.inf] * len(self.cap_list))
         log["segments"].append((d.geom_xmat[self.cap_list], d.geom_xpos[self.cap_list]))
         log["ee"].append(d.site_xpos[self.ee_id].copy())
         nc = 0
