@@ -85,10 +85,12 @@ class _Recorded:
         return self.inner.step(t, q, centers, q_ref, v_ref)
 
 
-def closed_loop(names, seeds: int, first_seed: int, overrides: dict | None) -> list[dict]:
+def closed_loop(names, seeds: int, first_seed: int, overrides: dict | None,
+                repeats: int = 3) -> list[dict]:
     """Per scenario, over the seeds with a plan: the real-time factor (simulated over wall
-    time of the loop, no rendering) of the CBF loop and of the bare servos (median, min),
-    the filter's in-loop time per step (mean), its active and infeasible steps, contacts."""
+    time of the loop, no rendering) of the CBF loop and of the bare servos, each seed's
+    fastest of ``repeats`` runs (median, min over seeds), the filter's in-loop time per
+    step (mean, last run), its active and infeasible steps and the contact steps."""
     from cbfrrt.experiments.families import arm as fam
     from cbfrrt.sim.arm.loop import execute_arm_cbf
     from cbfrrt.sim.arm.scene import execute_arm
@@ -102,12 +104,17 @@ def closed_loop(names, seeds: int, first_seed: int, overrides: dict | None) -> l
                 continue
             plan, arm, ref, scene = got
             sim = plan.scenario.sim
-            ex = execute_arm_cbf(scene, ref, fam.cbf_filter(plan, arm, scene), plan.active_dofs,
-                                 sim.physics_dt, sim.control_dt, settle_s=fam.SETTLE_S)
-            bare = execute_arm(arm, plan.spheres, ref.t, ref.q, sim.physics_dt, sim.control_dt,
-                               settle_s=fam.SETTLE_S, scene=scene)
-            cbf.append(ex["t"][-1] / ex["wall_time_s"])
-            servo.append(bare["t"][-1] / bare["wall_time_s"])
+            make = fam.cbf_filter(plan, arm, scene)
+            fast_cbf = fast_servo = 0.0
+            for _ in range(repeats):  # the fastest of the repeats (the VM is shared)
+                ex = execute_arm_cbf(scene, ref, make, plan.active_dofs, sim.physics_dt,
+                                     sim.control_dt, settle_s=fam.SETTLE_S)
+                bare = execute_arm(arm, plan.spheres, ref.t, ref.q, sim.physics_dt,
+                                   sim.control_dt, settle_s=fam.SETTLE_S, scene=scene)
+                fast_cbf = max(fast_cbf, ex["t"][-1] / ex["wall_time_s"])
+                fast_servo = max(fast_servo, bare["t"][-1] / bare["wall_time_s"])
+            cbf.append(fast_cbf)
+            servo.append(fast_servo)
             st = ex["filter"]
             step_us.append(1e6 * st.time_s / st.steps)
             active, infeasible = active + st.active, infeasible + st.infeasible
@@ -168,7 +175,9 @@ def filter_cost(name: str = "baxter-7dof", seed: int = 0, repeats: int = 5,
 
 
 def format_closed_loop(loop: list[dict], cost: dict) -> str:
-    lines = [f"{'closed loop':14s} {'runs':>4s} {'rtf cbf med':>11s} {'rtf cbf min':>11s} "
+    lines = ["closed loop, real-time factor = simulated / wall time of the loop, no rendering, "
+             "fastest of 3 runs per seed (target >= 100x for the CBF loop):",
+             f"{'closed loop':14s} {'runs':>4s} {'rtf cbf med':>11s} {'rtf cbf min':>11s} "
              f"{'rtf servo med':>13s} {'filter us':>9s} {'active':>7s} {'infeas':>6s} "
              f"{'contact':>7s}"]
     for r in loop:

@@ -16,11 +16,12 @@ import mujoco
 import numpy as np
 
 from cbfrrt.control.arm.filter import ArmCBFFilter, ArmFilterConfig
+from cbfrrt.control.arm.replan import StallWatch
 from cbfrrt.control.reference import distance_to_polyline, extend_to_goal, goal_gap, path_length
 from cbfrrt.experiments.arm.plan import ArmPlan, path_segments, plan_arm
 from cbfrrt.experiments.arm.schema import ArmScenario
 from cbfrrt.experiments.artifacts.video import close_video, open_video
-from cbfrrt.experiments.errors import RunFailed
+from cbfrrt.experiments.errors import InputError, RunFailed
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
 from cbfrrt.planning.arm.barriers import capsule_clearances
 from cbfrrt.sim.arm.loop import PathReference, execute_arm_cbf
@@ -35,6 +36,9 @@ SETTLE_S = 1.0  # simulated time after the reference ends [s]
 CBF_MARGIN_M = 0.01  # clearance the filter adds to every capsule-sphere radius sum [m]
 CBF_KP = 3.0  # proportional gain of the reference [1/s]
 ACCEL_LAG_RAD = 0.01  # servo lag allowed under the acceleration bound, per joint [rad]
+# Bounded waiting under the CBF loop (control/arm/replan.py): replan when the reference is
+# STALL_AHEAD_RAD ahead and the arm moved less than STALL_RAD over STALL_WINDOW_S.
+STALL_WINDOW_S, STALL_RAD, STALL_AHEAD_RAD, MAX_REPLANS = 1.0, 0.05, 0.2, 3
 VIDEO_WIDTH, VIDEO_HEIGHT, VIDEO_FPS = 480, 360, 30.0
 PLAN_CLEARANCE_MEASURE = {  # the summary's planned clearance figures (planning geometry)
     "min_capsule_clearance_m": "smallest capsule-sphere surface distance at the planned "
@@ -239,6 +243,38 @@ def cbf_filter(plan: ArmPlan, arm, scene):
     return make
 
 
+def stall_watch(scn: ArmScenario) -> StallWatch:
+    """Bounded waiting's watch (:data:`STALL_WINDOW_S` ... :data:`MAX_REPLANS`)."""
+    return StallWatch(max(1, round(STALL_WINDOW_S / scn.sim.control_dt)), STALL_RAD,
+                      STALL_AHEAD_RAD, MAX_REPLANS)
+
+
+def replanner(plan: ArmPlan, arm):
+    """The loop's ``replan(q, centers, radii, attempt)``: the plan's scenario from the
+    measured configuration to the plan's joint goal among the spheres as MuJoCo has them
+    now (every one, static at its measured centre), seed ``seed + 1 + attempt``; the new
+    path time-scaled as the first (``(t, q)``), or ``None`` without a path."""
+    scn, dofs = plan.scenario, plan.active_dofs
+
+    def replan(q, centers, radii, attempt: int):
+        data = scn.model_dump()
+        data.update(start=np.asarray(q, float)[dofs].tolist(),
+                    goal=plan.q_goal[dofs].tolist(), ee_goal=None, ee_goal_quat=None,
+                    obstacles=[{"center": [float(v) for v in c], "radius": float(r)}
+                               for c, r in zip(centers, radii, strict=True)])
+        try:
+            again = plan_arm(ArmScenario.model_validate(data), plan.seed + 1 + attempt)
+        except (InputError, RunFailed, ValueError):
+            return None
+        if not again.success:
+            return None
+        t, path, _ = reference_to_goal(again)
+        s = time_scale(arm, t, path)
+        return t[0] + s * (t - t[0]), path
+
+    return replan
+
+
 def move_obstacles(plan: ArmPlan, scene):
     """How the obstacle spheres move in the CBF loop (``(data, t)``), or ``None``: static."""
     return None
@@ -266,7 +302,8 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
             ex = execute_arm_cbf(scene, PathReference(ref_t, path_q), make,
                                  plan.active_dofs, scn.sim.physics_dt, scn.sim.control_dt,
                                  settle_s=SETTLE_S, move_obstacles=move_obstacles(plan, scene),
-                                 on_step=frames)
+                                 on_step=frames, stall=stall_watch(scn),
+                                 replan=replanner(plan, arm))
         else:
             ex = execute_arm(arm, plan.spheres, ref_t, path_q, scn.sim.physics_dt,
                              scn.sim.control_dt, settle_s=SETTLE_S, scene=scene, on_step=frames)
@@ -308,6 +345,8 @@ def _filter_summary(ex: dict, make) -> dict:
         "filter_solve_time_s": st["solve_time_s"],
         "filter_step_time_us": {"mean": st["mean_step_time_us"], "max": st["max_step_time_us"]},
         "servo_error_rad": ex["servo_error_rad"],  # largest |q_cmd - q|
+        "replans": sum(e["planned"] for e in ex["replans"]),  # bounded waiting: new paths
+        "replan_events": ex["replans"],  # every stall: its time, whether a path was found
         "cbf": {"margin_m": CBF_MARGIN_M, "kp": CBF_KP, "a_max_rad_s2": make.a_max.tolist(),
                 "accel_lag_rad": ACCEL_LAG_RAD},
     }

@@ -75,24 +75,34 @@ class CBFServo:
         dofs: the filtered (planned) joints; the others hold their start.
         physics_dt, control_dt, settle_s: step sizes [s], time after the reference ends.
         move_obstacles: ``(data, t)`` sets the obstacles' poses for time ``t``.
+        stall: a :class:`cbfrrt.control.arm.replan.StallWatch` (``stalled(x, x_ref)``,
+            ``replanned()``), or ``None``: no replanning.
+        replan: ``(q, centers, radii, attempt) -> (t, q_path) | None``: a new path from the
+            measured configuration ``q`` among the spheres as measured now (times from 0;
+            it starts at the current time), called when ``stall`` says so.
     """
 
     def __init__(self, scene, d: mujoco.MjData, make_filter, reference: PathReference,
                  dofs, physics_dt: float, control_dt: float, settle_s: float,
-                 move_obstacles: Callable[[mujoco.MjData, float], None] | None = None):
+                 move_obstacles: Callable[[mujoco.MjData, float], None] | None = None,
+                 stall=None, replan=None):
         m = scene.mj_model
         self.m, self.d, self.ref = m, d, reference
         jids = [m.joint(n).id for n in scene.joint_names]
         self.qadr = np.array([m.jnt_qposadr[j] for j in jids])
         self.act, self.tau = servo_constants(m, jids)
         self.obs = np.array([m.geom(g).id for g in scene.obstacle_geoms], int)
-        self.filter = make_filter(m.geom_size[self.obs, 0].copy())
+        self.filter_radii = m.geom_size[self.obs, 0].copy()
+        self.filter = make_filter(self.filter_radii.copy())
         self.dofs = np.asarray(dofs, int)
         self.move = move_obstacles or (lambda data, t: None)
         self.n_sub = max(1, int(round(control_dt / physics_dt)))
         self.period = self.n_sub * physics_dt
+        self.settle_s, self.t0 = float(settle_s), float(reference.t[0])
         span = reference.t[-1] - reference.t[0] + settle_s
         self.n_steps = int(np.ceil(span / self.period))
+        self.stall, self.replan = stall, replan
+        self.replans: list[dict] = []  # {"t", "planned"}: every replan asked for
         self.q_cmd = reference.q[0].copy()
         self._ref_k, self._ref = -1, None
         self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status", "q_cmd")}
@@ -104,7 +114,7 @@ class CBFServo:
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(q_ref, v_ref)`` at the time of period ``k``'s state, ``k`` periods in."""
         if self._ref_k != k:
-            self._ref_k, self._ref = k, self.ref.at(self.ref.t[0] + k * self.period)
+            self._ref_k, self._ref = k, self.ref.at(self.t0 + k * self.period)
         return self._ref
 
     def reference(self, k: int) -> np.ndarray:
@@ -144,6 +154,24 @@ class CBFServo:
         return None
 
     def after_step(self, k: int) -> bool:
+        """Bounded waiting: a stalled arm is planned again from where it stands, among the
+        spheres where MuJoCo has them now; the new path starts at this period."""
+        if self.stall is None or self.replan is None:
+            return False
+        d, dofs = self.d, self.dofs
+        q = d.qpos[self.qadr].copy()
+        if not self.stall.stalled(q[dofs], self.reference_at(k)[0][dofs]):
+            return False
+        self.stall.replanned()
+        got = self.replan(q, d.geom_xpos[self.obs].copy(), self.filter_radii.copy(),
+                          len(self.replans))
+        self.replans.append({"t": float(d.time), "planned": got is not None})
+        if got is not None:
+            t, path = np.asarray(got[0], float), np.asarray(got[1], float)
+            start = self.t0 + k * self.period
+            self.ref = PathReference(start + t - t[0], path)
+            self._ref_k = -1
+            self.n_steps = k + int(np.ceil((t[-1] - t[0] + self.settle_s) / self.period))
         return False
 
     def filter_log(self) -> dict:
@@ -163,20 +191,22 @@ class CBFServo:
 def execute_arm_cbf(scene, reference: PathReference, make_filter, dofs, physics_dt: float,
                     control_dt: float, settle_s: float = 1.0,
                     move_obstacles: Callable[[mujoco.MjData, float], None] | None = None,
-                    on_step: Callable[[mujoco.MjData], None] | None = None) -> dict:
+                    on_step: Callable[[mujoco.MjData], None] | None = None,
+                    stall=None, replan=None) -> dict:
     """Run the CBF loop (:class:`CBFServo`) on ``scene`` and log it with
     :class:`cbfrrt.sim.monitors.ArmMonitor`; returns the monitor's arrays (as
     :func:`cbfrrt.sim.arm.scene.execute_arm`), the filter's record
     (:meth:`CBFServo.filter_log`), ``filter`` (its statistics object), ``filter_labels``
     (one per barrier row),
     ``servo_error_rad`` (largest ``|q_cmd - q|``, the servo target before its lead against
-    the state it led to), ``wall_time_s`` and
+    the state it led to), ``replans`` (:attr:`CBFServo.replans`; ``stall``, ``replan``: as
+    :class:`CBFServo`), ``wall_time_s`` and
     ``callback_time_s``."""
     m = scene.mj_model
     m.opt.timestep = float(physics_dt)
     d = mujoco.MjData(m)
     ctl = CBFServo(scene, d, make_filter, reference, dofs, physics_dt, control_dt, settle_s,
-                   move_obstacles)
+                   move_obstacles, stall, replan)
     monitor = ArmMonitor(scene, d, ctl.qadr, ctl.reference)
     res = loop.run(ctl.advance, ctl, [monitor], [lambda k: on_step(d)] if on_step else [])
     if res.unstable:
@@ -185,5 +215,5 @@ def execute_arm_cbf(scene, reference: PathReference, make_filter, dofs, physics_
     err = np.abs(q_cmd - res.trajectory["qpos"][1:]).max() if res.steps else 0.0
     return {**res.trajectory, **ctl.filter_log(), "filter": ctl.filter.stats,
             "filter_labels": list(ctl.filter.labels),
-            "servo_error_rad": float(err), "wall_time_s": res.wall_time_s,
+            "servo_error_rad": float(err), "replans": ctl.replans, "wall_time_s": res.wall_time_s,
             "callback_time_s": res.observer_time_s}

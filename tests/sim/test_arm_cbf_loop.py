@@ -65,6 +65,20 @@ def test_unseen_sphere_on_the_path_is_avoided(baxter):
     assert ex["filter_h"][:, S - 1 :: S][:, :3].min() >= -1e-3
 
 
+def test_stalled_arm_is_replanned_and_reaches_the_goal(baxter):
+    """Held behind the unseen sphere, the arm is planned again from where it stands among
+    the spheres as MuJoCo has them (bounded waiting), and reaches the goal, no contact."""
+    plan, arm, ref, unseen = baxter
+    scene = build_arm_scene(arm, plan.spheres + [unseen])
+    scn = plan.scenario
+    ex = execute_arm_cbf(scene, ref, fam.cbf_filter(plan, arm, scene), plan.active_dofs,
+                         scn.sim.physics_dt, scn.sim.control_dt, settle_s=1.0,
+                         stall=fam.stall_watch(scn), replan=fam.replanner(plan, arm))
+    assert [e["planned"] for e in ex["replans"]][:1] == [True]
+    assert np.linalg.norm(ex["qpos"][-1] - plan.q_goal) <= scn.goal_radius
+    assert ex["contacts"].sum() == 0 and ex["link_clearance"].min() > 0.0
+
+
 def test_filter_is_given_mujoco_geometry_only(baxter):
     """The loop builds the filter from the obstacle geoms' radii and hands it positions
     only: a sphere moved by ``move_obstacles`` (a file could give it any velocity) is
