@@ -213,7 +213,7 @@ class ArmRecorder(Recorder):
             tabs.append(rrb.Vertical(
                 rrb.TimeSeriesView(origin="/filter/barriers",
                                    name="barrier h held by the filter (sim_time)"),
-                rrb.TimeSeriesView(origin="/filter", contents=["/filter/active"],
+                rrb.TimeSeriesView(origin="/filter/active",
                                    name="filter: 0 reference kept, 1 active, 2 infeasible"),
                 rrb.TimeSeriesView(origin="/filter", contents=["/filter/command/**",
                                                                "/filter/reference/**"],

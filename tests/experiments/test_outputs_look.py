@@ -210,3 +210,20 @@ def test_plan_only_moving_obstacles_move_on_path_time(tmp_path_factory):
                 np.testing.assert_allclose(np.array(pos), c0 + v * t, atol=1e-5)
                 moved += t > 1.0
     assert moved > 10
+
+
+def test_cbf_arm_recording_shows_the_filter(tmp_path_factory):
+    """Under the CBF loop the recording has a "filter" tab: every barrier the filter held,
+    when it was active, its command and reference (sim_time)."""
+    out = _run(tmp_path_factory, "two-link-arm", "--set", "sim.controller=cbf")
+    rrd = out / "recording.rrd"
+    _verify(rrd)
+    views, _, entities = _read(rrd)
+    series = {v["origin"]: v for v in views if v["kind"] == "TimeSeries"}
+    assert {"/filter/barriers", "/filter/active", "/filter"} <= set(series)
+    assert "/filter/barriers/link2_collision/sphere3" in _shows(series["/filter/barriers"],
+                                                                entities)
+    assert "/filter/active" in _shows(series["/filter/active"], entities)
+    assert {"/filter/command/theta1", "/filter/reference/theta2"} <= _shows(series["/filter"],
+                                                                          entities)
+    assert "sim_time" in entities["/filter/active"]
