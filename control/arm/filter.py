@@ -197,12 +197,10 @@ class ArmCBFFilter:
         A_all = np.concatenate([A, eye, -eye])
         b_all = np.concatenate([b, lo, -hi])
         self.work.A[:], self.work.b[:] = A_all, b_all  # as the compiled step leaves them
-        calls = self.qp.stats.calls
-        closed, skipped = self.qp.stats.closed_form, self.qp.stats.skipped
+        closed = self.qp.stats.closed_form
         res = self.qp.solve(u_ref, A_all, b_all)
-        st = self.qp.stats
-        if st.calls == calls + 1 and st.closed_form == closed and st.skipped == skipped:
-            self.stats.solver_calls += 1
+        if res.status is not QPStatus.SKIPPED and self.qp.stats.closed_form == closed:
+            self.stats.solver_calls += 1  # neither skipped nor a closed form: the solver
         return self._settle(res, u_ref, A, b)
 
     def _settle(self, res, u_ref, A, b):

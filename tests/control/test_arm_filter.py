@@ -69,6 +69,7 @@ def test_compiled_step_matches_the_numpy_reference(dofs):
         q[list(dofs)] += DT * u1
         g = comp.work.A[: 3 * len(RADII)].sum(axis=0)
     assert comp.stats.status == ref.stats.status
+    assert comp.stats.solver_calls == ref.stats.solver_calls
     assert comp.stats.active > 30 and comp.stats.solver_calls > 0, comp.stats.as_dict()
 
 
