@@ -75,8 +75,8 @@ class CBFServo:
         dofs: the filtered (planned) joints; the others hold their start.
         physics_dt, control_dt, settle_s: step sizes [s], time after the reference ends.
         move_obstacles: ``(data, t)`` sets the obstacles' poses for time ``t``.
-        stall: a :class:`cbfrrt.control.arm.replan.StallWatch` (``stalled(x, x_ref)``,
-            ``replanned()``), or ``None``: no replanning.
+        stall: a :class:`cbfrrt.control.arm.replan.StallWatch` (``stalled(x, x_ref,
+            x_end)``, ``replanned()``), or ``None``: no replanning.
         replan: ``(q, centers, radii, attempt) -> (t, q_path) | None``: a new path from the
             measured configuration ``q`` among the spheres as measured now (times from 0;
             it starts at the current time), called when ``stall`` says so.
@@ -160,7 +160,7 @@ class CBFServo:
             return False
         d, dofs = self.d, self.dofs
         q = d.qpos[self.qadr].copy()
-        if not self.stall.stalled(q[dofs], self.reference_at(k)[0][dofs]):
+        if not self.stall.stalled(q[dofs], self.reference_at(k)[0][dofs], self.ref.q[-1, dofs]):
             return False
         self.stall.replanned()
         got = self.replan(q, d.geom_xpos[self.obs].copy(), self.filter_radii.copy(),

@@ -1,6 +1,7 @@
 """The arm's CBF closed loop (sim/arm/loop.py): a sphere the planner was not told about,
-on the planned path, is avoided without contact (MuJoCo's mj_geomDistance and contact
-list) where the bare servos hit it; the filter sees the spheres only through MuJoCo
+on the planned path, static or moving, is avoided without contact (MuJoCo's
+mj_geomDistance and contact list) where the bare servos hit it, and a stalled arm is
+planned again and reaches the goal; the filter sees the spheres only through MuJoCo
 (radii from the geoms, velocities estimated from geom_xpos); same run bit for bit in
 fresh processes with different PYTHONHASHSEED."""
 
@@ -79,6 +80,26 @@ def test_stalled_arm_is_replanned_and_reaches_the_goal(baxter):
     assert ex["contacts"].sum() == 0 and ex["link_clearance"].min() > 0.0
 
 
+def test_moving_unseen_sphere_is_avoided(baxter):
+    """The unseen sphere bobbing up and down across the hand's route (0.3 m at 1 rad/s,
+    up to 0.3 m/s), moved in MuJoCo only: no contact, the goal reached (with replans)."""
+    plan, arm, ref, unseen = baxter
+    scene = build_arm_scene(arm, plan.spheres + [unseen])
+    scn = plan.scenario
+    body = scene.mj_model.body("obstacle3").mocapid[0]
+
+    def move(data, t):
+        data.mocap_pos[body] = unseen.center + [0.0, 0.0, 0.3 * np.sin(t)]
+
+    ex = execute_arm_cbf(scene, ref, fam.cbf_filter(plan, arm, scene), plan.active_dofs,
+                         scn.sim.physics_dt, scn.sim.control_dt, settle_s=1.0,
+                         move_obstacles=move, stall=fam.stall_watch(scn),
+                         replan=fam.replanner(plan, arm))
+    assert ex["contacts"].sum() == 0 and ex["link_clearance"].min() > 0.0
+    assert np.linalg.norm(ex["qpos"][-1] - plan.q_goal) <= scn.goal_radius
+    assert ex["filter"].active > 100
+
+
 def test_filter_is_given_mujoco_geometry_only(baxter):
     """The loop builds the filter from the obstacle geoms' radii and hands it positions
     only: a sphere moved by ``move_obstacles`` (a file could give it any velocity) is
@@ -121,27 +142,53 @@ def test_filter_is_given_mujoco_geometry_only(baxter):
 SCRIPT = r"""
 import hashlib
 import numpy as np
-from cbfrrt.experiments import cli
-cli.main(["run", "baxter-7dof", "--set", "sim.controller=cbf", "--no-video", "--no-recording",
-          "-q", "--out", __import__("sys").argv[1]])
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.arm.plan import plan_arm
+from cbfrrt.experiments.families import arm as fam
+from cbfrrt.planning.geometry import Sphere
+from cbfrrt.sim.arm.loop import PathReference, execute_arm_cbf
+from cbfrrt.sim.arm.model import robot_model
+from cbfrrt.sim.arm.scene import build_arm_scene
+
+plan = plan_arm(scenario.load("baxter-7dof"), 0)
+arm = robot_model("baxter")
+t, q, _ = fam.reference_to_goal(plan)
+s = fam.time_scale(arm, t, q)
+p0, p1 = arm.kinematics().segments(plan.path_q[len(plan.path_q) // 2])
+mid = 0.5 * (p0[-1] + p1[-1])
+scene = build_arm_scene(arm, plan.spheres + [Sphere(mid, 0.06)])
+body = scene.mj_model.body("obstacle3").mocapid[0]
+
+def move(data, t):
+    data.mocap_pos[body] = mid + [0.0, 0.0, 0.4 * np.sin(1.5 * t)]
+
+ex = execute_arm_cbf(scene, PathReference(t[0] + s * (t - t[0]), q),
+                     fam.cbf_filter(plan, arm, scene), plan.active_dofs, 0.002, 0.02,
+                     move_obstacles=move, stall=fam.stall_watch(plan.scenario),
+                     replan=fam.replanner(plan, arm))
 h = hashlib.sha256()
-with np.load(__import__("sys").argv[1] + "/trajectory.npz") as z:
-    for k in sorted(z.files):
+for k in sorted(ex):
+    if isinstance(ex[k], np.ndarray):
         h.update(k.encode())
-        h.update(np.ascontiguousarray(z[k]).tobytes())
-print(h.hexdigest())
+        h.update(np.ascontiguousarray(ex[k]).tobytes())
+h.update(repr(ex["replans"]).encode())
+print(len(ex["replans"]), ex["filter"].solver_calls, h.hexdigest())
 """
 
 
-def test_cbf_run_is_bit_identical_across_hash_seeds(tmp_path):
+def test_cbf_run_is_bit_identical_across_hash_seeds():
+    """The loop among a moving unseen sphere, with its solver steps and replans, in two
+    fresh processes with different PYTHONHASHSEED: the same arrays, bit for bit."""
     out = []
     for seed in ("0", "777"):
         env = {**os.environ, "PYTHONHASHSEED": seed, "MUJOCO_GL": "egl"}
-        r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / seed)], cwd=ROOT,
-                           env=env, capture_output=True, text=True, timeout=600)
+        r = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-2000:]
-        out.append(r.stdout.split()[-1])
+        out.append(r.stdout.split())
     assert out[0] == out[1]
+    replans, solver_calls, _ = out[0]
+    assert int(replans) > 0 and int(solver_calls) > 0  # the paths it is to cover
 
 
 def test_path_reference_interpolates_and_holds():
