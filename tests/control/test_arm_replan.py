@@ -6,7 +6,6 @@ import numpy as np
 
 from cbfrrt.control.arm.replan import StallWatch
 
-
 END = np.full(3, 5.0)
 
 
