@@ -12,6 +12,8 @@ plays the execution back ``s`` times faster, on the plan's clock.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -37,7 +39,8 @@ CBF_MARGIN_M = 0.01  # clearance the filter adds to every capsule-sphere radius 
 CBF_KP = 3.0  # proportional gain of the reference [1/s]
 ACCEL_LAG_RAD = 0.01  # servo lag allowed under the acceleration bound, per joint [rad]
 # Bounded waiting under the CBF loop (control/arm/replan.py): replan when the reference is
-# STALL_AHEAD_RAD ahead and the arm moved less than STALL_RAD over STALL_WINDOW_S.
+# STALL_AHEAD_RAD ahead and the arm came less than STALL_RAD nearer the path's end over
+# STALL_WINDOW_S.
 STALL_WINDOW_S, STALL_RAD, STALL_AHEAD_RAD, MAX_REPLANS = 1.0, 0.05, 0.2, 3
 VIDEO_WIDTH, VIDEO_HEIGHT, VIDEO_FPS = 480, 360, 30.0
 PLAN_CLEARANCE_MEASURE = {  # the summary's planned clearance figures (planning geometry)
@@ -224,23 +227,34 @@ def acceleration_bound(arm, path_q, lag: float = ACCEL_LAG_RAD) -> np.ndarray:
     return lag * kp / inertia
 
 
-def cbf_filter(plan: ArmPlan, arm, scene):
-    """The closed loop's filter factory (``radii -> ArmCBFFilter``, the radii being the
-    scene's obstacle geoms' as MuJoCo has them): the planner's gain ``k`` and speed bound,
+@dataclass(frozen=True, eq=False)
+class FilterFactory:
+    """The closed loop's filter factory: ``radii -> ArmCBFFilter`` (the radii of the
+    scene's obstacle geoms, as MuJoCo has them) for ``dofs`` of ``arm`` with ``config``;
+    DAQP for the steps the exact forms leave (deterministic)."""
+
+    arm: object
+    dofs: tuple[int, ...]
+    q_start: np.ndarray
+    config: ArmFilterConfig
+
+    def __call__(self, radii) -> ArmCBFFilter:
+        dofs = list(self.dofs)
+        return ArmCBFFilter(self.arm.kinematics(), radii, self.arm.lower[dofs],
+                            self.arm.upper[dofs], dofs, self.q_start, self.config,
+                            backend="daqp")
+
+
+def cbf_filter(plan: ArmPlan, arm, scene) -> FilterFactory:
+    """The filter of ``plan``'s CBF loop: the planner's gain ``k`` and speed bound,
     :data:`CBF_MARGIN_M`, :data:`CBF_KP`, the acceleration bound of
-    :func:`acceleration_bound`; DAQP for the steps the exact forms leave (deterministic)."""
+    :func:`acceleration_bound` along the plan."""
     scn, dofs = plan.scenario, plan.active_dofs
     a_max = acceleration_bound(arm, plan.path_q)[dofs]
     cfg = ArmFilterConfig(k=scn.planner.k, margin=CBF_MARGIN_M, kp=CBF_KP,
                           u_max=scn.planner.u_max, a_max=tuple(a_max.tolist()),
                           dt=scn.sim.control_dt)
-
-    def make(radii):
-        return ArmCBFFilter(arm.kinematics(), radii, arm.lower[dofs], arm.upper[dofs], dofs,
-                            plan.q_start, cfg, backend="daqp")
-
-    make.a_max = a_max
-    return make
+    return FilterFactory(arm, tuple(dofs), plan.q_start, cfg)
 
 
 def stall_watch(scn: ArmScenario) -> StallWatch:
@@ -347,8 +361,8 @@ def _filter_summary(ex: dict, make) -> dict:
         "servo_error_rad": ex["servo_error_rad"],  # largest |q_cmd - q|
         "replans": sum(e["planned"] for e in ex["replans"]),  # bounded waiting: new paths
         "replan_events": ex["replans"],  # every stall: its time, whether a path was found
-        "cbf": {"margin_m": CBF_MARGIN_M, "kp": CBF_KP, "a_max_rad_s2": make.a_max.tolist(),
-                "accel_lag_rad": ACCEL_LAG_RAD},
+        "cbf": {"margin_m": CBF_MARGIN_M, "kp": CBF_KP,
+                "a_max_rad_s2": list(make.config.a_max), "accel_lag_rad": ACCEL_LAG_RAD},
     }
 
 
