@@ -88,7 +88,8 @@ class _Recorded:
 def closed_loop(names, seeds: int, first_seed: int, overrides: dict | None,
                 repeats: int = 3) -> list[dict]:
     """Per scenario, over the seeds with a plan: the real-time factor (simulated over wall
-    time of the loop, no rendering) of the CBF loop and of the bare servos, each seed's
+    time of the loop, no rendering) of the CBF loop (with bounded waiting, as ``cbfrrt
+    run``) and of the bare servos, each seed's
     fastest of ``repeats`` runs (median, min over seeds), the filter's in-loop time per
     step (mean, last run), its active and infeasible steps and the contact steps."""
     from cbfrrt.experiments.families import arm as fam
@@ -108,7 +109,9 @@ def closed_loop(names, seeds: int, first_seed: int, overrides: dict | None,
             fast_cbf = fast_servo = 0.0
             for _ in range(repeats):  # the fastest of the repeats (the VM is shared)
                 ex = execute_arm_cbf(scene, ref, make, plan.active_dofs, sim.physics_dt,
-                                     sim.control_dt, settle_s=fam.SETTLE_S)
+                                     sim.control_dt, settle_s=fam.SETTLE_S,
+                                     stall=fam.stall_watch(plan.scenario),
+                                     replan=fam.replanner(plan, arm))
                 bare = execute_arm(arm, plan.spheres, ref.t, ref.q, sim.physics_dt,
                                    sim.control_dt, settle_s=fam.SETTLE_S, scene=scene)
                 fast_cbf = max(fast_cbf, ex["t"][-1] / ex["wall_time_s"])

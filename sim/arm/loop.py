@@ -95,7 +95,7 @@ class CBFServo:
         self.filter_radii = m.geom_size[self.obs, 0].copy()
         self.filter = make_filter(self.filter_radii.copy())
         self.dofs = np.asarray(dofs, int)
-        self.move = move_obstacles or (lambda data, t: None)
+        self.move = move_obstacles
         self.n_sub = max(1, int(round(control_dt / physics_dt)))
         self.period = self.n_sub * physics_dt
         self.settle_s, self.t0 = float(settle_s), float(reference.t[0])
@@ -108,7 +108,8 @@ class CBFServo:
         self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status", "q_cmd")}
         d.qpos[self.qadr] = self.q_cmd
         d.ctrl[self.act] = self.q_cmd
-        self.move(d, d.time)
+        if self.move is not None:
+            self.move(d, d.time)
         mujoco.mj_forward(m, d)
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -142,11 +143,14 @@ class CBFServo:
 
     def advance(self) -> str | None:
         m, d = self.m, self.d
+        move = self.move
         mujoco.mj_step2(m, d)
         for _ in range(self.n_sub - 1):
-            self.move(d, d.time)
+            if move is not None:
+                move(d, d.time)
             mujoco.mj_step(m, d)
-        self.move(d, d.time)
+        if move is not None:
+            move(d, d.time)
         mujoco.mj_step1(m, d)
         v = float(d.qpos @ d.qpos)  # NaN or inf when some coordinate is (cheaper than isfinite)
         if not math.isfinite(v):
