@@ -144,6 +144,7 @@ class ArmCBFFilter:
         self.work.u_prev[:] = 0.0
         self.h = self.work.h  # every row's barrier value at the latest step
         self.stats = ArmFilterStats()
+        self.last_status = QPStatus.SKIPPED  # the latest step's
 
     # ------------------------------------------------------------------ the step
     def estimate_velocities(self, t: float, centers) -> np.ndarray:
@@ -173,6 +174,19 @@ class ArmCBFFilter:
                                         np.asarray(v_ref, float))
         self._book(u, status, time.perf_counter() - t0)
         return u
+
+    def apply(self, t: float, state, u_ref, barrier) -> tuple[np.ndarray, QPStatus]:
+        """:class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter`: the step at the measured
+        full configuration ``state`` with the reference velocity ``u_ref`` (no position
+        correction) among the spheres of ``barrier`` (a
+        :class:`~cbfrrt.planning.arm.barriers.CapsuleSphereBarrier` over the filter's
+        spheres, its ``centers`` the measured ones: positions only)."""
+        q = np.asarray(state, float)
+        c = np.ascontiguousarray(barrier.centers, float)
+        if c.shape != (self.n_spheres, 3):
+            raise ValueError(f"barrier has {len(c)} spheres, the filter {self.n_spheres}")
+        u = self.step(t, q, c, q[self.barrier.active_dofs], np.asarray(u_ref, float))
+        return u, self.last_status
 
     def _compiled(self, t, q, centers, q_ref, v_ref):
         """The numba step; its arguments must be float64 C arrays (``q`` full, ``centers``
@@ -218,6 +232,7 @@ class ArmCBFFilter:
         return u, res.status
 
     def _book(self, u, status: QPStatus, dt: float) -> None:
+        self.last_status = status
         st = self.stats
         st.steps += 1
         self.work.u_prev[:] = u

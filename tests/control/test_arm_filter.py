@@ -179,3 +179,22 @@ def test_reference_kept_when_nothing_is_near():
         u = f.step(0.0, START, far, q_ref, np.full(7, 0.02))
         np.testing.assert_allclose(u, 0.02 + CFG.kp * 0.01)
         assert f.stats.status == [0] and f.stats.active == 0
+
+
+def test_apply_is_the_cbf_filter_interface():
+    """``apply(t, state, u_ref, barrier)`` (the project's one filter interface): the step
+    with the reference velocity ``u_ref`` among the barrier's measured centres."""
+    from cbfrrt.planning.arm.barriers import CapsuleSphereBarrier
+    from cbfrrt.planning.cbf.safety_filter import CBFFilter
+    from cbfrrt.planning.geometry import Sphere
+
+    comp, ref = _filters()
+    assert isinstance(comp, CBFFilter)
+    near = _near_centres()
+    bar = CapsuleSphereBarrier(robot_model("baxter").kinematics(),
+                               [Sphere(c, r) for c, r in zip(near, RADII, strict=True)],
+                               CFG.k, 1.0, 1.0)
+    u_ref = np.full(7, 0.05)
+    u, status = comp.apply(0.0, START, u_ref, bar)
+    np.testing.assert_allclose(u, ref.step(0.0, START, near, START, u_ref), atol=1e-12)
+    assert status is comp.last_status
