@@ -187,6 +187,7 @@ class ArmMonitor:
         self.scene, self.data, self.qadr, self.reference = scene, data, qadr, reference
         self.cap_list = [m.geom(g).id for g in scene.capsule_geoms]
         self.cap_ids = set(self.cap_list)
+        self.cap_idx = np.array(self.cap_list, int)
         self.obs_list = [m.geom(g).id for g in scene.obstacle_geoms]
         self.obs_ids = set(self.obs_list)
         self.ee_id = m.site(scene.ee_site).id
@@ -198,14 +199,14 @@ class ArmMonitor:
     def observe(self, k: int) -> None:
         d, log, scene = self.data, self.logs, self.scene
         log["t"].append(d.time)
-        log["qpos"].append(d.qpos[self.qadr].copy())
+        log["qpos"].append(d.qpos[self.qadr])  # fancy indexing: a copy
         log["qref"].append(self.reference(k))
         # Per capsule the nearest obstacle (the minimum of link_clearances' rows, in floats).
         m, ft, dist = scene.mj_model, self._ft, mujoco.mj_geomDistance
         log["link_clearance"].append(
             [min(dist(m, d, ga, gb, DIST_MAX, ft) for gb in self.obs_list) for ga in self.cap_list]
             if self.obs_list else [np.inf] * len(self.cap_list))
-        log["segments"].append((d.geom_xmat[self.cap_list], d.geom_xpos[self.cap_list]))
+        log["segments"].append((d.geom_xmat[self.cap_idx], d.geom_xpos[self.cap_idx]))
         log["ee"].append(d.site_xpos[self.ee_id].copy())
         nc = 0
         if d.ncon:

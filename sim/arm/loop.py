@@ -53,6 +53,21 @@ class PathReference:
         self.slope = np.divide(np.diff(self.q, axis=0), dt[:, None],
                                out=np.zeros((len(dt), self.q.shape[1])), where=dt[:, None] > 0)
 
+    def sample(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`at` at every time of ``times``: ``(Q (T, nq), V (T, nq))``."""
+        times = np.asarray(times, float)
+        i = np.searchsorted(self.t, times, side="right") - 1
+        inside = (i >= 0) & (i < len(self.t) - 1)
+        j = np.clip(i, 0, len(self.t) - 2) if len(self.t) > 1 else np.zeros_like(i)
+        if len(self.t) > 1:
+            Q = self.q[j] + (times - self.t[j])[:, None] * self.slope[j]
+            V = self.slope[j].copy()
+        else:
+            Q, V = np.repeat(self.q[:1], len(times), 0), np.zeros((len(times), self.q.shape[1]))
+        Q[~inside] = np.where((i < 0)[~inside, None], self.q[0], self.q[-1])
+        V[~inside] = 0.0
+        return Q, V
+
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(q_ref, v_ref)`` at ``t``, full configurations."""
         i = bisect.bisect_right(self._times, t) - 1
@@ -104,7 +119,7 @@ class CBFServo:
         self.stall, self.replan = stall, replan
         self.replans: list[dict] = []  # {"t", "planned"}: every replan asked for
         self.q_cmd = reference.q[0].copy()
-        self._ref_k, self._ref = -1, None
+        self._table, self._table_k0 = None, 0  # the reference sampled per period
         self.logs: dict[str, list] = {k: [] for k in ("t", "u", "u_ref", "h", "status", "q_cmd")}
         d.qpos[self.qadr] = self.q_cmd
         d.ctrl[self.act] = self.q_cmd
@@ -113,10 +128,13 @@ class CBFServo:
         mujoco.mj_forward(m, d)
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(q_ref, v_ref)`` at the time of period ``k``'s state, ``k`` periods in."""
-        if self._ref_k != k:
-            self._ref_k, self._ref = k, self.ref.at(self.t0 + k * self.period)
-        return self._ref
+        """``(q_ref, v_ref)`` at the time of period ``k``'s state, ``k`` periods in (rows
+        of a table sampled once per reference, :meth:`PathReference.sample`; read-only)."""
+        j = k - self._table_k0
+        if self._table is None or not 0 <= j < len(self._table[0]):
+            ks = np.arange(k, max(k, self.n_steps) + 2)
+            self._table, self._table_k0, j = self.ref.sample(self.t0 + ks * self.period), k, 0
+        return self._table[0][j], self._table[1][j]
 
     def reference(self, k: int) -> np.ndarray:
         """The reference configuration at period ``k``'s state (the monitor's ``qref``)."""
@@ -174,7 +192,7 @@ class CBFServo:
             t, path = np.asarray(got[0], float), np.asarray(got[1], float)
             start = self.t0 + k * self.period
             self.ref = PathReference(start + t - t[0], path)
-            self._ref_k = -1
+            self._table = None
             self.n_steps = k + int(np.ceil((t[-1] - t[0] + self.settle_s) / self.period))
         return False
 

@@ -201,4 +201,8 @@ def test_path_reference_interpolates_and_holds():
     np.testing.assert_allclose(v, [0.0, -1.0])
     for t in (-1.0, 3.0, 9.0):
         assert not ref.at(t)[1].any()
+    times = np.concatenate([[-1.0, 0.0, 1.0, 3.0, 9.0], np.random.default_rng(0).uniform(-1, 4, 50)])
+    Q, V = ref.sample(times)
+    for t, q, v in zip(times, Q, V, strict=True):  # bit for bit what at() gives
+        assert np.array_equal(q, ref.at(t)[0]) and np.array_equal(v, ref.at(t)[1])
     assert arm_loop.servo_constants  # public: the lag constants the loop leads by
