@@ -100,6 +100,30 @@ def test_moving_unseen_sphere_is_avoided(baxter):
     assert ex["filter"].active > 100
 
 
+def test_sphere_faster_than_the_arm_is_answered_by_least_violation(baxter):
+    """A sphere flying at the forearm at 1 m/s (faster than the acceleration bound lets
+    the arm get away): the steps without an admissible command are counted and answered
+    by the least-violating command; still no contact."""
+    plan, arm, ref, _ = baxter
+    p0, p1 = arm.kinematics().segments(plan.path_q[0])
+    start = 0.5 * (p0[1] + p1[1]) + [0.0, -1.0, 0.0]
+    scene = build_arm_scene(arm, plan.spheres + [Sphere(start, 0.06)])
+    body = scene.mj_model.body("obstacle3").mocapid[0]
+    scn = plan.scenario
+
+    def move(data, t):
+        data.mocap_pos[body] = start + [0.0, min(t, 2.0), 0.0]
+
+    ex = execute_arm_cbf(scene, ref, fam.cbf_filter(plan, arm, scene), plan.active_dofs,
+                         scn.sim.physics_dt, scn.sim.control_dt, settle_s=1.0,
+                         move_obstacles=move, stall=fam.stall_watch(scn),
+                         replan=fam.replanner(plan, arm))
+    st = ex["filter"]
+    assert st.infeasible > 0 and st.recovered == st.infeasible
+    assert int((ex["filter_status"] == 2).sum()) == st.infeasible
+    assert ex["contacts"].sum() == 0 and ex["link_clearance"].min() > 0.0
+
+
 def test_filter_is_given_mujoco_geometry_only(baxter):
     """The loop builds the filter from the obstacle geoms' radii and hands it positions
     only: a sphere moved by ``move_obstacles`` (a file could give it any velocity) is
