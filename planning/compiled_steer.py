@@ -277,7 +277,8 @@ def warm_up() -> None:
                           np.ones((P, n)))
     caps = CapsuleTables(np.zeros(n), np.arange(n, dtype=i64), chain, np.full((S, 3), 9.0),
                            np.ones((1, S)), np.ones((1, S)), np.ones((1, S)), 1.0,
-                           np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n)), S)
+                           np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, n)), S,
+                           np.zeros((S, 3)), False, np.zeros((S, 3)))
     arm = CompiledSteer(edge_arm, SingleIntegrator(n, 0.5), (caps, box.kernel_data()), qp, 2)
     arm.steer(np.zeros(n), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
     arm.counters[:] = 0

@@ -46,13 +46,24 @@ class Circle:
 
 @dataclass(frozen=True)
 class Sphere:
-    """A static ball in 3-D space (manipulator obstacles)."""
+    """A ball in 3-D space (manipulator obstacles) moving at constant velocity:
+    ``c(t) = center + velocity * t`` (default: static)."""
 
     center: np.ndarray
     radius: float
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _vec(self.center, 3, "center"))
+        object.__setattr__(self, "velocity", _vec(self.velocity, 3, "velocity"))
         if not (np.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"radius must be positive and finite, got {self.radius}")
         object.__setattr__(self, "radius", float(self.radius))
+
+    def center_at(self, t: float) -> np.ndarray:
+        """Centre at time ``t`` [s]."""
+        return self.center + self.velocity * t if self.moving else self.center
+
+    @property
+    def moving(self) -> bool:
+        return bool(np.any(self.velocity != 0.0))

@@ -76,9 +76,11 @@ class ChainTables(NamedTuple):
 
 class CapsuleTables(NamedTuple):
     """A capsule-sphere barrier: the full configuration (``q``, scratch: the planned joints
-    ``dofs`` are written into it), the chain, sphere centres, activation thresholds and
-    radius sums squared ``(L, S)``, the gain ``k``, and the forward pass's scratch
-    (joint poses ``T``, points ``pts``, point Jacobians ``J``)."""
+    ``dofs`` are written into it), the chain, sphere centres (at ``t = 0``), activation
+    thresholds and radius sums squared ``(L, S)``, the gain ``k``, the forward pass's
+    scratch (joint poses ``T``, points ``pts``, point Jacobians ``J``), the spheres'
+    constant velocities ``vel (S, 3)``, ``moving`` (some velocity is not zero: the rows
+    take the time) and the scratch of the centres at a sub-node's time ``ct (S, 3)``."""
 
     q: np.ndarray
     dofs: np.ndarray
@@ -92,6 +94,9 @@ class CapsuleTables(NamedTuple):
     pts: np.ndarray
     J: np.ndarray
     n_rows: int
+    vel: np.ndarray
+    moving: bool
+    ct: np.ndarray
 
 
 class QPTables(NamedTuple):

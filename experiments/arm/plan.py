@@ -5,7 +5,10 @@
 with the obstacle spheres), builds the barrier stack (capsule-sphere CBFs with the
 paper's activation thresholds + joint-limit box CBFs, both with gain ``k``), the CBF-QP
 safety filter and the planner, and plans. The planner state is the vector of the
-active joints; the fixed joints are filled back in for the returned path.
+active joints; the fixed joints are filled back in for the returned path. The planner
+sees only the known spheres (:meth:`ArmScenario.spheres`), moving ones at their constant
+velocities: every sub-node carries its time and its rows use the centres then
+(space-time planning, paper §5.3); the unknown spheres are the simulation's alone.
 Deterministic from the seed: one ``np.random.default_rng(seed)`` drives the planner,
 the IK is deterministic.
 """
@@ -36,7 +39,8 @@ class ArmPlan:
     ``path_q`` holds full configurations (fixed joints filled in); ``values`` are the
     barrier values ``h`` of every row of ``barrier`` at each path sub-node, ``active``
     whether that row was in the QP there (capsule rows: paper §7.3 rule; joint limits:
-    always), ``clearance`` the smallest capsule-sphere surface distance per sub-node.
+    always), ``clearance`` the smallest capsule-sphere surface distance per sub-node
+    (all at the sub-nodes' times). ``spheres`` are the planner's (the known ones).
     """
 
     scenario: ArmScenario
@@ -140,12 +144,13 @@ def plan_arm(scn: ArmScenario, seed: int) -> ArmPlan:
     X = result.path_x
     if result.success:
         values = barrier.values_batch(X, result.path_t)
+        T = result.path_t
         active = np.concatenate(
-            [caps.active_batch(X), np.ones((len(X), barrier.n_rows - caps.n_rows), bool)],
+            [caps.active_batch(X, T), np.ones((len(X), barrier.n_rows - caps.n_rows), bool)],
             axis=1,
         )
         path_q = caps.full_q(X)
-        clearance = (caps.clearance_batch(X).min(axis=1) if spheres
+        clearance = (caps.clearance_batch(X, T).min(axis=1) if spheres
                      else np.full(len(X), np.inf))
     else:
         values = np.zeros((0, barrier.n_rows))

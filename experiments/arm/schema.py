@@ -4,8 +4,12 @@ Same conventions as :mod:`cbfrrt.experiments.mobile.schema` (unknown keys are er
 inf/nan, frozen). Angles in radians, lengths in metres, times in seconds. Obstacle
 spheres are given in ``frame = "world"`` or ``"arm_base"`` (the arm's base body,
 :data:`cbfrrt.sim.arm.model.ARM_BASE_BODY`); :meth:`ArmScenario.spheres` returns them in the
-world frame. The schema checks the data; the checks against the robot model (joint
-names and limits, collisions, reach) are :func:`cbfrrt.experiments.families.arm.validate`'s.
+world frame. A sphere may move at a constant ``velocity`` (the planner plans in space-time
+against it), and may be ``known = false``: the planner never sees it, and the simulation
+moves it by its ``motion`` (:meth:`ArmScenario.scene_spheres`, models of
+:mod:`cbfrrt.sim.arm.motion`). The schema checks the data; the checks against the robot
+model (joint names and limits, collisions, reach) are
+:func:`cbfrrt.experiments.families.arm.validate`'s.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from cbfrrt.experiments.schema_base import (
+    Angle,
     Budget,
     Coord,
     Duration,
@@ -29,9 +34,11 @@ from cbfrrt.experiments.schema_base import (
     Seed,
     StrictModel,
     Variance,
+    Velocity,
 )
 from cbfrrt.planning.geometry import Sphere
 from cbfrrt.sim.arm.model import arm_base_pose, robot_model
+from cbfrrt.sim.arm.motion import ConstantVelocity, RandomWalk, Sinusoid
 
 Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(min_length=4, max_length=4)]
@@ -41,10 +48,69 @@ JointSpeed = Annotated[float, Field(gt=0, le=1e2)]  # [rad/s]
 Threshold = Annotated[float, Field(gt=0, le=1e3)]  # [m]
 
 
+Vel3 = Annotated[list[Velocity], Field(min_length=3, max_length=3)]  # [m/s]
+Frequency = Annotated[float, Field(gt=0, le=1e2)]  # [Hz]
+Step = Annotated[float, Field(gt=0, le=1e2)]  # [m]
+Interval = Annotated[float, Field(ge=1e-3, le=1e3)]  # [s]
+
+_MOTION_FIELDS = {"constant": set(), "sinusoid": {"amplitude", "frequency", "phase"},
+                  "random-walk": {"step", "seed", "interval", "bound"}}
+_MOTION_REQUIRED = {"constant": set(), "sinusoid": {"amplitude", "frequency"},
+                    "random-walk": {"step", "seed"}}
+
+
+class MotionSpec(StrictModel):
+    """How the simulation moves a sphere the planner is not told about (``known = false``):
+    ``"constant"`` at the sphere's ``velocity``; ``"sinusoid"``, centre + amplitude *
+    sin(2 pi frequency t + phase); ``"random-walk"``, a walk seeded by ``seed`` that moves
+    ``step`` metres every ``interval`` seconds in a random direction, reflected into the
+    cube of half-width ``bound`` around the centre (world axes). Each kind takes only its
+    own fields."""
+
+    kind: Literal["constant", "sinusoid", "random-walk"]
+    amplitude: Vec3 | None = None  # sinusoid: the displacement's amplitude, in the sphere's frame [m]
+    frequency: Frequency | None = None  # sinusoid [Hz]
+    phase: Angle = 0.0  # sinusoid [rad]
+    step: Step | None = None  # random-walk: length of each step [m]
+    seed: Seed | None = None  # random-walk: its generator's seed (the run's --seed does not change it)
+    interval: Interval = 0.1  # random-walk: time between steps [s]
+    bound: Step | None = None  # random-walk: half-width of the cube it stays in [m] (default 10 step)
+
+    @model_validator(mode="after")
+    def _fields(self):
+        given = self.model_fields_set - {"kind"}
+        extra = sorted(given - _MOTION_FIELDS[self.kind])
+        if extra:
+            raise ValueError(f"{extra[0]} is not a field of kind = {self.kind!r} (it takes "
+                             f"{sorted(_MOTION_FIELDS[self.kind]) or 'none'})")
+        missing = sorted(_MOTION_REQUIRED[self.kind] - given)
+        if missing:
+            raise ValueError(f"kind = {self.kind!r} needs {', '.join(missing)}")
+        return self
+
+
 class SphereSpec(StrictModel):
-    center: Vec3
+    """An obstacle sphere: static, or moving at a constant ``velocity``; with ``known =
+    false`` the planner is not told about it and the simulation moves it by ``motion``."""
+
+    center: Vec3  # its centre at t = 0 (a sinusoid's: the middle of its swing)
     radius: Radius
     frame: Literal["world", "arm_base"] = "world"
+    velocity: Vel3 = [0.0, 0.0, 0.0]  # constant velocity, in the sphere's frame [m/s]
+    known: bool = True  # false: the planner never sees this sphere
+    motion: MotionSpec | None = None  # known = false only (default: constant velocity)
+
+    @model_validator(mode="after")
+    def _motion(self):
+        if self.motion is None:
+            return self
+        if self.known:
+            raise ValueError("motion: only for a sphere the planner is not told about "
+                             "(known = false); a known sphere moves at its constant velocity")
+        if self.motion.kind != "constant" and any(v != 0.0 for v in self.velocity):
+            raise ValueError(f"velocity: a sphere with motion kind = {self.motion.kind!r} "
+                             "takes no velocity")
+        return self
 
 
 class ArmPlannerSpec(StrictModel):
@@ -137,18 +203,45 @@ class ArmScenario(StrictModel):
         q[self.active_dofs] = np.asarray(active_values, float)
         return q
 
+    def _world(self, o: SphereSpec) -> tuple[np.ndarray, np.ndarray]:
+        """The centre and the rotation to world axes of a sphere's frame."""
+        c = np.array(o.center, float)
+        if o.frame == "world":
+            return c, np.eye(3)
+        R, t = arm_base_pose(self.robot)
+        return R @ c + t, np.asarray(R, float)
+
     def spheres(self) -> list[Sphere]:
-        """Obstacles in the world frame."""
+        """The obstacles the planner knows (``known = true``), world frame, with their
+        constant velocities."""
         out = []
-        R = t = None
         for o in self.obstacles:
-            c = np.array(o.center, float)
-            if o.frame == "arm_base":
-                if R is None:
-                    R, t = arm_base_pose(self.robot)
-                c = R @ c + t
-            out.append(Sphere(c, o.radius))
+            if o.known:
+                c, R = self._world(o)
+                v = np.array(o.velocity, float)
+                out.append(Sphere(c, o.radius, R @ v if v.any() else np.zeros(3)))
         return out
+
+    def scene_spheres(self) -> tuple[list[Sphere], list]:
+        """Every obstacle, known or not, in file order, as the simulation has it: the
+        spheres (world frame, centre at ``t = 0``) and their motions
+        (:mod:`cbfrrt.sim.arm.motion`, ``None`` for a static one), for
+        :func:`cbfrrt.sim.arm.scene.build_arm_scene`. Only the simulation reads the
+        motions of the unknown ones."""
+        spheres, motions = [], []
+        for o in self.obstacles:
+            c, R = self._world(o)
+            v = R @ np.array(o.velocity, float)
+            m = o.motion
+            spheres.append(Sphere(c, o.radius))
+            if m is None or m.kind == "constant":
+                motions.append(ConstantVelocity(v) if v.any() else None)
+            elif m.kind == "sinusoid":
+                motions.append(Sinusoid(R @ np.array(m.amplitude, float), m.frequency, m.phase))
+            else:
+                motions.append(RandomWalk(m.step, m.seed, m.bound if m.bound is not None
+                                          else 10.0 * m.step, m.interval))
+        return spheres, motions
 
     # ------------------------------------------------------------------ checks
     @model_validator(mode="after")

@@ -7,9 +7,12 @@ obstacle a sphere ``(c_i, R_i)``; with ``p`` the segment point closest to ``c`` 
 ``2 d^T ((1-s) J0 + s J1)``, and the row for ``q' = u`` is ``grad h . u >= -k h``. A row is
 active while the surface clearance ``|d| - (R_i + r_j)`` is below ``delta_1`` (the centre
 projects inside the segment) or ``delta_2`` (beyond an end); inactive rows are excluded
-exactly (``A = 0``, ``b = INACTIVE_B``). :class:`CapsuleSphereBarrier` holds the rows (on a
-subset ``active_dofs`` of the joints, the others at ``q_fixed``) and its kernel tables,
-:class:`BatchedCapsuleKinematics` the vectorised forward kinematics.
+exactly (``A = 0``, ``b = INACTIVE_B``). Spheres may move at constant velocity,
+``c_i(t) = c_i + v_i t``: then ``h`` depends on ``t`` too, ``dh/dt = -2 d . v_i``, and the
+row is ``grad h . u >= 2 d . v_i - k h`` (space-time planning, paper §5.3).
+:class:`CapsuleSphereBarrier` holds the rows (on a subset ``active_dofs`` of the joints,
+the others at ``q_fixed``) and its kernel tables, :class:`BatchedCapsuleKinematics` the
+vectorised forward kinematics.
 
 Derivation: docs/derivations.md ("Arm barriers").
 """
@@ -185,12 +188,14 @@ def segment_closest(P: np.ndarray, C: np.ndarray):
 
     Args:
         P: endpoints ``(K, L, 2, 3)``.
-        C: centres ``(S, 3)``.
+        C: centres ``(S, 3)``, or ``(K, S, 3)`` (one set per configuration: moving spheres).
 
     Returns:
         ``s_raw (K, L, S)`` (unclamped projection parameter ``s*``), ``s (K, L, S)``
         (clamped to [0, 1]) and ``d (K, L, S, 3)`` (closest point minus centre).
     """
+    if C.ndim == 3:
+        C = C[:, None]  # (K, 1, S, 3)
     p0 = P[:, :, 0]
     e = P[:, :, 1] - p0  # (K, L, 3)
     ee = np.einsum("kla,kla->kl", e, e)
@@ -206,7 +211,8 @@ class CapsuleSphereBarrier(Barrier):
 
     Args:
         kin: kinematics of the arm (its Pinocchio model and capsules are used).
-        spheres: obstacles, centres in the world frame of ``kin``'s model.
+        spheres: obstacles, centres (at ``t = 0``) and constant velocities in the world
+            frame of ``kin``'s model.
         k: CBF gain, rows ``grad_h . u >= -k h``.
         delta_1: activation threshold on the surface clearance when the centre
             projects inside the segment (case 1) [m].
@@ -218,6 +224,8 @@ class CapsuleSphereBarrier(Barrier):
             paper's barrier).
 
     Rows are ordered capsule-major: row ``j * S + i`` is capsule ``j`` vs sphere ``i``.
+    The queries take the times ``T (K,)`` of the states; ``T = None`` means ``t = 0``
+    (the same for static spheres).
     """
 
     kernel_kind = "capsules"
@@ -261,6 +269,8 @@ class CapsuleSphereBarrier(Barrier):
         self.centers = (
             np.array([s.center for s in self.spheres], float).reshape(-1, 3)
         )
+        self.velocities = np.array([s.velocity for s in self.spheres], float).reshape(-1, 3)
+        self.moving = bool(np.any(self.velocities != 0.0))
         r_obs = np.array([s.radius for s in self.spheres], float)
         # Radius sums (L, S): geometric (clearance, activation) and with the margin (h).
         self.rsum = np.asarray(kin.radii)[:, None] + r_obs[None, :]
@@ -281,8 +291,9 @@ class CapsuleSphereBarrier(Barrier):
         """The tables of :func:`cbfrrt.planning.arm.edge_kernel.arm_rows`, from the Pinocchio model
         this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed`` (a
         copy, the kernel's scratch), the planned joints, the chain, sphere centres,
-        activation thresholds and radius sums squared, the gain ``k``, and the forward
-        pass's scratch."""
+        activation thresholds and radius sums squared, the gain ``k``, the forward
+        pass's scratch, the spheres' velocities, whether any moves, and the scratch of
+        their centres at a sub-node's time."""
         cols = np.asarray(self.active_dofs, np.int64)
         chain = self.batched.kernel_data(cols)
         nJ, P = len(chain.parent), len(chain.pt_slot)
@@ -292,6 +303,8 @@ class CapsuleSphereBarrier(Barrier):
             np.ascontiguousarray(self._act1, float), np.ascontiguousarray(self._act2, float),
             np.ascontiguousarray(self._rsum2, float), self.k,
             np.zeros((nJ, 3, 4)), np.zeros((P, 3)), np.zeros((P, 3, self.n_u)), self.n_rows,
+            np.ascontiguousarray(self.velocities, float).reshape(-1, 3), self.moving,
+            np.zeros((len(self.spheres), 3)),
         )
 
     def full_q(self, X: np.ndarray) -> np.ndarray:
@@ -303,11 +316,24 @@ class CapsuleSphereBarrier(Barrier):
         Q[:, self.active_dofs] = X
         return Q
 
-    def _geometry(self, X, jacobians):
+    def centers_at(self, T) -> np.ndarray:
+        """Sphere centres at the times ``T (K,)``: ``(K, S, 3)``; ``(S, 3)`` when no sphere
+        moves or ``T`` is ``None`` (``t = 0``)."""
+        if not self.moving or T is None:
+            return self.centers
+        T = np.asarray(T, float).reshape(-1)
+        return self.centers[None] + self.velocities[None] * T[:, None, None]
+
+    def _geometry(self, X, jacobians, T=None):
         """Endpoints, Jacobians (active columns), ``s*``, clamped ``s`` and ``d``."""
         P, J = self.batched.forward(self.full_q(X), jacobians, self._cols)
-        s_raw, s, d = segment_closest(P, self.centers)
+        s_raw, s, d = segment_closest(P, self.centers_at(T))
         return P, J, s_raw, s, d
+
+    def _d_dot_v(self, d):
+        """``d . v_i`` of every pair ``(K, L, S)``, summed in the kernel's order."""
+        v = self.velocities
+        return d[..., 0] * v[:, 0] + d[..., 1] * v[:, 1] + d[..., 2] * v[:, 2]
 
     def _flat(self, a):
         return a.reshape(a.shape[0], -1)
@@ -319,17 +345,17 @@ class CapsuleSphereBarrier(Barrier):
 
     # ---------------------------------------------------------------- queries
     def values_batch(self, X, T=None):
-        _, _, _, _, d = self._geometry(X, False)
+        _, _, _, _, d = self._geometry(X, False, T)
         return self._flat(np.einsum("klsa,klsa->kls", d, d) - self._rsum2)
 
-    def clearance_batch(self, X) -> np.ndarray:
+    def clearance_batch(self, X, T=None) -> np.ndarray:
         """Surface clearance ``|d| - (R + r)`` [m] of every pair: ``(K, m)``."""
-        _, _, _, _, d = self._geometry(X, False)
+        _, _, _, _, d = self._geometry(X, False, T)
         return self._flat(np.linalg.norm(d, axis=-1) - self.rsum)
 
-    def active_batch(self, X) -> np.ndarray:
+    def active_batch(self, X, T=None) -> np.ndarray:
         """Activation mask ``(K, m)`` (paper §7.3, thresholds on the surface clearance)."""
-        _, _, s_raw, s, d = self._geometry(X, False)
+        _, _, s_raw, s, d = self._geometry(X, False, T)
         return self._flat(self._active(s_raw, s, np.einsum("klsa,klsa->kls", d, d)))
 
     def _grad(self, J, s, d):
@@ -341,40 +367,53 @@ class CapsuleSphereBarrier(Barrier):
         G = D.reshape(Kn, L, S, 6) @ J.reshape(Kn, L, 6, self.n_u)
         return 2.0 * G.reshape(Kn, L * S, self.n_u)
 
-    def grad_batch(self, X) -> np.ndarray:
+    def grad_batch(self, X, T=None) -> np.ndarray:
         """``dh/dx`` over the active joints, for every pair: ``(K, m, n_u)``."""
-        _, J, _, s, d = self._geometry(X, True)
+        _, J, _, s, d = self._geometry(X, True, T)
         return self._grad(J, s, d)
 
+    def time_derivative_batch(self, X, T=None) -> np.ndarray:
+        """``dh/dt`` at fixed joints (the spheres' motion), every pair: ``(K, m)``."""
+        _, _, _, _, d = self._geometry(X, False, T)
+        return self._flat(-2.0 * self._d_dot_v(d))
+
     def h_dot(self, x, t, u):
-        """Exact time derivative of every ``h`` along ``x' = u``: ``(m,)``."""
-        return self.grad_batch(np.asarray(x, float)[None])[0] @ np.asarray(u, float)
+        """Exact time derivative of every ``h`` along ``x' = u`` at time ``t``: ``(m,)``."""
+        X, T = np.asarray(x, float)[None], np.array([float(t)])
+        return (self.grad_batch(X, T)[0] @ np.asarray(u, float)
+                + self.time_derivative_batch(X, T)[0])
 
     def rows_batch(self, X, T=None):
-        _, J, s_raw, s, d = self._geometry(X, True)
+        _, J, s_raw, s, d = self._geometry(X, True, T)
         dist2 = np.einsum("klsa,klsa->kls", d, d)
         active = self._flat(self._active(s_raw, s, dist2))
         A = self._grad(J, s, d)
         A *= active[..., None]
-        b = np.where(active, self._flat(dist2 - self._rsum2) * -self.k, INACTIVE_B)
+        b = self._flat(dist2 - self._rsum2) * -self.k
+        if self.moving:  # grad h . u >= -k h - dh/dt = -k h + 2 d . v
+            b += self._flat(2.0 * self._d_dot_v(d))
+        b = np.where(active, b, INACTIVE_B)
         return A, b
 
 
-def capsule_clearances(kin: ArmKinematics, spheres: Sequence[Sphere], q) -> np.ndarray:
-    """Surface clearance ``dist(c_i, segment_j) - (R_i + r_j)`` [m], shape ``(L, S)``.
+def capsule_clearances(kin: ArmKinematics, spheres: Sequence[Sphere], q,
+                       t: float = 0.0) -> np.ndarray:
+    """Surface clearance ``dist(c_i(t), segment_j) - (R_i + r_j)`` [m], shape ``(L, S)``.
 
     Uses :meth:`ArmKinematics.segments` (independent of the batched pass above).
     """
     p0, p1 = kin.segments(np.asarray(q, float))
     P = np.stack([p0, p1], axis=1)[None]
-    C = np.array([s.center for s in spheres], float).reshape(-1, 3)
+    C = np.array([s.center_at(t) for s in spheres], float).reshape(-1, 3)
     _, _, d = segment_closest(P, C)
     r_obs = np.array([s.radius for s in spheres], float)
     return np.linalg.norm(d[0], axis=-1) - (np.asarray(kin.radii)[:, None] + r_obs[None, :])
 
 
-def min_capsule_clearance(kin: ArmKinematics, spheres: Sequence[Sphere], q) -> float:
-    """Smallest capsule-sphere surface clearance [m] at ``q`` (``inf`` without spheres)."""
+def min_capsule_clearance(kin: ArmKinematics, spheres: Sequence[Sphere], q,
+                          t: float = 0.0) -> float:
+    """Smallest capsule-sphere surface clearance [m] at ``q`` and time ``t`` (``inf``
+    without spheres)."""
     if not spheres:
         return float("inf")
-    return float(capsule_clearances(kin, spheres, q).min())
+    return float(capsule_clearances(kin, spheres, q, t).min())

@@ -68,10 +68,14 @@ def _forward(x, caps):
 
 
 @njit(cache=True)
-def arm_rows(x, caps, box, A, b, hb):
+def arm_rows(x, t, caps, box, A, b, hb):
     """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
-    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x``, and every row's
-    ``h`` (``hb``, active or not); returns the count.
+    ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x`` at time ``t``, and
+    every row's ``h`` (``hb``, active or not); returns the count.
+
+    Moving spheres (``caps.moving``) are at ``c + v t`` and their rows take the ``dh/dt``
+    term, ``b = -k h + 2 d . v`` (docs/derivations.md, "Moving spheres"); without them
+    the centres and ``b = -k h`` are the static ones, bit for bit.
 
     The forward pass (:func:`_forward`) is the one of
     :class:`cbfrrt.planning.arm.barriers.BatchedCapsuleKinematics`, whose tables come from the
@@ -83,6 +87,12 @@ def arm_rows(x, caps, box, A, b, hb):
     pts, J, centers, rsum2 = caps.pts, caps.J, caps.centers, caps.rsum2
     act1, act2 = caps.act1, caps.act2
     L, S = act1.shape[0], act1.shape[1]
+    moving, vel = caps.moving, caps.vel
+    if moving:
+        centers = caps.ct
+        for i in range(S):
+            for a in range(3):
+                centers[i, a] = caps.centers[i, a] + vel[i, a] * t
     m = 0
     nk = -caps.k
     for j in range(L):
@@ -107,6 +117,8 @@ def arm_rows(x, caps, box, A, b, hb):
                                      + e1x * J[i1, 0, a] + e1y * J[i1, 1, a]
                                      + e1z * J[i1, 2, a])
                 b[m] = hb[m] * nk
+                if moving:
+                    b[m] += 2.0 * (dx * vel[i, 0] + dy * vel[i, 1] + dz * vel[i, 2])
             else:
                 for a in range(n_u):
                     A[m, a] = 0.0
@@ -149,7 +161,7 @@ def edge_arm(model, caps, box, qp, edge, work, k, use_given):
         else:
             for i in range(n_u):
                 u_ref[i] = speed * steer[i]
-            m = arm_rows(x, caps, box, A, b, hb)
+            m = arm_rows(x, t0 + dt * k, caps, box, A, b, hb)
             if crossed(hb, hp, m, k == 0):
                 return EDGE_UNSAFE, k - 1, 0
             if hit:

@@ -2,7 +2,9 @@
 
 The arm's MJCF file is attached (``dm_control.mjcf``, prefix ``<model name>/``) to a
 world with one mocap body per obstacle sphere (mocap, so that mink's collision-pair
-filter does not take the obstacles for the base link's parent). :func:`execute_arm`
+filter does not take the obstacles for the base link's parent; and so that the spheres
+move on the simulation clock: :func:`update_spheres`, before every physics step, from
+the motion models of :mod:`cbfrrt.sim.arm.motion`). :func:`execute_arm`
 runs the position servos on the path in :func:`cbfrrt.sim.loop.run`, logged by
 :class:`cbfrrt.sim.monitors.ArmMonitor`. ``build_arm_scene(..., visual=True)`` adds a skybox, a
 visual-only floor and the camera ``"workspace"``, nothing that moves or collides.
@@ -19,6 +21,7 @@ from dm_control import mjcf
 
 from cbfrrt.planning.geometry import Sphere
 from cbfrrt.sim import loop
+from cbfrrt.sim.arm.motion import ConstantVelocity
 from cbfrrt.sim.monitors import ArmMonitor
 
 _OBSTACLE_RGBA = (0.55, 0.55, 0.58, 0.6)
@@ -27,6 +30,16 @@ _FOVY = 45.0  # [deg] MuJoCo's default camera field of view
 # Viewing direction (from the target towards the camera), per robot: the planar arm
 # from above, tilted towards -y; Baxter from its front (-y), left (+x), above.
 _VIEW_DIR = {"two-link-arm": (0.0, -0.35, 1.0), "baxter": (-0.25, -0.8, 1.0)}
+
+
+@dataclass(frozen=True)
+class MovingObstacle:
+    """A sphere the simulation moves: its mocap body, its centre at ``t = 0`` before the
+    motion's offset, and the motion (``offset(t) -> (3,)``, :mod:`cbfrrt.sim.arm.motion`)."""
+
+    mocap: int
+    center: np.ndarray
+    motion: object
 
 
 @dataclass(frozen=True)
@@ -39,6 +52,7 @@ class ArmScene:
         capsule_geoms: collision capsule geoms (prefixed), in the arm's capsule order.
         obstacle_geoms: one sphere geom per obstacle, in order.
         ee_site: the end-effector site (prefixed).
+        moving: the spheres that move (:func:`update_spheres`), empty when all are static.
     """
 
     mj_model: mujoco.MjModel
@@ -46,11 +60,24 @@ class ArmScene:
     capsule_geoms: tuple[str, ...]
     obstacle_geoms: tuple[str, ...]
     ee_site: str
+    moving: tuple[MovingObstacle, ...] = ()
+
+
+def update_spheres(scene: ArmScene, data: mujoco.MjData, t: float) -> None:
+    """Place every moving sphere's mocap body where its motion has it at time ``t`` [s]
+    (call before each physics step with ``t = data.time``; the static ones stay put)."""
+    for o in scene.moving:
+        data.mocap_pos[o.mocap] = o.center + o.motion.offset(t)
 
 
 def build_arm_scene(arm, spheres: Sequence[Sphere], visual: bool = False,
-                    view_points: np.ndarray | None = None) -> ArmScene:
+                    view_points: np.ndarray | None = None,
+                    motions: Sequence | None = None) -> ArmScene:
     """Attach ``arm`` (a :class:`cbfrrt.sim.arm.model.ArmModel`) and add ``spheres`` (world frame).
+
+    ``motions``: one motion model (:mod:`cbfrrt.sim.arm.motion`) or ``None`` (static) per
+    sphere; default: each sphere's constant velocity (static when zero). The spheres'
+    ``center`` is the position the motion's offset starts from.
 
     ``visual``: also a skybox, a visual-only floor and the camera :data:`CAMERA` framing
     ``view_points`` ((N, 3) world points [m]; default the arm at ``home`` and the
@@ -73,12 +100,21 @@ def build_arm_scene(arm, spheres: Sequence[Sphere], visual: bool = False,
                  rgba=_OBSTACLE_RGBA)
         names.append(f"obstacle{i}")
     model = mujoco.MjModel.from_xml_string(scene.to_xml_string(), scene.get_assets())
+    if motions is None:
+        motions = [ConstantVelocity(s.velocity) if s.moving else None for s in spheres]
+    if len(motions) != len(spheres):
+        raise ValueError(f"{len(motions)} motions for {len(spheres)} spheres")
+    moving = tuple(
+        MovingObstacle(int(model.body_mocapid[model.body(f"obstacle{i}").id]),
+                       np.asarray(s.center, float), mo)
+        for i, (s, mo) in enumerate(zip(spheres, motions, strict=True)) if mo is not None)
     return ArmScene(
         mj_model=model,
         joint_names=tuple(prefix + n for n in arm.joint_names),
         capsule_geoms=tuple(prefix + c.name for c in arm.capsules),
         obstacle_geoms=tuple(names),
         ee_site=prefix + (arm.ee_site or "ee"),
+        moving=moving,
     )
 
 
@@ -182,7 +218,7 @@ class JointServo:
     def __init__(self, scene: ArmScene, d: mujoco.MjData, path_t, path_q, physics_dt: float,
                  control_dt: float, settle_s: float):
         m = scene.mj_model
-        self.m, self.d = m, d
+        self.m, self.d, self.scene = m, d, scene
         self.path_t = np.asarray(path_t, float)
         self.path_q = np.asarray(path_q, float)
         self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in scene.joint_names])
@@ -195,6 +231,7 @@ class JointServo:
         self._refs: dict[int, np.ndarray] = {}
         d.qpos[self.qadr] = self.path_q[0]
         d.ctrl[self.act] = self.path_q[0]
+        update_spheres(scene, d, d.time)
         mujoco.mj_forward(m, d)
 
     def reference(self, c: int) -> np.ndarray:
@@ -210,6 +247,7 @@ class JointServo:
 
     def advance(self) -> str | None:
         for _ in range(self.n_sub):
+            update_spheres(self.scene, self.d, self.d.time)
             mujoco.mj_step(self.m, self.d)
         if not np.all(np.isfinite(self.d.qpos)):
             return f"simulation became unstable at t = {self.d.time:.3f} s"

@@ -38,17 +38,17 @@ def arms():
     return {name: load_arm(name) for name in ("two-link-arm", "baxter")}
 
 
-def _kernel_rows(bar, box, x):
+def _kernel_rows(bar, box, x, t=0.0):
     caps, n_u = bar.kernel_data(), bar.n_u
     m_max = bar.n_rows + 2 * n_u
     assert caps.n_rows == bar.n_rows
     A, b = np.zeros((m_max, n_u)), np.zeros(m_max)
     hb = np.zeros(m_max)
-    m = arm_rows(np.asarray(x, float), caps, box.kernel_data(), A, b, hb)
+    m = arm_rows(np.asarray(x, float), t, caps, box.kernel_data(), A, b, hb)
     assert m == m_max
     pts = caps.pts
     # every row's h, active or not, is the barrier's value
-    h = np.concatenate([bar.values_batch(np.asarray(x, float)[None])[0],
+    h = np.concatenate([bar.values_batch(np.asarray(x, float)[None], np.array([t]))[0],
                         box.values_batch(np.asarray(x, float)[None], None)[0]])
     np.testing.assert_array_less(np.abs(hb - h) / (1.0 + np.abs(h)), TOL)
     return A, b, pts
