@@ -129,3 +129,33 @@ def test_kernel_kinematics_match_pinocchio_and_mujoco(arms, name):
             ends = [d.geom_xpos[g] + s * half * axis for s in (-1, 1)]
             for e in range(2):
                 assert min(np.linalg.norm(pts[2 * i + e] - c) for c in ends) < 1e-9
+
+
+@pytest.mark.parametrize(("name", "dofs"), [("two-link-arm", None), ("baxter", None),
+                                            ("baxter", BAXTER_4DOF)])
+def test_kernel_rows_match_rows_batch_among_moving_spheres(arms, name, dofs):
+    """Spheres at ``c + v t``: the compiled rows at time ``t`` (their ``dh/dt`` term
+    included) equal ``rows_batch`` at ``T = [t]``."""
+    arm = arms[name]
+    rng = np.random.default_rng(17)
+    scale = max(c.length for c in arm.capsules)
+    n_active = 0
+    for _ in range(6):
+        spheres = [Sphere(s.center, s.radius, rng.normal(size=3) * 0.3 * scale)
+                   for s in spheres_near(arm, rng, n=5)]
+        bar = CapsuleSphereBarrier(arm.kinematics(), spheres, k=rng.uniform(0.5, 3.0),
+                                   delta_1=rng.uniform(0.1, 3.0), delta_2=rng.uniform(0.05, 1.0),
+                                   active_dofs=dofs, q_fixed=rng.uniform(arm.lower, arm.upper))
+        assert bar.kernel_data().moving
+        cols = list(range(arm.nq)) if dofs is None else dofs
+        box = BoxBarrier(arm.lower[cols], arm.upper[cols], 1.0)
+        L = bar.n_rows
+        for x in rng.uniform(arm.lower, arm.upper, size=(10, arm.nq))[:, cols]:
+            t = float(rng.uniform(0.0, 3.0))
+            A, b = bar.rows_batch(x[None], np.array([t]))
+            A2, b2, _ = _kernel_rows(bar, box, x, t)
+            np.testing.assert_array_equal(b2[:L] == INACTIVE_B, b[0] == INACTIVE_B)
+            np.testing.assert_array_less(np.abs(A2[:L] - A[0]) / (1.0 + np.abs(A[0])), TOL)
+            np.testing.assert_array_less(np.abs(b2[:L] - b[0]) / (1.0 + np.abs(b[0])), TOL)
+            n_active += int((b[0] != INACTIVE_B).sum())
+    assert n_active > 0
