@@ -216,6 +216,10 @@ def _tables(model: type[BaseModel], path: str, array: bool) -> list[tuple[str, t
     for name, field in model.model_fields.items():
         base, _ = _split(field.annotation)
         sub = f"{path}.{name}" if path else name
+        if typing.get_origin(base) in (typing.Union, types.UnionType):  # an optional table
+            models = [a for a in typing.get_args(base)
+                      if isinstance(a, type) and issubclass(a, BaseModel)]
+            base = models[0] if len(models) == 1 else base
         if isinstance(base, type) and issubclass(base, BaseModel):
             out += _tables(base, sub, False)
         elif typing.get_origin(base) is list:

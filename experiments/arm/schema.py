@@ -161,7 +161,8 @@ class ArmSimSpec(PhysicsSpec):
 
 
 class ArmScenario(StrictModel):
-    """A manipulator among static spheres, planned in joint space."""
+    """A manipulator among spheres (static, moving at constant velocity, or unknown to the
+    planner), planned in joint space."""
 
     type: Literal["arm"]
     name: ScenarioName
