@@ -7,6 +7,10 @@ level becomes a :class:`Perturbation` passed to
 :func:`cbfrrt.experiments.mobile.execute.execute_mobile`: it changes the scenario executed, the compiled
 scene's physics and the safety filters, nothing else; its randomness comes from the job's
 seed.
+
+Arms take the ``speed`` level only (the sphere-speed level): :meth:`Perturbation.scenario`
+is then the arm scenario whose spheres the simulation moves at that speed
+(:func:`moved_spheres`), while the plan assumed the nominal motion.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import math
 import mujoco
 import numpy as np
 
+from cbfrrt.experiments.arm.schema import SphereSpec
 from cbfrrt.experiments.errors import InputError
 from cbfrrt.experiments.mobile.schema import ObstacleSpec
 from cbfrrt.planning.mobile.barriers import DiscBarrier
@@ -86,10 +91,18 @@ def _check_values(pert: dict, name: str) -> None:
             raise InputError(f"--levels {name}: obstacle speed {x} m/s is not plausible")
 
 
+ARM_KINDS = ("speed",)  # the levels that apply to arms (their spheres' speed)
+
+
 def check_perturbation(scn, pert: dict | None) -> None:
     """Whether a level applies to the scenario (raises InputError)."""
     if pert:
-        _check_values(pert, "+".join(f"{k}-{v}" for k, v in pert.items()))
+        name = "+".join(f"{k}-{v}" for k, v in pert.items())
+        _check_values(pert, name)
+        other = sorted(set(pert) - set(ARM_KINDS))
+        if scn.type == "arm" and other:
+            raise InputError(f"--levels {name}: {other[0]} perturbs mobile robots; an arm "
+                             f"scenario takes {', '.join(ARM_KINDS)} only")
 
 
 DEFAULT_LEVELS = [parse_level(n) for n in DEFAULT_LEVEL_NAMES]
@@ -102,9 +115,32 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x524F42, stream)))
 
 
+def moved_spheres(scn, speed: float, seed: int):
+    """The arm scenario with every sphere that moves at constant velocity (or is static)
+    moving at ``speed`` [m/s]: a moving one along its own direction, a static one in a
+    direction drawn from ``seed`` (uniform on the sphere, in the sphere's frame); a
+    sphere with a sinusoid or random-walk motion keeps it."""
+    rng = _rng(seed, 1)
+    obstacles = []
+    for o in scn.obstacles:
+        g = rng.standard_normal(3)  # drawn for every sphere: stable streams
+        if o.motion is not None and o.motion.kind != "constant":
+            obstacles.append(o)
+            continue
+        v = np.array(o.velocity, float)
+        norm = float(np.linalg.norm(v))
+        d = v / norm if norm > 0 else g / max(float(np.linalg.norm(g)), 1e-300)
+        obstacles.append(SphereSpec.model_validate(
+            {**o.model_dump(exclude_unset=True), "velocity": [float(speed * x) for x in d]}))
+    return scn.model_copy(update={"obstacles": obstacles})
+
+
 def moved_obstacles(scn, speed: float, seed: int):
     """The scenario with every obstacle moving at ``speed``: a moving one along its own
-    direction, a static one in a direction drawn from ``seed``."""
+    direction, a static one in a direction drawn from ``seed`` (arms:
+    :func:`moved_spheres`)."""
+    if scn.type == "arm":
+        return moved_spheres(scn, speed, seed)
     rng = _rng(seed, 1)
     obstacles = []
     for o in scn.obstacles:
