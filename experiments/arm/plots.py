@@ -32,7 +32,8 @@ CSPACE_GRID = 200
 
 def cspace_obstacles(plan, n: int = CSPACE_GRID):
     """Grid axes and the collision mask ``(n, n)`` (``[i, j]``: theta2[i], theta1[j])
-    over the joint limits of a 2-joint arm, from the capsule-sphere clearance."""
+    over the joint limits of a 2-joint arm, from the capsule-sphere clearance (the
+    spheres at ``t = 0``)."""
     arm = robot_model(plan.scenario.robot)
     dofs = plan.active_dofs
     lo, hi = arm.lower[dofs], arm.upper[dofs]
@@ -88,7 +89,9 @@ def _plot_cspace(path, plan, executed, title) -> None:
     names = scn.active_names
     ax.set_xlabel(f"{names[0]} [rad]")
     ax.set_ylabel(f"{names[1]} [rad]")
-    ax.set_title((title or scn.name) + "\nconfiguration space (black: collision)", fontsize=10)
+    when = " at t = 0: the spheres move" if any(sp.moving for sp in plan.spheres) else ""
+    ax.set_title((title or scn.name) + f"\nconfiguration space (black: collision{when})",
+                 fontsize=10)
     _outside_legend(ax, fontsize=7)
     fig.savefig(path)
     return fig

@@ -10,7 +10,7 @@ from pathlib import Path
 from cbfrrt.experiments import scenario
 
 ROOT = Path(__file__).resolve().parents[2]
-EXECUTED = ["single-robot", "four-robots-mpc", "two-link-arm"]
+EXECUTED = ["single-robot", "four-robots-mpc", "two-link-arm", "two-link-arm-moving"]
 
 SCRIPT = r"""
 import hashlib, sys
