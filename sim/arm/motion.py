@@ -20,8 +20,11 @@ class ConstantVelocity:
 
     velocity: np.ndarray
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "velocity", np.asarray(self.velocity, float))
+
     def offset(self, t: float) -> np.ndarray:
-        return np.asarray(self.velocity, float) * t
+        return self.velocity * t
 
 
 @dataclass(frozen=True)
@@ -33,16 +36,17 @@ class Sinusoid:
     frequency: float
     phase: float = 0.0
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "amplitude", np.asarray(self.amplitude, float))
+
     def offset(self, t: float) -> np.ndarray:
-        s = math.sin(2.0 * math.pi * self.frequency * t + self.phase)
-        return np.asarray(self.amplitude, float) * s
+        return self.amplitude * math.sin(2.0 * math.pi * self.frequency * t + self.phase)
 
 
-def _fold(x: np.ndarray, bound: float) -> np.ndarray:
+def _fold(x: float, bound: float) -> float:
     """Reflect ``x`` into ``[-bound, bound]`` (a triangle wave: the walk bounces off the
     walls of the cube)."""
-    y = np.mod(x + bound, 4.0 * bound)
-    return bound - np.abs(y - 2.0 * bound)
+    return bound - abs((x + bound) % (4.0 * bound) - 2.0 * bound)
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,7 @@ class RandomWalk:
     (:func:`_fold`); between knots the offset is linear in ``t``. Knots are drawn in blocks
     of :attr:`BLOCK`, block ``b`` from ``numpy.random.default_rng([seed, b])``, so the
     offset at ``t`` depends only on ``(seed, step, interval, bound, t)``, whatever was
-    asked before.
+    asked before (the knots drawn so far are kept, in ``_walk``).
     """
 
     step: float
@@ -66,20 +70,23 @@ class RandomWalk:
     BLOCK = 1024
 
     def _knots(self, n: int) -> np.ndarray:
-        """The unbounded walk's first ``n`` knots ``(n, 3)`` (knot 0 is the origin)."""
+        """The unbounded walk's knots, at least ``n`` of them ``(n, 3)`` (knot 0: the
+        origin)."""
         walk = self._walk
-        while sum(len(w) for w in walk) < n:
-            rng = np.random.default_rng([self.seed, len(walk)])
-            g = rng.standard_normal((self.BLOCK, 3))
+        if not walk:
+            walk.append(np.zeros((1, 3)))
+        while len(walk[0]) < n:
+            b = (len(walk[0]) - 1) // self.BLOCK
+            g = np.random.default_rng([self.seed, b]).standard_normal((self.BLOCK, 3))
             steps = self.step * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
-            start = walk[-1][-1] if walk else np.zeros(3)
-            block = start + np.cumsum(steps, axis=0)
-            walk.append(np.vstack([np.zeros((1, 3)), block]) if not walk else block)
-        return np.concatenate(walk)[:n]
+            walk[0] = np.vstack([walk[0], walk[0][-1] + np.cumsum(steps, axis=0)])
+        return walk[0]
 
     def offset(self, t: float) -> np.ndarray:
         s = max(float(t), 0.0) / self.interval
         i = int(math.floor(s))
         knots = self._knots(i + 2)
         a = s - i
-        return _fold((1.0 - a) * knots[i] + a * knots[i + 1], self.bound)
+        x, y, z = ((1.0 - a) * knots[i] + a * knots[i + 1]).tolist()
+        b = self.bound
+        return np.array([_fold(x, b), _fold(y, b), _fold(z, b)])
