@@ -154,6 +154,27 @@ def test_moving_plans_stay_clear_in_space_time(name, seeds):
         np.testing.assert_allclose(np.diff(plan.path_t), planner_options(scn).dt, rtol=1e-9)
 
 
+def test_moving_scenarios_stated_facts():
+    """What the files say: two-link-arm-moving's start is free at every time and its goal
+    blocked while obstacles[0] falls through it; baxter-7dof-moving's moving sphere is
+    clear of the start and of the static spheres at every time."""
+    ts = np.linspace(0.0, 60.0, 601)
+    scn = load("two-link-arm-moving")
+    kin, sp = robot_kinematics(scn.robot), scn.spheres()
+    start, goal = scn.full_q(scn.start), scn.full_q(scn.goal)
+    assert min(capsule_clearances(kin, sp, start, t).min() for t in ts) > 0.3
+    blocked = [t for t in ts if capsule_clearances(kin, sp, goal, t).min() < 0]
+    assert 8.5 < min(blocked) < 9.5 and 17.0 < max(blocked) < 18.0
+    scn = load("baxter-7dof-moving")
+    kin, sp = robot_kinematics(scn.robot), scn.spheres()
+    (mv,) = [s for s in sp if s.moving]
+    assert min(capsule_clearances(kin, [mv], scn.full_q(scn.start), t).min() for t in ts) > 0.4
+    for s in sp:
+        if s is not mv:
+            assert min(np.linalg.norm(mv.center_at(t) - s.center) for t in ts) > (
+                mv.radius + s.radius + 0.03)
+
+
 def _raw(name):
     return tomllib.loads((SCENARIO_DIR / f"{name}.toml").read_text())
 
