@@ -288,7 +288,7 @@ class CapsuleSphereBarrier(Barrier):
         return self._labels
 
     def kernel_data(self) -> CapsuleTables:
-        """The tables of :func:`cbfrrt.planning.arm.edge_kernel.arm_rows`, from the Pinocchio model
+        """The tables of :func:`cbfrrt.planning.arm.edge_kernel.arm_rows_at`, from the Pinocchio model
         this barrier was built on (:class:`BatchedCapsuleKinematics`): ``q_fixed`` (a
         copy, the kernel's scratch), the planned joints, the chain, sphere centres,
         activation thresholds and radius sums squared, the gain ``k``, the forward

@@ -68,7 +68,14 @@ def _forward(x, caps):
 
 
 @njit(cache=True)
-def arm_rows(x, t, caps, box, A, b, hb):
+def arm_rows(x, caps, box, A, b, hb):
+    """:func:`arm_rows_at` at ``t = 0`` (the spheres at ``caps.centers``: static ones, or
+    centres a caller measured)."""
+    return arm_rows_at(x, 0.0, caps, box, A, b, hb)
+
+
+@njit(cache=True)
+def arm_rows_at(x, t, caps, box, A, b, hb):
     """Rows of ``CapsuleSphereBarrier`` (capsule-major, inactive rows ``A = 0``,
     ``b = -1e30``) then ``BoxBarrier`` over the planned joints ``x`` at time ``t``, and
     every row's ``h`` (``hb``, active or not); returns the count.
@@ -140,7 +147,7 @@ def arm_rows(x, t, caps, box, A, b, hb):
 @njit(cache=True)
 def edge_arm(model, caps, box, qp, edge, work, k, use_given):
     """:func:`edge_planar` for a joint-space single integrator ``q' = u`` among spheres
-    (capsule-sphere rows with activation, joint limits: :func:`arm_rows`),
+    (capsule-sphere rows with activation, joint limits: :func:`arm_rows_at`),
     ``u_ref = v_ref * steer``.
 
     The capsule-sphere ``h`` is not convex in ``q``: an Euler sub-step can overshoot
@@ -161,7 +168,7 @@ def edge_arm(model, caps, box, qp, edge, work, k, use_given):
         else:
             for i in range(n_u):
                 u_ref[i] = speed * steer[i]
-            m = arm_rows(x, t0 + dt * k, caps, box, A, b, hb)
+            m = arm_rows_at(x, t0 + dt * k, caps, box, A, b, hb)
             if crossed(hb, hp, m, k == 0):
                 return EDGE_UNSAFE, k - 1, 0
             if hit:

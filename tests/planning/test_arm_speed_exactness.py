@@ -1,5 +1,5 @@
-"""The compiled arm rows (``cbfrrt.planning.arm.edge_kernel.arm_rows``) against the numpy barrier and the
-two kinematics libraries.
+"""The compiled arm rows (``cbfrrt.planning.arm.edge_kernel.arm_rows`` and ``arm_rows_at``)
+against the numpy barrier and the two kinematics libraries.
 
 The kernel's forward kinematics is built from the Pinocchio model at load time
 (:meth:`CapsuleSphereBarrier.kernel_data`: joint placements, axes, parents; no
@@ -22,7 +22,7 @@ import pinocchio as pin
 import pytest
 
 from cbfrrt.planning.arm.barriers import INACTIVE_B, CapsuleSphereBarrier
-from cbfrrt.planning.arm.edge_kernel import arm_rows
+from cbfrrt.planning.arm.edge_kernel import arm_rows, arm_rows_at
 from cbfrrt.planning.arm.kinematics import find_frame
 from cbfrrt.planning.cbf.barriers import BoxBarrier
 from cbfrrt.planning.geometry import Sphere
@@ -44,7 +44,8 @@ def _kernel_rows(bar, box, x, t=0.0):
     assert caps.n_rows == bar.n_rows
     A, b = np.zeros((m_max, n_u)), np.zeros(m_max)
     hb = np.zeros(m_max)
-    m = arm_rows(np.asarray(x, float), t, caps, box.kernel_data(), A, b, hb)
+    m = (arm_rows(np.asarray(x, float), caps, box.kernel_data(), A, b, hb) if t == 0.0
+         else arm_rows_at(np.asarray(x, float), t, caps, box.kernel_data(), A, b, hb))
     assert m == m_max
     pts = caps.pts
     # every row's h, active or not, is the barrier's value
