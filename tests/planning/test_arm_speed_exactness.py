@@ -1,5 +1,5 @@
-"""The compiled arm rows (``cbfrrt.planning.arm.edge_kernel.arm_rows``) against the numpy barrier and the
-two kinematics libraries.
+"""The compiled arm rows (``cbfrrt.planning.arm.edge_kernel.arm_rows`` and ``arm_rows_at``)
+against the numpy barrier and the two kinematics libraries.
 
 The kernel's forward kinematics is built from the Pinocchio model at load time
 (:meth:`CapsuleSphereBarrier.kernel_data`: joint placements, axes, parents; no
@@ -22,7 +22,7 @@ import pinocchio as pin
 import pytest
 
 from cbfrrt.planning.arm.barriers import INACTIVE_B, CapsuleSphereBarrier
-from cbfrrt.planning.arm.edge_kernel import arm_rows
+from cbfrrt.planning.arm.edge_kernel import arm_rows, arm_rows_at
 from cbfrrt.planning.arm.kinematics import find_frame
 from cbfrrt.planning.cbf.barriers import BoxBarrier
 from cbfrrt.planning.geometry import Sphere
@@ -38,17 +38,18 @@ def arms():
     return {name: load_arm(name) for name in ("two-link-arm", "baxter")}
 
 
-def _kernel_rows(bar, box, x):
+def _kernel_rows(bar, box, x, t=0.0):
     caps, n_u = bar.kernel_data(), bar.n_u
     m_max = bar.n_rows + 2 * n_u
     assert caps.n_rows == bar.n_rows
     A, b = np.zeros((m_max, n_u)), np.zeros(m_max)
     hb = np.zeros(m_max)
-    m = arm_rows(np.asarray(x, float), caps, box.kernel_data(), A, b, hb)
+    m = (arm_rows(np.asarray(x, float), caps, box.kernel_data(), A, b, hb) if t == 0.0
+         else arm_rows_at(np.asarray(x, float), t, caps, box.kernel_data(), A, b, hb))
     assert m == m_max
     pts = caps.pts
     # every row's h, active or not, is the barrier's value
-    h = np.concatenate([bar.values_batch(np.asarray(x, float)[None])[0],
+    h = np.concatenate([bar.values_batch(np.asarray(x, float)[None], np.array([t]))[0],
                         box.values_batch(np.asarray(x, float)[None], None)[0]])
     np.testing.assert_array_less(np.abs(hb - h) / (1.0 + np.abs(h)), TOL)
     return A, b, pts
@@ -129,3 +130,33 @@ def test_kernel_kinematics_match_pinocchio_and_mujoco(arms, name):
             ends = [d.geom_xpos[g] + s * half * axis for s in (-1, 1)]
             for e in range(2):
                 assert min(np.linalg.norm(pts[2 * i + e] - c) for c in ends) < 1e-9
+
+
+@pytest.mark.parametrize(("name", "dofs"), [("two-link-arm", None), ("baxter", None),
+                                            ("baxter", BAXTER_4DOF)])
+def test_kernel_rows_match_rows_batch_among_moving_spheres(arms, name, dofs):
+    """Spheres at ``c + v t``: the compiled rows at time ``t`` (their ``dh/dt`` term
+    included) equal ``rows_batch`` at ``T = [t]``."""
+    arm = arms[name]
+    rng = np.random.default_rng(17)
+    scale = max(c.length for c in arm.capsules)
+    n_active = 0
+    for _ in range(6):
+        spheres = [Sphere(s.center, s.radius, rng.normal(size=3) * 0.3 * scale)
+                   for s in spheres_near(arm, rng, n=5)]
+        bar = CapsuleSphereBarrier(arm.kinematics(), spheres, k=rng.uniform(0.5, 3.0),
+                                   delta_1=rng.uniform(0.1, 3.0), delta_2=rng.uniform(0.05, 1.0),
+                                   active_dofs=dofs, q_fixed=rng.uniform(arm.lower, arm.upper))
+        assert bar.kernel_data().moving
+        cols = list(range(arm.nq)) if dofs is None else dofs
+        box = BoxBarrier(arm.lower[cols], arm.upper[cols], 1.0)
+        L = bar.n_rows
+        for x in rng.uniform(arm.lower, arm.upper, size=(10, arm.nq))[:, cols]:
+            t = float(rng.uniform(0.0, 3.0))
+            A, b = bar.rows_batch(x[None], np.array([t]))
+            A2, b2, _ = _kernel_rows(bar, box, x, t)
+            np.testing.assert_array_equal(b2[:L] == INACTIVE_B, b[0] == INACTIVE_B)
+            np.testing.assert_array_less(np.abs(A2[:L] - A[0]) / (1.0 + np.abs(A[0])), TOL)
+            np.testing.assert_array_less(np.abs(b2[:L] - b[0]) / (1.0 + np.abs(b[0])), TOL)
+            n_active += int((b[0] != INACTIVE_B).sum())
+    assert n_active > 0
