@@ -94,3 +94,24 @@ def spheres_near(arm, rng, n=4):
         base = p0[j] + rng.uniform(-0.5, 1.5) * (p1[j] - p0[j])
         out.append(Sphere(base + rng.normal(size=3) * scale, rng.uniform(0.05, 0.3) * scale))
     return out
+
+
+def ring_scenario(folder: Path, n: int, radius: float = 4.6, extra: str = "") -> Path:
+    """``n`` single-integrator robots on a ring of ``radius`` about (3, 3), each going to
+    the antipodal point, among ``four-robots-moving``'s moving circles with its planner
+    and CBF-MPC settings (the many-robot tests' input); ``extra`` lines go into each
+    robot's table.  Written to ``folder``; returns the file."""
+    import math
+
+    text = (scenario.SCENARIO_DIR / "four-robots-moving.toml").read_bytes().decode("utf-8")
+    tail = text[text.index("[[obstacles]]"):]
+    lines = [f'name = "ring-{n}"', "seed = 0", "bounds = [-2.0, 8.0, -2.0, 8.0]", ""]
+    for i in range(n):
+        a = 2 * math.pi * i / n + 0.1
+        c, s = radius * math.cos(a), radius * math.sin(a)
+        lines += ["[[robots]]", f'name = "r{i}"', 'kind = "single-integrator"',
+                  f"start = [{3 + c:.4f}, {3 + s:.4f}]", f"goal = [{3 - c:.4f}, {3 - s:.4f}]",
+                  extra]
+    path = folder / f"ring-{n}.toml"
+    path.write_text("\n".join(lines) + "\n" + tail)
+    return path

@@ -446,12 +446,15 @@ class CBFMPC:
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
             1.0, abs(t0))
 
-    def finish(self, code, m, n_used, inp, t0, discs, out, t_call) -> MPCResult:
+    def finish(self, code, m, n_used, inp, t0, discs, out, t_call, everyone=None,
+               n_discs=None) -> MPCResult:
         """The rest of a step after :func:`cbfrrt.control.mobile.mpc_kernel.mpc_prepare` (its
         ``(code, m, n_used)`` and bundles ``inp``, ``discs``, ``out``; ``out.U`` becomes the
         result's ``U`` on the shortcut): solver, status, fallback, statistics and the
         result (shared by :meth:`solve_centres` and
-        :class:`cbfrrt.control.mobile.mpc_tracking.BatchedMPCStep`)."""
+        :class:`cbfrrt.control.mobile.mpc_tracking.BatchedMPCStep`).  When ``discs`` are
+        only the neighbours that can matter, ``everyone()`` returns all of them (what the
+        fallback filters) and ``n_discs`` their number (the statistics count all)."""
         N, dt, st = self.N, self.dt, self.stats
         p0, ref_inputs, warm = inp.p0, inp.ref_inputs, inp.warm
         centres, radii = discs
@@ -461,7 +464,7 @@ class CBFMPC:
             if not np.all(np.isfinite(p0)):
                 raise ValueError(f"p0 must be a finite (2,) position, got {p0}")
             raise ValueError("reference contains non-finite values")
-        M = len(radii)
+        M = len(radii) if n_discs is None else n_discs
         st.discs_seen += M
         st.discs_excluded += M - n_used
 
@@ -495,6 +498,8 @@ class CBFMPC:
                 st.infeasible += 1
             else:
                 st.not_converged += 1
+            if everyone is not None:
+                centres, radii = everyone()
             u0, fallback = self._fallback(p0, t0, ref_inputs[0], centres, radii)
             U = np.tile(u0, (N, 1))
             self.reset()

@@ -34,6 +34,7 @@ import numpy as np
 from numba import njit
 
 from cbfrrt.control.mobile.filter_kernel import FilterWork, MovingDiscs, disc_interval_1d, lookahead_filter
+from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables
 
@@ -167,12 +168,22 @@ class Commands(NamedTuple):
 class FilterDiscs(NamedTuple):
     """Each robot's safety-filter discs (``ConstantVelocityDiscs`` as arrays): centres at
     ``t = 0`` ``(R, M, 2)``, velocities ``(R, M, 2)``, squared radii ``(R, M)``, gains
-    ``(R,)``."""
+    ``(R,)``; robot ``i`` has the first ``n[i]`` (``(R,)``)."""
 
     c0: np.ndarray
     v: np.ndarray
     r2: np.ndarray
     k: np.ndarray
+    n: np.ndarray
+
+
+class DiscSets(NamedTuple):
+    """Every robot's MPC discs of a batched step: centres ``(R, M, N+1, 2)``, radii
+    ``(R, M)``; robot ``i`` has the first ``n[i]`` (``(R,)``)."""
+
+    centres: np.ndarray
+    radii: np.ndarray
+    n: np.ndarray
 
 
 class CommandBuffers(NamedTuple):
@@ -206,6 +217,36 @@ class Predictions(NamedTuple):
     fv: np.ndarray  # (R, Mc + R - 1, 2) their velocities
     lp: np.ndarray  # (R, 2) look-ahead points
     lpv: np.ndarray  # (R, 2) their velocities
+
+
+class Reach(NamedTuple):
+    """What the broad phase of :func:`neighbour_predictions` needs to bound the pairs that
+    can matter (``cbfrrt.control.mobile.neighbours``): the MPCs' decay, longest step,
+    period and horizon, largest robot-disc radius, whether they exclude far discs; the
+    filters' smallest gain, largest disc radius and largest ``|w|`` over their box."""
+
+    gamma: float
+    s: float  # largest s = dt |u_max|_2 of the robots [m]
+    dt: float
+    N: int
+    r_mpc: float  # largest robot-robot MPC disc radius [m]
+    exclude_far: bool
+    k_filter: float  # smallest filter gain
+    r_filter: float  # largest robot-robot filter disc radius [m]
+    w_filter: float  # largest |(v, l omega)| (or |v|) the filters admit [m/s]
+
+
+class Neighbours(NamedTuple):
+    """What :func:`neighbour_predictions` writes besides its :class:`Predictions`: per
+    robot the neighbours ``nbr[i, :counts[i]]`` (increasing index), the disc count
+    ``n_discs[i] = Mc + counts[i]`` and the discs' radii for the MPC ``radii (R, Mc+R-1)``
+    and squared for the filter ``r2`` (the circles' columns set by the caller, once)."""
+
+    nbr: np.ndarray
+    counts: np.ndarray
+    n_discs: np.ndarray
+    radii: np.ndarray
+    r2: np.ndarray
 
 
 @njit(cache=True)
@@ -509,13 +550,14 @@ def warm_up() -> None:
         MPCStack(cfg, e1, e1, e1, np.ones((1, n)), np.ones((1, n)), np.array([0.03])),
         Paths(np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)), np.zeros((1, 1, 2)), np.array([2])),
         Robots(a1, np.zeros((1, 3)), 0.05, np.zeros(1), np.zeros((1, N, 2)), np.zeros(1, np.bool_)),
-        Discs(Cc[None], r[None]),
+        DiscSets(Cc[None], r[None], np.ones(1, np.int64)),
         BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
                      np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
                      MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
                                 np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2)))))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
-    fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1))
+    fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
+                     np.ones(1, np.int64))
     command_batch(cmd, 0.0, fd, 1e-10, 1e-12,
                   CommandBuffers(np.zeros(1, np.int64), np.zeros(1), np.zeros(1)))
     lookahead_command_batch(cmd._replace(U0=np.ones((1, 2))), 0.0, 0.02, fd,
@@ -532,6 +574,14 @@ def warm_up() -> None:
         np.zeros((1, 2)), np.array([[1], [0]]),
         Predictions(np.empty((R, 2, K, 2)), np.empty((R, 2, 2)), np.empty((R, 2, 2)),
                     np.empty((R, 2)), np.empty((R, 2))))
+    neighbour_predictions(
+        np.zeros((R, 3)), np.zeros((R, 2)), 0.05, 0.0, np.zeros(K), np.zeros((1, 2)),
+        np.zeros((1, 2)), Reach(0.1, 0.03, 0.02, N, 0.3, True, 1.0, 0.3, 0.5),
+        (np.ones((R, R)), np.ones((R, R))),
+        Predictions(np.empty((R, 2, K, 2)), np.empty((R, 2, 2)), np.empty((R, 2, 2)),
+                    np.empty((R, 2)), np.empty((R, 2))),
+        Neighbours(np.empty((R, 1), np.int64), np.empty(R, np.int64), np.empty(R, np.int64),
+                   np.empty((R, 2)), np.empty((R, 2))))
 
 
 @njit(cache=True)
@@ -584,6 +634,57 @@ def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others
 
 
 @njit(cache=True)
+def neighbour_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, reach, pair_r, out, nb):
+    """:func:`constant_velocity_predictions` with only the other robots that can matter
+    (``nb`` a :class:`Neighbours`): those whose look-ahead point is within the larger of
+    :func:`~cbfrrt.control.mobile.neighbours.mpc_reach` and
+    :func:`~cbfrrt.control.mobile.neighbours.filter_reach` (:class:`Reach` ``reach``, the
+    fastest robot of this step) of robot ``i``'s, in increasing index after the circles;
+    ``pair_r = (mpc_r, filt_r2)``, ``(R, R)`` each, their radii.  Every robot left out
+    passes the MPC's far-disc test and satisfies its filter row over the whole box, so
+    the MPC rows and the filter decisions are those of all pairs."""
+    centres_out, fc0_out, fv_out, lp_out, lpv_out = out
+    mpc_r, filt_r2 = pair_r
+    R = poses.shape[0]
+    Mc = circ_c0.shape[0]
+    K = kdt.shape[0]
+    cvx, cvy = np.empty(R), np.empty(R)
+    v_lp = v_ch = 0.0
+    for i in range(R):
+        c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
+        v, w = vel[i, 0], vel[i, 1]
+        lp_out[i, 0], lp_out[i, 1] = poses[i, 0] + l * c, poses[i, 1] + l * s
+        lpv_out[i, 0], lpv_out[i, 1] = v * c - (l * w) * s, v * s + (l * w) * c
+        cvx[i], cvy[i] = v * c, v * s
+        v_lp = max(v_lp, math.hypot(lpv_out[i, 0], lpv_out[i, 1]))
+        v_ch = max(v_ch, math.hypot(cvx[i], cvy[i]))
+    rho = math.inf
+    if reach.exclude_far:
+        rho = max(mpc_reach(reach.gamma, reach.s, reach.N, reach.dt, reach.r_mpc, v_lp),
+                  filter_reach(reach.k_filter, reach.r_filter, reach.w_filter, v_ch, l))
+    neighbours_within(lp_out, rho, nb.nbr, nb.counts)
+    for i in range(R):
+        for j in range(Mc):
+            for k in range(K):
+                tk = t + kdt[k]
+                centres_out[i, j, k, 0] = circ_c0[j, 0] + circ_v[j, 0] * tk
+                centres_out[i, j, k, 1] = circ_c0[j, 1] + circ_v[j, 1] * tk
+            fc0_out[i, j, 0], fc0_out[i, j, 1] = circ_c0[j, 0], circ_c0[j, 1]
+            fv_out[i, j, 0], fv_out[i, j, 1] = circ_v[j, 0], circ_v[j, 1]
+        nb.n_discs[i] = Mc + nb.counts[i]
+        for q in range(nb.counts[i]):
+            o = nb.nbr[i, q]
+            for k in range(K):
+                centres_out[i, Mc + q, k, 0] = lp_out[o, 0] + lpv_out[o, 0] * kdt[k]
+                centres_out[i, Mc + q, k, 1] = lp_out[o, 1] + lpv_out[o, 1] * kdt[k]
+            fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
+            fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
+            fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]
+            nb.radii[i, Mc + q] = mpc_r[i, o]
+            nb.r2[i, Mc + q] = filt_r2[i, o]
+
+
+@njit(cache=True)
 def robot_config(st, i):
     """Robot ``i``'s :class:`MPCConfig` of the :class:`MPCStack` ``st``."""
     c = st.shared
@@ -616,7 +717,7 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
         code, m, nu = mpc_prepare(
             robot_config(st, i),
             MPCInputs(p0_out[i], pts_out[i], uref_out[i], robots.prev_U[i], robots.warm[i]),
-            Discs(discs.centres[i], discs.radii[i]),
+            Discs(discs.centres[i, : discs.n[i]], discs.radii[i, : discs.n[i]]),
             MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i], q.Xbar[i]))
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
 
@@ -647,7 +748,8 @@ def command_batch(cmd, t, fd, feas_tol, point_tol, out):
         vm, wm = cmd.v_max[i], cmd.w_max[i]
         v_ref = min(max(v, -vm), vm)
         out.w[i] = min(max(w, -wm), wm)
-        discs = MovingDiscs(fd.c0[i], fd.v[i], fd.r2[i], fd.k[i])
+        n = fd.n[i]
+        discs = MovingDiscs(fd.c0[i, :n], fd.v[i, :n], fd.r2[i, :n], fd.k[i])
         code, u = disc_interval_1d(x, y, c, sn, t, discs, v_ref, -vm, vm, feas_tol, point_tol)
         out.codes[i], out.v[i] = code, u
 
@@ -672,7 +774,8 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
         W_ref[i, 0] = min(max(v, -vm), vm)
         W_ref[i, 1] = l * min(max(w, -wm), wm)
         lo[0], lo[1], hi[0], hi[1] = -vm, -l * wm, vm, l * wm
-        discs = MovingDiscs(fd.c0[i], fd.v[i], fd.r2[i], fd.k[i])
+        n = fd.n[i]
+        discs = MovingDiscs(fd.c0[i, :n], fd.v[i, :n], fd.r2[i, :n], fd.k[i])
         work = FilterWork(out.A[i], out.b[i], out.h[i], out.Aw, out.bw, out.cons, out.viol,
                           out.W_out[i])
         c1, c2 = lookahead_filter((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work)

@@ -6,6 +6,8 @@ measured poses and velocities; nothing here reads MuJoCo.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
@@ -111,6 +113,8 @@ class MPCSteps:
         self.batch = (BatchedMPCStep(ctrls, Mc + R - 1)
                       if self.cv_pred and batched and all(self.plain_filter) else None)
         self.radii_arr = np.array(self.mpc_radii)
+        if self.batch is not None:
+            self._neighbours(R)
         self.stale: dict[int, np.ndarray | None] = {}
         self.fresh: dict[int, np.ndarray | None] = {}
 
@@ -135,18 +139,60 @@ class MPCSteps:
                              for _, filt in ctrls]
         self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
 
+    def _neighbours(self, R: int) -> None:
+        """The batched step's broad phase (:func:`neighbour_predictions`): the bounds of
+        :class:`cbfrrt.control.mobile.mpc_kernel.Reach` from every robot's MPC and filter,
+        the pairs' radii, and the buffers of the neighbours' discs."""
+        b, Mc = self.batch, self.Mc
+        c0 = b.m0.config
+        off = ~np.eye(R, dtype=bool)
+        rr_f = self.filt_rr[off] if R > 1 else np.zeros(1)
+        w_f = max(math.hypot(b.v_max[i], self.l * b.w_max[i]) for i in b.idx)
+        self.reach = _mk.Reach(c0.gamma, float(b.stack.step.max()), c0.dt, c0.horizon,
+                               float(self.rdiscs.mpc_r[off].max()) if R > 1 else 0.0,
+                               bool(c0.exclude_far), float(min(self.k_filt)),
+                               float(rr_f.max()), float(w_f))
+        self.pair_r = (self.rdiscs.mpc_r, self.filt_rr ** 2)
+        self.nb = _mk.Neighbours(np.zeros((R, max(R - 1, 1)), np.int64), np.zeros(R, np.int64),
+                                 np.zeros(R, np.int64), self.radii_arr.copy(),
+                                 self.r2_arr.copy())
+        self._all = None  # every pair's predictions, made when a fallback needs them
+
     def predict(self, t: float, pl, velocities) -> None:
         """The discs every robot's MPC and filter see this step (and the batched solves);
         ``pl``: the measured poses, ``velocities``: the measured ``(v, omega)`` of each robot."""
         R = len(pl)
         poses = np.array(pl).reshape(R, 3)
-        constant_velocity_predictions(
-            poses, np.array(velocities).reshape(R, 2), self.l, t, self.kdt,
-            self.circ.centers, self.circ.velocities, self.others, self.pred)
+        vel = np.array(velocities).reshape(R, 2)
         self.fresh = {}
-        if self.batch is not None:
-            self.stepped = self.batch.step(t, poses, self.pred_C, self.radii_arr, self.pred_fc0,
-                                           self.pred_fv, self.r2_arr, self.k_arr)
+        if self.batch is None:
+            constant_velocity_predictions(poses, vel, self.l, t, self.kdt, self.circ.centers,
+                                          self.circ.velocities, self.others, self.pred)
+            return
+        _mk.neighbour_predictions(poses, vel, self.l, t, self.kdt, self.circ.centers,
+                                  self.circ.velocities, self.reach, self.pair_r, self.pred,
+                                  self.nb)
+        nb = self.nb
+        made = []
+
+        def all_pairs():
+            """Every robot against every other (constant_velocity_predictions), once a step."""
+            if not made:
+                if self._all is None:
+                    self._all = _mk.Predictions(*(np.empty_like(a) for a in self.pred))
+                constant_velocity_predictions(poses, vel, self.l, t, self.kdt,
+                                              self.circ.centers, self.circ.velocities,
+                                              self.others, self._all)
+                full = np.full(R, self.radii_arr.shape[1], np.int64)
+                a = self._all
+                made.append((_mk.DiscSets(a.centres, self.radii_arr, full),
+                             _mk.FilterDiscs(a.fc0, a.fv, self.r2_arr, self.k_arr, full)))
+            return made[0]
+
+        self.stepped = self.batch.step(
+            t, poses, _mk.DiscSets(self.pred_C, nb.radii, nb.n_discs),
+            _mk.FilterDiscs(self.pred_fc0, self.pred_fv, nb.r2, self.k_arr, nb.n_discs),
+            all_pairs)
 
     def command(self, k: int, i: int, t: float, pose, tracker, filt):
         """Robot ``i``'s filtered ``(v, omega, filter status)`` for control period ``k``."""

@@ -19,6 +19,7 @@ from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import CBFMPC
 from cbfrrt.control.mobile.mpc_kernel import sample_reference
 from cbfrrt.control.mobile.tracking import PathReference, TimeGovernor
+from cbfrrt.planning.cbf.qp_kernel import QP_FALLBACK
 from cbfrrt.planning.cbf.safety_filter import FEAS_TOL, POINT_TOL
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
 
@@ -144,10 +145,11 @@ class BatchedMPCStep:
         passes) and its control period, the same for every robot."""
         R = self.R
         self.M = M
-        self.la_out = _mk.LookaheadBuffers(
+        self.la_out, self._lookahead_all = (_mk.LookaheadBuffers(
             np.zeros((R, 2), np.int64), np.zeros((R, 2)), np.zeros((R, 2)),
             np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M)), np.zeros((R, 2 * M)),
             np.zeros((2 * M, 2)), np.zeros(2 * M), np.zeros((2 * M + 4, 4)), np.zeros(2 * M))
+            for _ in range(2))
         dts = {self.ctrls[i][1].dt for i in self.idx}
         if len(dts) != 1:
             raise ValueError("batched MPC needs the same filter period for every robot")
@@ -173,11 +175,15 @@ class BatchedMPCStep:
         self._set_path(i, tracker)
         self.ctrls[i] = (tracker, self.ctrls[i][1])
 
-    def step(self, t: float, poses, centres, radii, fc0, fv, r2, k):
+    def step(self, t: float, poses, discs: _mk.DiscSets, fd: _mk.FilterDiscs, all_pairs=None):
         """``[(v, omega, filter status, MPCResult) or None per robot]`` at time ``t``.
 
-        ``poses (R, 3)``; ``centres (R, M, N+1, 2)``, ``radii (R, M)``: each robot's MPC
-        discs; ``fc0``, ``fv (R, M, 2)``, ``r2 (R, M)``, ``k (R,)``: its filter's discs.
+        ``poses (R, 3)``; ``discs``: each robot's MPC discs; ``fd``: its filter's discs.
+        ``all_pairs``: when those are only the neighbours that can matter
+        (:func:`cbfrrt.control.mobile.mpc_kernel.neighbour_predictions`), a function of no
+        argument that returns every robot's discs against every other robot, ``(DiscSets,
+        FilterDiscs)``: what a fallback (the MPC's safety filter, the filter's solver) sees,
+        so that the answers are those of all pairs.
         """
         ctrls, out = self.ctrls, self.out
         rb = self.robots = self.robots._replace(poses=poses)
@@ -189,11 +195,12 @@ class BatchedMPCStep:
             if w:
                 rb.prev_U[i] = tr.mpc.previous_solution
         t0 = time.perf_counter()
-        _mk.mpc_prepare_batch(self.stack, self.paths, rb, _mk.Discs(centres, radii), out)
+        _mk.mpc_prepare_batch(self.stack, self.paths, rb, discs, out)
         share = (time.perf_counter() - t0) / len(self.idx)
-        err, codes, ms, n_used = (out.err.tolist(), out.codes.tolist(), out.ms.tolist(),
-                                  out.n_used.tolist())
+        err, codes, ms, n_used, n_d = (out.err.tolist(), out.codes.tolist(), out.ms.tolist(),
+                                       out.n_used.tolist(), discs.n.tolist())
         q = out.qp
+        M_all = discs.centres.shape[1]
         results = [None] * self.R
         for i in self.idx:
             tr = ctrls[i][0]
@@ -201,35 +208,50 @@ class BatchedMPCStep:
             inp = _mk.MPCInputs(out.p0[i], out.pts[i], out.uref[i], rb.prev_U[i],
                                 bool(rb.warm[i]))
             bufs = _mk.MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i].copy(), q.Xbar[i])
+            nd = n_d[i]
+            everyone = None
+            if all_pairs is not None and nd < M_all:
+                def everyone(i=i):
+                    d = all_pairs()[0]
+                    return _mk.Discs(d.centres[i], d.radii[i])
             res = tr.mpc.finish(codes[i], ms[i], n_used[i], inp, t,
-                                _mk.Discs(centres[i], radii[i]), bufs,
-                                time.perf_counter() - share)
+                                _mk.Discs(discs.centres[i, :nd], discs.radii[i, :nd]), bufs,
+                                time.perf_counter() - share, everyone, M_all)
             self.U0[i] = res.u0
             results[i] = res
-        fd = _mk.FilterDiscs(fc0, fv, r2, k)
         cmd = _mk.Commands(rb.active, poses, self.U0, self.lookahead, self.v_max, self.w_max)
         if self.lookahead_filter:
-            return self._lookahead_commands(t, cmd, fd, results)
+            return self._lookahead_commands(t, cmd, fd, results, all_pairs)
         _mk.command_batch(cmd, t, fd, FEAS_TOL, POINT_TOL, self.cmd_out)
         fcodes, v_out, w_out = (self.cmd_out.codes.tolist(), self.cmd_out.v.tolist(),
                                 self.cmd_out.w.tolist())
         out = [None] * self.R
-        n_rows = r2.shape[1]
+        n_rows = fd.r2.shape[1]
         for i in self.idx:
             filt = ctrls[i][1]
             v, w, status = filt.record_compiled(fcodes[i], v_out[i], n_rows, w_out[i])
             out[i] = (v, w, status, results[i])
         return out
 
-    def _lookahead_commands(self, t, cmd, fd, results):
+    def _lookahead_commands(self, t, cmd, fd, results, all_pairs):
         lo = self.la_out
         _mk.lookahead_command_batch(cmd, t, self.filter_dt, fd, KERNEL_TOLS, lo)
         codes = lo.codes.tolist()
+        undecided = [i for i in self.idx if QP_FALLBACK in codes[i]]
+        if undecided and all_pairs is not None:
+            # the solver gets every pair's rows: rerun those robots' filters on all pairs
+            active = np.zeros(self.R, bool)
+            active[undecided] = True
+            lo = self._lookahead_all
+            _mk.lookahead_command_batch(cmd._replace(active=active), t, self.filter_dt,
+                                        all_pairs()[1], KERNEL_TOLS, lo)
+            codes = [lo.codes[i].tolist() if active[i] else c for i, c in enumerate(codes)]
         out = [None] * self.R
         for i in self.idx:
             filt = self.ctrls[i][1]
+            la = lo if i in undecided and all_pairs is not None else self.la_out
             v, w, status = filt.record_compiled(codes[i][0], codes[i][1], self.M,
-                                                lo.W_ref[i].copy(), lo.W_out[i].copy(),
-                                                lo.A[i], lo.b[i], lo.h[i])
+                                                la.W_ref[i].copy(), la.W_out[i].copy(),
+                                                la.A[i], la.b[i], la.h[i])
             out[i] = (v, w, status, results[i])
         return out

@@ -17,6 +17,7 @@ from cbfrrt.experiments.mobile.execute import execute_mobile  # noqa: E402
 from cbfrrt.experiments.mobile.plan import plan_all, priority_order  # noqa: E402
 from cbfrrt.experiments.outputs import OutputDir  # noqa: E402
 from cbfrrt.experiments.run import run  # noqa: E402
+from tests.helpers import ring_scenario  # noqa: E402
 
 QUIET = RunOptions(video=False, recording=False, quiet=True)
 
@@ -162,6 +163,25 @@ def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, override
                   "reached_goal"):
             assert ra[k] == rb[k]
     assert a["summary"]["mpc"]["fallbacks"] == b["summary"]["mpc"]["fallbacks"]
+
+
+def test_neighbour_culled_batched_step_equals_all_pairs_on_a_ring(tmp_path):
+    """Six robots swapping across a ring (the batched step sees only the neighbours that
+    can matter, the per-robot path every pair): the same run bit for bit."""
+    scn = scenario.load(str(ring_scenario(tmp_path, 6, radius=3.0)), {"sim.mpc.backend": "daqp"})
+    plans = plan_all(scn, 0, priority_order(scn, 0))
+    runs = []
+    for batched in (True, False):
+        out = tmp_path / f"{batched}"
+        out.mkdir()
+        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
+                                   batched=batched))
+    a, b = runs
+    for key in ("robot_xy", "command", "mpc_horizon", "clearance_robots"):
+        np.testing.assert_array_equal(a["trajectory"][key], b["trajectory"][key], err_msg=key)
+    for ra, rb in zip(a["summary"]["robots_exec"], b["summary"]["robots_exec"], strict=True):
+        assert ra["mpc"]["stats"] == rb["mpc"]["stats"]
+        assert ra["filter_active_steps"] == rb["filter_active_steps"]
 
 
 def test_horizon_prediction_runs_the_per_robot_path_collision_free(tmp_path):
