@@ -7,6 +7,8 @@ steps the physics; :class:`MobileFrames` captures a video frame after every peri
 
 from __future__ import annotations
 
+import time
+
 import mujoco
 import numpy as np
 
@@ -83,3 +85,23 @@ def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopR
     _ck.warm_up()
     ml = MobileLoop(scene, monitor, control, n_phys)
     return loop.run(ml.advance, ml, [monitor], list(observers))
+
+
+def physics_alone(scene, commands, n_phys: int) -> float:
+    """Wall seconds [s] the physics alone takes to replay ``commands`` (``(n, R, 2)``, one
+    ``(v, omega)`` per robot and control period, e.g. a closed-loop run's trajectory
+    ``"command"``) on ``scene`` from its reset state: the loop's physics steps, commands
+    and stability check, without controller, monitors or observers.  A closed loop's
+    ``wall_time_s`` over the same periods gives the loop/physics ratio (this / that: 1 is
+    a loop that costs nothing beyond its physics)."""
+    scene.reset()
+    rows = np.asarray(commands, float).tolist()
+    send = scene.set_unicycle_command
+    t0 = time.perf_counter()
+    for row in rows:
+        for i, (v, w) in enumerate(row):
+            send(i, v, w)
+        scene.step(n_phys)
+        if scene.check_unstable(after_step=True):
+            break
+    return time.perf_counter() - t0

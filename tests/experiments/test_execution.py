@@ -245,3 +245,24 @@ def test_perturbation_is_passed_in_and_leaves_the_module_alone(tmp_path):
     nominal = runs["nominal"]["trajectory"]["robot_xy"]
     n = min(len(xy), len(nominal))
     assert not np.array_equal(xy[:n], nominal[:n])
+
+
+@pytest.mark.parametrize("case", ["walk", "random", "3-d", "repeated-knots", "two-knots"])
+def test_distance_to_polyline_equals_the_reference(case):
+    """The compiled, pruned distance equals the all-segments numpy reference."""
+    from cbfrrt.control.reference import distance_to_polyline_reference
+
+    rng = np.random.default_rng(11)
+    poly = np.cumsum(rng.normal(0, 0.1, (700, 2)), axis=0)
+    pts = poly[::3] + rng.normal(0, 0.05, (len(poly[::3]), 2))
+    if case == "random":
+        pts = rng.uniform(-5, 5, (300, 2))
+    elif case == "3-d":
+        poly = np.cumsum(rng.normal(0, 0.1, (200, 3)), axis=0)
+        pts = rng.uniform(-2, 2, (100, 3))
+    elif case == "repeated-knots":
+        poly = np.repeat(poly[:50], 3, axis=0)
+    elif case == "two-knots":
+        poly = poly[:2]
+    np.testing.assert_allclose(distance_to_polyline(pts, poly),
+                               distance_to_polyline_reference(pts, poly), rtol=0, atol=1e-12)
