@@ -35,7 +35,8 @@ def build_scene(scn):
     geoms the top camera cannot see hidden in the rendering model."""
     specs = [DiffDriveSpec(r.name, r.radius, tuple(r.start), r.start_yaw if r.kind == "unicycle"
                            else initial_heading(r), rgba=_video.robot_rgba(i),
-                           max_speed=max(2.1, 1.3 * r.speed) if r.kind == "unicycle" else None)
+                           max_speed=max(2.1, 1.3 * r.speed) if r.kind == "unicycle" else None,
+                           model=r.model)
              for i, r in enumerate(scn.robots)]
     goals = [(r.goal, r.goal_radius) for r in scn.robots]
     scene = build_mobile_scene(specs, scn.circles(), tuple(scn.bounds), goals,

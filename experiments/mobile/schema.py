@@ -51,6 +51,7 @@ class RobotSpec(StrictModel):
     # Per-robot planning budget (default: the [planner] values), e.g. to starve one robot.
     max_iterations: Iterations | None = None
     max_time_s: Budget | None = None
+    model: Literal["wheeled", "light"] = "wheeled"  # MuJoCo robot model (docs/scenarios.md)
 
 
 class ObstacleSpec(StrictModel):

@@ -105,3 +105,17 @@ def physics_alone(scene, commands, n_phys: int) -> float:
         if scene.check_unstable(after_step=True):
             break
     return time.perf_counter() - t0
+
+
+def replay_poses(scene, commands, n_phys: int) -> np.ndarray:
+    """The poses ``(n + 1, R, 3)`` of ``scene`` from its reset state under ``commands``
+    (``(n, R, 2)``, ``(v, omega)`` per robot and control period), open loop: e.g. the
+    light and the wheeled robot model on the same commands."""
+    scene.reset()
+    out = [scene.robot_pose_list()]
+    for row in np.asarray(commands, float).tolist():
+        for i, (v, w) in enumerate(row):
+            scene.set_unicycle_command(i, v, w)
+        scene.step(n_phys)
+        out.append(scene.robot_pose_list())
+    return np.array(out, float)

@@ -27,6 +27,7 @@ from cbfrrt.control.mobile.lookahead import (
 from cbfrrt.planning.geometry import Circle
 from cbfrrt.sim.assets import ASSETS_DIR
 from cbfrrt.sim.mobile import clearance_kernel as _ck
+from cbfrrt.sim.mobile.light import light_mjcf
 
 DIFFDRIVE_XML = ASSETS_DIR / "diffdrive" / "diffdrive.xml"
 
@@ -112,8 +113,11 @@ class DiffDriveSpec:
     wheel_radius: float | None = None
     track: float | None = None
     max_speed: float | None = None
+    model: str = "wheeled"  # or "light" (cbfrrt.sim.mobile.light): the same limits
 
     def __post_init__(self) -> None:
+        if self.model not in ("wheeled", "light"):
+            raise ValueError(f'model must be "wheeled" or "light", got {self.model!r}')
         ref = reference_robot()
         scale = float(self.radius) / ref.radius
         if not (math.isfinite(self.radius) and self.radius > 0):
@@ -360,6 +364,9 @@ def _add_bodies(root, robots, obstacles, goals, obstacle_height: float) -> None:
         body.add("geom", name=f"obstacle{j}", dclass="collision", type="cylinder", size=size,
                  pos=pos, group=_GROUP_VISUAL, rgba=list(_OBSTACLE_RGBA))  # fmt: skip
     for i, spec in enumerate(robots):
+        if spec.model == "light":  # planar joints on the body, absolute (x, y, yaw)
+            root.worldbody.attach(light_mjcf(spec, i, reference_robot()))
+            continue
         frame = root.worldbody.attach(_robot_mjcf(spec, i))
         frame.pos = [spec.start_xy[0], spec.start_xy[1], 0.0]
         frame.quat = _yaw_quat(spec.start_yaw)
@@ -420,14 +427,24 @@ class MobileScene:
         self._act = np.empty((self.n_robots, 2), dtype=int)
         self.chassis_geom_ids = np.empty(self.n_robots, dtype=int)
         self._geom_robot = np.full(m.ngeom, -1, dtype=int)
+        self._light = [r.model == "light" for r in self.robots]
+        self._light_act = {}
         for i in range(self.n_robots):
             frame = m.body(f"robot{i}/").id
-            joint = m.body_jntadr[frame]
-            if m.body_jntnum[frame] != 1 or m.jnt_type[joint] != mujoco.mjtJoint.mjJNT_FREE:
-                raise RuntimeError(f"robot{i}: expected one free joint on the attachment frame")
-            self._qadr[i] = m.jnt_qposadr[joint]
-            self._vadr[i] = m.jnt_dofadr[joint]
-            self._act[i] = [m.actuator(f"robot{i}/{side}_wheel").id for side in ("left", "right")]
+            if self._light[i]:  # slide x, slide y, hinge yaw: qpos/qvel (x, y, yaw)
+                joint = m.joint(f"robot{i}/x").id
+                self._qadr[i], self._vadr[i] = m.jnt_qposadr[joint], m.jnt_dofadr[joint]
+                self._light_act[i] = tuple(m.actuator(f"robot{i}/{a}").id
+                                           for a in ("x", "y", "yaw"))
+                self._act[i] = self._light_act[i][:2]
+            else:
+                joint = m.body_jntadr[frame]
+                if m.body_jntnum[frame] != 1 or m.jnt_type[joint] != mujoco.mjtJoint.mjJNT_FREE:
+                    raise RuntimeError(f"robot{i}: expected one free joint on the attachment frame")
+                self._qadr[i] = m.jnt_qposadr[joint]
+                self._vadr[i] = m.jnt_dofadr[joint]
+                self._act[i] = [m.actuator(f"robot{i}/{side}_wheel").id
+                                for side in ("left", "right")]
             self.chassis_geom_ids[i] = m.geom(f"robot{i}/chassis").id
             in_robot = np.flatnonzero(m.body_rootid[m.geom_bodyid] == frame)
             collides = (m.geom_contype[in_robot] | m.geom_conaffinity[in_robot]) != 0
@@ -527,6 +544,11 @@ class MobileScene:
 
     def _write_pose(self, i: int, x: float, y: float, yaw: float) -> None:
         q, v = self._qadr[i], self._vadr[i]
+        if self._light[i]:
+            self.data.qpos[q : q + 3] = [x, y, yaw]
+            self.data.qvel[v : v + 3] = 0.0
+            self.data.ctrl[list(self._light_act[i])] = 0.0
+            return
         self.data.qpos[q : q + 7] = [x, y, 0.0, *_yaw_quat(yaw)]
         self.data.qvel[v : v + 6] = 0.0
         self.data.ctrl[self._act[i]] = 0.0
@@ -546,8 +568,14 @@ class MobileScene:
         r, b, w_max = self._wheel_geom[i]
         left, right = wheel_speeds(v, omega, r, b)
         left, right = saturate_wheel_speeds(left, right, w_max)
-        a_left, a_right = self._act_list[i]
         ctrl = self._ctrl
+        if self._light[i]:  # the same saturated command, as world velocity and yaw rate
+            v_s, w_s = unicycle_from_wheels(left, right, r, b)
+            yaw = float(self._qpos[self._qadr_list[i] + 2])
+            ax, ay, aw = self._light_act[i]
+            ctrl[ax], ctrl[ay], ctrl[aw] = v_s * math.cos(yaw), v_s * math.sin(yaw), w_s
+            return v_s, w_s
+        a_left, a_right = self._act_list[i]
         ctrl[a_left], ctrl[a_right] = left, right
         return unicycle_from_wheels(left, right, r, b)
 
@@ -606,7 +634,11 @@ class MobileScene:
         """
         q, qv = self._qpos.tolist(), self._qvel.tolist()
         out = []
-        for a, b in zip(self._qadr_list, self._vadr_list, strict=True):
+        for i, (a, b) in enumerate(zip(self._qadr_list, self._vadr_list, strict=True)):
+            if self._light[i]:
+                c, s = math.cos(q[a + 2]), math.sin(q[a + 2])
+                out.append((qv[b] * c + qv[b + 1] * s, qv[b + 2]))
+                continue
             w, x, y, z = q[a + 3 : a + 7]
             vx, vy, vz, wx, wy, wz = qv[b : b + 6]
             r00, r10, r20 = w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)
@@ -622,7 +654,10 @@ class MobileScene:
         """:meth:`robot_pose` of every robot, as Python floats (one read of ``qpos``)."""
         q = self._qpos.tolist()
         out = []
-        for a in self._qadr_list:
+        for i, a in enumerate(self._qadr_list):
+            if self._light[i]:  # the hinge's angle, wrapped as the free joint's
+                out.append((q[a], q[a + 1], math.remainder(q[a + 2], 2.0 * math.pi)))
+                continue
             w, qx, qy, qz = q[a + 3 : a + 7]
             out.append((q[a], q[a + 1],
                         math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))))
