@@ -8,7 +8,9 @@ clock, solid) and, when executed, the MuJoCo clearance of each robot to the near
 circle (``trajectory.npz`` ``clearance_obstacles``).
 
 Colours come from :mod:`cbfrrt.experiments.artifacts.colours` (the video and the recording use the same).
-Legends sit outside the axes, so they never cover a start, a goal or a path.
+Legends sit outside the axes, so they never cover a start, a goal or a path.  With more
+than :data:`LEGEND_ROBOTS` robots the legends summarise (one entry per kind of line, the
+robot count) instead of listing every robot, and robots are not named on the map.
 """
 
 from __future__ import annotations
@@ -24,6 +26,16 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from cbfrrt.experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, robot_hex  # noqa: E402
+
+
+LEGEND_ROBOTS = 8  # above this many robots, legends summarise
+
+
+def _label(multi: bool, many: bool, i: int, n: int, name: str, what: str) -> str | None:
+    """A line's legend label: per robot, or once for all (``many``), or plain (one robot)."""
+    if many:
+        return f"{what} ({n} robots, one colour each)" if i == 0 else None
+    return f"{name} {what}" if multi else what
 
 
 def _executed_states(p, traj, i) -> np.ndarray:
@@ -51,7 +63,7 @@ def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str
             ax.annotate("", xy=c1, xytext=o.center,
                         arrowprops=dict(arrowstyle="->", color="0.2", lw=0.8))
     n = len(plans)
-    multi = n > 1
+    multi, many = n > 1, n > LEGEND_ROBOTS
     for i, p in enumerate(plans):
         tree = p.result.tree
         segs = [e[:, :2] for e in tree.edge_states]
@@ -59,18 +71,20 @@ def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str
             ax.add_collection(LineCollection(segs, colors=TREE_HEX, linewidths=0.5, alpha=0.55,
                                              label="tree" if i == 0 else None))
         if p.result.success:
-            ax.plot(p.result.path_x[:, 0], p.result.path_x[:, 1], color=robot_hex(i), lw=2.0,
-                    label=f"{p.spec.name} planned" if multi else "planned path")
+            ax.plot(p.result.path_x[:, 0], p.result.path_x[:, 1], color=robot_hex(i),
+                    lw=1.2 if many else 2.0,
+                    label=_label(multi, many, i, n, p.spec.name, "planned") if multi
+                    else "planned path")
         if executed is not None and i < executed["robot_xy"].shape[1]:
             xy = executed["robot_xy"][:, i]
             ax.plot(xy[:, 0], xy[:, 1], color=executed_hex(i, n), lw=1.3,
                     ls="--" if multi else "-",
-                    label=f"{p.spec.name} executed" if multi else "executed")
+                    label=_label(multi, many, i, n, p.spec.name, "executed"))
         ax.plot(*p.spec.start, "o", color="tab:green", ms=7, mec="k", zorder=5,
                 label="start" if i == 0 else None)
         ax.add_patch(plt.Circle(p.spec.goal, p.spec.goal_radius, fill=False, ec="k", lw=1.2))
         ax.plot(*p.spec.goal, "k*", ms=9, zorder=5, label="goal" if i == 0 else None)
-        if multi:
+        if multi and (not many or not p.result.success):
             name = p.spec.name if p.result.success else f"{p.spec.name} (no plan)"
             ax.annotate(name, p.spec.start, textcoords="offset points", xytext=(5, 5),
                         fontsize=8)
@@ -91,6 +105,7 @@ def plot_mobile(path: Path, scn, plans, executed: dict | None = None, title: str
 def _time_panels(fig, gs, plans, executed) -> None:
     """Smallest circle barrier per robot over time, and the MuJoCo clearance."""
     n = len(plans)
+    many = n > LEGEND_ROBOTS
     ax_h = fig.add_subplot(gs[1])
     ax_c = fig.add_subplot(gs[2], sharex=ax_h)
     for i, p in enumerate(plans):
@@ -101,13 +116,15 @@ def _time_panels(fig, gs, plans, executed) -> None:
         if p.result.success:
             r = p.result
             h = bar.values_batch(r.path_x, r.path_t).min(axis=1)
-            ax_h.plot(r.path_t, h, color=robot_hex(i), lw=1.0, ls="--", label=f"{name} planned")
+            ax_h.plot(r.path_t, h, color=robot_hex(i), lw=1.0, ls="--",
+                      label=_label(True, many, i, n, name, "planned"))
         if executed is not None and i < executed["robot_xy"].shape[1]:
             t = executed["t"]
             h = bar.values_batch(_executed_states(p, executed, i), t).min(axis=1)
-            ax_h.plot(t, h, color=executed_hex(i, n), lw=1.3, label=f"{name} executed")
+            ax_h.plot(t, h, color=executed_hex(i, n), lw=1.3,
+                      label=_label(True, many, i, n, name, "executed"))
             ax_c.plot(t, executed["clearance_obstacles"][:, i], color=executed_hex(i, n), lw=1.3,
-                      label=name)
+                      label=(f"{n} robots" if i == 0 else None) if many else name)
     for a in (ax_h, ax_c):
         a.axhline(0.0, color="k", lw=0.8)
         a.grid(True, lw=0.3, alpha=0.5)

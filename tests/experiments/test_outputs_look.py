@@ -210,3 +210,39 @@ def test_plan_only_moving_obstacles_move_on_path_time(tmp_path_factory):
                 np.testing.assert_allclose(np.array(pos), c0 + v * t, atol=1e-5)
                 moved += t > 1.0
     assert moved > 10
+
+
+@pytest.mark.parametrize("n", [16, 64])
+def test_many_robot_figure_summarises_its_legends_without_warnings(n, tmp_path):
+    """16 and 64 robots: no warning (warnings are errors here, matplotlib's
+    constrained-layout one included), legends of a few summary entries, off the axes."""
+    import warnings
+    from types import SimpleNamespace
+
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.mobile.plots import plot_mobile
+    from tests.helpers import ring_scenario
+
+    scn = scenario.load(str(ring_scenario(tmp_path, n)))
+    t = np.linspace(0.0, 10.0, 60)
+    plans, xy = [], []
+    for r in scn.robots:
+        s, g = np.array(r.start), np.array(r.goal)
+        path = s + (g - s) * (t / t[-1])[:, None]
+        xy.append(path)
+        plans.append(SimpleNamespace(
+            spec=r, priority=0,
+            result=SimpleNamespace(success=True, path_x=path, path_t=t,
+                                   tree=SimpleNamespace(edge_states=[path])),
+            circle_barrier=SimpleNamespace(labels=["c0"],
+                                           values_batch=lambda X, tt: np.ones((len(tt), 1)))))
+    xy = np.stack(xy, axis=1)
+    traj = {"t": t, "robot_xy": xy, "robot_yaw": np.zeros(xy.shape[:2]),
+            "clearance_obstacles": np.ones(xy.shape[:2])}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = plot_mobile(tmp_path / "plot.png", scn, plans, traj)
+        _legend_clear_of_axes(fig)
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        assert leg is not None and len(leg.get_texts()) <= 5
