@@ -16,6 +16,15 @@ from cbfrrt.experiments.outputs import (
 )
 
 
+def totals_first(summary: dict) -> dict:
+    """``summary`` with its per-item detail (values that are lists of dicts, e.g. the
+    per-robot ``robots`` and ``robots_exec``) after every total: the keys and values are
+    the same, a reader of a 64-robot run sees the totals on the first screen."""
+    detail = {k: v for k, v in summary.items()
+              if isinstance(v, list) and v and all(isinstance(e, dict) for e in v)}
+    return {k: v for k, v in summary.items() if k not in detail} | detail
+
+
 def run(scn, opts: RunOptions | None = None) -> int:
     """Plan and execute ``scn`` (from :func:`cbfrrt.experiments.scenario.load`), write its outputs;
     returns the exit code (0 success, 1 a run that failed, the files still written).
@@ -42,7 +51,7 @@ def run(scn, opts: RunOptions | None = None) -> int:
         summary["wall_time_total_s"] = time.perf_counter() - t_wall
         summary["versions"] = versions()
         summary["artifacts"] = dict(od.artifacts) | {"summary": "summary.json"}
-        od.write_json("summary.json", summary)
+        od.write_json("summary.json", totals_first(summary))
         failure = family.failure(plan, summary)
     # published: from here a stop signal no longer changes the outcome (experiments.cli)
     code = mark_complete(EXIT_OK if failure is None else EXIT_FAILED)

@@ -266,3 +266,11 @@ def test_distance_to_polyline_equals_the_reference(case):
         poly = poly[:2]
     np.testing.assert_allclose(distance_to_polyline(pts, poly),
                                distance_to_polyline_reference(pts, poly), rtol=0, atol=1e-12)
+
+
+def test_summary_puts_totals_before_per_robot_detail():
+    from cbfrrt.experiments.run import totals_first
+
+    s = {"a": 1, "robots": [{"name": "r0"}], "b": [1, 2], "robots_exec": [{"x": 1}], "c": {"d": 2}}
+    out = totals_first(s)
+    assert out == s and list(out) == ["a", "b", "c", "robots", "robots_exec"]
