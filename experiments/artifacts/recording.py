@@ -24,6 +24,7 @@ EXEC_COLOUR = rgb8(executed_hex(0, 1))
 OBST_COLOUR = rgb8(OBSTACLE_HEX)
 TIMELINES = ("iteration", "path_time", "sim_time")
 FLOOR_BACKGROUND = [238, 238, 238]  # the 2-D views on a light ground, as plot.png and the video
+TABS_ROBOTS = 8  # above this many robots the blueprint groups its views (one per quantity)
 
 
 class Recorder:
@@ -268,6 +269,41 @@ class Recorder:
         world = rrb.Spatial2DView(origin="/", contents="/world/**",
                                   name="world: obstacles, trees, plans, robots, trails",
                                   background=FLOOR_BACKGROUND)
+        tabs = (self._grouped_tabs() if len(self.robots) > TABS_ROBOTS
+                else self._robot_tabs())
+        if not tabs:
+            root = world
+        else:
+            side = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="robots")
+            root = rrb.Horizontal(world, side, column_shares=[3, 2])
+        return blueprint_layout(root, self.timeline())
+
+    def _grouped_tabs(self) -> list:
+        """More than :data:`TABS_ROBOTS` robots: one view per quantity holding every robot
+        (the viewer's entity list shows or hides each), not one tab per robot."""
+        views = []
+        if self.executed:
+            views += [
+                rrb.TimeSeriesView(origin="/barriers",
+                                   contents=[f"/barriers/{n}/executed/**" for n in self.robots
+                                             if n in self.executed],
+                                   name="every robot: barrier h, executed (sim_time)"),
+                rrb.TimeSeriesView(origin="/clearance", name="every robot: MuJoCo clearance [m]"),
+                rrb.TimeSeriesView(origin="/command", name="every robot: command v, omega"),
+            ]
+            if self.has_mpc:
+                views.append(rrb.TimeSeriesView(origin="/mpc",
+                                                name="every robot: MPC solve time [ms]"))
+        tabs = [rrb.Vertical(*views, name="all robots")] if views else []
+        if self.planned:
+            tabs.append(rrb.TimeSeriesView(origin="/barriers",
+                                           contents=[f"/barriers/{n}/plan/**"
+                                                     for n in self.robots if n in self.planned],
+                                           name="plans (path_time)"))
+        return tabs
+
+    def _robot_tabs(self) -> list:
+        """One tab per executed robot, and one of the plans."""
         tabs = []
         for name in self.robots:
             if name not in self.executed:
@@ -292,12 +328,7 @@ class Recorder:
                 *[rrb.TimeSeriesView(origin=f"/barriers/{n}/plan",
                                      name=f"{n}: barrier h along the plan (path_time)")
                   for n in planned], name="plans (path_time)"))
-        if not tabs:
-            root = world
-        else:
-            side = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="robots")
-            root = rrb.Horizontal(world, side, column_shares=[3, 2])
-        return blueprint_layout(root, self.timeline())
+        return tabs
 
 
 def blueprint_layout(root, timeline: str) -> rrb.Blueprint:

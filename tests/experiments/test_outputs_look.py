@@ -246,3 +246,15 @@ def test_many_robot_figure_summarises_its_legends_without_warnings(n, tmp_path):
     for ax in fig.axes:
         leg = ax.get_legend()
         assert leg is not None and len(leg.get_texts()) <= 5
+
+
+def test_many_robot_recording_groups_its_views(tmp_path):
+    """64 executed robots: a few views, one per quantity holding every robot, not 64 tabs."""
+    from cbfrrt.experiments.artifacts.recording import Recorder
+
+    rec = Recorder(tmp_path / "r.rrd", "many", recording_id="many")
+    names = [f"r{i}" for i in range(64)]
+    rec.robots, rec.planned, rec.executed, rec.has_mpc = list(names), set(names), set(names), set(names)
+    rec.close()
+    views, _, _ = _read(tmp_path / "r.rrd")
+    assert 3 <= len(views) <= 8
