@@ -107,11 +107,9 @@ def planar_clearances(scene):
     m, d = scene.model, scene.data
     chassis = _cylinder_ids(m, scene.chassis_geom_ids)
     obst = _cylinder_ids(m, scene.obstacle_geom_ids)
-    iu = np.triu_indices(len(chassis), 1)
     to_obst, to_robot = np.empty(len(chassis)), np.empty(len(chassis))
     # Live views: the geoms' poses as MuJoCo last computed them, their sizes in the model.
-    args = (d.geom_xpos, d.geom_xmat, m.geom_size, chassis, obst, iu[0], iu[1], to_obst,
-            to_robot)
+    args = (d.geom_xpos, d.geom_xmat, m.geom_size, chassis, obst, to_obst, to_robot)
 
     def measure() -> tuple[list[float], list[float]]:
         _ck.planar_clearances(*args)

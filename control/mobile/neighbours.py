@@ -58,7 +58,7 @@ def filter_reach(k, r_max, w_max, v_max, l):
 
 
 @njit(cache=True)
-def _grid(xy, cell):
+def grid(xy, cell):
     """``(x0, y0, h, nx, ny, start, items)``: cells of side ``h >= cell``, the points of
     cell ``c`` are ``items[start[c]:start[c + 1]]`` (increasing index)."""
     R = xy.shape[0]
@@ -95,12 +95,40 @@ def _cell_of(x, x0, h, n):
 
 
 @njit(cache=True)
+def cell_of(g, x, y):
+    """The cell ``(cx, cy)`` of the point ``(x, y)`` in :func:`grid` ``g``."""
+    x0, y0, h, nx, ny = g[0], g[1], g[2], g[3], g[4]
+    return _cell_of(x, x0, h, nx), _cell_of(y, y0, h, ny)
+
+
+@njit(cache=True)
+def ring_points(g, cx, cy, ring, out):
+    """The points of the cells at Chebyshev distance ``ring`` from cell ``(cx, cy)`` of
+    :func:`grid` ``g`` into ``out``; returns how many.  Each is at least ``(ring - 1) h``
+    from any point of cell ``(cx, cy)`` (``h = g[2]``); none once ``ring > max(nx, ny)``."""
+    nx, ny, start, items = g[3], g[4], g[5], g[6]
+    n = 0
+    for gx in range(cx - ring, cx + ring + 1):
+        if gx < 0 or gx >= nx:
+            continue
+        edge_x = gx == cx - ring or gx == cx + ring
+        for gy in range(cy - ring, cy + ring + 1):
+            if gy < 0 or gy >= ny or not (edge_x or gy == cy - ring or gy == cy + ring):
+                continue
+            c = gx * ny + gy
+            for q in range(start[c], start[c + 1]):
+                out[n] = items[q]
+                n += 1
+    return n
+
+
+@njit(cache=True)
 def neighbours_within(xy, rho, nbr, counts):
     """Per point ``i`` of ``xy (R, 2)``: the other points within ``rho`` (squared
     distances compared), in increasing index, into ``nbr[i, :counts[i]]`` (``nbr (R, R-1)``
     or wider)."""
     R = xy.shape[0]
-    x0, y0, h, nx, ny, start, items = _grid(xy, rho)
+    x0, y0, h, nx, ny, start, items = grid(xy, rho)
     span = 1 if h == math.inf else int(math.ceil(rho / h))
     r2 = rho * rho
     for i in range(R):
@@ -127,28 +155,20 @@ def neighbours_within(xy, rho, nbr, counts):
 
 @njit(cache=True)
 def nearest_first(xy, cell, i, ring_out, bound_out):
-    """Other points of ``xy`` by rings of grid cells about point ``i`` (cell side ``>=
-    cell``): ``ring_out[q]`` the q-th point visited, ``bound_out[q]`` a lower bound on the
-    distance from ``i`` of every point visited at or after ``q`` (the ring's inner
-    distance); returns how many.  Visiting stops at none: the caller stops reading."""
-    x0, y0, h, nx, ny, start, items = _grid(xy, cell)
-    cx, cy = _cell_of(xy[i, 0], x0, h, nx), _cell_of(xy[i, 1], y0, h, ny)
+    """Every other point of ``xy`` by rings of :func:`grid` cells (side ``>= cell``) about
+    point ``i`` (:func:`ring_points`): ``ring_out[q]`` the q-th point visited,
+    ``bound_out[q]`` a lower bound on the distance from ``i`` of every point visited at or
+    after ``q``; returns how many."""
+    g = grid(xy, cell)
+    cx, cy = cell_of(g, xy[i, 0], xy[i, 1])
+    buf = np.empty(xy.shape[0], np.int64)
     n = 0
-    for ring in range(max(nx, ny) + 1):
-        inner = 0.0 if ring == 0 else (ring - 1) * h
-        for gx in range(cx - ring, cx + ring + 1):
-            if gx < 0 or gx >= nx:
-                continue
-            edge_x = gx == cx - ring or gx == cx + ring
-            for gy in range(cy - ring, cy + ring + 1):
-                if gy < 0 or gy >= ny or not (edge_x or gy == cy - ring or gy == cy + ring):
-                    continue
-                c = gx * ny + gy
-                for q in range(start[c], start[c + 1]):
-                    j = items[q]
-                    if j != i:
-                        ring_out[n], bound_out[n] = j, inner
-                        n += 1
+    for ring in range(max(g[3], g[4]) + 1):
+        inner = 0.0 if ring == 0 else (ring - 1) * g[2]
+        for q in range(ring_points(g, cx, cy, ring, buf)):
+            if buf[q] != i:
+                ring_out[n], bound_out[n] = buf[q], inner
+                n += 1
     return n
 
 

@@ -46,6 +46,8 @@ import math
 import numpy as np
 from numba import njit
 
+from cbfrrt.control.mobile.neighbours import cell_of, grid, ring_points
+
 FLAT = 1e-12  # [m] bounds this close: the centre-line value is the footprint distance
 REFINE = 60  # golden-section steps (the bracket shrinks by 0.618**60 ~ 3e-13)
 CELLS = 16  # cells of the search window where it is not provably concave
@@ -170,12 +172,16 @@ def _pair_bound(xpos, xmat, size, a, b):
 
 
 @njit(cache=True)
-def planar_clearances(xpos, xmat, size, chassis, obst, rr_i, rr_k, to_obst, to_robot):
+def planar_clearances(xpos, xmat, size, chassis, obst, to_obst, to_robot):
     """Per robot the smallest :func:`pair_clearance` to any obstacle (``to_obst (R,)``) and
-    to any other robot of the pairs ``(rr_i[p], rr_k[p])`` (``to_robot (R,)``); ``inf``
-    where there is none.  Pairs are measured by increasing lower bound until the bound
-    reaches the smallest figure so far: exactly the minima over every pair."""
-    R, M, P = chassis.shape[0], obst.shape[0], rr_i.shape[0]
+    to any other robot (``to_robot (R,)``); ``inf`` where there is none.  Obstacles are
+    measured by increasing lower bound until the bound reaches the smallest figure so
+    far; other robots ring by ring of a uniform grid of the chassis centres
+    (``cbfrrt.control.mobile.neighbours``) until the ring's distance, less the two
+    footprints' largest supports ``hypot(r, h)``, reaches it.  Exactly the minima over
+    every pair (each robot pair measured in increasing index order, as the reference),
+    at a cost ~linear in the robots for an even density."""
+    R, M = chassis.shape[0], obst.shape[0]
     bound = np.empty(M)
     for i in range(R):
         a = chassis[i]
@@ -188,15 +194,30 @@ def planar_clearances(xpos, xmat, size, chassis, obst, rr_i, rr_k, to_obst, to_r
             best = min(best, pair_clearance(xpos, xmat, size, a, obst[j]))
         to_obst[i] = best
     to_robot[:] = math.inf
-    bound_rr = np.empty(P)
-    for p in range(P):
-        bound_rr[p] = _pair_bound(xpos, xmat, size, chassis[rr_i[p]], chassis[rr_k[p]])
-    for p in np.argsort(bound_rr):
-        i, k = rr_i[p], rr_k[p]
-        if bound_rr[p] >= to_robot[i] and bound_rr[p] >= to_robot[k]:
-            continue
-        c = pair_clearance(xpos, xmat, size, chassis[i], chassis[k])
-        to_robot[i], to_robot[k] = min(to_robot[i], c), min(to_robot[k], c)
+    if R < 2:
+        return
+    xy = np.empty((R, 2))
+    rb = np.empty(R)
+    for i in range(R):
+        xy[i, 0], xy[i, 1] = xpos[chassis[i], 0], xpos[chassis[i], 1]
+        rb[i] = math.hypot(size[chassis[i], 0], size[chassis[i], 1])
+    rb_max = rb.max()
+    g = grid(xy, 4.0 * rb_max)
+    buf = np.empty(R, np.int64)
+    for i in range(R):
+        cx, cy = cell_of(g, xy[i, 0], xy[i, 1])
+        best = math.inf
+        for ring in range(max(g[3], g[4]) + 1):
+            inner = 0.0 if ring == 0 else (ring - 1) * g[2]
+            if inner - rb[i] - rb_max >= best:
+                break
+            for q in range(ring_points(g, cx, cy, ring, buf)):
+                k = buf[q]
+                if k == i:
+                    continue
+                lo, hi = min(i, k), max(i, k)
+                best = min(best, pair_clearance(xpos, xmat, size, chassis[lo], chassis[hi]))
+        to_robot[i] = best
 
 
 @njit(cache=True)
@@ -228,5 +249,4 @@ def warm_up() -> None:
                       np.empty(1, np.int64))
     tilted = np.tile(np.eye(3).ravel(), (3, 1))
     tilted[1, [2, 8]] = 0.1, math.sqrt(0.99)
-    planar_clearances(x, tilted, np.ones((3, 3)), two, one, np.array([0]), np.array([1]),
-                      np.empty(2), np.empty(2))
+    planar_clearances(x, tilted, np.ones((3, 3)), two, one, np.empty(2), np.empty(2))

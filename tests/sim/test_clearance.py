@@ -42,10 +42,9 @@ def _geoms(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _kernel(xpos, xmat, size, chassis, obst):
     R = len(chassis)
-    iu = np.triu_indices(R, 1)
     to_obst, to_robot = np.empty(R), np.empty(R)
     ck.planar_clearances(xpos, xmat, size, np.asarray(chassis, np.int64),
-                         np.asarray(obst, np.int64), iu[0], iu[1], to_obst, to_robot)
+                         np.asarray(obst, np.int64), to_obst, to_robot)
     return to_obst, to_robot
 
 
@@ -60,6 +59,36 @@ def _pair_reference(a, b) -> float:
 
 
 # ---------------------------------------------------------------- kernel vs reference
+@pytest.mark.parametrize("layout", ["even", "clustered", "one-far", "coincident"])
+def test_grid_search_finds_every_robots_nearest_robot(layout):
+    """Many robots (the grid's ring search): each robot's smallest robot clearance is the
+    minimum over every pair, computed with the kernel's own pair figure, and agrees with
+    the brute-force numpy reference."""
+    rng = np.random.default_rng(len(layout))
+    R = 60
+    xy = rng.uniform(0, 12, (R, 2))
+    if layout == "clustered":
+        xy[: R // 2] = rng.normal(3, 0.3, (R // 2, 2))
+    elif layout == "one-far":
+        xy[0] = [200.0, -50.0]
+    elif layout == "coincident":
+        xy[1] = xy[0]
+    tilt = np.where(np.arange(R) % 7 == 0, 0.05, 0.0)
+    rows = np.column_stack([xy, np.full(R, 0.06), np.full(R, 0.1), np.full(R, 0.045), tilt,
+                            rng.uniform(-np.pi, np.pi, R)])
+    obst = [[5.0, 5.0, 0.15, 0.4, 0.15, 0.0, 0.0]]
+    xpos, xmat, size = _geoms(np.vstack([rows, obst]))
+    _, to_robot = _kernel(xpos, xmat, size, range(R), [R])
+    brute = np.full(R, np.inf)
+    for i in range(R):
+        for k in range(i + 1, R):
+            c = ck.pair_clearance(xpos, xmat, size, i, k)
+            brute[i], brute[k] = min(brute[i], c), min(brute[k], c)
+    np.testing.assert_array_equal(to_robot, brute)
+    _, rr = planar_clearances_reference(xpos, xmat, size, list(range(R)), [R])
+    np.testing.assert_allclose(to_robot, rr.min(axis=1), atol=1e-9)
+
+
 @pytest.mark.parametrize("max_tilt", [0.0, 0.05, 0.6, math.pi / 2])
 def test_kernel_equals_reference_on_random_scenes(max_tilt):
     """Upright, slightly tilted (the closed loop's), steeply tilted and tipped-over chassis
