@@ -19,7 +19,6 @@ from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import CBFMPC
 from cbfrrt.control.mobile.mpc_kernel import sample_reference
 from cbfrrt.control.mobile.tracking import PathReference, TimeGovernor
-from cbfrrt.planning.cbf.qp_kernel import QP_FALLBACK
 from cbfrrt.planning.cbf.safety_filter import FEAS_TOL, POINT_TOL
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
 
@@ -145,11 +144,10 @@ class BatchedMPCStep:
         passes) and its control period, the same for every robot."""
         R = self.R
         self.M = M
-        self.la_out, self._lookahead_all = (_mk.LookaheadBuffers(
+        self.la_out = _mk.LookaheadBuffers(
             np.zeros((R, 2), np.int64), np.zeros((R, 2)), np.zeros((R, 2)),
             np.zeros((R, 2 * M, 2)), np.zeros((R, 2 * M)), np.zeros((R, 2 * M)),
             np.zeros((2 * M, 2)), np.zeros(2 * M), np.zeros((2 * M + 4, 4)), np.zeros(2 * M))
-            for _ in range(2))
         dts = {self.ctrls[i][1].dt for i in self.idx}
         if len(dts) != 1:
             raise ValueError("batched MPC needs the same filter period for every robot")
@@ -182,8 +180,8 @@ class BatchedMPCStep:
         ``all_pairs``: when those are only the neighbours that can matter
         (:func:`cbfrrt.control.mobile.mpc_kernel.neighbour_predictions`), a function of no
         argument that returns every robot's discs against every other robot, ``(DiscSets,
-        FilterDiscs)``: what a fallback (the MPC's safety filter, the filter's solver) sees,
-        so that the answers are those of all pairs.
+        FilterDiscs)``: what the MPC's fallback (its own safety filter) sees, so that its
+        answers are those of all pairs.
         """
         ctrls, out = self.ctrls, self.out
         rb = self.robots = self.robots._replace(poses=poses)
@@ -221,7 +219,7 @@ class BatchedMPCStep:
             results[i] = res
         cmd = _mk.Commands(rb.active, poses, self.U0, self.lookahead, self.v_max, self.w_max)
         if self.lookahead_filter:
-            return self._lookahead_commands(t, cmd, fd, results, all_pairs)
+            return self._lookahead_commands(t, cmd, fd, results)
         _mk.command_batch(cmd, t, fd, FEAS_TOL, POINT_TOL, self.cmd_out)
         fcodes, v_out, w_out = (self.cmd_out.codes.tolist(), self.cmd_out.v.tolist(),
                                 self.cmd_out.w.tolist())
@@ -233,25 +231,18 @@ class BatchedMPCStep:
             out[i] = (v, w, status, results[i])
         return out
 
-    def _lookahead_commands(self, t, cmd, fd, results, all_pairs):
+    def _lookahead_commands(self, t, cmd, fd, results):
+        """The look-ahead point filters; a robot they leave undecided is solved from its
+        own rows (its neighbours': the rows left out hold on the whole box, and the
+        solver's reduction drops such rows first, ``SafetyFilter.reduce``)."""
         lo = self.la_out
         _mk.lookahead_command_batch(cmd, t, self.filter_dt, fd, KERNEL_TOLS, lo)
-        codes = lo.codes.tolist()
-        undecided = [i for i in self.idx if QP_FALLBACK in codes[i]]
-        if undecided and all_pairs is not None:
-            # the solver gets every pair's rows: rerun those robots' filters on all pairs
-            active = np.zeros(self.R, bool)
-            active[undecided] = True
-            lo = self._lookahead_all
-            _mk.lookahead_command_batch(cmd._replace(active=active), t, self.filter_dt,
-                                        all_pairs()[1], KERNEL_TOLS, lo)
-            codes = [lo.codes[i].tolist() if active[i] else c for i, c in enumerate(codes)]
+        codes, n_rows = lo.codes.tolist(), fd.n.tolist()
         out = [None] * self.R
         for i in self.idx:
             filt = self.ctrls[i][1]
-            la = lo if i in undecided and all_pairs is not None else self.la_out
-            v, w, status = filt.record_compiled(codes[i][0], codes[i][1], self.M,
-                                                la.W_ref[i].copy(), la.W_out[i].copy(),
-                                                la.A[i], la.b[i], la.h[i])
+            v, w, status = filt.record_compiled(codes[i][0], codes[i][1], n_rows[i],
+                                                lo.W_ref[i].copy(), lo.W_out[i].copy(),
+                                                lo.A[i], lo.b[i], lo.h[i])
             out[i] = (v, w, status, results[i])
         return out

@@ -216,7 +216,9 @@ def planar_clearances(xpos, xmat, size, chassis, obst, to_obst, to_robot):
                 if k == i:
                     continue
                 lo, hi = min(i, k), max(i, k)
-                best = min(best, pair_clearance(xpos, xmat, size, chassis[lo], chassis[hi]))
+                a, b = chassis[lo], chassis[hi]
+                if _pair_bound(xpos, xmat, size, a, b) < best:  # else it cannot be nearer
+                    best = min(best, pair_clearance(xpos, xmat, size, a, b))
         to_robot[i] = best
 
 
