@@ -446,6 +446,26 @@ class CBFMPC:
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
             1.0, abs(t0))
 
+    def shortcut(self, p0, U, t0, m, n_used, n_discs, warm, t_call) -> MPCResult:
+        """:meth:`finish` of a step whose unconstrained minimiser ``U (2N,)`` (owned by the
+        result) is feasible (``SHORTCUT``): the same statistics and result without the
+        solver's branches (the batched step's common case)."""
+        st = self.stats
+        st.calls += 1
+        st.discs_seen += n_discs
+        st.discs_excluded += n_discs - n_used
+        st.shortcut += 1
+        st.solved += 1
+        U = U.reshape(self.N, 2)
+        self._prev_U, self._prev_t = U, t0
+        X_pred = np.empty((self.N + 1, 2))
+        _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X_pred)
+        return MPCResult(u0=U[0].copy(), U=U, X_pred=X_pred, status=MPCStatus.SOLVED,
+                         solve_time_s=time.perf_counter() - t_call, n_constraints=m,
+                         fallback_used="none", solver="unconstrained", n_discs=n_discs,
+                         n_discs_used=n_used,
+                         linearised_about="previous" if warm else "reference")
+
     def finish(self, code, m, n_used, inp, t0, discs, out, t_call, everyone=None,
                n_discs=None) -> MPCResult:
         """The rest of a step after :func:`cbfrrt.control.mobile.mpc_kernel.mpc_prepare` (its

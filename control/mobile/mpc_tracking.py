@@ -200,9 +200,16 @@ class BatchedMPCStep:
         q = out.qp
         M_all = discs.centres.shape[1]
         results = [None] * self.R
+        warm = rb.warm.tolist()
         for i in self.idx:
             tr = ctrls[i][0]
             tr.clock.advance(err[i])
+            if codes[i] == _mk.SHORTCUT:
+                res = tr.mpc.shortcut(out.p0[i], q.U[i].copy(), t, ms[i], n_used[i], M_all,
+                                      warm[i], time.perf_counter() - share)
+                self.U0[i] = res.u0
+                results[i] = res
+                continue
             inp = _mk.MPCInputs(out.p0[i], out.pts[i], out.uref[i], rb.prev_U[i],
                                 bool(rb.warm[i]))
             bufs = _mk.MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i].copy(), q.Xbar[i])
