@@ -133,13 +133,25 @@ class MobileControl:
         self.mpc = (MPCSteps(scn, self.plans, self.ctrls, self.dt, self.n_steps + 1, batched)
                     if scn.sim.tracker == "mpc" else None)
 
-    def command(self, k: int, t: float, pl, velocities, send) -> None:
+    def command(self, k: int, t: float, pl, velocities, send, send_all=None) -> None:
         """Control period ``k`` at time ``t``: every robot's filtered command, handed to
-        ``send(i, v, omega)``, which returns what was actually sent (logged);
-        ``velocities``: the measured ``(v, omega)`` (read by the CBF-MPC only)."""
+        ``send(i, v, omega)``, which returns what was actually sent (logged), or with the
+        batched CBF-MPC to ``send_all(v, omega)`` (arrays of every robot; returns the
+        ``(R, 2)`` sent); ``velocities``: the measured ``(v, omega)`` (read by the CBF-MPC
+        only)."""
         mpc = self.mpc
         if mpc is not None:
             mpc.predict(t, pl, velocities)
+            if send_all is not None and mpc.batch is not None:
+                v, w, statuses = mpc.batch_commands(k)
+                for i, status in statuses:
+                    if status is QPStatus.SOLVED:
+                        self.filter_active[i] += 1
+                    elif not status.ok:
+                        self.filter_infeasible[i] += 1
+                self.cmd.append(send_all(v, w))
+                mpc.end_step()
+                return
         row = [(0.0, 0.0)] * self.R
         self.cmd.append(row)
         for i in self.order:

@@ -211,6 +211,21 @@ class MPCSteps:
             v, w, status = self._filter(i, t, pose, v, w, filt)
         return v, w, status
 
+    def batch_commands(self, k: int):
+        """The batched step's commands of period ``k``: ``v``, ``omega`` ``(R,)`` (zero for a
+        robot without a plan) and ``[(i, filter status)]`` of the others; counted and logged
+        as :meth:`command` does."""
+        R = len(self.stepped)
+        v, w = np.zeros(R), np.zeros(R)
+        statuses = []
+        for i, st in enumerate(self.stepped):
+            if st is None:
+                continue
+            v[i], w[i] = st[0], st[1]
+            self._count(k, i, st[3])
+            statuses.append((i, st[2]))
+        return v, w, statuses
+
     def _count(self, k: int, i: int, res) -> None:
         self.solve_s[k - 1, i] = res.solve_time_s
         self.horizon[k - 1, i] = res.X_pred

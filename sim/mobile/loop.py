@@ -52,7 +52,8 @@ class MobileLoop:
         scene = self.scene
         t = scene.data.time
         vel = scene.robot_velocity_list() if self.control.mpc is not None else None
-        self.control.command(k, t, self.monitor.pose, vel, scene.set_unicycle_command)
+        self.control.command(k, t, self.monitor.pose, vel, scene.set_unicycle_command,
+                             scene.set_unicycle_commands)
 
     def after_step(self, k: int) -> bool:
         return self.control.after_step(k, self.scene.data.time, self.monitor.pose)

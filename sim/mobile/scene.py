@@ -501,6 +501,7 @@ class MobileScene:
         self._wheel_geom = [(float(r.wheel_radius), float(r.track), float(r.max_wheel_speed))
                             for r in self.robots]
         self._ctrl = self.data.ctrl
+        self._wheel_arrays = None  # set_unicycle_commands' arrays, made on first use
         # Live views into data (valid for its lifetime): the per-step stability check.
         self._warnings = self.data.warning.number
         self._qpos, self._qvel, self._qacc = self.data.qpos, self.data.qvel, self.data.qacc
@@ -578,6 +579,32 @@ class MobileScene:
         a_left, a_right = self._act_list[i]
         ctrl[a_left], ctrl[a_right] = left, right
         return unicycle_from_wheels(left, right, r, b)
+
+    def set_unicycle_commands(self, v, omega) -> np.ndarray:
+        """:meth:`set_unicycle_command` of every robot at once (``v``, ``omega`` of shape
+        ``(R,)``), vectorised with the same arithmetic; returns the ``(R, 2)`` sent."""
+        if self._wheel_arrays is None:
+            r, b, w_max = (np.array(c, float) for c in zip(*self._wheel_geom, strict=True))
+            wheeled = ~np.array(self._light, bool)
+            self._wheel_arrays = (r, b, w_max, wheeled, self._act[wheeled, 0],
+                                  self._act[wheeled, 1])
+        r, b, w_max, wheeled, a_left, a_right = self._wheel_arrays
+        v, omega = np.asarray(v, float), np.asarray(omega, float)
+        half = 0.5 * omega * b
+        left, right = (v - half) / r, (v + half) / r
+        peak = np.maximum(np.abs(left), np.abs(right))
+        k = np.where(peak <= w_max, 1.0, w_max / np.where(peak > 0.0, peak, 1.0))
+        left, right = np.where(peak <= w_max, left, left * k), np.where(peak <= w_max, right,
+                                                                         right * k)
+        ctrl = self._ctrl
+        ctrl[a_left], ctrl[a_right] = left[wheeled], right[wheeled]
+        sent = np.column_stack([r * (left + right) / 2.0, r * (right - left) / b])
+        for i in np.flatnonzero(~wheeled).tolist():  # light robots: world-frame targets
+            yaw = float(self._qpos[self._qadr_list[i] + 2])
+            ax, ay, aw = self._light_act[i]
+            vs, ws = float(sent[i, 0]), float(sent[i, 1])
+            ctrl[ax], ctrl[ay], ctrl[aw] = vs * math.cos(yaw), vs * math.sin(yaw), ws
+        return sent
 
     def step(self, n_steps: int = 1) -> None:
         """Advance ``n_steps`` physics steps, moving the obstacles exactly before each one.
