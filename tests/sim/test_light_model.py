@@ -43,3 +43,20 @@ def test_light_robots_collide_with_cylinders_and_each_other():
     assert poses[-1, 0, 0] > 0.5  # it got there
     co, _ = scene.count_robot_contacts(sync=True)
     assert co > 0
+
+
+def test_batched_commands_equal_one_call_per_robot():
+    """MobileScene.set_unicycle_commands (every robot at once, wheeled and light mixed)
+    sends the same controls and reports the same commands as set_unicycle_command."""
+    specs = [DiffDriveSpec(f"r{i}", 0.1, (0.0, 0.6 * i), 0.3 * i, model=m)
+             for i, m in enumerate(["wheeled", "light", "wheeled", "light"])]
+    a, b = (build_mobile_scene(specs, [], (-2.0, 8.0, -2.0, 8.0)) for _ in range(2))
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        v, w = rng.uniform(-3, 3, 4), rng.uniform(-40, 40, 4)
+        one = np.array([a.set_unicycle_command(i, v[i], w[i]) for i in range(4)])
+        all_ = b.set_unicycle_commands(v, w)
+        np.testing.assert_array_equal(one, all_)
+        np.testing.assert_array_equal(a.data.ctrl, b.data.ctrl)
+        a.step(5)
+        b.step(5)
