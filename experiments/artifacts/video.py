@@ -17,6 +17,10 @@ HORIZON_RGBA = (1.0, 1.0, 1.0, 1.0)
 HEADING_RGBA = (1.0, 1.0, 1.0, 1.0)
 OUTLINE_RGBA = (0.1, 0.1, 0.1, 1.0)
 PATH_TOLERANCE = 0.005  # [m] planned paths drawn simplified (0.3 px at 640 px over 10.8 m)
+# Above this many robots a frame stays legible with thinner, paler planned paths and the
+# trails of the last TRAIL_FRAMES periods only (robots, outlines and headings unchanged).
+MANY_ROBOTS = 16
+TRAIL_FRAMES = 150  # 3 s at the default 50 Hz
 
 
 def open_video(path, model, **kwargs) -> VideoWriter:
@@ -65,14 +69,19 @@ def static_overlays(plans, trees: bool | None = None):
             out.append(Segments(starts, ends, rgba=colours.rgba(colours.TREE_HEX, 0.6),
                                 width=1.0, max_segments=300))
         if p.result.success:
-            out.append(Polyline(p.result.path_x[:, :2], rgba=robot_rgba(i), width=3.0,
+            many = len(plans) > MANY_ROBOTS
+            rgba = robot_rgba(i)[:3] + (0.45,) if many else robot_rgba(i)
+            out.append(Polyline(p.result.path_x[:, :2], rgba=rgba, width=1.5 if many else 3.0,
                                 z=0.012, max_segments=100, tolerance=PATH_TOLERANCE))
     return out
 
 
 def trails(xy_so_far):
-    """Executed trails ``(T, R, 2)`` in plot.png's executed colours (red for a lone robot)."""
+    """Executed trails ``(T, R, 2)`` in plot.png's executed colours (red for a lone robot);
+    above :data:`MANY_ROBOTS` robots only the last :data:`TRAIL_FRAMES` periods."""
     n = xy_so_far.shape[1]
+    if n > MANY_ROBOTS:
+        xy_so_far = xy_so_far[-TRAIL_FRAMES:]
     return [Polyline(xy_so_far[:, i], rgba=colours.rgba(colours.executed_hex(i, n)),
                      width=2.0, z=0.015, max_segments=60 if n == 1 else 40) for i in range(n)]
 

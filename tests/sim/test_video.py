@@ -233,3 +233,24 @@ def test_geoms_hidden_under_the_chassis_do_not_change_the_top_view():
         model.geom_rgba[ids, 3] = 1.0
         shown = r.render(scene.render_data())
     np.testing.assert_array_equal(hidden, shown)
+
+
+@pytest.mark.parametrize("n", [4, 64])
+def test_many_robot_overlays_stay_legible(n):
+    """Above MANY_ROBOTS robots: planned paths thinner and paler, trails of the last
+    TRAIL_FRAMES periods only; four robots keep the full trails and 3 px paths."""
+    from types import SimpleNamespace
+
+    from cbfrrt.experiments.artifacts import video as v
+
+    path = np.column_stack([np.linspace(0, 5, 50), np.zeros(50)])
+    plans = [SimpleNamespace(result=SimpleNamespace(success=True, path_x=path,
+                                                    tree=SimpleNamespace(edge_states=[])))
+             for _ in range(n)]
+    lines = v.static_overlays(plans)
+    xy = np.cumsum(np.full((400, n, 2), 0.01), axis=0)
+    trails = v.trails(xy)
+    many = n > v.MANY_ROBOTS
+    assert all(p.width == (1.5 if many else 3.0) for p in lines)
+    assert all((p.rgba[3] < 1.0) == many for p in lines)
+    assert all(len(tr.points) == (v.TRAIL_FRAMES if many else 400) for tr in trails)
