@@ -7,6 +7,8 @@ steps the physics; :class:`MobileFrames` captures a video frame after every peri
 
 from __future__ import annotations
 
+import time
+
 import mujoco
 import numpy as np
 
@@ -50,7 +52,8 @@ class MobileLoop:
         scene = self.scene
         t = scene.data.time
         vel = scene.robot_velocity_list() if self.control.mpc is not None else None
-        self.control.command(k, t, self.monitor.pose, vel, scene.set_unicycle_command)
+        self.control.command(k, t, self.monitor.pose, vel, scene.set_unicycle_command,
+                             scene.set_unicycle_commands)
 
     def after_step(self, k: int) -> bool:
         return self.control.after_step(k, self.scene.data.time, self.monitor.pose)
@@ -83,3 +86,37 @@ def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopR
     _ck.warm_up()
     ml = MobileLoop(scene, monitor, control, n_phys)
     return loop.run(ml.advance, ml, [monitor], list(observers))
+
+
+def physics_alone(scene, commands, n_phys: int) -> float:
+    """Wall seconds [s] the physics alone takes to replay ``commands`` (``(n, R, 2)``, one
+    ``(v, omega)`` per robot and control period, e.g. a closed-loop run's trajectory
+    ``"command"``) on ``scene`` from its reset state: the loop's physics steps, commands
+    and stability check, without controller, monitors or observers.  A closed loop's
+    ``wall_time_s`` over the same periods gives the loop/physics ratio (this / that: 1 is
+    a loop that costs nothing beyond its physics)."""
+    scene.reset()
+    rows = np.asarray(commands, float).tolist()
+    send = scene.set_unicycle_command
+    t0 = time.perf_counter()
+    for row in rows:
+        for i, (v, w) in enumerate(row):
+            send(i, v, w)
+        scene.step(n_phys)
+        if scene.check_unstable(after_step=True):
+            break
+    return time.perf_counter() - t0
+
+
+def replay_poses(scene, commands, n_phys: int) -> np.ndarray:
+    """The poses ``(n + 1, R, 3)`` of ``scene`` from its reset state under ``commands``
+    (``(n, R, 2)``, ``(v, omega)`` per robot and control period), open loop: e.g. the
+    light and the wheeled robot model on the same commands."""
+    scene.reset()
+    out = [scene.robot_pose_list()]
+    for row in np.asarray(commands, float).tolist():
+        for i, (v, w) in enumerate(row):
+            scene.set_unicycle_command(i, v, w)
+        scene.step(n_phys)
+        out.append(scene.robot_pose_list())
+    return np.array(out, float)

@@ -227,3 +227,51 @@ def test_cbf_arm_recording_shows_the_filter(tmp_path_factory):
     assert {"/filter/command/theta1", "/filter/reference/theta2"} <= _shows(series["/filter"],
                                                                           entities)
     assert "sim_time" in entities["/filter/active"]
+
+
+@pytest.mark.parametrize("n", [16, 64])
+def test_many_robot_figure_summarises_its_legends_without_warnings(n, tmp_path):
+    """16 and 64 robots: no warning (warnings are errors here, matplotlib's
+    constrained-layout one included), legends of a few summary entries, off the axes."""
+    import warnings
+    from types import SimpleNamespace
+
+    from cbfrrt.experiments import scenario
+    from cbfrrt.experiments.mobile.plots import plot_mobile
+    from tests.helpers import ring_scenario
+
+    scn = scenario.load(str(ring_scenario(tmp_path, n)))
+    t = np.linspace(0.0, 10.0, 60)
+    plans, xy = [], []
+    for r in scn.robots:
+        s, g = np.array(r.start), np.array(r.goal)
+        path = s + (g - s) * (t / t[-1])[:, None]
+        xy.append(path)
+        plans.append(SimpleNamespace(
+            spec=r, priority=0,
+            result=SimpleNamespace(success=True, path_x=path, path_t=t,
+                                   tree=SimpleNamespace(edge_states=[path])),
+            circle_barrier=SimpleNamespace(labels=["c0"],
+                                           values_batch=lambda X, tt: np.ones((len(tt), 1)))))
+    xy = np.stack(xy, axis=1)
+    traj = {"t": t, "robot_xy": xy, "robot_yaw": np.zeros(xy.shape[:2]),
+            "clearance_obstacles": np.ones(xy.shape[:2])}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = plot_mobile(tmp_path / "plot.png", scn, plans, traj)
+        _legend_clear_of_axes(fig)
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        assert leg is not None and len(leg.get_texts()) <= 5
+
+
+def test_many_robot_recording_groups_its_views(tmp_path):
+    """64 executed robots: a few views, one per quantity holding every robot, not 64 tabs."""
+    from cbfrrt.experiments.artifacts.recording import Recorder
+
+    rec = Recorder(tmp_path / "r.rrd", "many", recording_id="many")
+    names = [f"r{i}" for i in range(64)]
+    rec.robots, rec.planned, rec.executed, rec.has_mpc = list(names), set(names), set(names), set(names)
+    rec.close()
+    views, _, _ = _read(tmp_path / "r.rrd")
+    assert 3 <= len(views) <= 8
