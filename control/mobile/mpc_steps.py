@@ -143,7 +143,7 @@ class MPCSteps:
         """The batched step's broad phase (:func:`neighbour_predictions`): the bounds of
         :class:`cbfrrt.control.mobile.mpc_kernel.Reach` from every robot's MPC and filter,
         the pairs' radii, and the buffers of the neighbours' discs."""
-        b, Mc = self.batch, self.Mc
+        b = self.batch
         c0 = b.m0.config
         off = ~np.eye(R, dtype=bool)
         rr_f = self.filt_rr[off] if R > 1 else np.zeros(1)

@@ -27,7 +27,6 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from cbfrrt.experiments.artifacts.colours import OBSTACLE_HEX, TREE_HEX, executed_hex, robot_hex  # noqa: E402
 
-
 LEGEND_ROBOTS = 8  # above this many robots, legends summarise
 
 

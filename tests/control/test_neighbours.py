@@ -102,7 +102,7 @@ def test_neighbour_rows_equal_all_pair_rows(R):
                  state_hi=np.array([30.0, 30.0]), gamma=0.1)
     cfg = mpc.config
     cc0, cv = np.array([[2.0, 2.0], [5.0, 1.0]]), np.array([[0.1, 0.0], [0.0, -0.1]])
-    Mc, M = 2, 2 + R - 1
+    M = 2 + R - 1
     mpc_r = np.full((R, R), 0.35) + 0.01 * rng.random((R, R))
     filt_rr = np.full((R, R), 0.27)
     reach = K.Reach(0.1, cfg.step, dt, N, float(mpc_r.max()), True, 1.0, 0.27,
