@@ -7,7 +7,13 @@ reference is therefore the planned path on a slower clock, ``t_exec = s * t_plan
 the smallest ``s >= 1`` that keeps every joint's steady lag within
 :data:`TRACKING_LAG_RAD`; the geometric path is unchanged. The path is extended to the goal
 centre when that straight segment is collision-free (:func:`reference_to_goal`). The video
-plays the execution back ``s`` times faster, on the plan's clock.
+plays the execution back ``s`` times faster, on the plan's clock. When a sphere the planner
+knows moves, the plan is only valid on the simulation's clock: ``s = 1`` is forced
+(:func:`execution_scale`; the scenario chooses a speed whose lag its margin covers).
+
+The MuJoCo scene holds every sphere of the file (:meth:`ArmScenario.scene_spheres`: the
+ones the planner is not told about too, moving by their motions on the simulation
+clock); the planner sees the known ones only (:func:`cbfrrt.experiments.arm.plan.plan_arm`).
 """
 
 from __future__ import annotations
@@ -26,9 +32,10 @@ from cbfrrt.experiments.artifacts.video import close_video, open_video
 from cbfrrt.experiments.errors import InputError, RunFailed
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
 from cbfrrt.planning.arm.barriers import capsule_clearances
+from cbfrrt.planning.geometry import Sphere
 from cbfrrt.sim.arm.loop import PathReference, execute_arm_cbf
 from cbfrrt.sim.arm.model import reach_bound, robot_kinematics, robot_model
-from cbfrrt.sim.arm.scene import CAMERA, build_arm_scene, execute_arm
+from cbfrrt.sim.arm.scene import CAMERA, build_arm_scene, execute_arm, update_spheres
 from cbfrrt.sim.monitors import ARM_CLEARANCE_MEASURE
 from cbfrrt.sim.video import Polyline
 
@@ -74,6 +81,7 @@ def validate(scn: ArmScenario) -> None:
         if not lo[j] <= v <= hi[j]:
             raise ValueError(f"fixed.{n} = {v} is outside the joint limits [{lo[j]}, {hi[j]}]")
     spheres = scn.spheres()
+    _check_start_all(scn, arm)
     checks = [("start", scn.start)] + ([("goal", scn.goal)] if scn.goal is not None else [])
     checks += [("ik.seed", scn.ik.seed)] if scn.ik.seed is not None else []
     for what, vals in checks:
@@ -101,6 +109,22 @@ def _check_clearance(scn, arm, what: str, vals, spheres) -> None:
     if g[j, i] < 0:
         raise ValueError(f"{what} collides: capsule {arm.capsules[j].name} overlaps "
                          f"obstacles[{i}] (clearance {g[j, i]:.4f} m < 0)")
+
+
+def _check_start_all(scn, arm) -> None:
+    """The start against every sphere of the file at ``t = 0`` (the unknown ones where
+    their motion has them then), named by its index in the file."""
+    spheres, motions = scn.scene_spheres()
+    if not spheres:
+        return
+    at0 = [Sphere(s.center + (m.offset(0.0) if m is not None else 0.0), s.radius)
+           for s, m in zip(spheres, motions, strict=True)]
+    g = capsule_clearances(robot_kinematics(scn.robot), at0, scn.full_q(scn.start))
+    j, i = np.unravel_index(int(np.argmin(g)), g.shape)
+    if g[j, i] < 0:
+        kind = "" if scn.obstacles[i].known else " (known = false)"
+        raise ValueError(f"start collides at t = 0: capsule {arm.capsules[j].name} overlaps "
+                         f"obstacles[{i}]{kind} (clearance {g[j, i]:.4f} m < 0)")
 
 
 def _check_ee_goal(scn, spheres) -> None:
@@ -141,6 +165,15 @@ def time_scale(arm, path_t: np.ndarray, path_q: np.ndarray,
     return float(max(1.0, np.max(speed * servo_lag_constants(arm)) / lag))
 
 
+def execution_scale(plan, arm, path_t: np.ndarray, path_q: np.ndarray) -> float:
+    """:func:`time_scale`, or 1 when a sphere the planner knows moves: the plan is valid
+    only on the simulation's clock then (the moving scenarios choose a planner speed
+    whose servo lag stays within :data:`TRACKING_LAG_RAD`, and a margin for it)."""
+    if any(s.moving for s in plan.spheres):
+        return 1.0
+    return time_scale(arm, path_t, path_q)
+
+
 def reference_to_goal(plan, step: float = 0.01):
     """The planned path, extended by a straight joint-space segment from its last
     sub-node (inside the goal ball) to the goal centre at the planner's speed, when the
@@ -152,11 +185,13 @@ def reference_to_goal(plan, step: float = 0.01):
     gap = goal_gap(q, goal, dofs)
     if gap < 1e-9 or len(t) < 1:
         return t, q, False
+    speed = plan.scenario.planner.speed
     s = np.linspace(0.0, 1.0, max(2, int(np.ceil(gap / step)) + 1))
     X = q[-1, dofs] + s[:, None] * (goal - q[-1, dofs])
-    if plan.spheres and plan.capsule_barrier.clearance_batch(X).min() <= 0:
+    T = t[-1] + s * gap / speed  # when the extension is there (moving spheres)
+    if plan.spheres and plan.capsule_barrier.clearance_batch(X, T).min() <= 0:
         return t, q, False
-    return (*extend_to_goal(t, q, goal, dofs, plan.scenario.planner.speed), True)
+    return (*extend_to_goal(t, q, goal, dofs, speed), True)
 
 
 def plan_summary(plan) -> dict:
@@ -263,19 +298,25 @@ def stall_watch(scn: ArmScenario) -> StallWatch:
                       STALL_AHEAD_RAD, MAX_REPLANS)
 
 
-def replanner(plan: ArmPlan, arm):
+def replanner(plan: ArmPlan, arm, world: ArmScenario | None = None):
     """The loop's ``replan(q, centers, radii, attempt)``: the plan's scenario from the
     measured configuration to the plan's joint goal among the spheres as MuJoCo has them
-    now (every one, static at its measured centre), seed ``seed + 1 + attempt``; the new
-    path time-scaled as the first (``(t, q)``), or ``None`` without a path."""
+    now, seed ``seed + 1 + attempt``; the new path time-scaled as the first (``(t, q)``),
+    or ``None`` without a path. A sphere the planner knows keeps its velocity
+    (``world``'s: the scenario executed, by default the plan's; world frame, from its
+    measured centre, on the new plan's clock, which starts now); one it is not told
+    about is static at its measured centre (no velocity is read from the file for it).
+    The scene's obstacle geoms are the file's spheres in file order."""
     scn, dofs = plan.scenario, plan.active_dofs
+    velocities = known_velocities(world if world is not None else scn)
 
     def replan(q, centers, radii, attempt: int):
         data = scn.model_dump()
         data.update(start=np.asarray(q, float)[dofs].tolist(),
                     goal=plan.q_goal[dofs].tolist(), ee_goal=None, ee_goal_quat=None,
-                    obstacles=[{"center": [float(v) for v in c], "radius": float(r)}
-                               for c, r in zip(centers, radii, strict=True)])
+                    obstacles=[{"center": [float(x) for x in c], "radius": float(r),
+                                "velocity": v}
+                               for c, r, v in zip(centers, radii, velocities, strict=True)])
         try:
             again = plan_arm(ArmScenario.model_validate(data), plan.seed + 1 + attempt)
         except (InputError, RunFailed, ValueError):
@@ -283,28 +324,45 @@ def replanner(plan: ArmPlan, arm):
         if not again.success:
             return None
         t, path, _ = reference_to_goal(again)
-        s = time_scale(arm, t, path)
+        s = execution_scale(again, arm, t, path)
         return t[0] + s * (t - t[0]), path
 
     return replan
 
 
-def move_obstacles(plan: ArmPlan, scene):
-    """How the obstacle spheres move in the CBF loop (``(data, t)``), or ``None``: static."""
-    return None
+def known_velocities(scn: ArmScenario) -> list[list[float]]:
+    """Per obstacle of the file, its constant velocity in the world frame [m/s] when the
+    planner knows it, else zero (what a replan may assume of it)."""
+    known = iter(scn.spheres())
+    return [[float(x) for x in next(known).velocity] if o.known else [0.0, 0.0, 0.0]
+            for o in scn.obstacles]
 
 
-def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
-    """Time-scale the plan, run it with the position servos, write ``trajectory.npz``
-    (and ``video.mp4``); returns the summary additions and the trajectory."""
+def move_obstacles(scene):
+    """How the obstacle spheres move in the CBF loop (``(data, t)``: their motions on the
+    simulation clock, :func:`cbfrrt.sim.arm.scene.update_spheres`), or ``None``: all
+    static."""
+    if not scene.moving:
+        return None
+    return lambda d, t: update_spheres(scene, d, t)
+
+
+def execute(plan: ArmPlan, arm, od, opts: RunOptions, perturbation=None) -> dict:
+    """Time-scale the plan, run it with the position servos or the CBF loop, write
+    ``trajectory.npz`` (and ``video.mp4``); returns the summary additions and the
+    trajectory. The scene holds every sphere of the scenario executed (``perturbation``'s,
+    :class:`cbfrrt.experiments.bench.robustness.Perturbation`, or the plan's), moving by
+    its motion."""
     scn = plan.scenario
+    world = perturbation.scenario(scn) if perturbation is not None else scn
+    spheres, motions = world.scene_spheres()
     path_t, path_q, extended = reference_to_goal(plan)
-    scale = time_scale(arm, path_t, path_q)
+    scale = execution_scale(plan, arm, path_t, path_q)
     ref_t = path_t[0] + scale * (path_t - path_t[0])
     segs = path_segments(plan, arm)
     view = np.concatenate([segs.reshape(-1, 3)] + [
-        s.center + s.radius * np.array([[1.0, 1, 1], [-1, -1, -1]]) for s in plan.spheres])
-    scene = build_arm_scene(arm, plan.spheres, visual=opts.video, view_points=view)
+        s.center + s.radius * np.array([[1.0, 1, 1], [-1, -1, -1]]) for s in spheres])
+    scene = build_arm_scene(arm, spheres, visual=opts.video, view_points=view, motions=motions)
     log(opts, f"executing in MuJoCo: reference slowed {scale:.1f}x (servo lag <= "
               f"{TRACKING_LAG_RAD} rad), {ref_t[-1] - ref_t[0] + SETTLE_S:.1f} s simulated")
     video = open_video(od.path("video.mp4"), scene.mj_model, width=VIDEO_WIDTH,
@@ -315,11 +373,11 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
         if make is not None:
             ex = execute_arm_cbf(scene, PathReference(ref_t, path_q), make,
                                  plan.active_dofs, scn.sim.physics_dt, scn.sim.control_dt,
-                                 settle_s=SETTLE_S, move_obstacles=move_obstacles(plan, scene),
+                                 settle_s=SETTLE_S, move_obstacles=move_obstacles(scene),
                                  on_step=frames, stall=stall_watch(scn),
-                                 replan=replanner(plan, arm))
+                                 replan=replanner(plan, arm, world))
         else:
-            ex = execute_arm(arm, plan.spheres, ref_t, path_q, scn.sim.physics_dt,
+            ex = execute_arm(arm, spheres, ref_t, path_q, scn.sim.physics_dt,
                              scn.sim.control_dt, settle_s=SETTLE_S, scene=scene, on_step=frames)
     except BaseException as err:
         close_video(video, err)
@@ -327,9 +385,9 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions) -> dict:
             raise RunFailed(f"{scn.name}: {err}") from None
         raise
     render_s = ex["callback_time_s"] + close_video(video)
-    traj = _trajectory(plan, arm, ex, scale)
+    traj = _trajectory(plan, arm, ex, scale, (spheres, motions))
     od.write_npz("trajectory.npz", **traj)
-    summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s)
+    summary = _execution_summary(plan, arm, ex, path_q, scale, extended, render_s, spheres)
     if make is not None:
         summary.update(_filter_summary(ex, make))
     if video is not None:
@@ -380,12 +438,30 @@ def _frames(video, plan: ArmPlan, arm, scale: float):
     return on_step
 
 
-def _trajectory(plan: ArmPlan, arm, ex: dict, scale: float) -> dict:
-    spheres = plan.spheres
+def sphere_track(spheres, motions, t) -> np.ndarray:
+    """Every sphere's centre at every time of ``t``: ``(T, S, 3)`` [m], world (the
+    motions are pure functions of the simulation time, as the scene moves them)."""
+    out = np.repeat(np.array([s.center for s in spheres], float).reshape(1, -1, 3),
+                    len(t), axis=0)
+    for i, m in enumerate(motions):
+        if m is not None:
+            out[:, i] += np.array([m.offset(float(x)) for x in t]).reshape(-1, 3)
+    return out
+
+
+def _trajectory(plan: ArmPlan, arm, ex: dict, scale: float, world) -> dict:
+    """``trajectory.npz``'s arrays; ``world = (spheres, motions)`` of the scene. With a
+    moving sphere also ``obstacle_track`` (:func:`sphere_track` at ``t``); with one the
+    planner is not told about, ``obstacle_known``."""
+    spheres, motions = world
     extra = {k: ex[k] for k in ("filter_t", "filter_u", "filter_u_ref", "filter_h",
                                 "filter_status") if k in ex}
     if extra:
         extra["filter_labels"] = np.array(ex["filter_labels"])
+    if any(m is not None for m in motions):
+        extra["obstacle_track"] = sphere_track(spheres, motions, ex["t"])
+    if not all(o.known for o in plan.scenario.obstacles):
+        extra["obstacle_known"] = np.array([o.known for o in plan.scenario.obstacles])
     return {**extra,
         "t": ex["t"],
         "qpos": ex["qpos"],
@@ -403,7 +479,7 @@ def _trajectory(plan: ArmPlan, arm, ex: dict, scale: float) -> dict:
 
 
 def _execution_summary(plan: ArmPlan, arm, ex: dict, path_q, scale: float, extended: bool,
-                       render_s: float) -> dict:
+                       render_s: float, spheres) -> dict:
     dofs, scn = plan.active_dofs, plan.scenario
     err = ex["qpos"] - ex["qref"]
     err_n = np.linalg.norm(err[:, dofs], axis=1)
@@ -415,9 +491,9 @@ def _execution_summary(plan: ArmPlan, arm, ex: dict, path_q, scale: float, exten
         "executed": True,
         "reached_goal": bool(final_err <= scn.goal_radius),
         "final_joint_error_rad": final_err,
-        "min_clearance_m": float(clr.min()) if plan.spheres else None,
+        "min_clearance_m": float(clr.min()) if spheres else None,
         "min_clearance_link": (str(arm.capsules[int(np.argmin(clr.min(axis=0)))].name)
-                               if plan.spheres else None),
+                               if spheres else None),
         "clearance_measure": {**PLAN_CLEARANCE_MEASURE, **ARM_CLEARANCE_MEASURE},
         "collisions": int((contacts > 0).sum()),
         "contacts_total": int(contacts.sum()),
@@ -441,6 +517,7 @@ class ArmFamily(Family):
     type = "arm"
     schema = ArmScenario
     joint_space = True
+    perturbable = True  # the sphere-speed level only (bench.robustness.ARM_KINDS)
 
     def validate(self, scn: ArmScenario) -> None:
         validate(scn)
@@ -496,9 +573,9 @@ class ArmFamily(Family):
         }
 
     def execute(self, plan: ArmPlan, od, opts: RunOptions, perturbation=None) -> dict:
-        if perturbation is not None:
-            raise ValueError("robustness levels perturb mobile robots, not arms")
-        return execute(plan, robot_model(plan.scenario.robot), od, opts)
+        """``perturbation``: the sphere-speed level (the scene's spheres move as its
+        scenario says; the plan is the nominal one)."""
+        return execute(plan, robot_model(plan.scenario.robot), od, opts, perturbation)
 
     def add_execution(self, summary: dict, plan: ArmPlan, executed: dict) -> None:
         ex = executed["summary"]
