@@ -41,7 +41,10 @@ class ArmRecorder(Recorder):
 
     Entity layout:
 
-    * ``world/obstacles``: the spheres (``Ellipsoids3D``), static;
+    * ``world/obstacles``: the spheres (``Ellipsoids3D``): static when none moves; else
+      where they are on ``sim_time`` (every sphere of the scene, the unknown ones too,
+      from the trajectory's ``obstacle_track``) and on ``path_time`` (the planner's, at
+      their constant velocities);
     * ``world/arm/links``: the collision capsules' axes as ``LineStrips3D`` with the capsule
       radii, on ``path_time`` along the planned path and on ``sim_time`` when executed;
     * ``world/arm/ee_plan``: the planned end-effector path (static);
@@ -78,6 +81,42 @@ class ArmRecorder(Recorder):
         self.rec.log("world/obstacles",
                      rr.Ellipsoids3D(centers=centers, half_sizes=np.repeat(radii[:, None], 3, 1),
                                      colors=OBST_COLOUR, fill_mode="solid"), static=True)
+
+    def moving_obstacles(self, timeline: str, times: np.ndarray, centers: np.ndarray,
+                         radii: np.ndarray, max_frames: int = 2000) -> None:
+        """``centers (T, S, 3)``: the spheres where they are at each of ``times``."""
+        if not len(radii):
+            return
+        idx = np.unique(np.linspace(0, len(times) - 1, min(len(times), max_frames)).astype(int))
+        T, S = len(idx), len(radii)
+        self.rec.send_columns(
+            "world/obstacles",
+            indexes=[rr.TimeColumn(timeline, duration=np.asarray(times, float)[idx])],
+            columns=rr.Ellipsoids3D.columns(
+                centers=centers[idx].reshape(T * S, 3),
+                half_sizes=np.repeat(np.tile(np.asarray(radii, float), T)[:, None], 3, 1),
+                colors=np.tile(np.asarray(OBST_COLOUR, np.uint8), (T * S, 1)),
+                fill_mode=np.full(T * S, rr.components.FillMode.Solid),
+            ).partition(lengths=[S] * T),
+        )
+
+    def spheres(self, plan, traj: dict | None) -> None:
+        """``world/obstacles`` (class docstring)."""
+        spheres = plan.spheres
+        centers = np.array([s.center for s in spheres], float).reshape(-1, 3)
+        radii = np.array([s.radius for s in spheres], float)
+        moving = traj is not None and "obstacle_track" in traj
+        if not moving and not any(s.moving for s in spheres):
+            self.obstacles3d(centers, radii)
+            return
+        if plan.success and any(s.moving for s in spheres):
+            v = np.array([s.velocity for s in spheres], float).reshape(-1, 3)
+            t = np.asarray(plan.path_t, float)
+            self.moving_obstacles("path_time", t, centers[None] + t[:, None, None] * v[None],
+                                  radii)
+        if moving:
+            self.moving_obstacles("sim_time", traj["t"], traj["obstacle_track"],
+                                  traj["obstacle_radius"])
 
     def links(self, timeline: str, times: np.ndarray, segments: np.ndarray, radii: np.ndarray,
               colour, max_frames: int = 2000) -> None:
@@ -129,9 +168,7 @@ class ArmRecorder(Recorder):
 
     def record(self, plan, arm, traj: dict | None, cspace: bool = False) -> None:
         scn = plan.scenario
-        spheres = plan.spheres
-        self.obstacles3d(np.array([s.center for s in spheres], float).reshape(-1, 3),
-                         np.array([s.radius for s in spheres], float))
+        self.spheres(plan, traj)
         radii = np.array([c.radius for c in arm.capsules])
         names = list(scn.joint_names)
         self._robot_index("arm")

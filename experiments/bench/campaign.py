@@ -36,7 +36,7 @@ from cbfrrt.experiments.outputs import incremental_output_dir, write_text_atomic
 
 SCENARIOS = ["single-robot", "unicycle", "unicycle-moving", "four-robots-mpc",
              "four-robots-moving", "two-link-arm", "baxter-4dof", "baxter-7dof",
-             "two-link-arm-moving", "baxter-7dof-moving"]
+             "two-link-arm-moving", "baxter-7dof-moving", "baxter-7dof-intruder"]
 ROBUSTNESS = ["four-robots-moving"]
 REPORT_TAG = "<!-- written by cbfrrt campaign; regenerate, do not edit -->"
 COMMAND = "cbfrrt campaign --seeds 1000 --robustness-seeds 100"
@@ -117,15 +117,15 @@ def _probe_write(path: Path) -> None:
 
 def _plan(args) -> list[tuple[str, str, int, bool]]:
     """``(scenario, folder, seeds, robustness)`` per sweep, each checked (exit 2)."""
-    from cbfrrt.experiments.bench.robustness import DEFAULT_LEVELS
+    from cbfrrt.experiments.bench.robustness import default_levels
     from cbfrrt.experiments.bench.sweep import check_size
 
     names = _names(args.scenarios)
     robust = _names(args.robustness_scenarios, mobile_only=True)
     runs = [(n, n, args.seeds, False) for n in names]
     runs += [(n, f"{n}-robustness", args.robustness_seeds, True) for n in robust]
-    for _, _, seeds, rob in runs:
-        check_size(1, len(DEFAULT_LEVELS) if rob else 1, seeds)
+    for n, _, seeds, rob in runs:
+        check_size(1, len(default_levels(scenario.load(n))) if rob else 1, seeds)
     return runs
 
 

@@ -108,6 +108,13 @@ def check_perturbation(scn, pert: dict | None) -> None:
 DEFAULT_LEVELS = [parse_level(n) for n in DEFAULT_LEVEL_NAMES]
 
 
+def default_levels(scn) -> list[tuple[str, dict]]:
+    """The default levels that apply to ``scn`` (an arm: ``nominal`` and the speed ones)."""
+    if scn.type != "arm":
+        return list(DEFAULT_LEVELS)
+    return [(n, p) for n, p in DEFAULT_LEVELS if set(p) <= set(ARM_KINDS)]
+
+
 # --------------------------------------------------------------------------- applying them
 
 

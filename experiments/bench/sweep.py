@@ -944,12 +944,12 @@ def _levels(args, scn) -> tuple[list[tuple[str, dict | None]], bool]:
         raise InputError("--levels: no level given")
     if not (args.robustness or args.levels):
         return [("-", None)], bool(args.execute)
-    from cbfrrt.experiments.bench.robustness import DEFAULT_LEVELS, check_perturbation, parse_levels
+    from cbfrrt.experiments.bench.robustness import check_perturbation, default_levels, parse_levels
 
     if not families.family_for(scn).perturbable:
         raise InputError(f"{args.scenario}: robustness levels apply to mobile scenarios "
                          f"only, not {scn.type!r}")
-    levels = parse_levels(args.levels) if args.levels else list(DEFAULT_LEVELS)
+    levels = parse_levels(args.levels) if args.levels else default_levels(scn)
     for _, pert in levels:
         check_perturbation(scn, pert)
     return levels, True

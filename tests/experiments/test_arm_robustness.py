@@ -4,7 +4,9 @@ Properties checked: every constant-velocity or static sphere moves at the level'
 in the executed scenario (a moving one along its own direction, a static one in a
 direction drawn from the job's seed, the same for the same seed), a sinusoid keeps its
 motion, the planner's spheres of the nominal scenario are untouched, and levels that
-perturb mobile robots are one-line input errors for an arm scenario.
+perturb mobile robots are one-line input errors for an arm scenario; an arm's default
+levels are the speed ones, and the arm family executes under a level with its MuJoCo
+spheres moving at that speed (the plan being the nominal one).
 """
 
 from __future__ import annotations
@@ -46,3 +48,37 @@ def test_mobile_levels_are_input_errors_for_arms():
         with pytest.raises(InputError) as exc:
             check_perturbation(scn, parse_level(level)[1])
         assert "\n" not in str(exc.value) and "arm scenario takes speed" in str(exc.value)
+
+
+def test_arm_default_levels_are_nominal_and_the_speed_ones():
+    from cbfrrt.experiments.bench.robustness import default_levels
+
+    names = [n for n, _ in default_levels(load("two-link-arm"))]
+    assert names == ["nominal", "speed-0.25", "speed-0.5"]
+    assert len(default_levels(load("single-robot"))) > len(names)
+
+
+def test_arm_execution_moves_the_scene_spheres_at_the_level_speed(tmp_path):
+    """The arm family takes the level: its MuJoCo scene is the perturbed scenario's (every
+    sphere at 0.3 m/s, as logged in ``obstacle_track``) while the plan is the nominal one."""
+    from cbfrrt.experiments.families import family_for
+    from cbfrrt.experiments.families.base import RunOptions
+    from cbfrrt.experiments.outputs import OutputDir
+
+    scn = load("two-link-arm")
+    fam = family_for(scn)
+    assert fam.perturbable
+    opts = RunOptions(seed=0, video=False, recording=False, quiet=True)
+    plan = fam.make_plan(scn, 0, opts)
+    assert plan.success and not any(s.moving for s in plan.spheres)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    nominal = fam.execute(plan, OutputDir(tmp_path / "a"), opts)["trajectory"]
+    assert "obstacle_track" not in nominal
+    level = Perturbation(parse_level("speed-0.3")[1], 0)
+    traj = fam.execute(plan, OutputDir(tmp_path / "b"), opts, level)["trajectory"]
+    track, t = traj["obstacle_track"], traj["t"]
+    assert track.shape == (len(t), len(scn.obstacles), 3)
+    speed = np.linalg.norm(np.diff(track, axis=0), axis=-1) / np.diff(t)[:, None]
+    np.testing.assert_allclose(speed, 0.3, rtol=1e-9)
+    np.testing.assert_array_equal(track[0], nominal["obstacle_xyz"])

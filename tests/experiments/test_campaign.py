@@ -42,7 +42,7 @@ def test_campaign_report_resume_and_refusal(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv", [["campaign", "--scenarios", "nope"],
-                                  ["campaign", "--robustness-scenarios", "two-link-arm"]])
+                                  ["campaign", "--robustness-scenarios", "nope"]])
 def test_campaign_bad_input_is_exit_2(argv, tmp_path, capsys):
     assert cli.main(argv + ["--out", str(tmp_path / "c"), "--report",
                             str(tmp_path / "r.md"), "--seeds", "1"]) == 2
