@@ -99,3 +99,28 @@ def test_unknown_sphere_on_the_start_is_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "obstacles[3] (known = false)" in err and "t = 0" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_replan_keeps_known_velocities_and_never_reads_an_unknown_one():
+    """A replan (bounded waiting) rebuilds the scenario from the measured spheres: a known
+    sphere keeps its file velocity (world frame), an unknown one is static even when the
+    file gives it a velocity; the rebuilt scenario validates and plans from ``q``."""
+    from cbfrrt.experiments.arm.plan import plan_arm
+    from cbfrrt.experiments.families.arm import known_velocities, replanner
+    from cbfrrt.experiments.scenario import load
+
+    moving = load("baxter-7dof-moving")
+    assert known_velocities(moving)[3] == [0.1, 0.0, 0.0]
+    scn = load(NAME)
+    obs = list(scn.obstacles)
+    obs[3] = obs[3].model_copy(update={"velocity": [0.0, 0.5, 0.0], "motion": None})
+    fast = scn.model_copy(update={"obstacles": obs})
+    assert known_velocities(fast) == [[0.0, 0.0, 0.0]] * 4
+    plan = plan_arm(scn, 0)
+    spheres, _ = scn.scene_spheres()
+    got = replanner(plan, robot_model("baxter"), fast)(
+        plan.q_start, [s.center for s in spheres], [s.radius for s in spheres], 0)
+    assert got is not None
+    t, q = got
+    np.testing.assert_allclose(q[0], plan.q_start)
+    assert np.linalg.norm(q[-1] - plan.q_goal) < scn.goal_radius
