@@ -306,7 +306,8 @@ def replanner(plan: ArmPlan, arm, world: ArmScenario | None = None):
     (``world``'s: the scenario executed, by default the plan's; world frame, from its
     measured centre, on the new plan's clock, which starts now); one it is not told
     about is static at its measured centre (no velocity is read from the file for it).
-    The scene's obstacle geoms are the file's spheres in file order."""
+    The scene's obstacle geoms are the file's spheres in file order (any further geom,
+    one the file does not have, is taken as static too)."""
     scn, dofs = plan.scenario, plan.active_dofs
     velocities = known_velocities(world if world is not None else scn)
 
@@ -315,8 +316,8 @@ def replanner(plan: ArmPlan, arm, world: ArmScenario | None = None):
         data.update(start=np.asarray(q, float)[dofs].tolist(),
                     goal=plan.q_goal[dofs].tolist(), ee_goal=None, ee_goal_quat=None,
                     obstacles=[{"center": [float(x) for x in c], "radius": float(r),
-                                "velocity": v}
-                               for c, r, v in zip(centers, radii, velocities, strict=True)])
+                                "velocity": velocities[i] if i < len(velocities) else [0.0] * 3}
+                               for i, (c, r) in enumerate(zip(centers, radii, strict=True))])
         try:
             again = plan_arm(ArmScenario.model_validate(data), plan.seed + 1 + attempt)
         except (InputError, RunFailed, ValueError):
