@@ -298,18 +298,19 @@ def stall_watch(scn: ArmScenario) -> StallWatch:
                       STALL_AHEAD_RAD, MAX_REPLANS)
 
 
-def replanner(plan: ArmPlan, arm, world: ArmScenario | None = None):
+def replanner(plan: ArmPlan, arm):
     """The loop's ``replan(q, centers, radii, attempt)``: the plan's scenario from the
     measured configuration to the plan's joint goal among the spheres as MuJoCo has them
     now, seed ``seed + 1 + attempt``; the new path time-scaled as the first (``(t, q)``),
-    or ``None`` without a path. A sphere the planner knows keeps its velocity
-    (``world``'s: the scenario executed, by default the plan's; world frame, from its
-    measured centre, on the new plan's clock, which starts now); one it is not told
-    about is static at its measured centre (no velocity is read from the file for it).
+    or ``None`` without a path. A sphere the planner knows keeps the velocity the plan
+    assumed (world frame, from its measured centre, on the new plan's clock, which starts
+    now; under a robustness level too: the planner knows the nominal motion only); one it
+    is not told about is static at its measured centre (no velocity is read from the file
+    for it).
     The scene's obstacle geoms are the file's spheres in file order (any further geom,
     one the file does not have, is taken as static too)."""
     scn, dofs = plan.scenario, plan.active_dofs
-    velocities = known_velocities(world if world is not None else scn)
+    velocities = known_velocities(scn)
 
     def replan(q, centers, radii, attempt: int):
         data = scn.model_dump()
@@ -376,7 +377,7 @@ def execute(plan: ArmPlan, arm, od, opts: RunOptions, perturbation=None) -> dict
                                  plan.active_dofs, scn.sim.physics_dt, scn.sim.control_dt,
                                  settle_s=SETTLE_S, move_obstacles=move_obstacles(scene),
                                  on_step=frames, stall=stall_watch(scn),
-                                 replan=replanner(plan, arm, world))
+                                 replan=replanner(plan, arm))
         else:
             ex = execute_arm(arm, spheres, ref_t, path_q, scn.sim.physics_dt,
                              scn.sim.control_dt, settle_s=SETTLE_S, scene=scene, on_step=frames)

@@ -116,9 +116,9 @@ def test_replan_keeps_known_velocities_and_never_reads_an_unknown_one():
     obs[3] = obs[3].model_copy(update={"velocity": [0.0, 0.5, 0.0], "motion": None})
     fast = scn.model_copy(update={"obstacles": obs})
     assert known_velocities(fast) == [[0.0, 0.0, 0.0]] * 4
-    plan = plan_arm(scn, 0)
-    spheres, _ = scn.scene_spheres()
-    got = replanner(plan, robot_model("baxter"), fast)(
+    plan = plan_arm(fast, 0)
+    spheres, _ = fast.scene_spheres()
+    got = replanner(plan, robot_model("baxter"))(
         plan.q_start, [s.center for s in spheres], [s.radius for s in spheres], 0)
     assert got is not None
     t, q = got
