@@ -266,8 +266,15 @@ def _execute(family, plan, opts, perturbation: dict | None) -> dict:
         "clearance_measure": _measure(s),
         "sim_time_s": s.get("sim_time_s"),
         "unstable": s.get("unstable"),
-        "replans": len(s.get("replans") or []),
+        "replans": _replans(s),
     }
+
+
+def _replans(summary: dict) -> int:
+    """How many replans a run made: the mobile summary lists them (``replans``), the
+    arm's counts them (``replans``, its events under ``replan_events``)."""
+    r = summary.get("replans") or 0
+    return int(r) if isinstance(r, int) else len(r)
 
 
 def _measure(summary: dict) -> str | None:

@@ -124,3 +124,13 @@ def test_replan_keeps_known_velocities_and_never_reads_an_unknown_one():
     t, q = got
     np.testing.assert_allclose(q[0], plan.q_start)
     assert np.linalg.norm(q[-1] - plan.q_goal) < scn.goal_radius
+
+
+def test_sweep_counts_an_arm_run_that_replanned(tmp_path):
+    """Seed 1 replans once (bounded waiting behind the intruder); the sweep's job record
+    counts it (the arm summary's ``replans`` is a count) instead of crashing the job."""
+    out = tmp_path / "sweep"
+    assert main(["sweep", NAME, "--first-seed", "1", "--seeds", "1", "--execute", "-q",
+                 "--out", str(out)]) == 0
+    point = json.loads((out / "results.json").read_text())["points"][0]
+    assert point["summary"]["errors"] == 0 and point["summary"]["runs_with_replans"] == 1
