@@ -10,6 +10,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
+from cbfrrt.experiments.mobile import formations
 from cbfrrt.experiments.schema_base import (
     Angle,
     Budget,
@@ -51,6 +52,107 @@ class RobotSpec(StrictModel):
     # Per-robot planning budget (default: the [planner] values), e.g. to starve one robot.
     max_iterations: Iterations | None = None
     max_time_s: Budget | None = None
+    model: Literal["wheeled", "light"] = "wheeled"  # MuJoCo robot model (docs/scenarios.md)
+
+
+# The per-robot fields a group passes to each robot it generates.
+ROBOT_FIELDS = ("kind", "goal_radius", "radius", "u_max", "speed", "omega_max", "unsafe_start",
+                "max_iterations", "max_time_s", "model")
+# The size fields of each pattern (the others must be left out).
+PATTERN_FIELDS = {
+    "antipodal-ring": ("center", "ring_radius", "phase"),
+    "grid-swap": ("center", "spacing", "columns"),
+    "random": ("region", "seed", "separation"),
+}
+REQUIRED = {"antipodal-ring": ("center", "ring_radius"), "grid-swap": ("center", "spacing"),
+            "random": ("region",)}
+
+
+class RobotGroupSpec(StrictModel):
+    """A formation of ``count`` robots, generated on load and then checked like hand-written
+    ``[[robots]]`` (after them, named ``<name>0``, ``<name>1``, ...). ``antipodal-ring``:
+    evenly on a circle (``center``, ``ring_radius``, first at angle ``phase``), each to the
+    opposite point; ``grid-swap``: a grid (``center``, ``spacing``, ``columns``, default
+    the smallest square) filled row by row, each to its point reflection through the
+    centre; ``random``: starts and goals drawn in ``region`` from ``seed``, at least ``2
+    radius + separation`` apart and ``separation`` clear of the static circles. Each
+    robot gets the group's robot fields (``kind`` ... ``model``, as in ``[[robots]]``);
+    unicycles start facing their goals."""
+
+    name: str = Field(default="robot", min_length=1, max_length=90, pattern=r"^[A-Za-z0-9_\-]+$")
+    pattern: Literal["antipodal-ring", "grid-swap", "random"]
+    count: Annotated[int, Field(ge=1, le=4096)]
+    center: Vec2 | None = None  # ring and grid centre [m]
+    ring_radius: Pos | None = None  # antipodal-ring [m]
+    phase: Angle | None = None  # antipodal-ring: angle of the first robot [rad] (default 0)
+    spacing: Pos | None = None  # grid-swap: distance between grid neighbours [m]
+    columns: Annotated[int, Field(ge=1, le=4096)] | None = None  # grid-swap
+    region: Annotated[list[Coord], Field(min_length=4, max_length=4)] | None = None  # random: xmin, xmax, ymin, ymax
+    seed: Seed | None = None  # random: the layout's seed (default 0; not the run's seed)
+    separation: Margin | None = None  # random: extra gap [m] between robots and to circles (default 0.1)
+    kind: Literal["single-integrator", "unicycle"] = "single-integrator"
+    goal_radius: Length = 0.3
+    radius: Length = 0.1  # body radius [m]
+    u_max: Speed = 5.0
+    speed: Speed = 1.0
+    omega_max: Speed = 3.0
+    unsafe_start: Literal["reject", "recover"] = "reject"
+    max_iterations: Iterations | None = None
+    max_time_s: Budget | None = None
+    model: Literal["wheeled", "light"] = "wheeled"  # MuJoCo robot model of every robot
+
+    @model_validator(mode="after")
+    def _fields(self):
+        allowed = PATTERN_FIELDS[self.pattern]
+        for pat, names in PATTERN_FIELDS.items():
+            for f in names:
+                if f not in allowed and getattr(self, f) is not None:
+                    raise ValueError(f"{f} is a field of pattern {pat!r}, not {self.pattern!r}")
+        for f in REQUIRED[self.pattern]:
+            if getattr(self, f) is None:
+                raise ValueError(f"pattern {self.pattern!r} needs {f}")
+        if self.region is not None and not (self.region[0] < self.region[1]
+                                            and self.region[2] < self.region[3]):
+            raise ValueError("region must be [xmin, xmax, ymin, ymax] with xmin < xmax, ymin < ymax")
+        return self
+
+    def layout(self, circles: list[Circle]):
+        """``(starts (count, 2), goals (count, 2))``; ``ValueError`` for a layout whose robots
+        overlap or that does not fit."""
+        n, r = self.count, self.radius
+        if self.pattern == "antipodal-ring":
+            gap = 2.0 * self.ring_radius * math.sin(math.pi / n) if n > 1 else math.inf
+            if gap <= 2.0 * r:
+                raise ValueError(f"ring_radius: {n} robots of radius {r} overlap on a ring of "
+                                 f"radius {self.ring_radius} (neighbours {gap:.3g} m apart <= {2 * r:.3g})")
+            return formations.antipodal_ring(n, self.center, self.ring_radius, self.phase or 0.0)
+        if self.pattern == "grid-swap":
+            if n > 1 and self.spacing <= 2.0 * r:
+                raise ValueError(f"spacing: robots of radius {r} overlap at spacing {self.spacing} "
+                                 f"(needs > {2 * r:.3g})")
+            return formations.grid_swap(n, self.center, self.spacing, self.columns)
+        sep = 0.1 if self.separation is None else self.separation
+        static = [c for c in circles if not np.any(c.velocity)]
+        cc = np.array([c.center for c in static]).reshape(-1, 2)
+        cr = np.array([c.radius + r for c in static])
+        out = formations.random_layout(n, self.region, self.seed or 0, 2.0 * r + sep,
+                                       (cc, cr), sep)
+        if out is None:
+            raise ValueError(f"region: cannot place {n} robots of radius {r} (separation "
+                             f"{sep}) in {self.region} clear of each other and the circles")
+        return out
+
+    def robots(self, circles: list[Circle]) -> list[RobotSpec]:
+        starts, goals = self.layout(circles)
+        fields = {f: getattr(self, f) for f in ROBOT_FIELDS}
+        out = []
+        for i, (s, g) in enumerate(zip(starts.tolist(), goals.tolist(), strict=True)):
+            if math.dist(s, g) <= self.goal_radius:
+                raise ValueError(f"count: robot {self.name}{i} starts inside its goal region "
+                                 f"(the {self.pattern} centre); choose another count or columns")
+            yaw = math.atan2(g[1] - s[1], g[0] - s[0]) if self.kind == "unicycle" else 0.0
+            out.append(RobotSpec(name=f"{self.name}{i}", start=s, goal=g, start_yaw=yaw, **fields))
+        return out
 
 
 class ObstacleSpec(StrictModel):
@@ -174,8 +276,11 @@ class MobileScenario(StrictModel):
     description: Annotated[str, Field(max_length=1000)] = ""
     seed: Seed = 0
     bounds: Annotated[list[Coord], Field(min_length=4, max_length=4)]  # xmin, xmax, ymin, ymax
-    robots: Annotated[list[RobotSpec], Field(min_length=1)]
+    # Hand-written robots; after loading, also the robots of every [[robot_groups]] table
+    # (appended in group order).
+    robots: list[RobotSpec] = []
     obstacles: list[ObstacleSpec] = []
+    robot_groups: list[RobotGroupSpec] = []  # formations (docs/scenarios.md)
     planner: PlannerSpec = PlannerSpec()
     sim: SimSpec = SimSpec()
 
@@ -184,6 +289,7 @@ class MobileScenario(StrictModel):
         xmin, xmax, ymin, ymax = self.bounds
         if not (xmin < xmax and ymin < ymax):
             raise ValueError("bounds must be [xmin, xmax, ymin, ymax] with xmin < xmax, ymin < ymax")
+        where = self._expand_groups()
         names = [r.name for r in self.robots]
         if len(set(names)) != len(names):
             raise ValueError(f"robot names must be unique: {names}")
@@ -196,26 +302,59 @@ class MobileScenario(StrictModel):
         for i, r in enumerate(self.robots):
             w = xmax - xmin
             if 2 * r.radius >= min(w, ymax - ymin):
-                raise ValueError(f"robots[{i}] ({r.name}): radius {r.radius} does not fit the bounds")
+                raise ValueError(f"{where[i]}: radius {r.radius} does not fit the bounds")
             for what, p in (("start", r.start), ("goal", r.goal)):
                 if not (xmin <= p[0] <= xmax and ymin <= p[1] <= ymax):
-                    raise ValueError(f"robots[{i}].{what} {p} is outside the bounds {self.bounds}")
+                    raise ValueError(f"{where[i]}.{what} {p} is outside the bounds {self.bounds}")
             for j, o in enumerate(self.obstacles):
                 # Static obstacles only: a moving obstacle may pass over a goal and leave.
                 d = math.dist(r.goal, o.center)
                 if d <= o.radius + r.radius and not any(o.velocity):
                     raise ValueError(
-                        f"robots[{i}].goal {r.goal} is inside obstacles[{j}] "
+                        f"{where[i]}.goal {r.goal} is inside obstacles[{j}] "
                         f"(centre distance {d:.3f} <= {o.radius + r.radius:.3f})"
                     )
                 d = math.dist(r.start, o.center)
                 if d <= o.radius + r.radius and r.unsafe_start == "reject":
                     raise ValueError(
-                        f"robots[{i}].start {r.start} is inside obstacles[{j}] "
+                        f"{where[i]}.start {r.start} is inside obstacles[{j}] "
                         f"(centre distance {d:.3f} <= {o.radius + r.radius:.3f}); "
                         "set unsafe_start = \"recover\" to let the barrier drive it out"
                     )
+        self._apart(where)
         return self
+
+    def _expand_groups(self) -> list[str]:
+        """Append the robots of every group to :attr:`robots` (the model is frozen: set
+        once, here); returns each robot's place in the file for the error messages."""
+        where = [f"robots[{i}] ({r.name})" for i, r in enumerate(self.robots)]
+        robots = list(self.robots)
+        for g, group in enumerate(self.robot_groups):
+            try:
+                made = group.robots(self.circles())
+            except ValueError as err:
+                raise ValueError(f"robot_groups[{g}].{err}") from None
+            robots += made
+            where += [f"robot_groups[{g}] ({r.name})" for r in made]
+        if not robots:
+            raise ValueError("no robots: give [[robots]] or [[robot_groups]]")
+        object.__setattr__(self, "robots", robots)
+        return where
+
+    def _apart(self, where: list[str]) -> None:
+        """Starts clear of each other, and goals clear of each other (body discs)."""
+        if len(self.robots) < 2:
+            return
+        r = np.array([x.radius for x in self.robots])
+        for what in ("start", "goal"):
+            p = np.array([getattr(x, what) for x in self.robots], float)
+            d = np.hypot(p[:, None, 0] - p[None, :, 0], p[:, None, 1] - p[None, :, 1])
+            bad = np.argwhere(np.triu(d <= r[:, None] + r[None, :], 1))
+            if len(bad):
+                i, j = (int(v) for v in bad[0])
+                raise ValueError(f"{where[i]}.{what} {getattr(self.robots[i], what)} overlaps "
+                                 f"{where[j]}.{what} (centre distance {d[i, j]:.3f} <= "
+                                 f"{r[i] + r[j]:.3f})")
 
     def circles(self) -> list[Circle]:
         return [o.circle() for o in self.obstacles]
