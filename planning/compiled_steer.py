@@ -48,6 +48,7 @@ from cbfrrt.planning.cbf.safety_filter import (
 )
 from cbfrrt.planning.kernel_data import CapsuleTables, ChainTables, EdgeQuery, EdgeWork, QPTables
 from cbfrrt.planning.mobile.edge_kernel import edge_planar
+from cbfrrt.planning.mobile.obstacles import BUCKET_S
 from cbfrrt.planning.steer_kernel import (
     C_CALLS,
     C_CLOSED,
@@ -83,6 +84,7 @@ class EdgeLayout:
     model: str
     slots: tuple[Slot, ...]
     n_x: int | None = None
+    cull: bool = False  # the first bundle is a DiscTables the kernel can cull
 
     def match(self, model, parts: list) -> list | None:
         """The stack's barriers slot by slot (``None`` for an absent optional one), or
@@ -118,9 +120,9 @@ class EdgeLayout:
 # Tried in order; the first that covers the model and stack is the kernel.
 LAYOUTS = (
     EdgeLayout(edge_planar, "single_integrator", (Slot("discs", no_discs), Slot("box", no_box)),
-               n_x=2),
+               n_x=2, cull=True),
     EdgeLayout(edge_planar, "unicycle",
-               (Slot("unicycle_discs", no_discs), Slot("unicycle_box", no_box))),
+               (Slot("unicycle_discs", no_discs), Slot("unicycle_box", no_box)), cull=True),
     EdgeLayout(edge_arm, "single_integrator", (Slot("capsules"), Slot("box"))),
 )
 
@@ -235,8 +237,25 @@ def find_layout(model, barrier) -> tuple[EdgeLayout, list] | None:
     return None
 
 
-def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
+# Culling (planning.mobile.cull_kernel): a chunk's anchor radius [m] and duration [s], and
+# the slack [input units] a left-out row keeps. Chosen: a robot at v_ref = 0.5 m/s and
+# 50 sub-steps a second moves 0.25 m in 0.5 s, so a chunk spans about 25 sub-steps.
+CULL_DELTA, CULL_T, CULL_EPS = 0.25, 0.5, 1e-6
+
+
+def cull_params(model):
+    """``CullTables.par`` for ``model``: the input norm the culling is sized for is twice
+    the single integrator's reference speed, or the unicycle's whole turn-rate bound (the
+    culled rows then hold for every admissible input)."""
+    md = model.kernel_data()
+    u_thresh = float(md.par[2]) if md.kind == 1 else 2.0 * float(md.par[0])
+    return np.array([CULL_DELTA, CULL_T, BUCKET_S, u_thresh, CULL_EPS])
+
+
+def compile_steer(model, barrier, qp, n_sub: int, cull: bool = True) -> CompiledSteer | None:
     """The kernel for this planner, or ``None`` where the kernels do not cover it.
+    ``cull``: the planar kernels leave out the discs that cannot change a sub-step's
+    decision (same tree; :mod:`cbfrrt.planning.mobile.cull_kernel`).
 
     The first call in a process compiles the kernels or loads them from numba's cache
     (:func:`warm_up`), so that no plan timer counts it."""
@@ -248,6 +267,9 @@ def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
         _warm = True
         warm_up()
     layout, tables = found
+    if cull and layout.cull and tables[0].n_rows:
+        tables[0] = tables[0]._replace(
+            cull=tables[0].cull._replace(on=True, par=cull_params(model)))
     return CompiledSteer(layout.fn, model, tuple(tables), qp, n_sub)
 
 
@@ -266,8 +288,9 @@ def warm_up() -> None:
     box = BoxBarrier(-np.ones(2) * 5, np.ones(2) * 5, 1.0)
     bar = BarrierStack([DiscBarrier(discs, 1.0), box])
     qp = SafetyFilter(-np.ones(2), np.ones(2), closed_form=True)
-    planar = compile_steer(SingleIntegrator(2, 0.5), bar, qp, 2)
-    planar.steer(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
+    for cull in (False, True):  # the two overloads (culling on and off) of real calls
+        planar = compile_steer(SingleIntegrator(2, 0.5), bar, qp, 2, cull=cull)
+        planar.steer(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
     n, nJ, P, S = 2, 2, 2, 1
     Mj = np.zeros((nJ, 4, 4))
     Mj[:] = np.eye(4)

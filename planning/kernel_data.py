@@ -32,10 +32,33 @@ class ModelTables(NamedTuple):
     par: np.ndarray
 
 
+class CullTables(NamedTuple):
+    """What the planar edge kernel reads to leave out the discs that cannot matter
+    (:mod:`cbfrrt.planning.mobile.cull_kernel`): ``on``; ``par`` = (delta, t_chunk, tau,
+    u_thresh, eps): a chunk's anchor radius [m] and duration [s], the path buckets' length
+    [s], the input norm the culling is sized for and the slack a culled row keeps; the
+    circles' speeds; each path's bucket boxes ``(xmin, xmax, ymin, ymax)`` and largest
+    speeds, with per-path offsets; and the chunk's scratch (``cand``: the kept discs,
+    ``mark``: the chunk that last kept each, ``state``: kept count, chunk serial, chunks,
+    full recomputes, kept discs summed over chunks; ``fstate``: anchor x, y, start time, the certified input norm)."""
+
+    on: bool
+    par: np.ndarray
+    cv_speed: np.ndarray
+    p_box: np.ndarray
+    p_vmax: np.ndarray
+    p_boff: np.ndarray
+    cand: np.ndarray
+    mark: np.ndarray
+    state: np.ndarray
+    fstate: np.ndarray
+
+
 class DiscTables(NamedTuple):
     """A disc barrier: constant-velocity discs (centres, velocities, squared radii), then
     time-stamped path discs (times, positions, per-path offsets into them, squared radii);
-    ``gains``: ``(k,)`` (single integrator) or ``(k1, k2)`` (unicycle ECBF)."""
+    ``gains``: ``(k,)`` (single integrator) or ``(k1, k2)`` (unicycle ECBF); ``cull``: the
+    culling tables (:class:`CullTables`, ``on = False``: every disc every sub-step)."""
 
     cv_c: np.ndarray
     cv_v: np.ndarray
@@ -46,6 +69,7 @@ class DiscTables(NamedTuple):
     p_r2: np.ndarray
     gains: np.ndarray
     n_rows: int
+    cull: CullTables
 
 
 class BoxTables(NamedTuple):
@@ -134,3 +158,16 @@ class EdgeWork(NamedTuple):
     hb: np.ndarray
     hp: np.ndarray
     u_given: np.ndarray
+
+
+def cull_tables(cv_speed, p_box, p_vmax, p_boff, on: bool = False, par=None) -> CullTables:
+    """Culling tables over ``len(cv_speed)`` circles and ``len(p_boff) - 1`` paths, with
+    fresh scratch (``par`` default zeros: set by the planner that turns culling on)."""
+    n = len(cv_speed) + len(p_boff) - 1
+    return CullTables(bool(on), np.zeros(5) if par is None else np.asarray(par, np.float64),
+                      np.ascontiguousarray(cv_speed, np.float64),
+                      np.ascontiguousarray(p_box, np.float64).reshape(-1, 4),
+                      np.ascontiguousarray(p_vmax, np.float64),
+                      np.ascontiguousarray(p_boff, np.int64),
+                      np.zeros(n, np.int64), np.full(n, -1, np.int64), np.zeros(5, np.int64),
+                      np.zeros(4))

@@ -47,6 +47,7 @@ class PlannerOptions:
     max_iterations: int = 5000
     max_time_s: float = 10.0
     compiled: bool = True  # one compiled call per edge where the kernels cover it (False: numpy)
+    cull: bool = True  # compiled planar edges see only the discs that can matter (same tree)
 
     def __post_init__(self):
         if self.vertex_sampling not in ("uniform", "mixed"):
@@ -202,7 +203,7 @@ class SteeringCBFRRT:
         self.qp = qp
         self.opt = options
         self.goal_dims = goal_dims
-        self.kernel = (compile_steer(model, barrier, qp, options.n_sub)
+        self.kernel = (compile_steer(model, barrier, qp, options.n_sub, options.cull)
                        if options.compiled else None)
 
     # ------------------------------------------------------------------ SafeSteer

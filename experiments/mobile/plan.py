@@ -24,7 +24,7 @@ from cbfrrt.planning.cbf.barriers import Barrier, BarrierStack, BoxBarrier
 from cbfrrt.planning.cbf.safety_filter import SafetyFilter
 from cbfrrt.planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
 from cbfrrt.planning.mobile.barriers import DiscBarrier, UnicycleBoxECBF, UnicycleDiscECBF
-from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs, path_buckets
 from cbfrrt.planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
 
 
@@ -120,12 +120,14 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(scn.robots))]
     plans: dict[int, RobotPlan] = {}
     planned: list[tuple[int, PlanResult]] = []
+    buckets = []  # each planned path's time buckets (PathDiscs), computed once
     for rank, i in enumerate(order):
         robot = scn.robots[i]
         circles = circle_discs(scn, robot)
         others = PathDiscs(
             [(res.path_t, res.path_x) for _, res in planned],
             [robot.radius + scn.robots[j].radius + scn.planner.margin for j, _ in planned],
+            buckets,
         )
         discs = DiscUnion([circles, others]) if len(others) else circles
         barrier = barrier_for(scn, robot, discs)
@@ -145,6 +147,7 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         plans[i] = RobotPlan(robot, res, barrier, circle_barrier, start_safe, x0, rank)
         if res.success:
             planned.append((i, res))
+            buckets.append(path_buckets(res.path_t, res.path_x))
     return [plans[i] for i in range(len(scn.robots))]
 
 

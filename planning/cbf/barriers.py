@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cbfrrt.planning.kernel_data import BoxTables, DiscTables
+from cbfrrt.planning.kernel_data import BoxTables, DiscTables, cull_tables
 
 
 class Barrier(ABC):
@@ -103,7 +103,9 @@ class BarrierStack(Barrier):
 def no_discs() -> DiscTables:
     """The disc tables of a stack without discs (no rows)."""
     return DiscTables(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
-                        np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0), np.zeros(2), 0)
+                        np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0), np.zeros(2), 0,
+                        cull_tables(np.zeros(0), np.zeros((0, 4)), np.zeros(0),
+                                    np.zeros(1, np.int64)))
 
 
 def no_box() -> BoxTables:

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cbfrrt.planning.cbf.barriers import Barrier, box_tables
-from cbfrrt.planning.kernel_data import BoxTables, DiscTables
+from cbfrrt.planning.kernel_data import BoxTables, DiscTables, cull_tables
 from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscSet, DiscUnion, PathDiscs
 
 # --------------------------------------------------------------------------- single integrator
@@ -48,17 +48,24 @@ def _disc_tables(discs: DiscSet, gains: np.ndarray) -> DiscTables | None:
     v = np.concatenate([p.velocities for p in cv]) if cv else np.zeros((0, 2))
     r = np.concatenate([p.radii for p in cv]) if cv else np.zeros(0)
     ts, xs, off, pr = [], [], [0], []
+    boxes, vmax, boff = [], [], [0]
     for p in paths:
-        for (t, x), rad in zip(p.paths, p.radii.tolist(), strict=True):
+        for (t, x), rad, (bx, bv) in zip(p.paths, p.radii.tolist(), p.buckets, strict=True):
             ts.append(t)
             xs.append(x[:, :2])
             off.append(off[-1] + len(t))
             pr.append(rad)
+            boxes.append(bx)
+            vmax.append(bv)
+            boff.append(boff[-1] + len(bv))
     cv_r2, p_r2 = r ** 2, np.array(pr, float) ** 2
+    cull = cull_tables(np.hypot(v[:, 0], v[:, 1]),
+                       np.concatenate(boxes) if boxes else np.zeros((0, 4)),
+                       np.concatenate(vmax) if vmax else np.zeros(0), np.array(boff, np.int64))
     return DiscTables(np.ascontiguousarray(c, float), np.ascontiguousarray(v, float), cv_r2,
                         np.concatenate(ts) if ts else np.zeros(0),
                         np.ascontiguousarray(np.concatenate(xs), float) if xs else np.zeros((0, 2)),
-                        np.array(off, np.int64), p_r2, gains, len(cv_r2) + len(p_r2))
+                        np.array(off, np.int64), p_r2, gains, len(cv_r2) + len(p_r2), cull)
 
 
 class _DiscRows(Barrier):

@@ -13,7 +13,8 @@ import math
 
 from numba import njit
 
-from cbfrrt.planning.cbf.qp_kernel import QP_FALLBACK, QP_INFEASIBLE, qp_exact
+from cbfrrt.planning.cbf.qp_kernel import QP_CLOSED, QP_FALLBACK, QP_INFEASIBLE, QP_SKIP, qp_exact
+from cbfrrt.planning.mobile.cull_kernel import cull_scan
 from cbfrrt.planning.steer_kernel import (
     EDGE_DONE,
     EDGE_FALLBACK,
@@ -146,6 +147,98 @@ def planar_rows(model, x, t, discs, box, A, b, hb):
 
 
 @njit(cache=True)
+def near_rows(model, x, t, discs, box, A, b, hb):
+    """:func:`planar_rows` for the discs the chunk keeps (``discs.cull.cand``, in index
+    order) and the bounds: the same rows, without the left-out ones.  Returns the count."""
+    kind = model.kind
+    px, py = x[0], x[1]
+    cull = discs.cull
+    M = discs.cv_c.shape[0]
+    v = c = s = 0.0
+    head = (0.0, 0.0, 0.0, 0.0, 0.0)
+    if kind == 1:
+        v = model.par[0]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        head = (v * c, v * s, c, s, 2.0 * v)
+    gains = discs.gains
+    n = cull.state[0]
+    for r in range(n):
+        j = cull.cand[r]
+        if j < M:
+            vx, vy = discs.cv_v[j, 0], discs.cv_v[j, 1]
+            _disc_row(kind, r, px - (discs.cv_c[j, 0] + vx * t), py - (discs.cv_c[j, 1] + vy * t),
+                      vx, vy, discs.cv_r2[j], gains, head, A, b, hb)
+        else:
+            q = j - M
+            cx, cy, vx, vy = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
+                                         discs.p_off[q + 1])
+            _disc_row(kind, r, px - cx, py - cy, vx, vy, discs.p_r2[q], gains, head, A, b, hb)
+    m = n
+    if box.present:
+        _box_rows(kind, m, px, py, v, c, s, box, A, b, hb)
+        m += 4
+    return m
+
+
+@njit(cache=True)
+def _chunk(model, x, t, k, discs, hp):
+    """Start a new chunk at ``(x, t)`` unless sub-step ``k`` is still inside the current
+    one (within ``delta`` of its anchor, ``t <= t_a + t_chunk``; ``k == 0``: a new edge).
+    A disc the new chunk keeps and the previous one left out was beyond its reach at the
+    sub-node before: its previous ``h`` is positive (``hp = 1``)."""
+    cull = discs.cull
+    st, fs = cull.state, cull.fstate
+    delta, t_chunk = cull.par[0], cull.par[1]
+    dx, dy = x[0] - fs[0], x[1] - fs[1]
+    if k > 0 and dx * dx + dy * dy <= delta * delta and t <= fs[2] + t_chunk:
+        return
+    v = model.par[0] if model.kind == 1 else 0.0
+    n, cap = cull_scan(model.kind, v, discs, x[0], x[1], t, t + t_chunk)
+    st[0] = n
+    st[1] += 1
+    st[2] += 1
+    st[4] += n
+    fs[0], fs[1], fs[2], fs[3] = x[0], x[1], t, cap
+    for r in range(n):
+        j = cull.cand[r]
+        if cull.mark[j] != st[1] - 1:
+            hp[j] = 1.0
+        cull.mark[j] = st[1]
+
+
+@njit(cache=True)
+def _crossed_near(hb, hp, m, discs, first):
+    """:func:`crossed` on the rows of :func:`near_rows`, each compared with the previous
+    ``h`` of its own disc (``hp`` is indexed as the rows of :func:`planar_rows`)."""
+    cull = discs.cull
+    n = cull.state[0]
+    off = discs.cv_c.shape[0] + discs.p_r2.shape[0] - n
+    crossed = False
+    for r in range(m):
+        j = cull.cand[r] if r < n else r + off
+        h = hb[r]
+        if h < 0.0 and not first and not hp[j] < 0.0:
+            crossed = True
+        hp[j] = h
+    return crossed
+
+
+@njit(cache=True)
+def _certified(code, u_ref, out, cap):
+    """Whether a culled sub-step's decision stands: decided (skip or closed form) with the
+    norms of ``u_ref`` and of the answer within the chunk's certified norm ``cap``."""
+    if code != QP_SKIP and code != QP_CLOSED:
+        return False
+    a = c = 0.0
+    for i in range(u_ref.shape[0]):
+        a += u_ref[i] * u_ref[i]
+        c += out[i] * out[i]
+    if code == QP_SKIP:
+        c = 0.0
+    return math.sqrt(max(a, c)) <= cap
+
+
+@njit(cache=True)
 def _omega_ref(th, steer, gain, omega_max):
     e = ((steer - th) + math.pi) % (2.0 * math.pi) - math.pi
     return min(omega_max, max(-omega_max, gain * e))
@@ -177,6 +270,10 @@ def edge_planar(model, discs, box, qp, edge, work, k, use_given):
     states); for FALLBACK the ``m`` rows of that sub-step are ``A[:m]``, ``b[:m]`` and its
     reference ``u_ref``.
 
+    With ``discs.cull.on`` each sub-step sees only the discs its chunk keeps
+    (:mod:`cbfrrt.planning.mobile.cull_kernel`) and solves again with every row where the
+    culled answer is not certified: the same decisions as without culling.
+
     Every sub-node's rows give its ``h`` (``hb``; ``hp`` the previous sub-node's, kept
     across calls): a sub-node where some ``h`` turns negative is not accepted, the edge
     ends before it (UNSAFE).  The sampled step can overshoot: the unicycle's exponential
@@ -191,6 +288,7 @@ def edge_planar(model, discs, box, qp, edge, work, k, use_given):
     n_sub, dt, t0, steer, goal, r_goal2 = edge
     kind, par = model
     n_u = u_min.shape[0]
+    cull = discs.cull.on
     hit = False
     while True:
         x = X[k]
@@ -205,14 +303,25 @@ def edge_planar(model, discs, box, qp, edge, work, k, use_given):
             else:
                 for i in range(n_u):
                     u_ref[i] = par[0] * steer[i]
-            m = planar_rows(model, x, t, discs, box, A, b, hb)
-            if crossed(hb, hp, m, k == 0):
+            if cull:
+                _chunk(model, x, t, k, discs, hp)
+                m = near_rows(model, x, t, discs, box, A, b, hb)
+                cut = _crossed_near(hb, hp, m, discs, k == 0)
+            else:
+                m = planar_rows(model, x, t, discs, box, A, b, hb)
+                cut = crossed(hb, hp, m, k == 0)
+            if cut:
                 return EDGE_UNSAFE, k - 1, 0
             if hit:
                 return EDGE_GOAL, k, 0
             if k >= n_sub:
                 return EDGE_DONE, k, 0
             code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
+            if cull and not _certified(code, u_ref, out, discs.cull.fstate[3]):
+                # Not certified: this sub-step's QP again with every row (hb: scratch).
+                discs.cull.state[3] += 1
+                m = planar_rows(model, x, t, discs, box, A, b, hb)
+                code, m = qp_exact(u_ref, A, b, m, u_min, u_max, closed, tols, cons, viol, out)
             settle(code, u_ref, out, counters, last_u)
             if code == QP_FALLBACK:
                 return EDGE_FALLBACK, k, m

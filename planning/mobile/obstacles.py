@@ -59,16 +59,51 @@ class ConstantVelocityDiscs:
         return pos, vel
 
 
+BUCKET_S = 0.25  # length [s] of the time buckets of PathDiscs.buckets
+
+
+def path_buckets(t: np.ndarray, x: np.ndarray, tau: float = BUCKET_S):
+    """Where the disc on the polyline ``(t, x)`` can be in each time bucket ``[b tau, (b +
+    1) tau)`` (the first from ``-inf``, the last, holding ``t[-1]``, to ``+inf``): the
+    bounding boxes ``(nb, 4)`` as ``(xmin, xmax, ymin, ymax)`` and the largest speeds
+    ``(nb,)``.  Each segment's two ends go into every bucket its time span touches (the
+    segment lies in their box); before ``t[0]`` and after ``t[-1]`` the disc rests."""
+    t = np.asarray(t, float)
+    x = np.asarray(x, float)[:, :2]
+    nb = int(max(t[-1], 0.0) // tau) + 1
+    bi = np.clip(np.floor(t / tau), 0, nb - 1).astype(np.int64)
+    lo = np.full((nb, 2), np.inf)
+    hi = np.full((nb, 2), -np.inf)
+    vmax = np.zeros(nb)
+    np.minimum.at(lo, bi, x)
+    np.maximum.at(hi, bi, x)
+    lo[: bi[0]] = x[0]
+    hi[: bi[0]] = x[0]
+    if len(t) > 1:
+        a, c = bi[:-1], bi[1:]
+        cnt = c - a + 1
+        seg = np.repeat(np.arange(len(a)), cnt)
+        b = a[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        for end in (x[:-1][seg], x[1:][seg]):
+            np.minimum.at(lo, b, end)
+            np.maximum.at(hi, b, end)
+        speed = np.hypot(*(np.diff(x, axis=0) / np.diff(t)[:, None]).T)
+        np.maximum.at(vmax, b, speed[seg])
+    return np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], axis=1), vmax
+
+
 class PathDiscs:
     """Discs that follow time-stamped polylines (planned paths of other robots).
 
     Between samples the centre is linearly interpolated, so its velocity is the
     piecewise-constant slope of the segment.  Before the first sample and after the
     last the disc rests at the end point (a robot waits at its start, then parks at
-    its goal).
+    its goal).  ``buckets``: each path's :func:`path_buckets` (given, e.g. kept from an
+    earlier set with the same paths, or computed), which the planner's culling reads.
     """
 
-    def __init__(self, paths: Sequence[tuple[np.ndarray, np.ndarray]], radii: Sequence[float]):
+    def __init__(self, paths: Sequence[tuple[np.ndarray, np.ndarray]], radii: Sequence[float],
+                 buckets: Sequence[tuple[np.ndarray, np.ndarray]] | None = None):
         self.paths = [(np.asarray(t, float), np.asarray(x, float)[:, :2]) for t, x in paths]
         self.radii = np.asarray(radii, dtype=float).reshape(-1)
         if len(self.paths) != len(self.radii):
@@ -77,6 +112,10 @@ class PathDiscs:
             if len(t) < 1 or len(t) != len(x) or np.any(np.diff(t) <= 0):
                 raise ValueError("path times must be strictly increasing and match the states")
         self._slopes = [self._segment_slopes(t, x) for t, x in self.paths]
+        self.buckets = (list(buckets) if buckets is not None
+                        else [path_buckets(t, x) for t, x in self.paths])
+        if len(self.buckets) != len(self.paths):
+            raise ValueError("one bucket table per path")
 
     @staticmethod
     def _segment_slopes(t: np.ndarray, x: np.ndarray) -> np.ndarray:
