@@ -182,8 +182,12 @@ def load(name_or_path: str | os.PathLike, overrides: Mapping | None = None):
     """
     path = resolve(name_or_path)
     overrides = _check_overrides(overrides)
-    data = _read(path)
-    for key, value in overrides.items():
+    return parse(apply_overrides(read(path), overrides), str(path))
+
+
+def apply_overrides(data: dict, overrides: Mapping | None) -> dict:
+    """``data`` (a parsed scenario file) with the dotted-key ``overrides`` set in place."""
+    for key, value in _check_overrides(overrides).items():
         node = data
         parts = key.split(".")
         for part in parts[:-1]:
@@ -191,7 +195,7 @@ def load(name_or_path: str | os.PathLike, overrides: Mapping | None = None):
             if not isinstance(node, dict):
                 raise InputError(f"override {key}: {part} is not a table")
         node[parts[-1]] = value
-    return parse(data, str(path))
+    return data
 
 
 def _check_overrides(overrides) -> dict:
@@ -210,7 +214,7 @@ def _check_overrides(overrides) -> dict:
     return dict(overrides)
 
 
-def _read(path: Path) -> dict:
+def read(path: Path) -> dict:
     """The TOML file at ``path``, read as UTF-8 (as TOML requires, whatever the locale)."""
     try:
         data = tomllib.loads(path.read_bytes().decode("utf-8"))

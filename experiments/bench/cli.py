@@ -155,6 +155,15 @@ def _loop_args(p: argparse.ArgumentParser) -> None:
                         "default 3)")
 
 
+def _scale_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", default="swarm-16",
+                   help="scenario with a [[robot_groups]] table, whose first group's count "
+                        "is set to each N (default: swarm-16)")
+    p.add_argument("--n", default="4,8,16,32,64", metavar="N1,N2,...",
+                   help="robot counts (default 4,8,16,32,64)")
+    p.add_argument("--plan-only", action="store_true", help="plan only: no closed loop")
+
+
 def _arm_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenarios", nargs="*", default=["two-link-arm", "baxter-4dof", "baxter-7dof"],
                    help="arm scenarios (default: two-link-arm baxter-4dof baxter-7dof)")
@@ -194,6 +203,10 @@ SUBCOMMANDS: dict[str, Sub] = {
     "loop": Sub("closed-loop speed without rendering, the physics alone, video frame rate",
                 _loop_args, "cbfrrt.experiments.bench.loop:run",
                 {"seeds": 5, "first_seed": 0, "jobs": 1}, {"jobs": SERIAL}, needs="mobile"),
+    "scale": Sub("one formation at a list of robot counts: plan time, closed loop and "
+                 "physics alone, safety, deadlocks, fitted exponents", _scale_args,
+                 "cbfrrt.experiments.bench.scale:run", {"seeds": 1, "first_seed": 0, "jobs": 1},
+                 {"jobs": SERIAL}, needs="formation"),
     "arm": Sub("arm scenarios: success, plan times, IK time, clearance", _arm_args,
                "cbfrrt.experiments.bench.arm:run", {"seeds": 20, "first_seed": 0, "jobs": 1},
                {"jobs": SERIAL}, needs="arm"),
@@ -215,6 +228,8 @@ NEEDS: dict[str, tuple[str, Callable]] = {
     "multi": ("two or more mobile robots",
               lambda scn: scn.type == "mobile" and len(scn.robots) >= 2),
     "arm": ("an arm scenario", lambda scn: scn.type == "arm"),
+    "formation": ("a mobile scenario with [[robot_groups]]",
+                  lambda scn: scn.type == "mobile" and bool(scn.robot_groups)),
 }
 
 

@@ -111,17 +111,10 @@ class PathDiscs:
         for t, x in self.paths:
             if len(t) < 1 or len(t) != len(x) or np.any(np.diff(t) <= 0):
                 raise ValueError("path times must be strictly increasing and match the states")
-        self._slopes = [self._segment_slopes(t, x) for t, x in self.paths]
         self.buckets = (list(buckets) if buckets is not None
                         else [path_buckets(t, x) for t, x in self.paths])
         if len(self.buckets) != len(self.paths):
             raise ValueError("one bucket table per path")
-
-    @staticmethod
-    def _segment_slopes(t: np.ndarray, x: np.ndarray) -> np.ndarray:
-        if len(t) < 2:
-            return np.zeros((0, 2))
-        return np.diff(x, axis=0) / np.diff(t)[:, None]
 
     def __len__(self) -> int:
         return len(self.radii)
@@ -131,13 +124,13 @@ class PathDiscs:
         k, m = len(times), len(self.paths)
         pos = np.empty((k, m, 2))
         vel = np.zeros((k, m, 2))
-        for j, ((t, x), slope) in enumerate(zip(self.paths, self._slopes, strict=True)):
+        for j, (t, x) in enumerate(self.paths):
             pos[:, j, 0] = np.interp(times, t, x[:, 0])
             pos[:, j, 1] = np.interp(times, t, x[:, 1])
-            if len(slope):
+            if len(t) > 1:  # the slope of each time's segment, computed for those segments only
                 seg = np.searchsorted(t, times, side="right") - 1
-                inside = (seg >= 0) & (seg < len(slope))
-                vel[inside, j] = slope[seg[inside]]
+                s = seg[(seg >= 0) & (seg < len(t) - 1)]
+                vel[(seg >= 0) & (seg < len(t) - 1), j] = (x[s + 1] - x[s]) / (t[s + 1] - t[s])[:, None]
         return pos, vel
 
 
