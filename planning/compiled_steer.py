@@ -141,6 +141,20 @@ def _edge_query(n_sub, dt, t0, steer, goal, r_goal2) -> EdgeQuery:
                        np.ascontiguousarray(goal, f64).reshape(-1), float(r_goal2))
 
 
+_ENTRIES: dict = {}  # compiled overloads by (kernel, _layout_key of the arguments)
+
+
+def _layout_key(x):
+    """What numba's type of ``x`` depends on: a NamedTuple's fields in order, an array's
+    dtype, dimensions, layout, writability and alignment, a scalar's Python type."""
+    if isinstance(x, tuple):
+        return (type(x), tuple(_layout_key(v) for v in x))
+    if isinstance(x, np.ndarray):
+        f = x.flags
+        return (x.dtype.str, x.ndim, f.c_contiguous, f.f_contiguous, f.writeable, f.aligned)
+    return type(x)
+
+
 class CompiledSteer:
     """One model/barrier/filter triple as kernel bundles, and the edge loop around it."""
 
@@ -173,7 +187,10 @@ class CompiledSteer:
         # an EdgeQuery from _edge_query, the work buffers, an int and a bool.
         sample = (*self.static, _edge_query(n_sub, 0.0, 0.0, np.zeros(n_u), np.zeros(1), 0.0),
                   self.work, 0, False)
-        self.entry = fn.compile(tuple(numba.typeof(a) for a in sample))
+        key = (fn, _layout_key(sample))
+        if key not in _ENTRIES:  # numba.typeof of the bundles costs ~5 ms: once per layout
+            _ENTRIES[key] = fn.compile(tuple(numba.typeof(a) for a in sample))
+        self.entry = _ENTRIES[key]
 
     def steer(self, x0, t0: float, steer, goal, r_goal2: float, n_sub: int, dt: float):
         """One edge: ``(X (k + 1, n_x) copy, reached, status)``; :attr:`last_cut` says
