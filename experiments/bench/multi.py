@@ -22,12 +22,12 @@ def one(task):
     from cbfrrt.experiments import scenario
     from cbfrrt.experiments.families.base import RunOptions
     from cbfrrt.experiments.mobile.execute import execute_mobile
-    from cbfrrt.experiments.mobile.plan import plan_all, priority_order
+    from cbfrrt.experiments.mobile.plan import plan_prioritised
     from cbfrrt.experiments.outputs import OutputDir
 
     scn = scenario.load(name, overrides)
     t0 = time.perf_counter()
-    plans = plan_all(scn, seed, priority_order(scn, seed))
+    plans, _, _ = plan_prioritised(scn, seed)
     plan_s = time.perf_counter() - t0
     planned = [p.result.success for p in plans]
     with tempfile.TemporaryDirectory() as tmp:

@@ -71,11 +71,11 @@ def one_run(scn, seed: int, plan_only: bool) -> dict:
     import time
 
     from cbfrrt.experiments.bench.loop import closed_loop
-    from cbfrrt.experiments.mobile.plan import plan_all, priority_order
+    from cbfrrt.experiments.mobile.plan import plan_prioritised
 
     n = len(scn.robots)
     t0 = time.perf_counter()
-    plans = plan_all(scn, seed, priority_order(scn, seed))
+    plans, _, _ = plan_prioritised(scn, seed)
     row = {"n": n, "seed": seed, "plan_s": time.perf_counter() - t0,
            "planned": sum(p.result.success for p in plans)}
     if plan_only or row["planned"] < n:

@@ -1,5 +1,5 @@
 """Mobile robots among circles: plans every robot in priority order
-(:func:`cbfrrt.experiments.mobile.plan.plan_all`), executes them together
+(:func:`cbfrrt.experiments.mobile.plan.plan_prioritised`), executes them together
 (:func:`cbfrrt.experiments.mobile.execute.execute_mobile`), writes their figures and recording."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 from cbfrrt.control.reference import path_length
 from cbfrrt.experiments.families.base import Family, RunOptions, log, planner_stats
 from cbfrrt.experiments.mobile.execute import execute_mobile
-from cbfrrt.experiments.mobile.plan import RobotPlan, plan_all, priority_order
+from cbfrrt.experiments.mobile.plan import RobotPlan, plan_prioritised
 from cbfrrt.experiments.mobile.schema import MobileScenario
 
 
@@ -51,10 +51,11 @@ class MobileFamily(Family):
     perturbable = True
 
     def make_plan(self, scn, seed: int, opts: RunOptions) -> MobilePlans:
-        order = priority_order(scn, seed)
-        if len(scn.robots) > 1:
-            log(opts, "priority order: " + " > ".join(scn.robots[i].name for i in order))
-        plans = plan_all(scn, seed, order)
+        def announce(order):
+            if len(scn.robots) > 1:
+                log(opts, "priority order: " + " > ".join(scn.robots[i].name for i in order))
+
+        plans, order, _ = plan_prioritised(scn, seed, announce)
         for p in plans:
             st = p.result.stats
             log(opts, f"{p.spec.name}: {'path found' if p.result.success else 'NO PATH'} in "

@@ -8,8 +8,9 @@ execution it stays at its start, where the MPC and the safety filter of the othe
 robots see it as a disc).
 
 The order comes from ``planner.priority_order`` (:func:`priority_order`): the file
-order, an explicit list, or ``"random"``, a permutation drawn from the run's seed (the
-paper draws it at random).
+order, an explicit list, ``"random"``, a permutation drawn from the run's seed (the
+paper draws it at random), or ``"adaptive"`` (:func:`plan_prioritised`: a robot that
+finds no plan moves to the front and all are planned again).
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def priority_order(scn: MobileScenario, seed: int) -> list[int]:
     """
     spec = scn.planner.priority_order
     n = len(scn.robots)
-    if spec == "file":
+    if spec in ("file", "adaptive"):
         return list(range(n))
     if spec == "random":
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x5052,)))
@@ -149,6 +150,27 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
             planned.append((i, res))
             buckets.append(path_buckets(res.path_t, res.path_x))
     return [plans[i] for i in range(len(scn.robots))]
+
+
+def plan_prioritised(scn: MobileScenario, seed: int, on_order=None):
+    """Every robot planned in the scenario's priority order: ``(plans in file order, the
+    order, attempts)``.  With ``"adaptive"``, while some robot finds no plan, the first
+    such robot (in priority order) that has not moved yet moves to the front and every
+    robot is planned again (at most once per robot: ``attempts <= N``).  ``on_order(order)``
+    is called before each attempt (a log line)."""
+    order = priority_order(scn, seed)
+    moved: set[int] = set()
+    attempts = 0
+    while True:
+        if on_order is not None:
+            on_order(order)
+        plans = plan_all(scn, seed, order)
+        attempts += 1
+        failed = [i for i in order if not plans[i].result.success and i not in moved]
+        if scn.planner.priority_order != "adaptive" or not failed:
+            return plans, order, attempts
+        moved.add(failed[0])
+        order = [failed[0]] + [i for i in order if i != failed[0]]
 
 
 def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, others_r,

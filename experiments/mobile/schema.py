@@ -187,8 +187,10 @@ class PlannerSpec(StrictModel):
     closed_form: bool = True  # exact closed forms (false: ProxSuite for every QP that needs one)
     # Prioritised planning (paper §3): robot order[i] sees the planned paths of order[:i].
     # "file": the order of [[robots]]; "random": a permutation drawn from the run's seed
-    # (as in the paper); or an explicit list of robot indices.
-    priority_order: Literal["file", "random"] | list[Annotated[int, Field(ge=0)]] = "file"
+    # (as in the paper); "adaptive": the file order, and a robot that finds no plan (e.g.
+    # hemmed in at its start by robots planned before it) moves to the front and every
+    # robot is planned again, each robot at most once; or an explicit list of indices.
+    priority_order: Literal["file", "random", "adaptive"] | list[Annotated[int, Field(ge=0)]] = "file"
 
 
 class MPCSpec(StrictModel):

@@ -140,3 +140,31 @@ def test_overlapping_hand_written_starts_are_an_error(tmp_path):
                  encoding="utf-8")
     with pytest.raises(InputError, match=r"robots\[0\] \(a\)\.start .* overlaps robots\[1\]"):
         scenario.load(p)
+
+
+def test_adaptive_priority_moves_a_robot_without_plan_to_the_front(tmp_path, monkeypatch):
+    """``priority_order = "adaptive"``: a robot that finds no plan is planned first in the
+    next attempt; one that fails even first is given up on (each robot moves once)."""
+    from types import SimpleNamespace
+
+    from cbfrrt.experiments.mobile import plan as mobile_plan
+
+    scn = scenario.load(write(tmp_path, GROUPS["antipodal-ring"], 4))
+    scn = scn.model_copy(update={"planner": scn.planner.model_copy(
+        update={"priority_order": "adaptive"})})
+    calls = []
+
+    def fake(s, seed, order):  # robot 2 plans only when first; robot 3 never
+        calls.append(list(order))
+        ok = {i: i not in (2, 3) or (i == 2 and order[0] == 2) for i in order}
+        return [SimpleNamespace(result=SimpleNamespace(success=ok[i])) for i in range(4)]
+
+    monkeypatch.setattr(mobile_plan, "plan_all", fake)
+    plans, order, attempts = mobile_plan.plan_prioritised(scn, 0)
+    assert calls == [[0, 1, 2, 3], [2, 0, 1, 3], [3, 2, 0, 1]]
+    assert attempts == 3 and order == [3, 2, 0, 1]
+    assert [p.result.success for p in plans] == [True, True, False, False]
+    file_scn = scn.model_copy(update={"planner": scn.planner.model_copy(
+        update={"priority_order": "file"})})
+    calls.clear()
+    assert mobile_plan.plan_prioritised(file_scn, 0)[2] == 1 and calls == [[0, 1, 2, 3]]
