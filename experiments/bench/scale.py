@@ -149,6 +149,7 @@ def figure(table: list[dict], slopes: dict, path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4), constrained_layout=True)
     for key, label in COSTS:
@@ -156,6 +157,9 @@ def figure(table: list[dict], slopes: dict, path) -> None:
         if pts:
             exp = f" (N^{slopes[key]:.2f})" if key in slopes else ""
             ax.loglog(*zip(*pts, strict=True), "o-", label=label + exp)
+    ns = [r["n"] for r in table]
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     ax.set_xlabel("robots N")
     ax.set_ylabel("cost")
     ax.grid(True, which="both", alpha=0.3)
