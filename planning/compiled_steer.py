@@ -272,7 +272,8 @@ def cull_params(model):
 def compile_steer(model, barrier, qp, n_sub: int, cull: bool = True) -> CompiledSteer | None:
     """The kernel for this planner, or ``None`` where the kernels do not cover it.
     ``cull``: the planar kernels leave out the discs that cannot change a sub-step's
-    decision (same tree; :mod:`cbfrrt.planning.mobile.cull_kernel`).
+    decision (same tree; :mod:`cbfrrt.planning.mobile.cull_kernel`), where every path set
+    comes with its time buckets (``PathDiscs.buckets``).
 
     The first call in a process compiles the kernels or loads them from numba's cache
     (:func:`warm_up`), so that no plan timer counts it."""
@@ -284,7 +285,8 @@ def compile_steer(model, barrier, qp, n_sub: int, cull: bool = True) -> Compiled
         _warm = True
         warm_up()
     layout, tables = found
-    if cull and layout.cull and tables[0].n_rows:
+    d = tables[0] if layout.cull else None
+    if cull and d is not None and d.n_rows and len(d.cull.p_boff) == len(d.p_r2) + 1:
         tables[0] = tables[0]._replace(
             cull=tables[0].cull._replace(on=True, par=cull_params(model)))
     return CompiledSteer(layout.fn, model, tuple(tables), qp, n_sub)

@@ -48,13 +48,16 @@ def _disc_tables(discs: DiscSet, gains: np.ndarray) -> DiscTables | None:
     v = np.concatenate([p.velocities for p in cv]) if cv else np.zeros((0, 2))
     r = np.concatenate([p.radii for p in cv]) if cv else np.zeros(0)
     ts, xs, off, pr = [], [], [0], []
-    boxes, vmax, boff = [], [], [0]
     for p in paths:
-        for (t, x), rad, (bx, bv) in zip(p.paths, p.radii.tolist(), p.buckets, strict=True):
+        for (t, x), rad in zip(p.paths, p.radii.tolist(), strict=True):
             ts.append(t)
             xs.append(x[:, :2])
             off.append(off[-1] + len(t))
             pr.append(rad)
+    # The culling's bucket tables, when every path set has them (else none: no culling).
+    boxes, vmax, boff = [], [], [0]
+    if all(p.buckets is not None for p in paths):
+        for bx, bv in (b for p in paths for b in p.buckets):
             boxes.append(bx)
             vmax.append(bv)
             boff.append(boff[-1] + len(bv))

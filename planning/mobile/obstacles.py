@@ -98,8 +98,8 @@ class PathDiscs:
     Between samples the centre is linearly interpolated, so its velocity is the
     piecewise-constant slope of the segment.  Before the first sample and after the
     last the disc rests at the end point (a robot waits at its start, then parks at
-    its goal).  ``buckets``: each path's :func:`path_buckets` (given, e.g. kept from an
-    earlier set with the same paths, or computed), which the planner's culling reads.
+    its goal).  ``buckets``: each path's :func:`path_buckets` (e.g. kept from an earlier
+    set with the same paths), which the planner's culling needs.
     """
 
     def __init__(self, paths: Sequence[tuple[np.ndarray, np.ndarray]], radii: Sequence[float],
@@ -111,10 +111,15 @@ class PathDiscs:
         for t, x in self.paths:
             if len(t) < 1 or len(t) != len(x) or np.any(np.diff(t) <= 0):
                 raise ValueError("path times must be strictly increasing and match the states")
-        self.buckets = (list(buckets) if buckets is not None
-                        else [path_buckets(t, x) for t, x in self.paths])
-        if len(self.buckets) != len(self.paths):
+        self._buckets = list(buckets) if buckets is not None else None
+        if self._buckets is not None and len(self._buckets) != len(self.paths):
             raise ValueError("one bucket table per path")
+
+    @property
+    def buckets(self) -> list[tuple[np.ndarray, np.ndarray]] | None:
+        """Each path's :func:`path_buckets` as given, or ``None``: the planner culls only
+        path sets built with them (the MPC's short-lived horizon discs skip the cost)."""
+        return self._buckets
 
     def __len__(self) -> int:
         return len(self.radii)

@@ -90,7 +90,8 @@ def _tables(rng, kind):
         n = int(rng.integers(1, 40))
         t = np.cumsum(rng.uniform(0.01, 0.3, n)) - rng.uniform(0, 0.5)
         paths.append((t, np.cumsum(rng.normal(0, 0.1, (n, 2)), axis=0) + rng.uniform(-5, 5, 2)))
-    discs = DiscUnion([circles, PathDiscs(paths, rng.uniform(0.2, 0.4, P))])
+    discs = DiscUnion([circles, PathDiscs(paths, rng.uniform(0.2, 0.4, P),
+                                          [path_buckets(t, x) for t, x in paths])])
     if kind == 1:
         model = ConstantSpeedUnicycle(1.0, 2.0, 3.0)
         bar = UnicycleDiscECBF(discs, 1.0, 2.0, 4.0)
@@ -130,7 +131,7 @@ def test_path_buckets_hold_the_path():
         t = np.cumsum(rng.uniform(0.01, 0.7, n))
         x = np.cumsum(rng.normal(0, 0.3, (n, 2)), axis=0)
         boxes, vmax = path_buckets(t, x)
-        discs = PathDiscs([(t, x)], [0.1])
+        discs = PathDiscs([(t, x)], [0.1], [(boxes, vmax)])
         ts = np.concatenate([rng.uniform(-1, t[-1] + 1, 500), t])
         pos, vel = discs.state_batch(ts)
         b = np.clip(np.floor(ts / BUCKET_S), 0, len(boxes) - 1).astype(int)
@@ -169,3 +170,18 @@ def test_left_out_rows_hold_within_the_certified_norm(kind):
             assert np.all(slack >= eps * np.linalg.norm(A[0, out], axis=1) * (1 - 1e-9))
             checked += 1
     assert checked > 100
+
+
+def test_path_discs_without_buckets_are_not_culled():
+    """The MPC's horizon discs come without time buckets: their tables carry none, and a
+    planner over them runs without culling (nothing computed for it)."""
+    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
+    from cbfrrt.planning.compiled_steer import compile_steer
+
+    t, x = np.array([0.0, 1.0]), np.array([[0.0, 0.0], [1.0, 0.0]])
+    bare = DiscBarrier(PathDiscs([(t, x)], [0.3]), 1.0)
+    assert bare.discs.buckets is None and len(bare.kernel_data().cull.p_boff) == 1
+    qp = SafetyFilter(-np.ones(2), np.ones(2), closed_form=True)
+    assert not compile_steer(SingleIntegrator(2, 0.5), bare, qp, 4).tables[1].cull.on
+    known = DiscBarrier(PathDiscs([(t, x)], [0.3], [path_buckets(t, x)]), 1.0)
+    assert compile_steer(SingleIntegrator(2, 0.5), known, qp, 4).tables[1].cull.on
