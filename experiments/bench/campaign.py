@@ -35,7 +35,7 @@ from cbfrrt.experiments.errors import EXIT_FAILED, EXIT_OK, InputError, RunFaile
 from cbfrrt.experiments.outputs import incremental_output_dir, write_text_atomic
 
 SCENARIOS = ["single-robot", "unicycle", "unicycle-moving", "four-robots-mpc",
-             "four-robots-moving", "swarm-16", "two-link-arm", "baxter-4dof", "baxter-7dof"]
+             "four-robots-moving", "swarm-16", "swarm-64", "two-link-arm", "baxter-4dof", "baxter-7dof"]
 ROBUSTNESS = ["four-robots-moving"]
 REPORT_TAG = "<!-- written by cbfrrt campaign; regenerate, do not edit -->"
 COMMAND = "cbfrrt campaign --seeds 1000 --robustness-seeds 100"
