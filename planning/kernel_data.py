@@ -40,7 +40,8 @@ class CullTables(NamedTuple):
     circles' speeds; each path's bucket boxes ``(xmin, xmax, ymin, ymax)`` and largest
     speeds, with per-path offsets; and the chunk's scratch (``cand``: the kept discs,
     ``mark``: the chunk that last kept each, ``state``: kept count, chunk serial, chunks,
-    full recomputes, kept discs summed over chunks; ``fstate``: anchor x, y, start time, the certified input norm)."""
+    full recomputes, kept discs summed over chunks; ``fstate``: anchor x, y, start time,
+    the certified input norm)."""
 
     on: bool
     par: np.ndarray

@@ -132,7 +132,8 @@ def markdown(table: list[dict], slopes: dict) -> str:
     head = ["N", "seeds", "planned", "plan [s]", "loop RTF", "physics RTF", "loop/physics",
             "control [us/robot-step]", "MPC infeasible", "reached", "contacts", "deadlocks",
             "min clearance [m]", "min robot clearance [m]"]
-    rows = [[r["n"], r["seeds"], f"{r['planned']}/{r['n'] * r['seeds']}", fmt(r["plan_s"], ".3f"), fmt(r["loop_rtf"], ".2f"),
+    rows = [[r["n"], r["seeds"], f"{r['planned']}/{r['n'] * r['seeds']}", fmt(r["plan_s"], ".3f"),
+             fmt(r["loop_rtf"], ".2f"),
              fmt(r["physics_rtf"], ".2f"), fmt(r["loop_over_physics"], ".2f"),
              fmt(r["control_us_per_robot_step"], ".1f"), fmt(r["mpc_infeasible"], "d"),
              "-" if r["reached"] is None else f"{r['reached']}/{r['n'] * r['executed']}",

@@ -87,9 +87,11 @@ class RobotGroupSpec(StrictModel):
     phase: Angle | None = None  # antipodal-ring: angle of the first robot [rad] (default 0)
     spacing: Pos | None = None  # grid-swap: distance between grid neighbours [m]
     columns: Annotated[int, Field(ge=1, le=4096)] | None = None  # grid-swap
-    region: Annotated[list[Coord], Field(min_length=4, max_length=4)] | None = None  # random: xmin, xmax, ymin, ymax
+    # random: xmin, xmax, ymin, ymax of the starts and goals
+    region: Annotated[list[Coord], Field(min_length=4, max_length=4)] | None = None
     seed: Seed | None = None  # random: the layout's seed (default 0; not the run's seed)
-    separation: Margin | None = None  # random: extra gap [m] between robots and to circles (default 0.1)
+    # random: extra gap [m] between the robots and to the circles (default 0.1)
+    separation: Margin | None = None
     kind: Literal["single-integrator", "unicycle"] = "single-integrator"
     goal_radius: Length = 0.3
     radius: Length = 0.1  # body radius [m]
