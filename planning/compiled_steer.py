@@ -48,6 +48,7 @@ from cbfrrt.planning.cbf.safety_filter import (
 )
 from cbfrrt.planning.kernel_data import CapsuleTables, ChainTables, EdgeQuery, EdgeWork, QPTables
 from cbfrrt.planning.mobile.edge_kernel import edge_planar
+from cbfrrt.planning.mobile.obstacles import BUCKET_S
 from cbfrrt.planning.steer_kernel import (
     C_CALLS,
     C_CLOSED,
@@ -83,6 +84,7 @@ class EdgeLayout:
     model: str
     slots: tuple[Slot, ...]
     n_x: int | None = None
+    cull: bool = False  # the first bundle is a DiscTables the kernel can cull
 
     def match(self, model, parts: list) -> list | None:
         """The stack's barriers slot by slot (``None`` for an absent optional one), or
@@ -118,9 +120,9 @@ class EdgeLayout:
 # Tried in order; the first that covers the model and stack is the kernel.
 LAYOUTS = (
     EdgeLayout(edge_planar, "single_integrator", (Slot("discs", no_discs), Slot("box", no_box)),
-               n_x=2),
+               n_x=2, cull=True),
     EdgeLayout(edge_planar, "unicycle",
-               (Slot("unicycle_discs", no_discs), Slot("unicycle_box", no_box))),
+               (Slot("unicycle_discs", no_discs), Slot("unicycle_box", no_box)), cull=True),
     EdgeLayout(edge_arm, "single_integrator", (Slot("capsules"), Slot("box"))),
 )
 
@@ -137,6 +139,20 @@ def _edge_query(n_sub, dt, t0, steer, goal, r_goal2) -> EdgeQuery:
     return EdgeQuery(int(n_sub), float(dt), float(t0),
                        np.ascontiguousarray(steer, f64).reshape(-1),
                        np.ascontiguousarray(goal, f64).reshape(-1), float(r_goal2))
+
+
+_ENTRIES: dict = {}  # compiled overloads by (kernel, _layout_key of the arguments)
+
+
+def _layout_key(x):
+    """What numba's type of ``x`` depends on: a NamedTuple's fields in order, an array's
+    dtype, dimensions, layout, writability and alignment, a scalar's Python type."""
+    if isinstance(x, tuple):
+        return (type(x), tuple(_layout_key(v) for v in x))
+    if isinstance(x, np.ndarray):
+        f = x.flags
+        return (x.dtype.str, x.ndim, f.c_contiguous, f.f_contiguous, f.writeable, f.aligned)
+    return type(x)
 
 
 class CompiledSteer:
@@ -171,7 +187,10 @@ class CompiledSteer:
         # an EdgeQuery from _edge_query, the work buffers, an int and a bool.
         sample = (*self.static, _edge_query(n_sub, 0.0, 0.0, np.zeros(n_u), np.zeros(1), 0.0),
                   self.work, 0, False)
-        self.entry = fn.compile(tuple(numba.typeof(a) for a in sample))
+        key = (fn, _layout_key(sample))
+        if key not in _ENTRIES:  # numba.typeof of the bundles costs ~5 ms: once per layout
+            _ENTRIES[key] = fn.compile(tuple(numba.typeof(a) for a in sample))
+        self.entry = _ENTRIES[key]
 
     def steer(self, x0, t0: float, steer, goal, r_goal2: float, n_sub: int, dt: float):
         """One edge: ``(X (k + 1, n_x) copy, reached, status)``; :attr:`last_cut` says
@@ -235,8 +254,26 @@ def find_layout(model, barrier) -> tuple[EdgeLayout, list] | None:
     return None
 
 
-def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
+# Culling (planning.mobile.cull_kernel): a chunk's anchor radius [m] and duration [s], and
+# the slack [input units] a left-out row keeps. Chosen: a robot at v_ref = 0.5 m/s and
+# 50 sub-steps a second moves 0.25 m in 0.5 s, so a chunk spans about 25 sub-steps.
+CULL_DELTA, CULL_T, CULL_EPS = 0.25, 0.5, 1e-6
+
+
+def cull_params(model):
+    """``CullTables.par`` for ``model``: the input norm the culling is sized for is twice
+    the single integrator's reference speed, or the unicycle's whole turn-rate bound (the
+    culled rows then hold for every admissible input)."""
+    md = model.kernel_data()
+    u_thresh = float(md.par[2]) if md.kind == 1 else 2.0 * float(md.par[0])
+    return np.array([CULL_DELTA, CULL_T, BUCKET_S, u_thresh, CULL_EPS])
+
+
+def compile_steer(model, barrier, qp, n_sub: int, cull: bool = True) -> CompiledSteer | None:
     """The kernel for this planner, or ``None`` where the kernels do not cover it.
+    ``cull``: the planar kernels leave out the discs that cannot change a sub-step's
+    decision (same tree; :mod:`cbfrrt.planning.mobile.cull_kernel`), where every path set
+    comes with its time buckets (``PathDiscs.buckets``).
 
     The first call in a process compiles the kernels or loads them from numba's cache
     (:func:`warm_up`), so that no plan timer counts it."""
@@ -248,6 +285,10 @@ def compile_steer(model, barrier, qp, n_sub: int) -> CompiledSteer | None:
         _warm = True
         warm_up()
     layout, tables = found
+    d = tables[0] if layout.cull else None
+    if cull and d is not None and d.n_rows and len(d.cull.p_boff) == len(d.p_r2) + 1:
+        tables[0] = tables[0]._replace(
+            cull=tables[0].cull._replace(on=True, par=cull_params(model)))
     return CompiledSteer(layout.fn, model, tuple(tables), qp, n_sub)
 
 
@@ -266,8 +307,9 @@ def warm_up() -> None:
     box = BoxBarrier(-np.ones(2) * 5, np.ones(2) * 5, 1.0)
     bar = BarrierStack([DiscBarrier(discs, 1.0), box])
     qp = SafetyFilter(-np.ones(2), np.ones(2), closed_form=True)
-    planar = compile_steer(SingleIntegrator(2, 0.5), bar, qp, 2)
-    planar.steer(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
+    for cull in (False, True):  # the two overloads (culling on and off) of real calls
+        planar = compile_steer(SingleIntegrator(2, 0.5), bar, qp, 2, cull=cull)
+        planar.steer(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([3.0, 3.0]), 0.01, 2, 0.1)
     n, nJ, P, S = 2, 2, 2, 1
     Mj = np.zeros((nJ, 4, 4))
     Mj[:] = np.eye(4)

@@ -8,8 +8,9 @@ execution it stays at its start, where the MPC and the safety filter of the othe
 robots see it as a disc).
 
 The order comes from ``planner.priority_order`` (:func:`priority_order`): the file
-order, an explicit list, or ``"random"``, a permutation drawn from the run's seed (the
-paper draws it at random).
+order, an explicit list, ``"random"``, a permutation drawn from the run's seed (the
+paper draws it at random), or ``"adaptive"`` (:func:`plan_prioritised`: a robot that
+finds no plan moves to the front and all are planned again).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from cbfrrt.planning.cbf.barriers import Barrier, BarrierStack, BoxBarrier
 from cbfrrt.planning.cbf.safety_filter import SafetyFilter
 from cbfrrt.planning.dynamics import ConstantSpeedUnicycle, SingleIntegrator
 from cbfrrt.planning.mobile.barriers import DiscBarrier, UnicycleBoxECBF, UnicycleDiscECBF
-from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
+from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs, path_buckets
 from cbfrrt.planning.rrt import PlannerOptions, PlanResult, SteeringCBFRRT
 
 
@@ -99,7 +100,7 @@ def priority_order(scn: MobileScenario, seed: int) -> list[int]:
     """
     spec = scn.planner.priority_order
     n = len(scn.robots)
-    if spec == "file":
+    if spec in ("file", "adaptive"):
         return list(range(n))
     if spec == "random":
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x5052,)))
@@ -120,12 +121,14 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(scn.robots))]
     plans: dict[int, RobotPlan] = {}
     planned: list[tuple[int, PlanResult]] = []
+    buckets = []  # each planned path's time buckets (PathDiscs), computed once
     for rank, i in enumerate(order):
         robot = scn.robots[i]
         circles = circle_discs(scn, robot)
         others = PathDiscs(
             [(res.path_t, res.path_x) for _, res in planned],
             [robot.radius + scn.robots[j].radius + scn.planner.margin for j, _ in planned],
+            buckets,
         )
         discs = DiscUnion([circles, others]) if len(others) else circles
         barrier = barrier_for(scn, robot, discs)
@@ -145,7 +148,29 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         plans[i] = RobotPlan(robot, res, barrier, circle_barrier, start_safe, x0, rank)
         if res.success:
             planned.append((i, res))
+            buckets.append(path_buckets(res.path_t, res.path_x))
     return [plans[i] for i in range(len(scn.robots))]
+
+
+def plan_prioritised(scn: MobileScenario, seed: int, on_order=None):
+    """Every robot planned in the scenario's priority order: ``(plans in file order, the
+    order, attempts)``.  With ``"adaptive"``, while some robot finds no plan, the first
+    such robot (in priority order) that has not moved yet moves to the front and every
+    robot is planned again (at most once per robot: ``attempts <= N``).  ``on_order(order)``
+    is called before each attempt (a log line)."""
+    order = priority_order(scn, seed)
+    moved: set[int] = set()
+    attempts = 0
+    while True:
+        if on_order is not None:
+            on_order(order)
+        plans = plan_all(scn, seed, order)
+        attempts += 1
+        failed = [i for i in order if not plans[i].result.success and i not in moved]
+        if scn.planner.priority_order != "adaptive" or not failed:
+            return plans, order, attempts
+        moved.add(failed[0])
+        order = [failed[0]] + [i for i in order if i != failed[0]]
 
 
 def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, others_r,
