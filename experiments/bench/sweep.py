@@ -461,7 +461,11 @@ def _mp_context():
     import multiprocessing as mp
 
     methods = mp.get_all_start_methods()
-    ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    # The forkserver listens on a Unix socket under TMPDIR; its path has at most 107 bytes
+    # (Linux), so a long TMPDIR takes spawn (pipes only) instead of failing.
+    address = os.path.join(tempfile.gettempdir(), "pymp-12345678", "listener-12345678")
+    fits = len(os.fsencode(address)) <= 100
+    ctx = mp.get_context("forkserver" if "forkserver" in methods and fits else "spawn")
     if ctx.get_start_method() == "forkserver":
         ctx.set_forkserver_preload(["cbfrrt.experiments.bench.sweep", "cbfrrt.experiments.mobile.plan",
                                     "cbfrrt.experiments.mobile.execute"])

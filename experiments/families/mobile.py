@@ -52,8 +52,11 @@ class MobileFamily(Family):
 
     def make_plan(self, scn, seed: int, opts: RunOptions) -> MobilePlans:
         def announce(order):
+            names = [scn.robots[i].name for i in order]
+            if len(names) > 8:  # a swarm: the head and the tail of the order, not 256 names
+                names = [*names[:4], f"... ({len(names) - 6} more)", *names[-2:]]
             if len(scn.robots) > 1:
-                log(opts, "priority order: " + " > ".join(scn.robots[i].name for i in order))
+                log(opts, "priority order: " + " > ".join(names))
 
         plans, order, _ = plan_prioritised(scn, seed, announce)
         for p in plans:

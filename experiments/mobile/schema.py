@@ -263,8 +263,8 @@ class SimSpec(PhysicsSpec):
     replan_after_s: Annotated[float, Field(gt=0, le=3600.0)] = 2.0
     stall_distance: Length = 0.1
     max_replans: Annotated[int, Field(ge=0, le=100)] = 5
-    video_width: Annotated[int, Field(ge=64, le=1920)] = 640
-    video_height: Annotated[int, Field(ge=64, le=1080)] = 640
+    video_width: Annotated[int, Field(ge=64, le=2560)] = 640
+    video_height: Annotated[int, Field(ge=64, le=1600)] = 640
     # "plain": PointTracker / UnicycleTracker, safety filter against the circles only (no
     # robot-robot barriers); "mpc": CBF-MPC per robot (single-integrator robots), then the
     # safety filter against the circles and the other robots.

@@ -43,7 +43,7 @@ _BOUNDS_RGBA = (0.35, 0.35, 0.35, 1.0)
 _FLOOR_RGBA = (0.93, 0.93, 0.93, 1.0)
 _GRID_RGBA = (0.78, 0.78, 0.78, 1.0)
 _GOAL_THICKNESS = 0.002  # [m] disc height; only drawn, never collides
-OFFSCREEN_SIZE = (1920, 1080)  # offscreen framebuffer: the largest video the schema allows
+OFFSCREEN_SIZE = (2560, 1600)  # offscreen framebuffer: the largest video the schema allows
 _MIN_ASPECT = 4.0 / 3.0  # narrowest frame the top camera must fit the workspace into
 _CAMERA_MARGIN = 1.08  # fraction of the workspace extent the top camera shows
 _MAX_ORTHO_FOVY = 170.0  # [m] widest orthographic view (MuJoCo refuses fovy >= 180)

@@ -7,10 +7,12 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -121,12 +123,13 @@ def test_ray_init_that_does_not_answer_is_cut_short(tmp_path):
 
 @needs_proc
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
-def test_stopped_sweep_leaves_no_process_and_no_job_folder(sig, tmp_path):
+def test_stopped_sweep_leaves_no_process_and_no_job_folder(sig, tmp_path, request):
     """TERM/INT: the driver stops its workers, which remove their job folders. KILL of the
     driver: the workers see their pipe to it close, stop themselves (removing their folders),
     and the forkserver and the resource tracker follow them."""
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
+    # a short TMPDIR, so that the forkserver's socket fits (see the long-TMPDIR test)
+    tmp = Path(tempfile.mkdtemp(prefix="sw", dir="/tmp"))
+    request.addfinalizer(lambda: shutil.rmtree(tmp, ignore_errors=True))
     p = subprocess.Popen(CBFRRT + ["sweep", "single-robot", "--seeds", "40", "--execute",
                                    "--workers", "2", "--out", str(tmp_path / "sw"), "-q"],
                          cwd=tmp_path, env={**ENV, "TMPDIR": str(tmp)},
@@ -197,3 +200,16 @@ def test_stale_job_folders_of_ours_only_are_removed(tmp_path):
     assert (tmp_path / (sweep.TMP_PREFIX + "link")).is_symlink()
     assert sweep.remove_stale_job_dirs(tmp_path) == [live]  # its owner is gone now
     assert sweep.remove_stale_job_dirs(tmp_path / "missing") == []
+
+
+def test_sweep_runs_with_a_tmpdir_too_long_for_the_forkservers_socket(tmp_path):
+    """A TMPDIR whose Unix-socket paths would pass 107 bytes: the sweep takes spawn and
+    runs, instead of an internal error."""
+    tmp = tmp_path / ("t" * 60) / ("m" * 60)
+    tmp.mkdir(parents=True)
+    r = subprocess.run(CBFRRT + ["sweep", "single-robot", "--seeds", "2", "--workers", "2",
+                                 "--out", str(tmp_path / "sw"), "-q"],
+                       cwd=tmp_path, env={**ENV, "TMPDIR": str(tmp)}, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "sw").is_dir()
