@@ -17,8 +17,12 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cbfrrt.planning.cbf.qp_kernel import INFEASIBLE, QP_FALLBACK, QP_SKIP, SKIPPED, SOLVED, qp_exact, tighten
+from cbfrrt.control.mobile.neighbours import ROW_MARGIN
+from cbfrrt.planning.cbf.qp_kernel import (INFEASIBLE, QP_CLOSED, QP_FALLBACK, QP_SKIP, SKIPPED,
+                                           SOLVED, qp_exact, tighten)
 from cbfrrt.planning.kernel_data import QPTables
+
+NEAR_SLACK = 0.05  # [m/s] the ball of lookahead_filter_near: |w| <= 2 |w_ref| + this
 
 
 class MovingDiscs(NamedTuple):
@@ -95,6 +99,8 @@ def warm_up() -> None:
     qp = QPTables(-np.ones(2), np.ones(2), True, np.array([1e-10, 1e-12, 1e-12, 48.0, 1e-12]))
     lookahead_filter((1.0, 1.0, 1.0, 0.0), 0.1, 0.0, 0.02, discs, np.array([0.5, 0.1]), qp,
                      filter_work(1))
+    lookahead_filter_near((1.0, 1.0, 1.0, 0.0), 0.1, 0.0, 0.02, discs, np.array([0.5, 0.1]),
+                          qp, filter_work(1), near_work(1))
 
 
 @njit(cache=True)
@@ -167,3 +173,68 @@ def lookahead_filter(pose, l, t, dt, discs, w_ref, qp, work):
         return code1, -1
     turned_rows(work.A, work.b, work.h, M, theta)
     return code1, _exact_on_copy(w_ref, 2 * M, qp, work)
+
+
+def near_work(M: int) -> MovingDiscs:
+    """Buffers of :func:`lookahead_filter_near`'s disc subset, for ``M`` discs."""
+    return MovingDiscs(np.empty((M, 2)), np.empty((M, 2)), np.empty(M), 0.0)
+
+
+@njit(cache=True)
+def near_discs(pose, l, t, discs, w_s, near):
+    """The discs of ``discs`` whose row (:func:`lookahead_rows`) may fail somewhere on the
+    ball ``|w| <= w_s``, in order, into the buffers ``near`` (:func:`near_work`); returns
+    how many.  A disc left out has ``b_j + |a_j| (w_s + ROW_MARGIN) <= 0``: its row holds
+    on the ball by ``ROW_MARGIN`` after normalising, at either heading of
+    :func:`turned_rows` (a rotation keeps ``|a_j|`` and ``b_j``).  NaN rows are kept."""
+    x, y, c, s = pose
+    centers, velocities, r2, k = discs.c0, discs.v, discs.r2, discs.k
+    px, py = x + l * c, y + l * s
+    n = 0
+    for j in range(centers.shape[0]):
+        vx, vy = velocities[j, 0], velocities[j, 1]
+        dx, dy = px - (centers[j, 0] + vx * t), py - (centers[j, 1] + vy * t)
+        hj = (dx * dx + dy * dy) - r2[j]
+        bj = 2.0 * (dx * vx + dy * vy) - k * hj
+        if bj + 2.0 * math.sqrt(dx * dx + dy * dy) * (w_s + ROW_MARGIN) <= 0.0:
+            continue
+        near.c0[n, 0], near.c0[n, 1] = centers[j, 0], centers[j, 1]
+        near.v[n, 0], near.v[n, 1] = vx, vy
+        near.r2[n] = r2[j]
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def _decided_in(code, out, w_s):
+    """The exact forms decided, and a closed-form answer lies in the ball ``|w| <= w_s``."""
+    return code == QP_SKIP or (code == QP_CLOSED and math.hypot(out[0], out[1]) <= w_s)
+
+
+@njit(cache=True)
+def lookahead_filter_near(pose, l, t, dt, discs, w_ref, qp, work, near):
+    """:func:`lookahead_filter` on the discs whose rows may matter, the same codes and
+    answers bit for bit (``docs/derivations.md``, "Neighbour reach").  The ball
+    ``|w| <= w_s = 2 |w_ref| + NEAR_SLACK`` holds ``w_ref`` and, when braking to ``w = 0``
+    is admissible, the minimiser; :func:`near_discs` keeps the rows that may fail on it.
+    Both passes run on those rows; when a pass is undecided or its answer leaves the ball,
+    :func:`lookahead_filter` runs on every disc instead.  Returns ``(code1, code2, m)``,
+    ``m`` the discs whose rows are in ``work`` (``near``: :func:`near_work` buffers)."""
+    M = discs.c0.shape[0]
+    w_s = 2.0 * math.hypot(w_ref[0], w_ref[1]) + NEAR_SLACK
+    n = near_discs(pose, l, t, discs, w_s, near) if math.isfinite(w_s) else M
+    if n < M:
+        nd = MovingDiscs(near.c0[:n], near.v[:n], near.r2[:n], discs.k)
+        lookahead_rows(pose, l, t, nd, work.A, work.b, work.h)
+        code1 = _exact_on_copy(w_ref, n, qp, work)
+        if _decided_in(code1, work.out, w_s):
+            w1 = w_ref[1] if code1 == QP_SKIP else work.out[1]
+            theta = w1 / l * dt
+            if not dt > 0.0 or theta == 0.0:
+                return code1, -1, n
+            turned_rows(work.A, work.b, work.h, n, theta)
+            code2 = _exact_on_copy(w_ref, 2 * n, qp, work)
+            if _decided_in(code2, work.out, w_s):
+                return code1, code2, n
+    code1, code2 = lookahead_filter(pose, l, t, dt, discs, w_ref, qp, work)
+    return code1, code2, M

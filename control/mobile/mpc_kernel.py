@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cbfrrt.control.mobile.filter_kernel import FilterWork, MovingDiscs, disc_interval_1d, lookahead_filter
+from cbfrrt.control.mobile.filter_kernel import FilterWork, MovingDiscs, disc_interval_1d, lookahead_filter_near
 from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables
@@ -757,7 +757,7 @@ def command_batch(cmd, t, fd, feas_tol, point_tol, out):
 @njit(cache=True)
 def lookahead_command_batch(cmd, t, dt, fd, tols, out):
     """:func:`command_batch` with the look-ahead point filter
-    (:func:`cbfrrt.control.mobile.filter_kernel.lookahead_filter`, period ``dt``) instead of the chassis
+    (:func:`cbfrrt.control.mobile.filter_kernel.lookahead_filter_near`, period ``dt``) instead of the chassis
     filter: per active robot the command ``(v, omega)`` of ``U0[i]``, clipped, as
     ``out.W_ref[i] = (v, l omega)``; ``out.codes[i]`` (both passes), the answer
     ``out.W_out[i]`` and the rows ``out.A[i]``, ``out.b[i]``, ``out.h[i]`` (a
@@ -766,6 +766,8 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
     lo, hi = np.empty(2), np.empty(2)
     qp = QPTables(lo, hi, True, tols)
     l, W_ref = cmd.lookahead, out.W_ref
+    Mw = fd.c0.shape[1]
+    near = MovingDiscs(np.empty((Mw, 2)), np.empty((Mw, 2)), np.empty(Mw), 0.0)
     for i in range(cmd.poses.shape[0]):
         if not cmd.active[i]:
             continue
@@ -778,5 +780,6 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
         discs = MovingDiscs(fd.c0[i, :n], fd.v[i, :n], fd.r2[i, :n], fd.k[i])
         work = FilterWork(out.A[i], out.b[i], out.h[i], out.Aw, out.bw, out.cons, out.viol,
                           out.W_out[i])
-        c1, c2 = lookahead_filter((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work)
+        c1, c2, _ = lookahead_filter_near((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work,
+                                          near)
         out.codes[i, 0], out.codes[i, 1] = c1, c2
