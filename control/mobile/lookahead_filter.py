@@ -54,7 +54,13 @@ class LookaheadSafetyFilter:
     ``barrier`` is the default; :meth:`filter` and :meth:`apply` (the
     :class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter` interface) take the obstacles of a
     call as an argument, and the filter keeps no obstacles between calls.
+
+    ``disc_kernel = "lookahead"``: the batched CBF-MPC step may run the compiled form
+    (:meth:`filter_discs`, :meth:`record_compiled`) instead of :meth:`apply`
+    (:class:`cbfrrt.control.mobile.tracking.UnicycleSafetyFilter` says more).
     """
+
+    disc_kernel = "lookahead"
 
     def __init__(self, barrier: Barrier, lookahead: float, v_max: float, omega_max: float,
                  backend: str = "proxsuite", dt: float | None = None):

@@ -427,8 +427,10 @@ class CBFMPC:
         """``U (N, 2)`` of the last solved step (``None`` after :meth:`reset`)."""
         return self._prev_U
 
-    def _exact(self, g, C, lo, up, U):
-        """The polished answer (:func:`polish`, compiled) of the solver's, else of DAQP's."""
+    def exact_answer(self, g, C, lo, up, U):
+        """The polished answer (:func:`polish`, compiled) of the solver's ``U`` to the QP
+        ``min 1/2 z^T H z + g^T z``, ``lo <= C z <= up``, the input box, else of DAQP's;
+        ``U`` itself (counted in ``stats.polish_rejected``) when neither passes."""
         z = np.empty(len(g))
         args = (self.H, g, C, lo, up, self._lb, self._ub)
         if _k.polish_active_set(*args, U, self._polish_tol, z):
@@ -440,6 +442,11 @@ class CBFMPC:
                 return z
         self.stats.polish_rejected += 1
         return U
+
+    def set_previous_solution(self, U, t0: float) -> None:
+        """``U (N, 2)`` is the solution of the step at ``t0``: the next step at
+        ``t0 + dt`` linearises about it (:meth:`warm_start_ok`)."""
+        self._prev_U, self._prev_t = U, t0
 
     def warm_start_ok(self, t0: float) -> bool:
         """Whether the previous solution is the step before ``t0`` (linearise about it)."""
@@ -506,7 +513,7 @@ class CBFMPC:
                 if status2 is not MPCStatus.NOT_CONVERGED:
                     U, status, solver = U2, status2, self._checker.name
             if status is MPCStatus.SOLVED:
-                U = self._exact(g, C, lo, up, U)
+                U = self.exact_answer(g, C, lo, up, U)
 
         fallback = "none"
         if status is MPCStatus.SOLVED:

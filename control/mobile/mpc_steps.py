@@ -11,11 +11,9 @@ import math
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
-from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import MPCStatus, horizon_discs, predicted_discs
 from cbfrrt.control.mobile.mpc_kernel import constant_velocity_predictions
 from cbfrrt.control.mobile.mpc_tracking import BatchedMPCStep
-from cbfrrt.control.mobile.tracking import UnicycleSafetyFilter
 from cbfrrt.planning.mobile.barriers import DiscBarrier
 from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion
 
@@ -133,9 +131,10 @@ class MPCSteps:
                                         self.filt_rr[i, rd.others[i]] ** 2])
                         for i, (_, filt) in enumerate(ctrls)]
         self.k_filt = [filt.barrier.k for _, filt in ctrls]
-        # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
-        # the CBFFilter interface (`apply`), the circles and the other robots passed in.
-        self.plain_filter = [type(filt) in (UnicycleSafetyFilter, LookaheadSafetyFilter)
+        # A filter that declares no compiled disc kernel (`disc_kernel`, e.g.
+        # robustness.NoisyFilter) is called through the CBFFilter interface (`apply`), the
+        # circles and the other robots passed in.
+        self.plain_filter = [getattr(filt, "disc_kernel", None) is not None
                              for _, filt in ctrls]
         self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
-from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import CBFMPC
 from cbfrrt.control.mobile.mpc_kernel import sample_reference
 from cbfrrt.control.mobile.tracking import PathReference, TimeGovernor
@@ -105,10 +104,11 @@ class BatchedMPCStep:
                            np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))))
         self.U0 = np.zeros((R, 2))
         self.cmd_out = _mk.CommandBuffers(np.zeros(R, np.int64), np.zeros(R), np.zeros(R))
-        kinds = {type(ctrls[i][1]) for i in self.idx}
-        if len(kinds) != 1:
-            raise ValueError("batched MPC needs the same kind of safety filter for every robot")
-        self.lookahead_filter = kinds == {LookaheadSafetyFilter}
+        kinds = {getattr(ctrls[i][1], "disc_kernel", None) for i in self.idx}
+        if len(kinds) != 1 or None in kinds:
+            raise ValueError("batched MPC needs the same compiled safety filter "
+                             "(disc_kernel) for every robot")
+        self.lookahead_filter = kinds == {"lookahead"}
         if self.lookahead_filter:
             self._lookahead_buffers(M)
 

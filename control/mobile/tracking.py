@@ -191,7 +191,15 @@ class UnicycleSafetyFilter:
     ``barrier`` is the default; :meth:`filter` and :meth:`apply` (the
     :class:`~cbfrrt.planning.cbf.safety_filter.CBFFilter` interface) take the obstacles of a
     call as an argument, and the filter keeps no obstacles between calls.
+
+    ``disc_kernel = "chassis"``: the batched CBF-MPC step
+    (:class:`cbfrrt.control.mobile.mpc_steps.MPCSteps`) may run this filter's compiled
+    form on constant-velocity discs (``filter_discs``, ``record_compiled``) instead of
+    :meth:`apply`; a filter without the attribute (or ``None``) is called through
+    :meth:`apply`.
     """
+
+    disc_kernel = "chassis"
 
     def __init__(self, barrier: Barrier, v_max: float, omega_max: float,
                  backend: str = "proxsuite"):

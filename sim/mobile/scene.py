@@ -528,7 +528,7 @@ class MobileScene:
     def reset(self) -> None:
         """Robots at their start poses and at rest, obstacles at their ``t = 0`` centres."""
         mujoco.mj_resetData(self.model, self.data)
-        self._place_obstacles(0.0)
+        self.place_obstacles(0.0)
         for i, spec in enumerate(self.robots):
             self._write_pose(i, spec.start_xy[0], spec.start_xy[1], spec.start_yaw)
         self._forward()
@@ -554,7 +554,8 @@ class MobileScene:
         self.data.qvel[v : v + 6] = 0.0
         self.data.ctrl[self._act[i]] = 0.0
 
-    def _place_obstacles(self, t: float) -> None:
+    def place_obstacles(self, t: float) -> None:
+        """The obstacles' mocap bodies to their centres ``c0 + v t`` (no forward pass)."""
         np.multiply(self._vel, t, out=self._tmp)
         np.add(self._c0, self._tmp, out=self._mocap_xy)
 
@@ -644,6 +645,11 @@ class MobileScene:
         mujoco.mj_step1(m, d)
 
     # ------------------------------------------------------------------ queries
+    def joint_addresses(self, i: int) -> tuple[int, int]:
+        """``(qpos, qvel)`` addresses of robot ``i``'s joints: its free joint (wheeled) or
+        its ``x`` slide, followed by ``y`` and the yaw hinge (light)."""
+        return int(self._qadr[i]), int(self._vadr[i])
+
     def robot_pose(self, i: int) -> tuple[float, float, float]:
         """``(x, y, yaw)`` of robot ``i``'s chassis centre (the wheel-axle midpoint)."""
         return self.robot_pose_list()[i]
@@ -738,7 +744,7 @@ class MobileScene:
         self._sync()
 
     def _sync(self) -> None:
-        self._place_obstacles(self.data.time)
+        self.place_obstacles(self.data.time)
         self._forward()  # also the velocity stage the pending mj_step2 relies on
 
     def clearances(self, sync: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -93,10 +93,10 @@ def test_non_optimal_solver_answer_is_replaced():
     lo, up = np.array([-3.0]), np.array([1e20])  # z_0 >= -3: inactive at the optimum
     bad = np.full(n, 1.0)
     bad[0] = -3.0  # feasible, on the row, but the row pulls the wrong way
-    assert not kkt_ok(H, g, C, lo, up, mpc._lb, mpc._ub, bad)
+    assert not kkt_ok(H, g, C, lo, up, -mpc.config.ub, mpc.config.ub, bad)
     before = mpc.stats.polish_rejected
-    z = mpc._exact(g, C, lo, up, bad)
-    assert kkt_ok(H, g, C, lo, up, mpc._lb, mpc._ub, z)
+    z = mpc.exact_answer(g, C, lo, up, bad)
+    assert kkt_ok(H, g, C, lo, up, -mpc.config.ub, mpc.config.ub, z)
     assert np.allclose(z, 1.0, atol=1e-9)
     assert mpc.stats.polish_rejected == before
 
@@ -122,16 +122,16 @@ def test_closed_loop_mpc_answers_are_exact(monkeypatch):
     from cbfrrt.experiments.outputs import OutputDir
 
     seen, rejected = [], []
-    orig = CBFMPC._exact
+    orig = CBFMPC.exact_answer
 
     def recording(self, g, C, lo, up, U):
         z = orig(self, g, C, lo, up, U)
         rejected.append(z is U)  # the solver's own answer kept: no polished one passed
         # copies: the batched step reuses its buffers for the next robot
-        seen.append(tuple(np.array(a) for a in (self.H, g, C, lo, up, self._lb, self._ub, z)))
+        seen.append(tuple(np.array(a) for a in (self.H, g, C, lo, up, -self.config.ub, self.config.ub, z)))
         return z
 
-    monkeypatch.setattr(CBFMPC, "_exact", recording)
+    monkeypatch.setattr(CBFMPC, "exact_answer", recording)
     scn = scenario.load("four-robots-mpc", {"sim.extra_time_s": 1.0})
     plans = mobile.plan_all(scn, 4, mobile.priority_order(scn, 4))
     import tempfile

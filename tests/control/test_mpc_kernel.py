@@ -46,7 +46,7 @@ def test_far_flags_equal_far_mask_bit_for_bit():
         _, p0, Cc, radii, _ = random_instance(rng, mpc, t0)
         ref = mpc.far_mask(p0, Cc, radii)
         got = np.empty(len(radii), dtype=bool)
-        K.far_flags(float(p0[0]), float(p0[1]), Cc, radii, mpc.gamma, mpc._step, N, got)
+        K.far_flags(float(p0[0]), float(p0[1]), Cc, radii, mpc.gamma, mpc.config.step, N, got)
         np.testing.assert_array_equal(got, ref)
         n_far += int(ref.sum())
         n_near += int((~ref).sum())
@@ -71,7 +71,7 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
         A_ref, b_ref, n_ref, imp_disc = mpc.disc_rows(p0, Cc, radii, Xbar)
         # state-bound reduction (module docstring of control.mpc)
         slo, shi = np.tile(lo - p0, N), np.tile(hi - p0, N)
-        reach = mpc._reach
+        reach = mpc.config.reach
         keep = (-reach < slo) | (reach > shi)
         imp_bounds = not imp_disc and bool(np.any(reach < slo) or np.any(-reach > shi))
         imp_ref = imp_disc or imp_bounds
@@ -97,11 +97,11 @@ def test_kernel_rows_equal_the_numpy_rows(drop_inactive):
         np.testing.assert_allclose(A[: len(b_ref)], A_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(lo_o[: len(b_ref)], b_ref, rtol=1e-12, atol=1e-12)
         assert np.all(up_o[: len(b_ref)] == K.INF_ROW)
-        np.testing.assert_array_equal(A[len(b_ref): m], mpc._S[keep])
+        np.testing.assert_array_equal(A[len(b_ref): m], mpc.config.S[keep])
         np.testing.assert_allclose(lo_o[len(b_ref): m], slo[keep], rtol=0, atol=1e-15)
         np.testing.assert_allclose(up_o[len(b_ref): m], shi[keep], rtol=0, atol=1e-15)
         # the cost term
-        g_ref = mpc._Gx @ (np.tile(p0, N) - pts[1:].reshape(-1)) - mpc._Gu @ U.reshape(-1)
+        g_ref = mpc.config.Gx @ (np.tile(p0, N) - pts[1:].reshape(-1)) - mpc.config.Gu @ U.reshape(-1)
         np.testing.assert_allclose(g, g_ref, rtol=1e-13, atol=1e-13)
         counts["rows"] += len(b_ref) > 0
         counts["bounds"] += nb > 0
@@ -117,14 +117,14 @@ def _reference_qp(mpc, p0, pts, us, Cc, radii, Ubar):
     N_, lo, hi = mpc.N, mpc.state_lo, mpc.state_hi
     Xbar = mpc.rollout(p0, np.clip(Ubar, -mpc.u_max, mpc.u_max))
     A, b, _, impossible = mpc.disc_rows(p0, Cc, radii, Xbar)
-    slo, shi, reach = np.tile(lo - p0, N_), np.tile(hi - p0, N_), mpc._reach
+    slo, shi, reach = np.tile(lo - p0, N_), np.tile(hi - p0, N_), mpc.config.reach
     if impossible or np.any(reach < slo) or np.any(-reach > shi):
         return None, MPCStatus.INFEASIBLE
     keep = (-reach < slo) | (reach > shi)
-    C = np.concatenate([A, mpc._S[keep]])
+    C = np.concatenate([A, mpc.config.S[keep]])
     lo_r = np.concatenate([b, slo[keep]])
     up_r = np.concatenate([np.full(len(b), K.INF_ROW), shi[keep]])
-    g = mpc._Gx @ (np.tile(p0, N_) - pts[1:].reshape(-1)) - mpc._Gu @ us.reshape(-1)
+    g = mpc.config.Gx @ (np.tile(p0, N_) - pts[1:].reshape(-1)) - mpc.config.Gu @ us.reshape(-1)
     daqp = CBFMPC(dt=mpc.dt, horizon=N_, u_max=mpc.u_max, state_lo=lo, state_hi=hi,
                   gamma=mpc.gamma, backend="daqp")._backend
     return daqp.solve(g, C, lo_r, up_r)
@@ -147,7 +147,7 @@ def test_solve_equals_the_qp_of_the_numpy_rows_on_random_instances():
         Ubar = us
         if rng.random() < 0.5:  # a previous solution one step before: warm linearisation
             prev = np.clip(rng.normal(0, 0.3, (N, 2)), -0.5, 0.5)
-            fast._prev_U, fast._prev_t = prev, t0 - DT
+            fast.set_previous_solution(prev, t0 - DT)
             Ubar = np.concatenate([prev[1:], prev[-1:]])
         r1 = fast.solve(p0, t0, pts, us, discs)
         U2, status2 = _reference_qp(fast, p0, pts, us, Cc, radii, Ubar)

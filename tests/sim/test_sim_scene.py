@@ -224,13 +224,13 @@ def test_split_steps_are_bitwise_plain_mj_step():
         n = int(rng.integers(1, 12))
         scene.step(n)
         for _ in range(n):
-            ref._place_obstacles(d.time)
+            ref.place_obstacles(d.time)
             mujoco.mj_step(m, d)
         np.testing.assert_array_equal(scene.data.qpos, d.qpos)
         np.testing.assert_array_equal(scene.data.qvel, d.qvel)
         # after a step the obstacles wait at the new time's centres (for the next step)
         np.testing.assert_array_equal(scene.data.mocap_pos[:, :2],
-                                      scene._c0 + scene._vel * scene.data.time)
+                                      scene.obstacle_xy())
         touched += scene.count_robot_contacts()[0] > 0
     assert touched > 0
     ref.sync()  # positions and contacts at the current state
@@ -300,7 +300,7 @@ def test_physics_model_without_visual_geoms_moves_bit_for_bit_like_the_full_mode
     touched = 0
     for _ in range(1500):
         d_full.ctrl[:] = d_lean.ctrl[:] = rng.uniform(-2, 8, lean.nu)  # forward, jittered
-        d_full.mocap_pos[:, :2] = d_lean.mocap_pos[:, :2] = scene._c0 + scene._vel * d_lean.time
+        d_full.mocap_pos[:, :2] = d_lean.mocap_pos[:, :2] = scene.obstacle_xy_at([d_lean.time])[0]
         mujoco.mj_step(full, d_full)
         mujoco.mj_step(lean, d_lean)
         np.testing.assert_array_equal(d_full.qpos, d_lean.qpos)
@@ -321,13 +321,13 @@ def test_robot_velocity_list_is_heading_speed_and_world_yaw_rate():
     rng = np.random.default_rng(8)
     for _ in range(200):
         for i in range(2):
-            q, v = scene._qadr[i], scene._vadr[i]
+            q, v = scene.joint_addresses(i)
             quat = rng.normal(size=4)
             scene.data.qpos[q + 3 : q + 7] = quat / np.linalg.norm(quat)
             scene.data.qvel[v : v + 6] = rng.normal(size=6)
         got = scene.robot_velocity_list()
         for i in range(2):
-            q, v = scene._qadr[i], scene._vadr[i]
+            q, v = scene.joint_addresses(i)
             rot = np.empty(9)
             mujoco.mju_quat2Mat(rot, scene.data.qpos[q + 3 : q + 7])
             rot = rot.reshape(3, 3)
