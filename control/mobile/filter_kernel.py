@@ -18,8 +18,16 @@ import numpy as np
 from numba import njit
 
 from cbfrrt.control.mobile.neighbours import ROW_MARGIN
-from cbfrrt.planning.cbf.qp_kernel import (INFEASIBLE, QP_CLOSED, QP_FALLBACK, QP_SKIP, SKIPPED,
-                                           SOLVED, qp_exact, tighten)
+from cbfrrt.planning.cbf.qp_kernel import (
+    INFEASIBLE,
+    QP_CLOSED,
+    QP_FALLBACK,
+    QP_SKIP,
+    SKIPPED,
+    SOLVED,
+    qp_exact,
+    tighten,
+)
 from cbfrrt.planning.kernel_data import QPTables
 
 NEAR_SLACK = 0.05  # [m/s] the ball of lookahead_filter_near: |w| <= 2 |w_ref| + this

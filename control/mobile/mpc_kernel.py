@@ -33,7 +33,12 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cbfrrt.control.mobile.filter_kernel import FilterWork, MovingDiscs, disc_interval_1d, lookahead_filter_near
+from cbfrrt.control.mobile.filter_kernel import (
+    FilterWork,
+    MovingDiscs,
+    disc_interval_1d,
+    lookahead_filter_near,
+)
 from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables

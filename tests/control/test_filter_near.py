@@ -8,9 +8,15 @@ import math
 
 import numpy as np
 
-from cbfrrt.control.mobile.filter_kernel import (MovingDiscs, filter_work, lookahead_filter,
-                                                 lookahead_filter_near, lookahead_rows,
-                                                 near_discs, near_work)
+from cbfrrt.control.mobile.filter_kernel import (
+    MovingDiscs,
+    filter_work,
+    lookahead_filter,
+    lookahead_filter_near,
+    lookahead_rows,
+    near_discs,
+    near_work,
+)
 from cbfrrt.control.mobile.neighbours import ROW_MARGIN
 from cbfrrt.planning.cbf.qp_kernel import QP_CLOSED, QP_FALLBACK
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
