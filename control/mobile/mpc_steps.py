@@ -216,19 +216,28 @@ class MPCSteps:
         as :meth:`command` does."""
         R = len(self.stepped)
         v, w = np.zeros(R), np.zeros(R)
-        statuses = []
-        for i, st in enumerate(self.stepped):
-            if st is None:
-                continue
-            v[i], w[i] = st[0], st[1]
-            self._count(k, i, st[3])
-            statuses.append((i, st[2]))
-        return v, w, statuses
+        done = [(i, st) for i, st in enumerate(self.stepped) if st is not None]
+        if not done:
+            return v, w, []
+        idx = [i for i, _ in done]
+        res = [st[3] for _, st in done]
+        v[idx] = [st[0] for _, st in done]
+        w[idx] = [st[1] for _, st in done]
+        # the counters of _count, one array write each (no "horizon" prediction here)
+        self.solve_s[k - 1, idx] = [r.solve_time_s for r in res]
+        self.horizon[k - 1, idx] = [r.X_pred for r in res]
+        for i, r in zip(idx, res, strict=True):
+            if r.status is not MPCStatus.SOLVED or r.fallback_used != "none":
+                self._count_status(i, r)
+        return v, w, [(i, st[2]) for i, st in done]
 
     def _count(self, k: int, i: int, res) -> None:
         self.solve_s[k - 1, i] = res.solve_time_s
         self.horizon[k - 1, i] = res.X_pred
         self.fresh[i] = res.X_pred
+        self._count_status(i, res)
+
+    def _count_status(self, i: int, res) -> None:
         if res.status is MPCStatus.INFEASIBLE:
             self.infeasible[i] += 1
         elif res.status is MPCStatus.NOT_CONVERGED:
