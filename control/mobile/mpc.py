@@ -453,10 +453,12 @@ class CBFMPC:
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
             1.0, abs(t0))
 
-    def shortcut(self, p0, U, t0, m, n_used, n_discs, warm, t_call) -> MPCResult:
+    def shortcut(self, p0, U, t0, m, n_used, n_discs, warm, t_call,
+                 X_pred=None) -> MPCResult:
         """:meth:`finish` of a step whose unconstrained minimiser ``U (2N,)`` (owned by the
         result) is feasible (``SHORTCUT``): the same statistics and result without the
-        solver's branches (the batched step's common case)."""
+        solver's branches (the batched step's common case).  ``X_pred``: its rollout from
+        ``p0`` (``mpc_kernel.rollout_into``, owned by the result), if already made."""
         st = self.stats
         st.calls += 1
         st.discs_seen += n_discs
@@ -465,8 +467,9 @@ class CBFMPC:
         st.solved += 1
         U = U.reshape(self.N, 2)
         self._prev_U, self._prev_t = U, t0
-        X_pred = np.empty((self.N + 1, 2))
-        _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X_pred)
+        if X_pred is None:
+            X_pred = np.empty((self.N + 1, 2))
+            _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X_pred)
         return MPCResult(u0=U[0].copy(), U=U, X_pred=X_pred, status=MPCStatus.SOLVED,
                          solve_time_s=time.perf_counter() - t_call, n_constraints=m,
                          fallback_used="none", solver="unconstrained", n_discs=n_discs,

@@ -146,7 +146,8 @@ class Robots(NamedTuple):
 
 class BatchBuffers(NamedTuple):
     """What :func:`mpc_prepare_batch` writes, per robot: look-ahead point, reference and
-    tracking error, the codes of :func:`mpc_prepare` and its buffers (stacked)."""
+    tracking error, the codes of :func:`mpc_prepare` and its buffers (stacked), and for a
+    ``SHORTCUT`` step the predicted look-ahead points of its solution (:func:`rollout_into`)."""
 
     p0: np.ndarray  # (R, 2)
     pts: np.ndarray  # (R, N+1, 2)
@@ -156,6 +157,7 @@ class BatchBuffers(NamedTuple):
     ms: np.ndarray  # (R,) int64
     n_used: np.ndarray  # (R,) int64
     qp: MPCBuffers  # stacked (R, ...)
+    X_pred: np.ndarray  # (R, N+1, 2) rollout of a SHORTCUT step's U
 
 
 class Commands(NamedTuple):
@@ -559,7 +561,8 @@ def warm_up() -> None:
         BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
                      np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
                      MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
-                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2)))))
+                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
+                     np.zeros((1, N + 1, 2))))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
     fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
                      np.ones(1, np.int64))
@@ -725,6 +728,8 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
             Discs(discs.centres[i, : discs.n[i]], discs.radii[i, : discs.n[i]]),
             MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i], q.Xbar[i]))
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
+        if code == SHORTCUT:
+            rollout_into(px, py, q.U[i].reshape((-1, 2)), dt, out.X_pred[i])
 
 
 @njit(cache=True, inline="always")

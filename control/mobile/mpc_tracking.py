@@ -101,7 +101,8 @@ class BatchedMPCStep:
             np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2)), np.zeros(R),
             np.zeros(R, np.int64), np.zeros(R, np.int64), np.zeros(R, np.int64),
             _mk.MPCBuffers(np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows)),
-                           np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))))
+                           np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))),
+            np.zeros((R, N + 1, 2)))
         self.U0 = np.zeros((R, 2))
         self.cmd_out = _mk.CommandBuffers(np.zeros(R, np.int64), np.zeros(R), np.zeros(R))
         kinds = {getattr(ctrls[i][1], "disc_kernel", None) for i in self.idx}
@@ -206,7 +207,8 @@ class BatchedMPCStep:
             tr.clock.advance(err[i])
             if codes[i] == _mk.SHORTCUT:
                 res = tr.mpc.shortcut(out.p0[i], q.U[i].copy(), t, ms[i], n_used[i], M_all,
-                                      warm[i], time.perf_counter() - share)
+                                      warm[i], time.perf_counter() - share,
+                                      out.X_pred[i].copy())
                 self.U0[i] = res.u0
                 results[i] = res
                 continue
