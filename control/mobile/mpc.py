@@ -427,8 +427,10 @@ class CBFMPC:
         """``U (N, 2)`` of the last solved step (``None`` after :meth:`reset`)."""
         return self._prev_U
 
-    def _exact(self, g, C, lo, up, U):
-        """The polished answer (:func:`polish`, compiled) of the solver's, else of DAQP's."""
+    def exact_answer(self, g, C, lo, up, U):
+        """The polished answer (:func:`polish`, compiled) of the solver's ``U`` to the QP
+        ``min 1/2 z^T H z + g^T z``, ``lo <= C z <= up``, the input box, else of DAQP's;
+        ``U`` itself (counted in ``stats.polish_rejected``) when neither passes."""
         z = np.empty(len(g))
         args = (self.H, g, C, lo, up, self._lb, self._ub)
         if _k.polish_active_set(*args, U, self._polish_tol, z):
@@ -441,15 +443,22 @@ class CBFMPC:
         self.stats.polish_rejected += 1
         return U
 
+    def set_previous_solution(self, U, t0: float) -> None:
+        """``U (N, 2)`` is the solution of the step at ``t0``: the next step at
+        ``t0 + dt`` linearises about it (:meth:`warm_start_ok`)."""
+        self._prev_U, self._prev_t = U, t0
+
     def warm_start_ok(self, t0: float) -> bool:
         """Whether the previous solution is the step before ``t0`` (linearise about it)."""
         return self._prev_U is not None and abs(t0 - (self._prev_t + self.dt)) <= 1e-9 * max(
             1.0, abs(t0))
 
-    def shortcut(self, p0, U, t0, m, n_used, n_discs, warm, t_call) -> MPCResult:
+    def shortcut(self, p0, U, t0, m, n_used, n_discs, warm, t_call,
+                 X_pred=None) -> MPCResult:
         """:meth:`finish` of a step whose unconstrained minimiser ``U (2N,)`` (owned by the
         result) is feasible (``SHORTCUT``): the same statistics and result without the
-        solver's branches (the batched step's common case)."""
+        solver's branches (the batched step's common case).  ``X_pred``: its rollout from
+        ``p0`` (``mpc_kernel.rollout_into``, owned by the result), if already made."""
         st = self.stats
         st.calls += 1
         st.discs_seen += n_discs
@@ -458,8 +467,9 @@ class CBFMPC:
         st.solved += 1
         U = U.reshape(self.N, 2)
         self._prev_U, self._prev_t = U, t0
-        X_pred = np.empty((self.N + 1, 2))
-        _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X_pred)
+        if X_pred is None:
+            X_pred = np.empty((self.N + 1, 2))
+            _k.rollout_into(float(p0[0]), float(p0[1]), U, self.dt, X_pred)
         return MPCResult(u0=U[0].copy(), U=U, X_pred=X_pred, status=MPCStatus.SOLVED,
                          solve_time_s=time.perf_counter() - t_call, n_constraints=m,
                          fallback_used="none", solver="unconstrained", n_discs=n_discs,
@@ -506,7 +516,7 @@ class CBFMPC:
                 if status2 is not MPCStatus.NOT_CONVERGED:
                     U, status, solver = U2, status2, self._checker.name
             if status is MPCStatus.SOLVED:
-                U = self._exact(g, C, lo, up, U)
+                U = self.exact_answer(g, C, lo, up, U)
 
         fallback = "none"
         if status is MPCStatus.SOLVED:

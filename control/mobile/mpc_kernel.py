@@ -33,7 +33,12 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cbfrrt.control.mobile.filter_kernel import FilterWork, MovingDiscs, disc_interval_1d, lookahead_filter
+from cbfrrt.control.mobile.filter_kernel import (
+    FilterWork,
+    MovingDiscs,
+    disc_interval_1d,
+    lookahead_filter_near,
+)
 from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables
@@ -141,7 +146,8 @@ class Robots(NamedTuple):
 
 class BatchBuffers(NamedTuple):
     """What :func:`mpc_prepare_batch` writes, per robot: look-ahead point, reference and
-    tracking error, the codes of :func:`mpc_prepare` and its buffers (stacked)."""
+    tracking error, the codes of :func:`mpc_prepare` and its buffers (stacked), and for a
+    ``SHORTCUT`` step the predicted look-ahead points of its solution (:func:`rollout_into`)."""
 
     p0: np.ndarray  # (R, 2)
     pts: np.ndarray  # (R, N+1, 2)
@@ -151,6 +157,7 @@ class BatchBuffers(NamedTuple):
     ms: np.ndarray  # (R,) int64
     n_used: np.ndarray  # (R,) int64
     qp: MPCBuffers  # stacked (R, ...)
+    X_pred: np.ndarray  # (R, N+1, 2) rollout of a SHORTCUT step's U
 
 
 class Commands(NamedTuple):
@@ -554,7 +561,8 @@ def warm_up() -> None:
         BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
                      np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
                      MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
-                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2)))))
+                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
+                     np.zeros((1, N + 1, 2))))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
     fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
                      np.ones(1, np.int64))
@@ -720,6 +728,8 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
             Discs(discs.centres[i, : discs.n[i]], discs.radii[i, : discs.n[i]]),
             MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i], q.Xbar[i]))
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
+        if code == SHORTCUT:
+            rollout_into(px, py, q.U[i].reshape((-1, 2)), dt, out.X_pred[i])
 
 
 @njit(cache=True, inline="always")
@@ -757,7 +767,7 @@ def command_batch(cmd, t, fd, feas_tol, point_tol, out):
 @njit(cache=True)
 def lookahead_command_batch(cmd, t, dt, fd, tols, out):
     """:func:`command_batch` with the look-ahead point filter
-    (:func:`cbfrrt.control.mobile.filter_kernel.lookahead_filter`, period ``dt``) instead of the chassis
+    (:func:`cbfrrt.control.mobile.filter_kernel.lookahead_filter_near`, period ``dt``) instead of the chassis
     filter: per active robot the command ``(v, omega)`` of ``U0[i]``, clipped, as
     ``out.W_ref[i] = (v, l omega)``; ``out.codes[i]`` (both passes), the answer
     ``out.W_out[i]`` and the rows ``out.A[i]``, ``out.b[i]``, ``out.h[i]`` (a
@@ -766,6 +776,8 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
     lo, hi = np.empty(2), np.empty(2)
     qp = QPTables(lo, hi, True, tols)
     l, W_ref = cmd.lookahead, out.W_ref
+    Mw = fd.c0.shape[1]
+    near = MovingDiscs(np.empty((Mw, 2)), np.empty((Mw, 2)), np.empty(Mw), 0.0)
     for i in range(cmd.poses.shape[0]):
         if not cmd.active[i]:
             continue
@@ -778,5 +790,6 @@ def lookahead_command_batch(cmd, t, dt, fd, tols, out):
         discs = MovingDiscs(fd.c0[i, :n], fd.v[i, :n], fd.r2[i, :n], fd.k[i])
         work = FilterWork(out.A[i], out.b[i], out.h[i], out.Aw, out.bw, out.cons, out.viol,
                           out.W_out[i])
-        c1, c2 = lookahead_filter((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work)
+        c1, c2, _ = lookahead_filter_near((x, y, c, sn), l, t, dt, discs, W_ref[i], qp, work,
+                                          near)
         out.codes[i, 0], out.codes[i, 1] = c1, c2

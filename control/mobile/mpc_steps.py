@@ -11,11 +11,9 @@ import math
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
-from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import MPCStatus, horizon_discs, predicted_discs
 from cbfrrt.control.mobile.mpc_kernel import constant_velocity_predictions
 from cbfrrt.control.mobile.mpc_tracking import BatchedMPCStep
-from cbfrrt.control.mobile.tracking import UnicycleSafetyFilter
 from cbfrrt.planning.mobile.barriers import DiscBarrier
 from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion
 
@@ -133,9 +131,10 @@ class MPCSteps:
                                         self.filt_rr[i, rd.others[i]] ** 2])
                         for i, (_, filt) in enumerate(ctrls)]
         self.k_filt = [filt.barrier.k for _, filt in ctrls]
-        # A filter other than the plain one (e.g. robustness.NoisyFilter) is called through
-        # the CBFFilter interface (`apply`), the circles and the other robots passed in.
-        self.plain_filter = [type(filt) in (UnicycleSafetyFilter, LookaheadSafetyFilter)
+        # A filter that declares no compiled disc kernel (`disc_kernel`, e.g.
+        # robustness.NoisyFilter) is called through the CBFFilter interface (`apply`), the
+        # circles and the other robots passed in.
+        self.plain_filter = [getattr(filt, "disc_kernel", None) is not None
                              for _, filt in ctrls]
         self.r2_arr, self.k_arr = np.array(self.filt_r2), np.array(self.k_filt)
 
@@ -217,19 +216,28 @@ class MPCSteps:
         as :meth:`command` does."""
         R = len(self.stepped)
         v, w = np.zeros(R), np.zeros(R)
-        statuses = []
-        for i, st in enumerate(self.stepped):
-            if st is None:
-                continue
-            v[i], w[i] = st[0], st[1]
-            self._count(k, i, st[3])
-            statuses.append((i, st[2]))
-        return v, w, statuses
+        done = [(i, st) for i, st in enumerate(self.stepped) if st is not None]
+        if not done:
+            return v, w, []
+        idx = [i for i, _ in done]
+        res = [st[3] for _, st in done]
+        v[idx] = [st[0] for _, st in done]
+        w[idx] = [st[1] for _, st in done]
+        # the counters of _count, one array write each (no "horizon" prediction here)
+        self.solve_s[k - 1, idx] = [r.solve_time_s for r in res]
+        self.horizon[k - 1, idx] = [r.X_pred for r in res]
+        for i, r in zip(idx, res, strict=True):
+            if r.status is not MPCStatus.SOLVED or r.fallback_used != "none":
+                self._count_status(i, r)
+        return v, w, [(i, st[2]) for i, st in done]
 
     def _count(self, k: int, i: int, res) -> None:
         self.solve_s[k - 1, i] = res.solve_time_s
         self.horizon[k - 1, i] = res.X_pred
         self.fresh[i] = res.X_pred
+        self._count_status(i, res)
+
+    def _count_status(self, i: int, res) -> None:
         if res.status is MPCStatus.INFEASIBLE:
             self.infeasible[i] += 1
         elif res.status is MPCStatus.NOT_CONVERGED:

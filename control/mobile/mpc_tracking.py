@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
-from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import CBFMPC
 from cbfrrt.control.mobile.mpc_kernel import sample_reference
 from cbfrrt.control.mobile.tracking import PathReference, TimeGovernor
@@ -102,13 +101,15 @@ class BatchedMPCStep:
             np.zeros((R, 2)), np.zeros((R, N + 1, 2)), np.zeros((R, N, 2)), np.zeros(R),
             np.zeros(R, np.int64), np.zeros(R, np.int64), np.zeros(R, np.int64),
             _mk.MPCBuffers(np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows)),
-                           np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))))
+                           np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))),
+            np.zeros((R, N + 1, 2)))
         self.U0 = np.zeros((R, 2))
         self.cmd_out = _mk.CommandBuffers(np.zeros(R, np.int64), np.zeros(R), np.zeros(R))
-        kinds = {type(ctrls[i][1]) for i in self.idx}
-        if len(kinds) != 1:
-            raise ValueError("batched MPC needs the same kind of safety filter for every robot")
-        self.lookahead_filter = kinds == {LookaheadSafetyFilter}
+        kinds = {getattr(ctrls[i][1], "disc_kernel", None) for i in self.idx}
+        if len(kinds) != 1 or None in kinds:
+            raise ValueError("batched MPC needs the same compiled safety filter "
+                             "(disc_kernel) for every robot")
+        self.lookahead_filter = kinds == {"lookahead"}
         if self.lookahead_filter:
             self._lookahead_buffers(M)
 
@@ -206,7 +207,8 @@ class BatchedMPCStep:
             tr.clock.advance(err[i])
             if codes[i] == _mk.SHORTCUT:
                 res = tr.mpc.shortcut(out.p0[i], q.U[i].copy(), t, ms[i], n_used[i], M_all,
-                                      warm[i], time.perf_counter() - share)
+                                      warm[i], time.perf_counter() - share,
+                                      out.X_pred[i].copy())
                 self.U0[i] = res.u0
                 results[i] = res
                 continue
