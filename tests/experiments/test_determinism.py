@@ -37,16 +37,22 @@ for name in scenario.available():
 """
 
 
-def _digests(tmp: Path, hashseed: str) -> dict[str, str]:
+def _start(tmp: Path, hashseed: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONHASHSEED": hashseed, "MUJOCO_GL": "egl"}
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp), ",".join(EXECUTED)],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return dict(line.split() for line in r.stdout.splitlines() if line.strip())
+    return subprocess.Popen([sys.executable, "-c", SCRIPT, str(tmp), ",".join(EXECUTED)],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _digests(p: subprocess.Popen) -> dict[str, str]:
+    out, err = p.communicate(timeout=900)
+    assert p.returncode == 0, err[-2000:]
+    return dict(line.split() for line in out.splitlines() if line.strip())
 
 
 def test_bundled_scenarios_are_bit_identical_across_processes(tmp_path):
-    a = _digests(tmp_path / "a", "0")
-    b = _digests(tmp_path / "b", "4242")
+    # the two processes run side by side (the slowest test of the suite otherwise)
+    pa, pb = _start(tmp_path / "a", "0"), _start(tmp_path / "b", "4242")
+    a, b = _digests(pa), _digests(pb)
     assert set(a) == set(scenario.available())
     assert {k: (a[k], b[k]) for k in a if a[k] != b[k]} == {}

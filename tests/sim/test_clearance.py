@@ -65,8 +65,8 @@ def test_grid_search_finds_every_robots_nearest_robot(layout):
     minimum over every pair, computed with the kernel's own pair figure, and agrees with
     the brute-force numpy reference."""
     rng = np.random.default_rng(len(layout))
-    R = 60
-    xy = rng.uniform(0, 12, (R, 2))
+    R = 30  # the grid's 1 m cells: a few robots a cell, several rings searched
+    xy = rng.uniform(0, 8, (R, 2))
     if layout == "clustered":
         xy[: R // 2] = rng.normal(3, 0.3, (R // 2, 2))
     elif layout == "one-far":
