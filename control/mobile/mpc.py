@@ -342,6 +342,11 @@ class CBFMPC:
         """The DCBF decay rate (:attr:`config`)."""
         return self.config.gamma
 
+    @property
+    def backend(self):
+        """The QP backend the MPC solves with (``solve(g, C, lo, up) -> (U, status)``)."""
+        return self._backend
+
     def reset(self) -> None:
         """Forget the previous solution (the next call linearises about the reference)."""
         self._prev_U: np.ndarray | None = None

@@ -126,7 +126,7 @@ def _reference_qp(mpc, p0, pts, us, Cc, radii, Ubar):
     up_r = np.concatenate([np.full(len(b), K.INF_ROW), shi[keep]])
     g = mpc.config.Gx @ (np.tile(p0, N_) - pts[1:].reshape(-1)) - mpc.config.Gu @ us.reshape(-1)
     daqp = CBFMPC(dt=mpc.dt, horizon=N_, u_max=mpc.u_max, state_lo=lo, state_hi=hi,
-                  gamma=mpc.gamma, backend="daqp")._backend
+                  gamma=mpc.gamma, backend="daqp").backend
     return daqp.solve(g, C, lo_r, up_r)
 
 
