@@ -592,6 +592,42 @@ def warm_up() -> None:
                    np.empty((R, 2)), np.empty((R, 2))))
 
 
+@njit(cache=True, inline="always")
+def _lookahead_states(poses, vel, l, out, cvx, cvy):
+    """Every robot's look-ahead point and its velocity (``out.lp``, ``out.lpv``) and its
+    chassis velocity ``v e`` (``cvx``, ``cvy``)."""
+    lp_out, lpv_out = out[3], out[4]
+    for i in range(poses.shape[0]):
+        c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
+        v, w = vel[i, 0], vel[i, 1]
+        lp_out[i, 0], lp_out[i, 1] = poses[i, 0] + l * c, poses[i, 1] + l * s
+        lpv_out[i, 0], lpv_out[i, 1] = v * c - (l * w) * s, v * s + (l * w) * c
+        cvx[i], cvy[i] = v * c, v * s
+
+
+@njit(cache=True, inline="always")
+def _robot_discs(i, t, kdt, circ_c0, circ_v, others, n, poses, cvx, cvy, out):
+    """Robot ``i``'s discs: the circles, then the robots ``others[:n]`` (MPC centres over the
+    horizon, chassis-filter centres at ``t = 0`` and velocities)."""
+    centres_out, fc0_out, fv_out, lp_out, lpv_out = out
+    Mc, K = circ_c0.shape[0], kdt.shape[0]
+    for j in range(Mc):
+        for k in range(K):
+            tk = t + kdt[k]
+            centres_out[i, j, k, 0] = circ_c0[j, 0] + circ_v[j, 0] * tk
+            centres_out[i, j, k, 1] = circ_c0[j, 1] + circ_v[j, 1] * tk
+        fc0_out[i, j, 0], fc0_out[i, j, 1] = circ_c0[j, 0], circ_c0[j, 1]
+        fv_out[i, j, 0], fv_out[i, j, 1] = circ_v[j, 0], circ_v[j, 1]
+    for q in range(n):
+        o = others[q]
+        for k in range(K):
+            centres_out[i, Mc + q, k, 0] = lp_out[o, 0] + lpv_out[o, 0] * kdt[k]
+            centres_out[i, Mc + q, k, 1] = lp_out[o, 1] + lpv_out[o, 1] * kdt[k]
+        fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
+        fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
+        fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]
+
+
 @njit(cache=True)
 def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others, out):
     """Per robot ``i``, the disc predictions of the multi-robot closed loop, in one call.
@@ -612,33 +648,12 @@ def constant_velocity_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, others
       ``t = 0``, velocity): the circles, then the other robots' chassis at their
       measured velocity ``v e`` (centre ``p - v e t``).
     """
-    centres_out, fc0_out, fv_out, lp_out, lpv_out = out
     R = poses.shape[0]
-    Mc = circ_c0.shape[0]
-    K = kdt.shape[0]
     cvx, cvy = np.empty(R), np.empty(R)
+    _lookahead_states(poses, vel, l, out, cvx, cvy)
     for i in range(R):
-        c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
-        v, w = vel[i, 0], vel[i, 1]
-        lp_out[i, 0], lp_out[i, 1] = poses[i, 0] + l * c, poses[i, 1] + l * s
-        lpv_out[i, 0], lpv_out[i, 1] = v * c - (l * w) * s, v * s + (l * w) * c
-        cvx[i], cvy[i] = v * c, v * s
-    for i in range(R):
-        for j in range(Mc):
-            for k in range(K):
-                tk = t + kdt[k]
-                centres_out[i, j, k, 0] = circ_c0[j, 0] + circ_v[j, 0] * tk
-                centres_out[i, j, k, 1] = circ_c0[j, 1] + circ_v[j, 1] * tk
-            fc0_out[i, j, 0], fc0_out[i, j, 1] = circ_c0[j, 0], circ_c0[j, 1]
-            fv_out[i, j, 0], fv_out[i, j, 1] = circ_v[j, 0], circ_v[j, 1]
-        for q in range(others.shape[1]):
-            o = others[i, q]
-            for k in range(K):
-                centres_out[i, Mc + q, k, 0] = lp_out[o, 0] + lpv_out[o, 0] * kdt[k]
-                centres_out[i, Mc + q, k, 1] = lp_out[o, 1] + lpv_out[o, 1] * kdt[k]
-            fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
-            fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
-            fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]
+        _robot_discs(i, t, kdt, circ_c0, circ_v, others[i], others.shape[1], poses, cvx, cvy,
+                     out)
 
 
 @njit(cache=True)
@@ -651,19 +666,13 @@ def neighbour_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, reach, pair_r,
     ``pair_r = (mpc_r, filt_r2)``, ``(R, R)`` each, their radii.  Every robot left out
     passes the MPC's far-disc test and satisfies its filter row over the whole box, so
     the MPC rows and the filter decisions are those of all pairs."""
-    centres_out, fc0_out, fv_out, lp_out, lpv_out = out
-    mpc_r, filt_r2 = pair_r
+    lp_out, lpv_out = out[3], out[4]
     R = poses.shape[0]
     Mc = circ_c0.shape[0]
-    K = kdt.shape[0]
     cvx, cvy = np.empty(R), np.empty(R)
+    _lookahead_states(poses, vel, l, out, cvx, cvy)
     v_lp = v_ch = 0.0
     for i in range(R):
-        c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
-        v, w = vel[i, 0], vel[i, 1]
-        lp_out[i, 0], lp_out[i, 1] = poses[i, 0] + l * c, poses[i, 1] + l * s
-        lpv_out[i, 0], lpv_out[i, 1] = v * c - (l * w) * s, v * s + (l * w) * c
-        cvx[i], cvy[i] = v * c, v * s
         v_lp = max(v_lp, math.hypot(lpv_out[i, 0], lpv_out[i, 1]))
         v_ch = max(v_ch, math.hypot(cvx[i], cvy[i]))
     rho = math.inf
@@ -671,23 +680,12 @@ def neighbour_predictions(poses, vel, l, t, kdt, circ_c0, circ_v, reach, pair_r,
         rho = max(mpc_reach(reach.gamma, reach.s, reach.N, reach.dt, reach.r_mpc, v_lp),
                   filter_reach(reach.k_filter, reach.r_filter, reach.w_filter, v_ch, l))
     neighbours_within(lp_out, rho, nb.nbr, nb.counts)
+    mpc_r, filt_r2 = pair_r
     for i in range(R):
-        for j in range(Mc):
-            for k in range(K):
-                tk = t + kdt[k]
-                centres_out[i, j, k, 0] = circ_c0[j, 0] + circ_v[j, 0] * tk
-                centres_out[i, j, k, 1] = circ_c0[j, 1] + circ_v[j, 1] * tk
-            fc0_out[i, j, 0], fc0_out[i, j, 1] = circ_c0[j, 0], circ_c0[j, 1]
-            fv_out[i, j, 0], fv_out[i, j, 1] = circ_v[j, 0], circ_v[j, 1]
         nb.n_discs[i] = Mc + nb.counts[i]
+        _robot_discs(i, t, kdt, circ_c0, circ_v, nb.nbr[i], nb.counts[i], poses, cvx, cvy, out)
         for q in range(nb.counts[i]):
             o = nb.nbr[i, q]
-            for k in range(K):
-                centres_out[i, Mc + q, k, 0] = lp_out[o, 0] + lpv_out[o, 0] * kdt[k]
-                centres_out[i, Mc + q, k, 1] = lp_out[o, 1] + lpv_out[o, 1] * kdt[k]
-            fc0_out[i, Mc + q, 0] = poses[o, 0] - cvx[o] * t
-            fc0_out[i, Mc + q, 1] = poses[o, 1] - cvy[o] * t
-            fv_out[i, Mc + q, 0], fv_out[i, Mc + q, 1] = cvx[o], cvy[o]
             nb.radii[i, Mc + q] = mpc_r[i, o]
             nb.r2[i, Mc + q] = filt_r2[i, o]
 
