@@ -59,7 +59,9 @@ class DiscTables(NamedTuple):
     """A disc barrier: constant-velocity discs (centres, velocities, squared radii), then
     time-stamped path discs (times, positions, per-path offsets into them, squared radii);
     ``gains``: ``(k,)`` (single integrator) or ``(k1, k2)`` (unicycle ECBF); ``cull``: the
-    culling tables (:class:`CullTables`, ``on = False``: every disc every sub-step)."""
+    culling tables (:class:`CullTables`, ``on = False``: every disc every sub-step);
+    ``p_at``: scratch, each path's segment index at its latest query (where the next
+    search starts: a sub-step's time is near the previous one's)."""
 
     cv_c: np.ndarray
     cv_v: np.ndarray
@@ -71,6 +73,7 @@ class DiscTables(NamedTuple):
     gains: np.ndarray
     n_rows: int
     cull: CullTables
+    p_at: np.ndarray
 
 
 class BoxTables(NamedTuple):

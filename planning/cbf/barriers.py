@@ -105,7 +105,7 @@ def no_discs() -> DiscTables:
     return DiscTables(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0),
                         np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0), np.zeros(2), 0,
                         cull_tables(np.zeros(0), np.zeros((0, 4)), np.zeros(0),
-                                    np.zeros(1, np.int64)))
+                                    np.zeros(1, np.int64)), np.zeros(0, np.int64))
 
 
 def no_box() -> BoxTables:

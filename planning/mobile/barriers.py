@@ -68,7 +68,8 @@ def _disc_tables(discs: DiscSet, gains: np.ndarray) -> DiscTables | None:
     return DiscTables(np.ascontiguousarray(c, float), np.ascontiguousarray(v, float), cv_r2,
                         np.concatenate(ts) if ts else np.zeros(0),
                         np.ascontiguousarray(np.concatenate(xs), float) if xs else np.zeros((0, 2)),
-                        np.array(off, np.int64), p_r2, gains, len(cv_r2) + len(p_r2), cull)
+                        np.array(off, np.int64), p_r2, gains, len(cv_r2) + len(p_r2), cull,
+                        np.array(off[:-1], np.int64))
 
 
 class _DiscRows(Barrier):

@@ -28,31 +28,51 @@ from cbfrrt.planning.steer_kernel import (
 
 
 @njit(cache=True)
-def path_state(t, pt, px, lo, hi):
-    """Centre and velocity at ``t`` of a disc on the polyline ``pt[lo:hi]``, ``px[lo:hi]``:
-    ``np.interp`` per coordinate and the segment slope (``PathDiscs.state_batch``)."""
-    n = hi - lo
-    vx = vy = 0.0
-    if n == 1 or t < pt[lo]:
-        return px[lo, 0], px[lo, 1], vx, vy
-    if t > pt[hi - 1]:
-        return px[hi - 1, 0], px[hi - 1, 1], vx, vy
-    # j: the last sample with pt[j] <= t (searchsorted side="right" - 1)
+def path_index(t, pt, lo, hi, guess):
+    """The last sample ``j`` of ``pt[lo:hi]`` with ``pt[j] <= t`` (``searchsorted(...,
+    side="right") - 1``), for ``pt[lo] <= t``, searched from ``guess`` (e.g. the index of the
+    previous query): galloping forward from it where ``pt[guess] <= t``, bisecting below it
+    otherwise.  The times increase strictly, so every ``guess`` gives the same ``j``."""
     a, c = lo, hi
+    if lo <= guess < hi:
+        if pt[guess] <= t:
+            a, step = guess, 1
+            while a + step < hi and pt[a + step] <= t:
+                a += step
+                step *= 2
+            c = min(a + step, hi)
+        else:
+            c = guess
+    # Invariant: pt[a] <= t, and c == hi or pt[c] > t.
     while c - a > 1:
         mid = (a + c) // 2
         if pt[mid] <= t:
             a = mid
         else:
             c = mid
-    j = a
+    return a
+
+
+@njit(cache=True)
+def path_state(t, pt, px, lo, hi, guess=-1):
+    """Centre and velocity at ``t`` of a disc on the polyline ``pt[lo:hi]``, ``px[lo:hi]``:
+    ``np.interp`` per coordinate and the segment slope (``PathDiscs.state_batch``), and the
+    segment index found (:func:`path_index` from ``guess``; the nearer end outside the
+    samples)."""
+    n = hi - lo
+    vx = vy = 0.0
+    if n == 1 or t < pt[lo]:
+        return px[lo, 0], px[lo, 1], vx, vy, lo
+    if t > pt[hi - 1]:
+        return px[hi - 1, 0], px[hi - 1, 1], vx, vy, hi - 1
+    j = path_index(t, pt, lo, hi, guess)
     if j == hi - 1:
-        return px[j, 0], px[j, 1], vx, vy
+        return px[j, 0], px[j, 1], vx, vy, j
     dt = pt[j + 1] - pt[j]
     sx = (px[j + 1, 0] - px[j, 0]) / dt
     sy = (px[j + 1, 1] - px[j, 1]) / dt
     if pt[j] == t:
-        return px[j, 0], px[j, 1], sx, sy
+        return px[j, 0], px[j, 1], sx, sy, j
     cx = sx * (t - pt[j]) + px[j, 0]
     if cx != cx:
         cx = sx * (t - pt[j + 1]) + px[j + 1, 0]
@@ -63,7 +83,7 @@ def path_state(t, pt, px, lo, hi):
         cy = sy * (t - pt[j + 1]) + px[j + 1, 1]
         if cy != cy and px[j, 1] == px[j + 1, 1]:
             cy = px[j, 1]
-    return cx, cy, sx, sy
+    return cx, cy, sx, sy, j
 
 
 @njit(cache=True, inline="always")
@@ -130,14 +150,14 @@ def planar_rows(model, x, t, discs, box, A, b, hb):
         v = model.par[0]
         c, s = math.cos(x[2]), math.sin(x[2])
         head = (v * c, v * s, c, s, 2.0 * v)
-    cv_c, cv_v, gains = discs.cv_c, discs.cv_v, discs.gains
+    cv_c, cv_v, gains, at = discs.cv_c, discs.cv_v, discs.gains, discs.p_at
     for j in range(M):
         vx, vy = cv_v[j, 0], cv_v[j, 1]
         _disc_row(kind, j, px - (cv_c[j, 0] + vx * t), py - (cv_c[j, 1] + vy * t), vx, vy,
                   discs.cv_r2[j], gains, head, A, b, hb)
     for q in range(P):
-        cx, cy, vx, vy = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
-                                     discs.p_off[q + 1])
+        cx, cy, vx, vy, at[q] = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
+                                            discs.p_off[q + 1], at[q])
         _disc_row(kind, M + q, px - cx, py - cy, vx, vy, discs.p_r2[q], gains, head, A, b, hb)
     m = M + P
     if box.present:
@@ -160,7 +180,7 @@ def near_rows(model, x, t, discs, box, A, b, hb):
         v = model.par[0]
         c, s = math.cos(x[2]), math.sin(x[2])
         head = (v * c, v * s, c, s, 2.0 * v)
-    gains = discs.gains
+    gains, at = discs.gains, discs.p_at
     n = cull.state[0]
     for r in range(n):
         j = cull.cand[r]
@@ -170,8 +190,8 @@ def near_rows(model, x, t, discs, box, A, b, hb):
                       vx, vy, discs.cv_r2[j], gains, head, A, b, hb)
         else:
             q = j - M
-            cx, cy, vx, vy = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
-                                         discs.p_off[q + 1])
+            cx, cy, vx, vy, at[q] = path_state(t, discs.p_t, discs.p_x, discs.p_off[q],
+                                                discs.p_off[q + 1], at[q])
             _disc_row(kind, r, px - cx, py - cy, vx, vy, discs.p_r2[q], gains, head, A, b, hb)
     m = n
     if box.present:

@@ -38,7 +38,7 @@ from cbfrrt.planning.cbf.safety_filter import QPStatus, SafetyFilter
 from cbfrrt.planning.compiled_steer import find_layout
 from cbfrrt.planning.dynamics import SingleIntegrator
 from cbfrrt.planning.mobile.barriers import DiscBarrier
-from cbfrrt.planning.mobile.edge_kernel import edge_planar, path_state
+from cbfrrt.planning.mobile.edge_kernel import edge_planar, path_index, path_state
 from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscUnion, PathDiscs
 from cbfrrt.planning.rrt import SteeringCBFRRT
 from tests.helpers import qp_kernel, random_instance
@@ -173,19 +173,39 @@ def test_uncovered_barrier_runs_the_reference():
 
 def test_path_state_is_numpy_interp():
     """The kernel's path-disc centre and velocity equal ``PathDiscs.state_batch``, bit for
-    bit, on and between the samples, before the first and after the last."""
+    bit, on and between the samples, before the first and after the last, whatever index
+    the search starts from (none, every sample, the previous query's, out of range)."""
     paths = _paths()
     T = np.concatenate([np.linspace(-1.0, 7.0, 997), paths.paths[1][0], paths.paths[0][0][::7]])
     pos, vel = paths.state_batch(T)
     for j, (t, x) in enumerate(paths.paths):
+        x = np.ascontiguousarray(x)
+        prev = -1
         for i, ti in enumerate(T):
-            got = path_state(ti, t, np.ascontiguousarray(x), 0, len(t))
-            assert got == (pos[i, j, 0], pos[i, j, 1], vel[i, j, 0], vel[i, j, 1]), (j, ti)
+            want = (pos[i, j, 0], pos[i, j, 1], vel[i, j, 0], vel[i, j, 1])
+            got = path_state(ti, t, x, 0, len(t))
+            assert got[:4] == want, (j, ti)
+            for guess in (prev, -1, len(t), *range(0, len(t), 3)):
+                again = path_state(ti, t, x, 0, len(t), guess)
+                assert again == got, (j, ti, guess)
+            prev = got[4]
     single = PathDiscs([(np.array([1.0]), np.array([[2.0, 3.0]]))], [0.1])
     for ti in (0.0, 1.0, 2.0):
-        got = path_state(ti, single.paths[0][0], single.paths[0][1], 0, 1)
+        got = path_state(ti, single.paths[0][0], single.paths[0][1], 0, 1, 0)
         p, v = single.state_batch(np.array([ti]))
-        assert got == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
+        assert got[:4] == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
+
+
+def test_path_index_is_searchsorted():
+    """:func:`path_index` from any start is ``searchsorted(side="right") - 1`` on a slice
+    (sub-range ``lo:hi`` of a longer array, times on and between the samples)."""
+    rng = np.random.default_rng(3)
+    pt = np.cumsum(rng.uniform(0.01, 0.1, 60))
+    lo, hi = 7, 45
+    for ti in np.concatenate([rng.uniform(pt[lo], pt[hi - 1], 200), pt[lo:hi]]):
+        want = lo + int(np.searchsorted(pt[lo:hi], ti, side="right")) - 1
+        for guess in range(lo - 2, hi + 2):
+            assert path_index(ti, pt, lo, hi, guess) == want, (ti, guess)
 
 
 @pytest.mark.parametrize("closed", [True, False])
