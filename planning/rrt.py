@@ -48,6 +48,10 @@ class PlannerOptions:
     max_time_s: float = 10.0
     compiled: bool = True  # one compiled call per edge where the kernels cover it (False: numpy)
     cull: bool = True  # compiled planar edges see only the discs that can matter (same tree)
+    # Stop when the QP at the only live vertex is infeasible: its rows and bounds do not
+    # depend on the steering parameter, so every later edge would be empty too (the same
+    # tree and outcome, without the rest of the budget).  False: spend the budget.
+    stop_dead_end: bool = False
 
     def __post_init__(self):
         if self.vertex_sampling not in ("uniform", "mixed"):
@@ -334,6 +338,9 @@ class SteeringCBFRRT:
                 stats.empty_edges += 1
                 if status is QPStatus.INFEASIBLE and len(tree.live) > 1:
                     tree.kill(v)  # as a cut edge's end: no steering parameter helps
+                elif status is QPStatus.INFEASIBLE and opt.stop_dead_end:
+                    stats.stop_reason = "the only live vertex is infeasible: no edge can grow"
+                    break
                 continue
             if not status.ok:
                 stats.edges_truncated += 1

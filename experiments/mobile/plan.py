@@ -109,11 +109,12 @@ def priority_order(scn: MobileScenario, seed: int) -> list[int]:
 
 
 def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
-             on_edge=None) -> list[RobotPlan]:
+             on_edge=None, iteration_caps: dict[int, int] | None = None) -> list[RobotPlan]:
     """Plan every robot in priority ``order`` (default: file order); returns plans in file order.
 
     Each robot draws from its own generator, spawned from ``seed``, so a robot's tree
-    does not depend on how many numbers another robot consumed.
+    does not depend on how many numbers another robot consumed.  ``iteration_caps``:
+    robot index -> an iteration budget below its own (:func:`plan_prioritised`).
     """
     order = list(range(len(scn.robots))) if order is None else list(order)
     if sorted(order) != list(range(len(scn.robots))):
@@ -143,6 +144,9 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
                 f"(h = {h0[j]:.3g} < 0)"
             )
         planner = make_planner(scn, robot, barrier)
+        cap = (iteration_caps or {}).get(i)
+        if cap is not None and cap < planner.opt.max_iterations:
+            planner.opt = replace(planner.opt, max_iterations=cap)  # read by plan() only
         cb = (lambda it, tree, _i=i: on_edge(_i, it, tree)) if on_edge else None
         res = planner.plan(x0, np.array(robot.goal), rngs[i], on_edge=cb)
         plans[i] = RobotPlan(robot, res, barrier, circle_barrier, start_safe, x0, rank)
@@ -156,15 +160,19 @@ def plan_prioritised(scn: MobileScenario, seed: int, on_order=None):
     """Every robot planned in the scenario's priority order: ``(plans in file order, the
     order, attempts)``.  With ``"adaptive"``, while some robot finds no plan, the first
     such robot (in priority order) that has not moved yet moves to the front and every
-    robot is planned again (at most once per robot: ``attempts <= N``).  ``on_order(order)``
-    is called before each attempt (a log line)."""
+    robot is planned again (at most once per robot: ``attempts <= N``).  With
+    ``planner.adaptive_iterations``, a robot that has not moved yet plans with at most that
+    many iterations (failing within it moves it).  ``on_order(order)`` is called before
+    each attempt (a log line)."""
     order = priority_order(scn, seed)
     moved: set[int] = set()
     attempts = 0
+    trial = scn.planner.adaptive_iterations if scn.planner.priority_order == "adaptive" else None
     while True:
         if on_order is not None:
             on_order(order)
-        plans = plan_all(scn, seed, order)
+        caps = None if trial is None else {i: trial for i in order if i not in moved}
+        plans = plan_all(scn, seed, order, iteration_caps=caps)
         attempts += 1
         failed = [i for i in order if not plans[i].result.success and i not in moved]
         if scn.planner.priority_order != "adaptive" or not failed:

@@ -193,6 +193,15 @@ class PlannerSpec(StrictModel):
     # hemmed in at its start by robots planned before it) moves to the front and every
     # robot is planned again, each robot at most once; or an explicit list of indices.
     priority_order: Literal["file", "random", "adaptive"] | list[Annotated[int, Field(ge=0)]] = "file"
+    # With "adaptive": the iteration budget of a robot that has not moved to the front yet
+    # (at most its own budget); one that finds no plan within it moves to the front, where
+    # it plans with its whole budget.  A robot that cannot plan where it is then costs
+    # this many iterations, not max_iterations.  None: the whole budget always.
+    adaptive_iterations: Iterations | None = None
+    # Stop a robot's planner once the QP at its only live vertex (e.g. its start, hemmed in
+    # by robots planned before it) is infeasible: every later edge would be empty too, so
+    # the tree and the outcome are those of the whole budget.  False: spend the budget.
+    stop_dead_end: bool = False
 
 
 class MPCSpec(StrictModel):

@@ -1,0 +1,49 @@
+"""``planner.adaptive_iterations``: with ``priority_order = "adaptive"``, a robot that has
+not moved to the front plans with at most that many iterations, and one that fails within
+them moves to the front, where it has its whole budget."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+
+from cbfrrt.experiments import scenario
+from cbfrrt.experiments.mobile import plan as mobile_plan
+
+
+def ring(count: int, planner: dict):
+    data = tomllib.loads((scenario.SCENARIO_DIR / "swarm-16.toml").read_text(encoding="utf-8"))
+    data = copy.deepcopy(data)
+    data["robot_groups"][0]["count"] = count
+    data["planner"].update(planner)
+    return scenario.parse(data, f"ring-{count}")
+
+
+def test_capped_robots_move_to_the_front_and_then_plan_with_their_whole_budget(monkeypatch):
+    # One iteration never reaches a goal 9.2 m away: every attempt moves one more robot.
+    scn = ring(3, {"adaptive_iterations": 1, "max_iterations": 2000})
+    budgets = []
+    orig = mobile_plan.plan_all
+
+    def spy(*args, **kwargs):
+        plans = orig(*args, **kwargs)
+        budgets.append({i: p.result.stats.iterations for i, p in enumerate(plans)})
+        return plans
+
+    monkeypatch.setattr(mobile_plan, "plan_all", spy)
+    plans, order, attempts = mobile_plan.plan_prioritised(scn, 0)
+    assert attempts == 4 and len(budgets) == 4
+    assert budgets[0] == {0: 1, 1: 1, 2: 1}  # nobody moved yet: one iteration each
+    assert budgets[1][0] > 1 and budgets[1][1] == budgets[1][2] == 1  # robot 0 moved first
+    assert order == [2, 1, 0]
+    assert all(p.result.success for p in plans)
+    assert all(p.result.stats.iterations > 1 for p in plans)
+
+
+def test_without_the_cap_the_order_and_plans_are_the_old_ones():
+    base = ring(3, {})
+    capped = ring(3, {"adaptive_iterations": 5000})  # = max_iterations: no robot capped
+    a, b = mobile_plan.plan_prioritised(base, 1), mobile_plan.plan_prioritised(capped, 1)
+    assert a[1] == b[1] and a[2] == b[2]
+    for pa, pb in zip(a[0], b[0], strict=True):
+        assert (pa.result.path_x == pb.result.path_x).all()
