@@ -129,7 +129,7 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         others = PathDiscs(
             [(res.path_t, res.path_x) for _, res in planned],
             [robot.radius + scn.robots[j].radius + scn.planner.margin for j, _ in planned],
-            buckets,
+            buckets, checked=max(len(planned) - 1, 0),  # the earlier ones: checked before
         )
         discs = DiscUnion([circles, others]) if len(others) else circles
         barrier = barrier_for(scn, robot, discs)

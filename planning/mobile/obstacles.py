@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from cbfrrt.planning.geometry import Circle
+from cbfrrt.planning.mobile.edge_kernel import path_state
 
 
 class DiscSet(Protocol):
@@ -60,6 +61,10 @@ class ConstantVelocityDiscs:
 
 
 BUCKET_S = 0.25  # length [s] of the time buckets of PathDiscs.buckets
+# PathDiscs.state_batch at up to this many times calls the edge kernel's path_state per
+# path and time (~1 us) instead of numpy's interp per path (~30 us): a start's barrier
+# values among 255 paths cost 8 ms in numpy.
+FEW_TIMES = 8
 
 
 def path_buckets(t: np.ndarray, x: np.ndarray, tau: float = BUCKET_S):
@@ -103,12 +108,15 @@ class PathDiscs:
     """
 
     def __init__(self, paths: Sequence[tuple[np.ndarray, np.ndarray]], radii: Sequence[float],
-                 buckets: Sequence[tuple[np.ndarray, np.ndarray]] | None = None):
+                 buckets: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                 checked: int = 0):
+        """``checked``: the first ``checked`` paths are those of an earlier set (already
+        checked; a planner's robots share their predecessors' paths)."""
         self.paths = [(np.asarray(t, float), np.asarray(x, float)[:, :2]) for t, x in paths]
         self.radii = np.asarray(radii, dtype=float).reshape(-1)
         if len(self.paths) != len(self.radii):
             raise ValueError("one radius per path")
-        for t, x in self.paths:
+        for t, x in self.paths[checked:]:
             if len(t) < 1 or len(t) != len(x) or np.any(np.diff(t) <= 0):
                 raise ValueError("path times must be strictly increasing and match the states")
         self._buckets = list(buckets) if buckets is not None else None
@@ -129,6 +137,12 @@ class PathDiscs:
         k, m = len(times), len(self.paths)
         pos = np.empty((k, m, 2))
         vel = np.zeros((k, m, 2))
+        if k <= FEW_TIMES:  # the compiled search (equal bit for bit): no numpy calls per path
+            for j, (t, x) in enumerate(self.paths):
+                for i in range(k):
+                    pos[i, j, 0], pos[i, j, 1], vel[i, j, 0], vel[i, j, 1], _ = path_state(
+                        times[i], t, x, 0, len(t))
+            return pos, vel
         for j, (t, x) in enumerate(self.paths):
             pos[:, j, 0] = np.interp(times, t, x[:, 0])
             pos[:, j, 1] = np.interp(times, t, x[:, 1])

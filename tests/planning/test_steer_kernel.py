@@ -196,6 +196,25 @@ def test_path_state_is_numpy_interp():
         assert got[:4] == (p[0, 0, 0], p[0, 0, 1], v[0, 0, 0], v[0, 0, 1])
 
 
+def test_path_discs_at_few_times_are_their_numpy_states(monkeypatch):
+    """``PathDiscs.state_batch`` at up to ``FEW_TIMES`` times (the compiled search) gives
+    the numpy interpolation's centres and velocities bit for bit (a 3-column path too)."""
+    from cbfrrt.planning.mobile import obstacles
+
+    paths = _paths()
+    t3 = paths.paths[0][0]
+    x3 = np.column_stack([paths.paths[0][1], np.zeros(len(t3))])  # a unicycle's (x, y, th)
+    both = PathDiscs([*paths.paths, (t3, x3)], [0.1] * (len(paths.paths) + 1))
+    rng = np.random.default_rng(1)
+    T = np.concatenate([rng.uniform(-1.0, 8.0, 300), paths.paths[1][0], [0.0]])
+    for i in range(0, len(T), 3):
+        few = both.state_batch(T[i:i + 3])
+        monkeypatch.setattr(obstacles, "FEW_TIMES", 0)
+        many = both.state_batch(T[i:i + 3])
+        monkeypatch.setattr(obstacles, "FEW_TIMES", 8)
+        assert np.array_equal(few[0], many[0]) and np.array_equal(few[1], many[1]), T[i]
+
+
 def test_path_index_is_searchsorted():
     """:func:`path_index` from any start is ``searchsorted(side="right") - 1`` on a slice
     (sub-range ``lo:hi`` of a longer array, times on and between the samples)."""
