@@ -109,12 +109,16 @@ def priority_order(scn: MobileScenario, seed: int) -> list[int]:
 
 
 def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
-             on_edge=None, iteration_caps: dict[int, int] | None = None) -> list[RobotPlan]:
+             on_edge=None, iteration_caps: dict[int, int] | None = None,
+             abort_if: set[int] | None = None) -> list[RobotPlan]:
     """Plan every robot in priority ``order`` (default: file order); returns plans in file order.
 
     Each robot draws from its own generator, spawned from ``seed``, so a robot's tree
     does not depend on how many numbers another robot consumed.  ``iteration_caps``:
     robot index -> an iteration budget below its own (:func:`plan_prioritised`).
+    ``abort_if``: planning stops at the first of these robots that finds no plan; the
+    robots after it have ``None`` (the plans before it are those of the whole round: a
+    robot sees only the robots before it).
     """
     order = list(range(len(scn.robots))) if order is None else list(order)
     if sorted(order) != list(range(len(scn.robots))):
@@ -153,7 +157,9 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         if res.success:
             planned.append((i, res))
             buckets.append(path_buckets(res.path_t, res.path_x))
-    return [plans[i] for i in range(len(scn.robots))]
+        elif abort_if and i in abort_if:
+            break
+    return [plans.get(i) for i in range(len(scn.robots))]
 
 
 def plan_prioritised(scn: MobileScenario, seed: int, on_order=None):
@@ -167,15 +173,20 @@ def plan_prioritised(scn: MobileScenario, seed: int, on_order=None):
     order = priority_order(scn, seed)
     moved: set[int] = set()
     attempts = 0
-    trial = scn.planner.adaptive_iterations if scn.planner.priority_order == "adaptive" else None
+    adaptive = scn.planner.priority_order == "adaptive"
+    trial = scn.planner.adaptive_iterations if adaptive else None
     while True:
         if on_order is not None:
             on_order(order)
         caps = None if trial is None else {i: trial for i in order if i not in moved}
-        plans = plan_all(scn, seed, order, iteration_caps=caps)
+        # The first robot that has not moved and finds no plan decides the next order, so
+        # an adaptive round stops there (the robots after it cannot change that choice).
+        abort = {i for i in order if i not in moved} if adaptive else None
+        plans = plan_all(scn, seed, order, iteration_caps=caps, abort_if=abort)
         attempts += 1
-        failed = [i for i in order if not plans[i].result.success and i not in moved]
-        if scn.planner.priority_order != "adaptive" or not failed:
+        failed = [i for i in order
+                  if plans[i] is not None and not plans[i].result.success and i not in moved]
+        if not adaptive or not failed:
             return plans, order, attempts
         moved.add(failed[0])
         order = [failed[0]] + [i for i in order if i != failed[0]]

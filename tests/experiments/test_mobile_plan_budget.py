@@ -1,6 +1,7 @@
 """``planner.adaptive_iterations``: with ``priority_order = "adaptive"``, a robot that has
 not moved to the front plans with at most that many iterations, and one that fails within
-them moves to the front, where it has its whole budget."""
+them moves to the front, where it has its whole budget; and an adaptive round stops at
+the first failing robot that has not moved, with the final plans of the whole rounds."""
 
 from __future__ import annotations
 
@@ -27,17 +28,22 @@ def test_capped_robots_move_to_the_front_and_then_plan_with_their_whole_budget(m
 
     def spy(*args, **kwargs):
         plans = orig(*args, **kwargs)
-        budgets.append({i: p.result.stats.iterations for i, p in enumerate(plans)})
+        budgets.append({i: p.result.stats.iterations for i, p in enumerate(plans) if p})
         return plans
 
     monkeypatch.setattr(mobile_plan, "plan_all", spy)
     plans, order, attempts = mobile_plan.plan_prioritised(scn, 0)
     assert attempts == 4 and len(budgets) == 4
-    assert budgets[0] == {0: 1, 1: 1, 2: 1}  # nobody moved yet: one iteration each
-    assert budgets[1][0] > 1 and budgets[1][1] == budgets[1][2] == 1  # robot 0 moved first
+    # A round stops at its first failing robot that has not moved (it moves next).
+    assert budgets[0] == {0: 1}  # nobody moved yet: one iteration, then no more robots
+    assert budgets[1][0] > 1 and budgets[1][1] == 1 and 2 not in budgets[1]  # robot 0 moved
     assert order == [2, 1, 0]
     assert all(p.result.success for p in plans)
     assert all(p.result.stats.iterations > 1 for p in plans)
+    # The plans handed back are those of a whole round in the final order.
+    again = orig(scn, 0, order)
+    for a, b in zip(plans, again, strict=True):
+        assert (a.result.path_x == b.result.path_x).all() and a.priority == b.priority
 
 
 def test_without_the_cap_the_order_and_plans_are_the_old_ones():
