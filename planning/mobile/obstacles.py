@@ -62,8 +62,8 @@ class ConstantVelocityDiscs:
 
 BUCKET_S = 0.25  # length [s] of the time buckets of PathDiscs.buckets
 # PathDiscs.state_batch at up to this many times calls the edge kernel's path_state per
-# path and time (~1 us) instead of numpy's interp per path (~30 us): a start's barrier
-# values among 255 paths cost 8 ms in numpy.
+# path and time (~1.7 us) instead of numpy's interp per path (~29 us): a start's barrier
+# values among 255 paths: 0.43 ms against 7.3 ms (measured, CPU time).
 FEW_TIMES = 8
 
 
