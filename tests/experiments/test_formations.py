@@ -154,7 +154,7 @@ def test_adaptive_priority_moves_a_robot_without_plan_to_the_front(tmp_path, mon
         update={"priority_order": "adaptive"})})
     calls = []
 
-    def fake(s, seed, order):  # robot 2 plans only when first; robot 3 never
+    def fake(s, seed, order, **_):  # robot 2 plans only when first; robot 3 never
         calls.append(list(order))
         ok = {i: i not in (2, 3) or (i == 2 and order[0] == 2) for i in order}
         return [SimpleNamespace(result=SimpleNamespace(success=ok[i])) for i in range(4)]
