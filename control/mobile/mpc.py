@@ -6,11 +6,12 @@ Each step solves a QP in the ``2N`` inputs alone (states condensed): tracking co
 and state bounds, and discrete-time CBF rows for the moving discs that can matter within
 the horizon, linearised about the previous solution shifted by one step.  Feasible
 answers keep ``h(x_k) >= (1 - gamma)^k h(p_0)`` over the predicted horizon.  When the
-unconstrained minimiser is feasible no solver runs; otherwise ProxQP (DAQP when it does
-not converge), the answer polished on its active set (exact, the same bit for bit).  An
-infeasible step falls back to the first-order safety filter, then to the least-violating
-input, then to braking; every path is counted in :attr:`CBFMPC.stats`.  Other robots
-enter as discs (:func:`predicted_discs`, :func:`horizon_discs`).
+unconstrained minimiser is feasible no solver runs; otherwise ProxQP or the compiled
+active-set solver (DAQP when it does not converge), the answer polished on its active
+set (exact, the same bit for bit).  An infeasible step falls back to the first-order
+safety filter, then to the least-violating input, then to braking; every path is counted
+in :attr:`CBFMPC.stats`.  Other robots enter as discs (:func:`predicted_discs`,
+:func:`horizon_discs`).
 
 The problem, the guarantee and its proof, the disc exclusion test: docs/derivations.md
 ("CBF-MPC"); the measurements behind the solver settings: docs/performance.md.
@@ -26,6 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _k
+from cbfrrt.control.mobile.mpc_qp import (
+    QP_INFEASIBLE,
+    QP_NOT_CONVERGED,
+    QP_SOLVED,
+    dual_active_set,
+)
 from cbfrrt.planning.cbf.barriers import BarrierStack, BoxBarrier
 from cbfrrt.planning.cbf.safety_filter import (  # noqa: F401  (polish: the reference)
     RECOVER_WEIGHT,
@@ -39,6 +46,7 @@ from cbfrrt.planning.mobile.obstacles import ConstantVelocityDiscs, DiscSet, Pat
 _INF_PROX = 1e20
 _INF_DAQP = 1e30
 SHORTCUT_TOL = 1e-12  # slack when accepting the unconstrained minimiser
+COMPILED_MAX_ITER = 200  # adds and drops of the compiled active-set solver (a few typical)
 
 
 class MPCStatus(enum.StrEnum):
@@ -181,7 +189,26 @@ class _DAQPBackend:
         return np.asarray(x, float), MPCStatus.NOT_CONVERGED
 
 
-_BACKENDS = {"proxsuite": _ProxBackend, "daqp": _DAQPBackend}
+class _CompiledBackend:
+    """:func:`cbfrrt.control.mobile.mpc_qp.dual_active_set` (what the batched step runs
+    inside its compiled call)."""
+
+    name = "compiled"
+    max_iter = COMPILED_MAX_ITER
+
+    def __init__(self, H, lb, ub, eps, max_iter):
+        self.Hinv, self.lb, self.ub = np.linalg.inv(H), lb, ub
+
+    def solve(self, g, C, l, u):
+        x = np.empty(len(g))
+        code = dual_active_set(self.Hinv, g, np.ascontiguousarray(C).reshape(len(l), len(g)),
+                               l, u, self.lb, self.ub, self.max_iter, x)
+        return x, _QP_STATUS[code]
+
+
+_QP_STATUS = {QP_SOLVED: MPCStatus.SOLVED, QP_INFEASIBLE: MPCStatus.INFEASIBLE,
+              QP_NOT_CONVERGED: MPCStatus.NOT_CONVERGED}
+_BACKENDS = {"proxsuite": _ProxBackend, "daqp": _DAQPBackend, "compiled": _CompiledBackend}
 
 
 class CBFMPC:
@@ -195,7 +222,9 @@ class CBFMPC:
         Q, R, P: stage state, input and terminal weights (scalar, diagonal ``(2,)`` or
             ``(2, 2)``); defaults ``Q = I``, ``R = 0.1 I``, ``P = Q``.
         gamma: DCBF decay rate in ``(0, 1]``: ``h_{k+1} >= (1 - gamma) h_k``.
-        backend: ``"proxsuite"`` (default) or ``"daqp"``.
+        backend: ``"proxsuite"`` (default), ``"daqp"`` or ``"compiled"`` (the dual
+            active-set method of :mod:`cbfrrt.control.mobile.mpc_qp`; DAQP classifies what
+            it does not solve, as for ProxSuite).
         options: :class:`MPCOptions`:
 
             * ``eps``: absolute solver tolerance (rows are unit-normalised).
@@ -282,7 +311,9 @@ class CBFMPC:
         self._checker = (
             _DAQPBackend(H, self._lb, self._ub, eps, max_iter) if backend != "daqp" else None
         )
-        self._filter = SafetyFilter(-self.u_max, self.u_max, backend=backend)
+        # the fallback filter's solver: DAQP beside the compiled QP (the one that rescues it)
+        self._filter = SafetyFilter(-self.u_max, self.u_max,
+                                    backend="daqp" if backend == "compiled" else backend)
         self.stats = MPCStats()
         self.reset()
 
@@ -341,6 +372,11 @@ class CBFMPC:
     def gamma(self) -> float:
         """The DCBF decay rate (:attr:`config`)."""
         return self.config.gamma
+
+    @property
+    def polish_tol(self) -> float:
+        """The tight-row tolerance of the polish (:meth:`exact_answer`)."""
+        return self._polish_tol
 
     @property
     def backend(self):
@@ -431,6 +467,11 @@ class CBFMPC:
     def previous_solution(self) -> np.ndarray | None:
         """``U (N, 2)`` of the last solved step (``None`` after :meth:`reset`)."""
         return self._prev_U
+
+    @property
+    def previous_time(self) -> float | None:
+        """The time of :attr:`previous_solution`'s step (``None`` after :meth:`reset`)."""
+        return self._prev_t
 
     def exact_answer(self, g, C, lo, up, U):
         """The polished answer (:func:`polish`, compiled) of the solver's ``U`` to the QP

@@ -39,6 +39,7 @@ from cbfrrt.control.mobile.filter_kernel import (
     disc_interval_1d,
     lookahead_filter_near,
 )
+from cbfrrt.control.mobile.mpc_qp import QP_SOLVED, dual_active_set
 from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables
@@ -50,6 +51,11 @@ SHORTCUT = 0  # the unconstrained minimiser is feasible: U_out is the solution
 NEEDS_QP = 1  # rows in A_out[:m], lo_out[:m], up_out[:m]; cost term in g_out
 IMPOSSIBLE = 2  # a row (or bound) no admissible input satisfies
 NON_FINITE = 3  # p0 or the reference is not finite
+SOLVED_QP = 4  # (mpc_step_batch) the compiled QP solved it and the polish passed: U_out
+
+# Columns of BatchState.stats: the MPCStats counters the batched step's kernel counts
+# (the rest, and every count of a step Python finishes, go to CBFMPC.stats directly).
+BATCH_STATS = ("calls", "shortcut", "qp_solves", "solved", "discs_seen", "discs_excluded")
 
 
 # ---------------------------------------------------------------------- bundles
@@ -191,6 +197,40 @@ class DiscSets(NamedTuple):
     centres: np.ndarray
     radii: np.ndarray
     n: np.ndarray
+
+
+class SolveStack(NamedTuple):
+    """What :func:`mpc_step_batch` needs besides the :class:`MPCStack`: every robot's
+    Hessian ``H (R, 2N, 2N)`` and lower input bound ``lb = -ub (R, 2N)`` (the polish's
+    arguments), whether the QPs are solved here (``compiled``: backend ``"compiled"``;
+    else Python's :meth:`~cbfrrt.control.mobile.mpc.CBFMPC.finish` solves them), the polish
+    tolerance and the solver's iteration limit (``CBFMPC``'s, the same for every robot)."""
+
+    H: np.ndarray
+    lb: np.ndarray
+    compiled: bool
+    polish_tol: float
+    max_iter: int
+
+
+class BatchState(NamedTuple):
+    """What the batched step owns per robot across steps (``BatchedMPCStep``): the
+    linearisation (previous solution ``prev_U (R, N, 2)`` and its time ``prev_t (R,)``,
+    NaN: none), the reference clock (``tau (R,)``, read when ``governed (R,)``, advanced
+    as :class:`~cbfrrt.control.mobile.tracking.TimeGovernor` with ``e_max (R,)``), and the
+    step's results: input ``U0 (R, 2)`` and prediction ``X_pred (R, N+1, 2)`` (of the
+    steps done in the kernel, ``BatchBuffers.codes`` :data:`SHORTCUT` or
+    :data:`SOLVED_QP`; Python finishes the others and writes theirs), and the
+    :data:`BATCH_STATS` counters ``stats (R, 6)``."""
+
+    prev_U: np.ndarray
+    prev_t: np.ndarray
+    tau: np.ndarray
+    governed: np.ndarray
+    e_max: np.ndarray
+    U0: np.ndarray
+    X_pred: np.ndarray
+    stats: np.ndarray
 
 
 class CommandBuffers(NamedTuple):
@@ -728,6 +768,67 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
         if code == SHORTCUT:
             rollout_into(px, py, q.U[i].reshape((-1, 2)), dt, out.X_pred[i])
+
+
+@njit(cache=True)
+def _accept(state, i, t, U, dt, p0):
+    """Robot ``i``'s step is solved with ``U (2N,)``: the next linearises about it; its
+    input and prediction."""
+    prev = state.prev_U[i]
+    for k in range(prev.shape[0]):
+        prev[k, 0], prev[k, 1] = U[2 * k], U[2 * k + 1]
+    state.prev_t[i] = t
+    state.U0[i, 0], state.U0[i, 1] = U[0], U[1]
+    rollout_into(p0[0], p0[1], prev, dt, state.X_pred[i])
+
+
+@njit(cache=True)
+def _solve_here(st, ss, out, i):
+    """Robot ``i``'s QP (``NEEDS_QP``) by :func:`~cbfrrt.control.mobile.mpc_qp.dual_active_set`
+    and the polish into ``out.qp.U[i]``; whether both succeeded (else Python's
+    ``CBFMPC.finish`` decides: DAQP, the fallbacks)."""
+    q, m = out.qp, out.ms[i]
+    C, lo, up, g = q.A[i, :m], q.lo[i, :m], q.up[i, :m], q.g[i]
+    x = np.empty(g.shape[0])
+    if dual_active_set(st.Hinv[i], g, C, lo, up, ss.lb[i], st.ub[i], ss.max_iter,
+                       x) != QP_SOLVED:
+        return False
+    return polish_active_set(ss.H[i], g, C, lo, up, ss.lb[i], st.ub[i], x, ss.polish_tol,
+                             q.U[i])
+
+
+@njit(cache=True)
+def mpc_step_batch(t, st, ss, paths, robots, discs, out, state):
+    """One batched CBF-MPC step at time ``t`` for every active robot: its linearisation
+    (``robots.warm``/``prev_U`` from ``state``, ``CBFMPC.warm_start_ok``'s test) and
+    reference time, :func:`mpc_prepare_batch`, the clock advanced, and the steps that
+    need no Python finished here (``state.codes``): the shortcut, and with
+    ``ss.compiled`` a QP solved and polished; their statistics counted in
+    ``state.stats``."""
+    dt, tol = st.shared.dt, 1e-9 * max(1.0, abs(t))
+    R = robots.poses.shape[0]
+    for i in range(R):
+        pt = state.prev_t[i]
+        robots.warm[i] = not math.isnan(pt) and abs(t - (pt + dt)) <= tol
+        robots.taus[i] = state.tau[i] if state.governed[i] else t
+    mpc_prepare_batch(st, paths, robots, discs, out)
+    M_all = discs.centres.shape[1]
+    for i in range(R):
+        if not robots.active[i]:
+            continue
+        state.tau[i] += dt * min(1.0, max(0.0, 1.0 - out.err[i] / state.e_max[i]))
+        code = out.codes[i]
+        if code == NEEDS_QP and ss.compiled and _solve_here(st, ss, out, i):
+            code = out.codes[i] = SOLVED_QP
+        if code != SHORTCUT and code != SOLVED_QP:
+            continue
+        _accept(state, i, t, out.qp.U[i], dt, out.p0[i])
+        s = state.stats[i]
+        s[0] += 1
+        s[1 if code == SHORTCUT else 2] += 1
+        s[3] += 1
+        s[4] += M_all
+        s[5] += M_all - out.n_used[i]
 
 
 @njit(cache=True, inline="always")

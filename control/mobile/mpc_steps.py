@@ -196,7 +196,8 @@ class MPCSteps:
     def command(self, k: int, i: int, t: float, pose, tracker, filt):
         """Robot ``i``'s filtered ``(v, omega, filter status)`` for control period ``k``."""
         if self.batch is not None:
-            v, w, status, res = self.stepped[i]
+            v, w, status = self.stepped[i]
+            res = self.batch.result(i)
         else:
             if self.cv_pred:
                 centres, radii = self.pred_C[i], self.mpc_radii[i]
@@ -213,22 +214,22 @@ class MPCSteps:
     def batch_commands(self, k: int):
         """The batched step's commands of period ``k``: ``v``, ``omega`` ``(R,)`` (zero for a
         robot without a plan) and ``[(i, filter status)]`` of the others; counted and logged
-        as :meth:`command` does."""
+        as :meth:`command` does, from the batch's arrays (no result object per robot)."""
         R = len(self.stepped)
         v, w = np.zeros(R), np.zeros(R)
         done = [(i, st) for i, st in enumerate(self.stepped) if st is not None]
         if not done:
             return v, w, []
+        b = self.batch
         idx = [i for i, _ in done]
-        res = [st[3] for _, st in done]
         v[idx] = [st[0] for _, st in done]
         w[idx] = [st[1] for _, st in done]
         # the counters of _count, one array write each (no "horizon" prediction here)
-        self.solve_s[k - 1, idx] = [r.solve_time_s for r in res]
-        self.horizon[k - 1, idx] = [r.X_pred for r in res]
-        for i, r in zip(idx, res, strict=True):
-            if r.status is not MPCStatus.SOLVED or r.fallback_used != "none":
-                self._count_status(i, r)
+        self.solve_s[k - 1, idx] = b.solve_s[idx]
+        self.horizon[k - 1, idx] = b.state.X_pred[idx]
+        for i, res in b.finished.items():  # the steps Python finished: perhaps a fallback
+            if res.status is not MPCStatus.SOLVED or res.fallback_used != "none":
+                self._count_status(i, res)
         return v, w, [(i, st[2]) for i, st in done]
 
     def _count(self, k: int, i: int, res) -> None:
@@ -266,6 +267,8 @@ class MPCSteps:
                                                              np.nan)])
 
     def robot_summary(self, i: int, n: int, tracker) -> dict:
+        if self.batch is not None:
+            self.batch.sync()  # the statistics the batch counted into each MPC's
         return {"solve_time_ms": stats_ms(self.solve_s[:n, i]),
                 "infeasible": int(self.infeasible[i]), "not_converged": int(self.not_conv[i]),
                 **{f"fallback_{f}": int(self.fallback[f][i]) for f in self.FALLBACKS},

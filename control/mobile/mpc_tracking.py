@@ -15,11 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfrrt.control.mobile import mpc_kernel as _mk
-from cbfrrt.control.mobile.mpc import CBFMPC
+from cbfrrt.control.mobile.mpc import (
+    COMPILED_MAX_ITER,
+    FALLBACKS,
+    CBFMPC,
+    MPCResult,
+    MPCStatus,
+)
 from cbfrrt.control.mobile.mpc_kernel import sample_reference
 from cbfrrt.control.mobile.tracking import PathReference, TimeGovernor
 from cbfrrt.planning.cbf.safety_filter import FEAS_TOL, POINT_TOL
 from cbfrrt.planning.compiled_steer import KERNEL_TOLS
+
+MPC_STATUS = tuple(MPCStatus)  # BatchedMPCStep.status: an index into this
 
 
 @dataclass
@@ -103,7 +111,6 @@ class BatchedMPCStep:
             _mk.MPCBuffers(np.zeros((R, rows, n)), np.zeros((R, rows)), np.zeros((R, rows)),
                            np.zeros((R, n)), np.zeros((R, n)), np.zeros((R, N + 1, 2))),
             np.zeros((R, N + 1, 2)))
-        self.U0 = np.zeros((R, 2))
         self.cmd_out = _mk.CommandBuffers(np.zeros(R, np.int64), np.zeros(R), np.zeros(R))
         kinds = {getattr(ctrls[i][1], "disc_kernel", None) for i in self.idx}
         if len(kinds) != 1 or None in kinds:
@@ -112,6 +119,7 @@ class BatchedMPCStep:
         self.lookahead_filter = kinds == {"lookahead"}
         if self.lookahead_filter:
             self._lookahead_buffers(M)
+        self._state(R)
 
     @property
     def N(self) -> int:
@@ -173,9 +181,80 @@ class BatchedMPCStep:
         P.t[i], P.x[i], P.dx[i] = 0.0, 0.0, 0.0
         self._set_path(i, tracker)
         self.ctrls[i] = (tracker, self.ctrls[i][1])
+        s = self.state  # the new tracker's clock; the MPC (the same) keeps its linearisation
+        s.tau[i], s.governed[i], s.e_max[i] = tracker.clock.tau, tracker.governed, \
+            tracker.clock.e_max
+
+    def _state(self, R: int) -> None:
+        """The per-robot state and results the batch owns during a run
+        (:class:`cbfrrt.control.mobile.mpc_kernel.BatchState`) and the compiled solve's
+        settings (:class:`~cbfrrt.control.mobile.mpc_kernel.SolveStack`), read from each
+        robot's tracker and MPC; :meth:`sync` hands the state back to them."""
+        N, n = self.N, self.m0.n_var
+        H, lb = np.zeros((R, n, n)), np.zeros((R, n))
+        self.state = _mk.BatchState(np.zeros((R, N, 2)), np.full(R, np.nan), np.zeros(R),
+                                    np.zeros(R, bool), np.ones(R), np.zeros((R, 2)),
+                                    np.zeros((R, N + 1, 2)),
+                                    np.zeros((R, len(_mk.BATCH_STATS)), np.int64))
+        backends = {self.ctrls[i][0].mpc.backend_name for i in self.idx}
+        tols = {self.ctrls[i][0].mpc.polish_tol for i in self.idx}
+        if len(backends) != 1 or len(tols) != 1:
+            raise ValueError("batched MPC needs the same backend and tolerance for every robot")
+        for i in self.idx:
+            tr = self.ctrls[i][0]
+            H[i], lb[i] = tr.mpc.H, -self.stack.ub[i]
+            self._load(i, tr)
+        self.solve = _mk.SolveStack(H, lb, backends == {"compiled"}, tols.pop(),
+                                    COMPILED_MAX_ITER)
+        self.robots = self.robots._replace(prev_U=self.state.prev_U)
+        self.solve_s = np.zeros(R)
+        self.status = np.zeros(R, np.int64)  # MPC_STATUS index of each robot's step
+        self.fallback = np.zeros(R, np.int64)  # FALLBACKS index
+        self.finished: dict[int, MPCResult] = {}  # this step's results made by Python
+
+    def _load(self, i: int, tr: MPCTracker) -> None:
+        """Robot ``i``'s clock and linearisation from its tracker and MPC into :attr:`state`."""
+        s = self.state
+        s.tau[i], s.governed[i], s.e_max[i] = tr.clock.tau, tr.governed, tr.clock.e_max
+        prev = tr.mpc.previous_solution
+        s.prev_t[i] = np.nan if prev is None else tr.mpc.previous_time
+        if prev is not None:
+            s.prev_U[i] = prev
+
+    def sync(self) -> None:
+        """Hand the state the batch keeps back to each robot's objects: its clock, its MPC's
+        previous solution and the statistics counted in the kernel (then zeroed here)."""
+        s = self.state
+        for i in self.idx:
+            tr = self.ctrls[i][0]
+            tr.clock.tau = float(s.tau[i])
+            if np.isnan(s.prev_t[i]):
+                tr.mpc.reset()
+            else:
+                tr.mpc.set_previous_solution(s.prev_U[i].copy(), float(s.prev_t[i]))
+            st = tr.mpc.stats
+            for name, v in zip(_mk.BATCH_STATS, s.stats[i].tolist(), strict=True):
+                setattr(st, name, getattr(st, name) + v)
+        s.stats[:] = 0
+
+    def result(self, i: int) -> MPCResult:
+        """Robot ``i``'s :class:`~cbfrrt.control.mobile.mpc.MPCResult` of the last step
+        (made on request from the arrays for a step the kernel finished)."""
+        if i in self.finished:
+            return self.finished[i]
+        s, q = self.state, self.out
+        return MPCResult(u0=s.U0[i].copy(), U=s.prev_U[i].copy(), X_pred=s.X_pred[i].copy(),
+                         status=MPCStatus.SOLVED, solve_time_s=float(self.solve_s[i]),
+                         n_constraints=int(q.ms[i]), fallback_used="none",
+                         solver="unconstrained" if q.codes[i] == _mk.SHORTCUT
+                         else self.m0.backend_name, n_discs=self.M_all,
+                         n_discs_used=int(q.n_used[i]),
+                         linearised_about="previous" if self.robots.warm[i] else "reference")
 
     def step(self, t: float, poses, discs: _mk.DiscSets, fd: _mk.FilterDiscs, all_pairs=None):
-        """``[(v, omega, filter status, MPCResult) or None per robot]`` at time ``t``.
+        """``[(v, omega, filter status) or None per robot]`` at time ``t``; the MPC's
+        inputs, predictions, statuses and solve times in :attr:`state`, :attr:`status`,
+        :attr:`fallback` and :attr:`solve_s` (:meth:`result`: one robot's result).
 
         ``poses (R, 3)``; ``discs``: each robot's MPC discs; ``fd``: its filter's discs.
         ``all_pairs``: when those are only the neighbours that can matter
@@ -184,63 +263,63 @@ class BatchedMPCStep:
         FilterDiscs)``: what the MPC's fallback (its own safety filter) sees, so that its
         answers are those of all pairs.
         """
-        ctrls, out = self.ctrls, self.out
+        out, state = self.out, self.state
         rb = self.robots = self.robots._replace(poses=poses)
-        for i in self.idx:
-            tr = ctrls[i][0]
-            rb.taus[i] = tr.clock.tau if tr.governed else t
-            w = tr.mpc.warm_start_ok(t)
-            rb.warm[i] = w
-            if w:
-                rb.prev_U[i] = tr.mpc.previous_solution
+        self.M_all = discs.centres.shape[1]
         t0 = time.perf_counter()
-        _mk.mpc_prepare_batch(self.stack, self.paths, rb, discs, out)
-        share = (time.perf_counter() - t0) / len(self.idx)
-        err, codes, ms, n_used, n_d = (out.err.tolist(), out.codes.tolist(), out.ms.tolist(),
-                                       out.n_used.tolist(), discs.n.tolist())
-        q = out.qp
-        M_all = discs.centres.shape[1]
-        results = [None] * self.R
-        warm = rb.warm.tolist()
-        for i in self.idx:
-            tr = ctrls[i][0]
-            tr.clock.advance(err[i])
-            if codes[i] == _mk.SHORTCUT:
-                res = tr.mpc.shortcut(out.p0[i], q.U[i].copy(), t, ms[i], n_used[i], M_all,
-                                      warm[i], time.perf_counter() - share,
-                                      out.X_pred[i].copy())
-                self.U0[i] = res.u0
-                results[i] = res
-                continue
-            inp = _mk.MPCInputs(out.p0[i], out.pts[i], out.uref[i], rb.prev_U[i],
-                                bool(rb.warm[i]))
-            bufs = _mk.MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i].copy(), q.Xbar[i])
-            nd = n_d[i]
-            everyone = None
-            if all_pairs is not None and nd < M_all:
-                def everyone(i=i):
-                    d = all_pairs()[0]
-                    return _mk.Discs(d.centres[i], d.radii[i])
-            res = tr.mpc.finish(codes[i], ms[i], n_used[i], inp, t,
-                                _mk.Discs(discs.centres[i, :nd], discs.radii[i, :nd]), bufs,
-                                time.perf_counter() - share, everyone, M_all)
-            self.U0[i] = res.u0
-            results[i] = res
-        cmd = _mk.Commands(rb.active, poses, self.U0, self.lookahead, self.v_max, self.w_max)
+        _mk.mpc_step_batch(t, self.stack, self.solve, self.paths, rb, discs, out, state)
+        self.solve_s[:] = (time.perf_counter() - t0) / len(self.idx)
+        self.status[:] = 0
+        self.fallback[:] = 0
+        self.finished = {}
+        codes = out.codes
+        rest = [i for i in self.idx if codes[i] != _mk.SHORTCUT and codes[i] != _mk.SOLVED_QP]
+        for i in rest:
+            self._finish(i, t, discs, all_pairs)
+        cmd = _mk.Commands(rb.active, poses, state.U0, self.lookahead, self.v_max, self.w_max)
         if self.lookahead_filter:
-            return self._lookahead_commands(t, cmd, fd, results)
+            return self._lookahead_commands(t, cmd, fd)
         _mk.command_batch(cmd, t, fd, FEAS_TOL, POINT_TOL, self.cmd_out)
         fcodes, v_out, w_out = (self.cmd_out.codes.tolist(), self.cmd_out.v.tolist(),
                                 self.cmd_out.w.tolist())
-        out = [None] * self.R
+        res = [None] * self.R
         n_rows = fd.r2.shape[1]
         for i in self.idx:
-            filt = ctrls[i][1]
-            v, w, status = filt.record_compiled(fcodes[i], v_out[i], n_rows, w_out[i])
-            out[i] = (v, w, status, results[i])
-        return out
+            res[i] = self.ctrls[i][1].record_compiled(fcodes[i], v_out[i], n_rows, w_out[i])
+        return res
 
-    def _lookahead_commands(self, t, cmd, fd, results):
+    def _finish(self, i: int, t: float, discs: _mk.DiscSets, all_pairs) -> None:
+        """Robot ``i``'s step that the kernel left to Python (a QP for ProxSuite or DAQP, a
+        failed compiled solve, an infeasible step): :meth:`CBFMPC.finish`, its result
+        written into the arrays."""
+        t_call = time.perf_counter()
+        q, rb, s, M_all = self.out.qp, self.robots, self.state, self.M_all
+        out = self.out
+        tr = self.ctrls[i][0]
+        inp = _mk.MPCInputs(out.p0[i], out.pts[i], out.uref[i], s.prev_U[i].copy(),
+                            bool(rb.warm[i]))
+        bufs = _mk.MPCBuffers(q.A[i], q.lo[i], q.up[i], q.g[i], q.U[i].copy(), q.Xbar[i])
+        nd = int(discs.n[i])
+        everyone = None
+        if all_pairs is not None and nd < M_all:
+            def everyone():
+                d = all_pairs()[0]
+                return _mk.Discs(d.centres[i], d.radii[i])
+        res = tr.mpc.finish(int(out.codes[i]), int(out.ms[i]), int(out.n_used[i]), inp, t,
+                            _mk.Discs(discs.centres[i, :nd], discs.radii[i, :nd]), bufs,
+                            t_call, everyone, M_all)
+        res.solve_time_s += self.solve_s[i]
+        self.solve_s[i] = res.solve_time_s
+        if res.status is MPCStatus.SOLVED:
+            s.prev_U[i], s.prev_t[i] = res.U, t
+        else:
+            s.prev_t[i] = np.nan
+        s.U0[i], s.X_pred[i] = res.u0, res.X_pred
+        self.status[i] = MPC_STATUS.index(res.status)
+        self.fallback[i] = FALLBACKS.index(res.fallback_used)
+        self.finished[i] = res
+
+    def _lookahead_commands(self, t, cmd, fd):
         """The look-ahead point filters; a robot they leave undecided is solved from its
         own rows (its neighbours': the rows left out hold on the whole box, and the
         solver's reduction drops such rows first, ``SafetyFilter.reduce``)."""
@@ -250,8 +329,7 @@ class BatchedMPCStep:
         out = [None] * self.R
         for i in self.idx:
             filt = self.ctrls[i][1]
-            v, w, status = filt.record_compiled(codes[i][0], codes[i][1], n_rows[i],
-                                                lo.W_ref[i].copy(), lo.W_out[i].copy(),
-                                                lo.A[i], lo.b[i], lo.h[i])
-            out[i] = (v, w, status, results[i])
+            out[i] = filt.record_compiled(codes[i][0], codes[i][1], n_rows[i],
+                                          lo.W_ref[i].copy(), lo.W_out[i].copy(),
+                                          lo.A[i], lo.b[i], lo.h[i])
         return out

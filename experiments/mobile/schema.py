@@ -230,7 +230,12 @@ class MPCSpec(StrictModel):
     # the other robots' own latest MPC predictions (robots decide in priority order, so the
     # ones before see this step's predictions, the ones after last step's, extended).
     robot_prediction: Literal["constant-velocity", "horizon"] = "constant-velocity"
-    backend: Literal["proxsuite", "daqp"] = "proxsuite"
+    # QP solver of the steps whose unconstrained minimiser is not feasible: "proxsuite",
+    # "daqp", or "compiled" (control.mobile.mpc_qp: a dual active-set method run inside the
+    # batched step's compiled call, ~30x cheaper than a ProxSuite call; DAQP classifies what
+    # it does not solve). Every answer is polished on its active set, so the solvers agree
+    # wherever they find the same active set; the default keeps the runs made with it.
+    backend: Literal["proxsuite", "daqp", "compiled"] = "proxsuite"
 
 
 class SimSpec(PhysicsSpec):
