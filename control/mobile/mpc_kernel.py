@@ -593,16 +593,25 @@ def warm_up() -> None:
     sample_reference(np.array([0.0, 1.0]), z2, np.zeros((1, 2)), 0.0, 0.02, z2.copy(),
                      np.empty((N, 2)))
     a1, e1 = np.ones(1, np.bool_), e[None]
-    mpc_prepare_batch(
-        MPCStack(cfg, e1, e1, e1, np.ones((1, n)), np.ones((1, n)), np.array([0.03])),
-        Paths(np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)), np.zeros((1, 1, 2)), np.array([2])),
-        Robots(a1, np.zeros((1, 3)), 0.05, np.zeros(1), np.zeros((1, N, 2)), np.zeros(1, np.bool_)),
-        DiscSets(Cc[None], r[None], np.ones(1, np.int64)),
-        BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
-                     np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
-                     MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
-                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
-                     np.zeros((1, N + 1, 2))))
+    stack = MPCStack(cfg, e1, e1, e1, np.ones((1, n)), np.ones((1, n)), np.array([0.03]))
+    paths = Paths(np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)), np.zeros((1, 1, 2)),
+                  np.array([2]))
+    robots = Robots(a1, np.zeros((1, 3)), 0.05, np.zeros(1), np.zeros((1, N, 2)),
+                    np.zeros(1, np.bool_))
+    dsets = DiscSets(Cc[None], r[None], np.ones(1, np.int64))
+    bb = BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
+                      np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                      MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
+                                 np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
+                      np.zeros((1, N + 1, 2)))
+    mpc_prepare_batch(stack, paths, robots, dsets, bb)
+    state = BatchState(np.zeros((1, N, 2)), np.full(1, np.nan), np.zeros(1), np.zeros(1, np.bool_),
+                       np.ones(1), np.zeros((1, 2)), np.zeros((1, N + 1, 2)),
+                       np.zeros((1, len(BATCH_STATS)), np.int64))
+    mpc_step_batch(0.0, stack, SolveStack(e1, -np.ones((1, n)), True, 1e-6, 10), paths, robots,
+                   dsets, bb, state)
+    dual_active_set(e, np.ones(n), np.ones((1, n)), np.zeros(1), np.full(1, INF_ROW), -np.ones(n),
+                    np.ones(n), 10, np.empty(n))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
     fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
                      np.ones(1, np.int64))

@@ -45,7 +45,7 @@ def closed_loop(mpc, p0, reference, discs, steps, dt):
 # ------------------------------------------------------------------------------ tracking
 
 
-@pytest.mark.parametrize("backend", ["proxsuite", "daqp"])
+@pytest.mark.parametrize("backend", ["proxsuite", "daqp", "compiled"])
 @pytest.mark.parametrize("shortcut", [True, False])
 def test_straight_reference_reproduced_exactly(backend, shortcut):
     dt = 0.02
@@ -200,7 +200,7 @@ def test_infeasible_filter_too_recovers_at_full_speed():
     assert h[0] < 0 and all(b > a for a, b in zip(h, h[1:], strict=False))
 
 
-@pytest.mark.parametrize("backend", ["proxsuite", "daqp"])
+@pytest.mark.parametrize("backend", ["proxsuite", "daqp", "compiled"])
 def test_infeasible_found_by_solver_not_only_by_box_test(backend):
     """Two discs squeeze the robot: each row alone is satisfiable, together they are not.
 
@@ -255,6 +255,23 @@ def test_proxsuite_and_daqp_agree_on_random_instances():
             active += not np.allclose(a.U, np.clip(us, -1.5, 1.5), atol=1e-6)
     assert agree >= 45
     assert active >= 10  # constraints mattered in a good share of them
+
+
+def test_compiled_and_daqp_give_the_same_polished_answers():
+    """The compiled active-set solver and DAQP on the MPC's own problems: the same status,
+    and the same bits once polished (the polish depends only on the active set)."""
+    rng = np.random.default_rng(11)
+    kw = dict(u_max=1.5, gamma=0.4, state_lo=(-1.6, -1.6), state_hi=(1.6, 1.6),
+              options=MPCOptions(shortcut=False))
+    solved = 0
+    for _ in range(50):
+        dt, p0, pts, us, discs = random_instance(rng)
+        a = CBFMPC(dt=dt, backend="compiled", **kw).solve(p0, 0.0, pts, us, discs)
+        b = CBFMPC(dt=dt, backend="daqp", **kw).solve(p0, 0.0, pts, us, discs)
+        assert a.status == b.status and a.fallback_used == b.fallback_used
+        np.testing.assert_array_equal(a.U, b.U)
+        solved += a.status is MPCStatus.SOLVED and a.solver == "compiled"
+    assert solved >= 40
 
 
 # ------------------------------------------------------------------------------ exclusion

@@ -141,6 +141,7 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
     ("four-robots-moving", 1, {"sim.mpc.backend": "daqp"}),
     ("four-robots-mpc", 4, {"sim.mpc.backend": "daqp", "sim.mpc.reference_time": "governed"}),
     ("four-robots-moving", 1, {"sim.mpc.backend": "daqp", "sim.filter_point": "chassis"}),
+    ("four-robots-moving", 1, {"sim.mpc.backend": "compiled"}),
 ])
 def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, overrides, tmp_path):
     """BatchedMPCStep (two compiled calls per step for all robots) gives the per-robot path's
