@@ -700,6 +700,8 @@ class CBFMPC:
 
         Each disc at ``centres[:, 0]``, moving at its predicted first-step velocity.
         """
+        if self.backend_name == "compiled":
+            return self._compiled_fallback(p0, uref0, centres, radii)
         parts = []
         if len(radii):
             vel = (centres[:, 1] - centres[:, 0]) / self.dt
@@ -721,6 +723,21 @@ class CBFMPC:
             return u, "recover"
         self.stats.fallback_brake += 1
         return np.zeros(2), "brake"
+
+    def _compiled_fallback(self, p0, uref0, centres, radii):
+        """:meth:`_fallback`'s three answers by the compiled
+        :func:`cbfrrt.control.mobile.mpc_kernel.fallback_filter` (backend ``"compiled"``)."""
+        u = np.empty(2)
+        c = self.config
+        code = _k.fallback_filter(np.ascontiguousarray(p0, dtype=float),
+                                  np.ascontiguousarray(uref0, dtype=float),
+                                  _k.Discs(np.ascontiguousarray(centres, dtype=float),
+                                           np.ascontiguousarray(radii, dtype=float)),
+                                  c.dt, self.fallback_k, (c.bounded, c.lo, c.hi), self.u_max,
+                                  RECOVER_WEIGHT, COMPILED_MAX_ITER, u)
+        name = FALLBACKS[code]
+        setattr(self.stats, f"fallback_{name}", getattr(self.stats, f"fallback_{name}") + 1)
+        return (u, name) if code != _k.FALLBACK_BRAKE else (np.zeros(2), name)
 
     def _least_violation(self, uref0, A, b):
         """:func:`cbfrrt.planning.cbf.safety_filter.least_violation` of the filter's rows, every row

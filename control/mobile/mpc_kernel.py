@@ -610,8 +610,8 @@ def warm_up() -> None:
                        np.zeros((1, len(BATCH_STATS)), np.int64))
     mpc_step_batch(0.0, stack, SolveStack(e1, -np.ones((1, n)), True, 1e-6, 10), paths, robots,
                    dsets, bb, state)
-    dual_active_set(e, np.ones(n), np.ones((1, n)), np.zeros(1), np.full(1, INF_ROW), -np.ones(n),
-                    np.ones(n), 10, np.empty(n))
+    fallback_filter(np.zeros(2), np.ones(2), Discs(Cc, r), 0.02, 1.0, (True, -np.ones(2),
+                    np.ones(2)), np.ones(2), 1e6, 10, np.empty(2))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
     fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
                      np.ones(1, np.int64))
@@ -777,6 +777,80 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
         if code == SHORTCUT:
             rollout_into(px, py, q.U[i].reshape((-1, 2)), dt, out.X_pred[i])
+
+
+FALLBACK_FILTER, FALLBACK_RECOVER, FALLBACK_BRAKE = 1, 2, 3  # codes of fallback_filter
+
+
+@njit(cache=True)
+def _fallback_rows(p0, discs, dt, k, cfg_bounds, A, b):
+    """The fallback filter's rows ``A u >= b`` at ``p0``: each disc at ``centres[:, 0]``
+    moving at its first-step velocity, ``2 d.u >= 2 d.v - k h`` (``h = |d|^2 - r^2``,
+    ``d = p0 - c``), then, when bounded, the state box ``+-u_i >= -k h_i``
+    (``h = p0 - lo``, ``hi - p0``): the rows of ``DiscBarrier`` and ``BoxBarrier``."""
+    Cc, radii = discs.centres, discs.radii
+    bounded, lo, hi = cfg_bounds
+    M = radii.shape[0]
+    for j in range(M):
+        dx, dy = p0[0] - Cc[j, 0, 0], p0[1] - Cc[j, 0, 1]
+        vx, vy = (Cc[j, 1, 0] - Cc[j, 0, 0]) / dt, (Cc[j, 1, 1] - Cc[j, 0, 1]) / dt
+        h = dx * dx + dy * dy - radii[j] * radii[j]
+        A[j, 0], A[j, 1] = 2.0 * dx, 2.0 * dy
+        b[j] = 2.0 * (dx * vx + dy * vy) - k * h
+    m = M
+    if bounded:
+        for i in range(2):
+            for sgn in (1.0, -1.0):
+                A[m, 0], A[m, 1] = 0.0, 0.0
+                A[m, i] = sgn
+                b[m] = -k * (p0[i] - lo[i] if sgn > 0 else hi[i] - p0[i])
+                m += 1
+    return m
+
+
+@njit(cache=True)
+def fallback_filter(p0, uref0, discs, dt, k, cfg_bounds, u_max, weight, max_iter, u_out):
+    """The fallback of a step without a feasible MPC answer (``CBFMPC``, backend
+    ``"compiled"``), into ``u_out (2,)``: the first-order safety filter ``min |u -
+    uref0|^2`` on :func:`_fallback_rows` in the box ``|u_i| <= u_max_i``
+    (:data:`FALLBACK_FILTER`); when no input keeps every row, the least-violating input
+    (``least_violation``'s problem, unit rows, slack weight ``weight``:
+    :data:`FALLBACK_RECOVER`); else braking (:data:`FALLBACK_BRAKE`).  Both QPs by
+    :func:`~cbfrrt.control.mobile.mpc_qp.dual_active_set`."""
+    M = discs.radii.shape[0]
+    A, b = np.empty((M + 4, 2)), np.empty(M + 4)
+    m = _fallback_rows(p0, discs, dt, k, cfg_bounds, A, b)
+    A, b = A[:m], b[:m]
+    up = np.full(m, INF_ROW)
+    Hinv = 0.5 * np.eye(2)
+    g = np.array([-2.0 * uref0[0], -2.0 * uref0[1]])
+    if dual_active_set(Hinv, g, A, b, up, -u_max, u_max, max_iter, u_out) == QP_SOLVED:
+        return FALLBACK_FILTER
+    keep = np.empty(m, np.int64)
+    mk = 0
+    for j in range(m):
+        if A[j, 0] * A[j, 0] + A[j, 1] * A[j, 1] > 0.0:
+            keep[mk] = j
+            mk += 1
+    n = 2 + mk
+    Hil, gl = np.zeros((n, n)), np.zeros(n)  # inverse Hessian diag(2, 2, 2 weight...)
+    Cl, lol = np.zeros((mk, n)), np.empty(mk)
+    lb, ub = np.zeros(n), np.full(n, INF_ROW)
+    Hil[0, 0] = Hil[1, 1] = 0.5
+    gl[0], gl[1] = g[0], g[1]
+    lb[0], lb[1], ub[0], ub[1] = -u_max[0], -u_max[1], u_max[0], u_max[1]
+    for q in range(mk):
+        j = keep[q]
+        norm = math.sqrt(A[j, 0] * A[j, 0] + A[j, 1] * A[j, 1])
+        Cl[q, 0], Cl[q, 1], Cl[q, 2 + q] = A[j, 0] / norm, A[j, 1] / norm, 1.0
+        lol[q] = b[j] / norm
+        Hil[2 + q, 2 + q] = 1.0 / (2.0 * weight)
+    x = np.empty(n)
+    if dual_active_set(Hil, gl, Cl, lol, np.full(mk, INF_ROW), lb, ub, max_iter, x) == QP_SOLVED:
+        u_out[0], u_out[1] = x[0], x[1]
+        return FALLBACK_RECOVER
+    u_out[0] = u_out[1] = 0.0
+    return FALLBACK_BRAKE
 
 
 @njit(cache=True)

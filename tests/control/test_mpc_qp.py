@@ -112,3 +112,31 @@ def test_infeasible_problems_are_reported():
     assert solve(H, g, [a, -a], [1.0, 0.0], [INF, INF])[0] == QP_INFEASIBLE  # x2 >= 1, x2 <= 0
     assert solve(H, g, [a], [6.0], [INF])[0] == QP_INFEASIBLE  # outside the box
     assert solve(H, g, [a], [2.0], [1.0])[0] == QP_INFEASIBLE  # lo > up
+
+
+def test_compiled_fallback_matches_the_python_fallback():
+    """The compiled fallback (backend "compiled") against the numpy-side one (SafetyFilter
+    on DiscBarrier and BoxBarrier rows, then least_violation): the same choice among
+    filter, recover and brake, and the same input to 1e-7, on random robots near and
+    inside discs."""
+    from cbfrrt.control.mobile.mpc import CBFMPC
+
+    rng = np.random.default_rng(5)
+    kw = dict(dt=0.02, u_max=0.4, state_lo=(-2, -2), state_hi=(2, 2), gamma=0.1)
+    ref, cmp_ = CBFMPC(backend="daqp", **kw), CBFMPC(backend="compiled", **kw)
+    seen = set()
+    for _ in range(300):
+        M = int(rng.integers(0, 8))
+        c0 = rng.uniform(-1, 1, (M, 2))
+        vel = rng.uniform(-0.3, 0.3, (M, 2))
+        centres = c0[:, None] + vel[:, None] * (0.02 * np.arange(4))[None, :, None]
+        radii = rng.uniform(0.1, 0.8, M)
+        p0, t0 = rng.uniform(-2.1, 2.1, 2), float(rng.uniform(0, 10))
+        uref = rng.uniform(-0.6, 0.6, 2)
+        ua, fa = ref._fallback(p0, t0, uref, centres, radii)
+        ub, fb = cmp_._fallback(p0, t0, uref, centres, radii)
+        assert fa == fb
+        np.testing.assert_allclose(ub, ua, atol=1e-7)
+        seen.add(fa)
+    assert {"safety_filter", "recover"} <= seen
+    assert cmp_.stats.fallback_recover == ref.stats.fallback_recover
