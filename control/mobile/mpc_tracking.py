@@ -273,8 +273,8 @@ class BatchedMPCStep:
         self.fallback[:] = 0
         self.finished = {}
         codes = out.codes
-        rest = [i for i in self.idx if codes[i] != _mk.SHORTCUT and codes[i] != _mk.SOLVED_QP]
-        for i in rest:
+        rest = np.flatnonzero(rb.active & (codes != _mk.SHORTCUT) & (codes != _mk.SOLVED_QP))
+        for i in rest.tolist():
             self._finish(i, t, discs, all_pairs)
         cmd = _mk.Commands(rb.active, poses, state.U0, self.lookahead, self.v_max, self.w_max)
         if self.lookahead_filter:
