@@ -39,6 +39,7 @@ from cbfrrt.control.mobile.filter_kernel import (
     disc_interval_1d,
     lookahead_filter_near,
 )
+from cbfrrt.control.mobile.mpc_qp import QP_SOLVED, dual_active_set
 from cbfrrt.control.mobile.neighbours import filter_reach, mpc_reach, neighbours_within
 from cbfrrt.planning.cbf.qp_kernel import polish_active_set
 from cbfrrt.planning.kernel_data import QPTables
@@ -50,6 +51,11 @@ SHORTCUT = 0  # the unconstrained minimiser is feasible: U_out is the solution
 NEEDS_QP = 1  # rows in A_out[:m], lo_out[:m], up_out[:m]; cost term in g_out
 IMPOSSIBLE = 2  # a row (or bound) no admissible input satisfies
 NON_FINITE = 3  # p0 or the reference is not finite
+SOLVED_QP = 4  # (mpc_step_batch) the compiled QP solved it and the polish passed: U_out
+
+# Columns of BatchState.stats: the MPCStats counters the batched step's kernel counts
+# (the rest, and every count of a step Python finishes, go to CBFMPC.stats directly).
+BATCH_STATS = ("calls", "shortcut", "qp_solves", "solved", "discs_seen", "discs_excluded")
 
 
 # ---------------------------------------------------------------------- bundles
@@ -191,6 +197,40 @@ class DiscSets(NamedTuple):
     centres: np.ndarray
     radii: np.ndarray
     n: np.ndarray
+
+
+class SolveStack(NamedTuple):
+    """What :func:`mpc_step_batch` needs besides the :class:`MPCStack`: every robot's
+    Hessian ``H (R, 2N, 2N)`` and lower input bound ``lb = -ub (R, 2N)`` (the polish's
+    arguments), whether the QPs are solved here (``compiled``: backend ``"compiled"``;
+    else Python's :meth:`~cbfrrt.control.mobile.mpc.CBFMPC.finish` solves them), the polish
+    tolerance and the solver's iteration limit (``CBFMPC``'s, the same for every robot)."""
+
+    H: np.ndarray
+    lb: np.ndarray
+    compiled: bool
+    polish_tol: float
+    max_iter: int
+
+
+class BatchState(NamedTuple):
+    """What the batched step owns per robot across steps (``BatchedMPCStep``): the
+    linearisation (previous solution ``prev_U (R, N, 2)`` and its time ``prev_t (R,)``,
+    NaN: none), the reference clock (``tau (R,)``, read when ``governed (R,)``, advanced
+    as :class:`~cbfrrt.control.mobile.tracking.TimeGovernor` with ``e_max (R,)``), and the
+    step's results: input ``U0 (R, 2)`` and prediction ``X_pred (R, N+1, 2)`` (of the
+    steps done in the kernel, ``BatchBuffers.codes`` :data:`SHORTCUT` or
+    :data:`SOLVED_QP`; Python finishes the others and writes theirs), and the
+    :data:`BATCH_STATS` counters ``stats (R, 6)``."""
+
+    prev_U: np.ndarray
+    prev_t: np.ndarray
+    tau: np.ndarray
+    governed: np.ndarray
+    e_max: np.ndarray
+    U0: np.ndarray
+    X_pred: np.ndarray
+    stats: np.ndarray
 
 
 class CommandBuffers(NamedTuple):
@@ -553,16 +593,25 @@ def warm_up() -> None:
     sample_reference(np.array([0.0, 1.0]), z2, np.zeros((1, 2)), 0.0, 0.02, z2.copy(),
                      np.empty((N, 2)))
     a1, e1 = np.ones(1, np.bool_), e[None]
-    mpc_prepare_batch(
-        MPCStack(cfg, e1, e1, e1, np.ones((1, n)), np.ones((1, n)), np.array([0.03])),
-        Paths(np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)), np.zeros((1, 1, 2)), np.array([2])),
-        Robots(a1, np.zeros((1, 3)), 0.05, np.zeros(1), np.zeros((1, N, 2)), np.zeros(1, np.bool_)),
-        DiscSets(Cc[None], r[None], np.ones(1, np.int64)),
-        BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
-                     np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
-                     MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
-                                np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
-                     np.zeros((1, N + 1, 2))))
+    stack = MPCStack(cfg, e1, e1, e1, np.ones((1, n)), np.ones((1, n)), np.array([0.03]))
+    paths = Paths(np.array([[0.0, 1.0]]), np.zeros((1, 2, 2)), np.zeros((1, 1, 2)),
+                  np.array([2]))
+    robots = Robots(a1, np.zeros((1, 3)), 0.05, np.zeros(1), np.zeros((1, N, 2)),
+                    np.zeros(1, np.bool_))
+    dsets = DiscSets(Cc[None], r[None], np.ones(1, np.int64))
+    bb = BatchBuffers(np.zeros((1, 2)), np.zeros((1, N + 1, 2)), np.zeros((1, N, 2)), np.zeros(1),
+                      np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                      MPCBuffers(A[None].copy(), lo[None].copy(), up[None].copy(),
+                                 np.zeros((1, n)), np.zeros((1, n)), np.zeros((1, N + 1, 2))),
+                      np.zeros((1, N + 1, 2)))
+    mpc_prepare_batch(stack, paths, robots, dsets, bb)
+    state = BatchState(np.zeros((1, N, 2)), np.full(1, np.nan), np.zeros(1), np.zeros(1, np.bool_),
+                       np.ones(1), np.zeros((1, 2)), np.zeros((1, N + 1, 2)),
+                       np.zeros((1, len(BATCH_STATS)), np.int64))
+    mpc_step_batch(0.0, stack, SolveStack(e1, -np.ones((1, n)), True, 1e-6, 10), paths, robots,
+                   dsets, bb, state)
+    fallback_filter(np.zeros(2), np.ones(2), Discs(Cc, r), 0.02, 1.0, (True, -np.ones(2),
+                    np.ones(2)), np.ones(2), 1e6, 10, np.empty(2))
     cmd = Commands(a1, np.zeros((1, 3)), np.zeros((1, 2)), 0.05, np.ones(1), np.ones(1))
     fd = FilterDiscs(np.zeros((1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1)), np.ones(1),
                      np.ones(1, np.int64))
@@ -728,6 +777,141 @@ def mpc_prepare_batch(st, paths, robots, discs, out):
         out.codes[i], out.ms[i], out.n_used[i] = code, m, nu
         if code == SHORTCUT:
             rollout_into(px, py, q.U[i].reshape((-1, 2)), dt, out.X_pred[i])
+
+
+FALLBACK_FILTER, FALLBACK_RECOVER, FALLBACK_BRAKE = 1, 2, 3  # codes of fallback_filter
+
+
+@njit(cache=True)
+def _fallback_rows(p0, discs, dt, k, cfg_bounds, A, b):
+    """The fallback filter's rows ``A u >= b`` at ``p0``: each disc at ``centres[:, 0]``
+    moving at its first-step velocity, ``2 d.u >= 2 d.v - k h`` (``h = |d|^2 - r^2``,
+    ``d = p0 - c``), then, when bounded, the state box ``+-u_i >= -k h_i``
+    (``h = p0 - lo``, ``hi - p0``): the rows of ``DiscBarrier`` and ``BoxBarrier``."""
+    Cc, radii = discs.centres, discs.radii
+    bounded, lo, hi = cfg_bounds
+    M = radii.shape[0]
+    for j in range(M):
+        dx, dy = p0[0] - Cc[j, 0, 0], p0[1] - Cc[j, 0, 1]
+        vx, vy = (Cc[j, 1, 0] - Cc[j, 0, 0]) / dt, (Cc[j, 1, 1] - Cc[j, 0, 1]) / dt
+        h = dx * dx + dy * dy - radii[j] * radii[j]
+        A[j, 0], A[j, 1] = 2.0 * dx, 2.0 * dy
+        b[j] = 2.0 * (dx * vx + dy * vy) - k * h
+    m = M
+    if bounded:
+        for i in range(2):
+            for sgn in (1.0, -1.0):
+                A[m, 0], A[m, 1] = 0.0, 0.0
+                A[m, i] = sgn
+                b[m] = -k * (p0[i] - lo[i] if sgn > 0 else hi[i] - p0[i])
+                m += 1
+    return m
+
+
+@njit(cache=True)
+def fallback_filter(p0, uref0, discs, dt, k, cfg_bounds, u_max, weight, max_iter, u_out):
+    """The fallback of a step without a feasible MPC answer (``CBFMPC``, backend
+    ``"compiled"``), into ``u_out (2,)``: the first-order safety filter ``min |u -
+    uref0|^2`` on :func:`_fallback_rows` in the box ``|u_i| <= u_max_i``
+    (:data:`FALLBACK_FILTER`); when no input keeps every row, the least-violating input
+    (``least_violation``'s problem, unit rows, slack weight ``weight``:
+    :data:`FALLBACK_RECOVER`); else braking (:data:`FALLBACK_BRAKE`).  Both QPs by
+    :func:`~cbfrrt.control.mobile.mpc_qp.dual_active_set`."""
+    M = discs.radii.shape[0]
+    A, b = np.empty((M + 4, 2)), np.empty(M + 4)
+    m = _fallback_rows(p0, discs, dt, k, cfg_bounds, A, b)
+    A, b = A[:m], b[:m]
+    up = np.full(m, INF_ROW)
+    Hinv = 0.5 * np.eye(2)
+    g = np.array([-2.0 * uref0[0], -2.0 * uref0[1]])
+    if dual_active_set(Hinv, g, A, b, up, -u_max, u_max, max_iter, u_out) == QP_SOLVED:
+        return FALLBACK_FILTER
+    keep = np.empty(m, np.int64)
+    mk = 0
+    for j in range(m):
+        if A[j, 0] * A[j, 0] + A[j, 1] * A[j, 1] > 0.0:
+            keep[mk] = j
+            mk += 1
+    n = 2 + mk
+    Hil, gl = np.zeros((n, n)), np.zeros(n)  # inverse Hessian diag(2, 2, 2 weight...)
+    Cl, lol = np.zeros((mk, n)), np.empty(mk)
+    lb, ub = np.zeros(n), np.full(n, INF_ROW)
+    Hil[0, 0] = Hil[1, 1] = 0.5
+    gl[0], gl[1] = g[0], g[1]
+    lb[0], lb[1], ub[0], ub[1] = -u_max[0], -u_max[1], u_max[0], u_max[1]
+    for q in range(mk):
+        j = keep[q]
+        norm = math.sqrt(A[j, 0] * A[j, 0] + A[j, 1] * A[j, 1])
+        Cl[q, 0], Cl[q, 1], Cl[q, 2 + q] = A[j, 0] / norm, A[j, 1] / norm, 1.0
+        lol[q] = b[j] / norm
+        Hil[2 + q, 2 + q] = 1.0 / (2.0 * weight)
+    x = np.empty(n)
+    if dual_active_set(Hil, gl, Cl, lol, np.full(mk, INF_ROW), lb, ub, max_iter, x) == QP_SOLVED:
+        u_out[0], u_out[1] = x[0], x[1]
+        return FALLBACK_RECOVER
+    u_out[0] = u_out[1] = 0.0
+    return FALLBACK_BRAKE
+
+
+@njit(cache=True)
+def _accept(state, i, t, U, dt, p0):
+    """Robot ``i``'s step is solved with ``U (2N,)``: the next linearises about it; its
+    input and prediction."""
+    prev = state.prev_U[i]
+    for k in range(prev.shape[0]):
+        prev[k, 0], prev[k, 1] = U[2 * k], U[2 * k + 1]
+    state.prev_t[i] = t
+    state.U0[i, 0], state.U0[i, 1] = U[0], U[1]
+    rollout_into(p0[0], p0[1], prev, dt, state.X_pred[i])
+
+
+@njit(cache=True)
+def _solve_here(st, ss, out, i):
+    """Robot ``i``'s QP (``NEEDS_QP``) by :func:`~cbfrrt.control.mobile.mpc_qp.dual_active_set`
+    and the polish into ``out.qp.U[i]``; whether both succeeded (else Python's
+    ``CBFMPC.finish`` decides: DAQP, the fallbacks)."""
+    q, m = out.qp, out.ms[i]
+    C, lo, up, g = q.A[i, :m], q.lo[i, :m], q.up[i, :m], q.g[i]
+    x = np.empty(g.shape[0])
+    if dual_active_set(st.Hinv[i], g, C, lo, up, ss.lb[i], st.ub[i], ss.max_iter,
+                       x) != QP_SOLVED:
+        return False
+    return polish_active_set(ss.H[i], g, C, lo, up, ss.lb[i], st.ub[i], x, ss.polish_tol,
+                             q.U[i])
+
+
+@njit(cache=True)
+def mpc_step_batch(t, st, ss, paths, robots, discs, out, state):
+    """One batched CBF-MPC step at time ``t`` for every active robot: its linearisation
+    (``robots.warm``/``prev_U`` from ``state``, ``CBFMPC.warm_start_ok``'s test) and
+    reference time, :func:`mpc_prepare_batch`, the clock advanced, and the steps that
+    need no Python finished here (``state.codes``): the shortcut, and with
+    ``ss.compiled`` a QP solved and polished; their statistics counted in
+    ``state.stats``."""
+    dt, tol = st.shared.dt, 1e-9 * max(1.0, abs(t))
+    R = robots.poses.shape[0]
+    for i in range(R):
+        pt = state.prev_t[i]
+        robots.warm[i] = not math.isnan(pt) and abs(t - (pt + dt)) <= tol
+        robots.taus[i] = state.tau[i] if state.governed[i] else t
+    mpc_prepare_batch(st, paths, robots, discs, out)
+    M_all = discs.centres.shape[1]
+    for i in range(R):
+        if not robots.active[i]:
+            continue
+        state.tau[i] += dt * min(1.0, max(0.0, 1.0 - out.err[i] / state.e_max[i]))
+        code = out.codes[i]
+        if code == NEEDS_QP and ss.compiled and _solve_here(st, ss, out, i):
+            code = out.codes[i] = SOLVED_QP
+        if code != SHORTCUT and code != SOLVED_QP:
+            continue
+        _accept(state, i, t, out.qp.U[i], dt, out.p0[i])
+        s = state.stats[i]
+        s[0] += 1
+        s[1 if code == SHORTCUT else 2] += 1
+        s[3] += 1
+        s[4] += M_all
+        s[5] += M_all - out.n_used[i]
 
 
 @njit(cache=True, inline="always")
