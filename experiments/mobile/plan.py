@@ -92,6 +92,14 @@ def make_planner(scn: MobileScenario, robot: RobotSpec, barrier: Barrier) -> Ste
     return SteeringCBFRRT(model_for(scn, robot), barrier, qp, planner_options(scn, robot))
 
 
+def robot_gap(scn: MobileScenario) -> float:
+    """What two robots' planned paths keep between them beyond their radii [m]
+    (``planner.robot_separation``)."""
+    if scn.planner.robot_separation == "tracker":
+        return scn.sim.robot_separation()
+    return scn.planner.margin
+
+
 def priority_order(scn: MobileScenario, seed: int) -> list[int]:
     """Planning order of the robots (indices into ``scn.robots``).
 
@@ -127,7 +135,7 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         circles = circle_discs(scn, robot)
         others = PathDiscs(
             [(res.path_t, res.path_x) for _, res in planned],
-            [robot.radius + scn.robots[j].radius + scn.planner.margin for j, _ in planned],
+            [robot.radius + scn.robots[j].radius + robot_gap(scn) for j, _ in planned],
             buckets,
         )
         discs = DiscUnion([circles, others]) if len(others) else circles
@@ -178,8 +186,9 @@ def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, other
     """Plan robot ``plan.spec`` again from state ``x0`` at time ``t0`` (bounded waiting).
 
     The circles keep moving on absolute time; the other robots are discs where they stand
-    now (``others_xy (K, 2)``, radii ``others_r (K,)``), inflated by this robot's radius and
-    the planner margin.  A start inside the planner's margin is allowed: the barrier's
+    now (``others_xy (K, 2)``, radii ``others_r (K,)``: their radii and the separation the
+    tracker keeps), grown by this robot's radius and, with ``planner.robot_separation =
+    "margin"``, the planner margin too.  A start inside the planner's margin is allowed: the barrier's
     condition drives the tree out of it (``unsafe_start = "recover"``).  The generator is
     drawn from ``seed``, the robot and ``attempt``, so a replan is reproducible.
     """
@@ -188,7 +197,8 @@ def replan(scn: MobileScenario, plan: RobotPlan, x0, t0: float, others_xy, other
     circles = circle_discs(scn, robot)
     xy = np.asarray(others_xy, float).reshape(-1, 2)
     if len(xy):
-        r = np.asarray(others_r, float) + robot.radius + scn.planner.margin
+        extra = scn.planner.margin if scn.planner.robot_separation == "margin" else 0.0
+        r = np.asarray(others_r, float) + robot.radius + extra
         discs = ConstantVelocityDiscs(np.vstack([circles.centers, xy]),
                                       np.vstack([circles.velocities, np.zeros_like(xy)]),
                                       np.concatenate([circles.radii, r]))

@@ -193,6 +193,11 @@ class PlannerSpec(StrictModel):
     # hemmed in at its start by robots planned before it) moves to the front and every
     # robot is planned again, each robot at most once; or an explicit list of indices.
     priority_order: Literal["file", "random", "adaptive"] | list[Annotated[int, Field(ge=0)]] = "file"
+    # What two robots' planned paths keep between them beyond their radii: "margin" (the
+    # planner margin above, as before) or "tracker" (the separation the closed loop keeps,
+    # SimSpec.robot_separation: a planned pass closer than that cannot be followed, and a
+    # replan sees the others with that separation alone, not with the margin on top).
+    robot_separation: Literal["margin", "tracker"] = "margin"
 
 
 class MPCSpec(StrictModel):
@@ -270,6 +275,14 @@ class SimSpec(PhysicsSpec):
     # safety filter against the circles and the other robots.
     tracker: Literal["plain", "mpc"] = "plain"
     mpc: MPCSpec = MPCSpec()
+
+    def robot_separation(self) -> float:
+        """The gap [m] beyond two robots' radii that the closed loop keeps between their
+        centres: CBF-MPC, both look-ahead offsets and the robot margin (MPCSpec); plain
+        tracking, the safety filter's margin."""
+        if self.tracker == "mpc":
+            return 2 * self.lookahead + self.mpc.robot_margin
+        return self.safety_margin
 
 
 class MobileScenario(StrictModel):
