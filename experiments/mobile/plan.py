@@ -140,13 +140,8 @@ def plan_all(scn: MobileScenario, seed: int, order: list[int] | None = None,
         circles = circle_discs(scn, robot)
         others = PathDiscs(
             [(res.path_t, res.path_x) for _, res in planned],
-<<<<<<< HEAD
-            [robot.radius + scn.robots[j].radius + scn.planner.margin for j, _ in planned],
-            buckets, checked=max(len(planned) - 1, 0),  # the earlier ones: checked before
-=======
             [robot.radius + scn.robots[j].radius + robot_gap(scn) for j, _ in planned],
-            buckets,
->>>>>>> dl
+            buckets, checked=max(len(planned) - 1, 0),  # the earlier ones: checked before
         )
         discs = DiscUnion([circles, others]) if len(others) else circles
         barrier = barrier_for(scn, robot, discs)
