@@ -197,6 +197,8 @@ class CompiledSteer:
         whether it ended before a sub-node where some barrier turned negative."""
         qp, w = self.qp, self.work
         X = w.X
+        if not 0 <= n_sub < len(X):  # the kernel writes X[:n_sub + 1] without bounds checks
+            raise ValueError(f"n_sub = {n_sub}: this kernel's buffers hold 0..{len(X) - 1}")
         X[0] = x0
         edge = _edge_query(n_sub, dt, t0, steer, goal, r_goal2)
         static, entry = self.static, self.entry

@@ -378,3 +378,19 @@ def test_layouts_found_by_kernel_kind():
     assert find_layout(si, BarrierStack([box, disc])) is None
     paths_first = DiscUnion([_paths(), discs])  # the kernel reads path discs last
     assert find_layout(si, BarrierStack([DiscBarrier(paths_first, 1.0), box])) is None
+
+
+def test_steer_refuses_more_sub_steps_than_its_buffers():
+    """The kernel writes its states without bounds checks: an edge longer than the planner
+    was built for is an error, not a write past the buffer."""
+    discs = ConstantVelocityDiscs(np.array([[2.0, 2.0]]), np.zeros((1, 2)), np.array([0.5]))
+    bar = BarrierStack([DiscBarrier(discs, 1.0)])
+    qp = SafetyFilter(-np.ones(2), np.ones(2), closed_form=True)
+    from cbfrrt.planning.rrt import PlannerOptions
+
+    pl = SteeringCBFRRT(SingleIntegrator(2, 0.5), bar, qp, PlannerOptions(n_sub=4))
+    args = (np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([4.0, 4.0]), 0.01)
+    X, _, _ = pl.kernel.steer(*args, 4, 0.02)
+    assert len(X) == 5
+    with pytest.raises(ValueError, match="n_sub = 5"):
+        pl.kernel.steer(*args, 5, 0.02)
