@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +22,8 @@ class MobilePlans:
     seed: int
     order: list[int]  # the planning (priority) order
     robots: list[RobotPlan]  # in file order
+    rounds: int = 1  # planning rounds (the adaptive order plans again after a failure)
+    wall_s: float = 0.0  # [s] every round, every robot, with their barriers and checks
 
 
 def robot_plan_summary(p: RobotPlan) -> dict:
@@ -58,13 +61,15 @@ class MobileFamily(Family):
             if len(scn.robots) > 1:
                 log(opts, "priority order: " + " > ".join(names))
 
-        plans, order, _ = plan_prioritised(scn, seed, announce)
+        t0 = time.perf_counter()
+        plans, order, rounds = plan_prioritised(scn, seed, announce)
+        wall = time.perf_counter() - t0
         for p in plans:
             st = p.result.stats
             log(opts, f"{p.spec.name}: {'path found' if p.result.success else 'NO PATH'} in "
                       f"{st.plan_time_s * 1e3:.0f} ms, {len(p.result.tree)} vertices, "
                       f"{st.qp_solves} QP solves ({st.stop_reason})")
-        return MobilePlans(scn, seed, order, plans)
+        return MobilePlans(scn, seed, order, plans, rounds, wall)
 
     def summary(self, plan: MobilePlans) -> dict:
         scn, plans = plan.scenario, plan.robots
@@ -77,7 +82,9 @@ class MobileFamily(Family):
             "plan_success": all_planned,
             "priority_order": [scn.robots[i].name for i in plan.order],
             "robots_without_plan": [p.spec.name for p in plans if not p.result.success],
-            "plan_time_s": sum(r["plan_time_s"] for r in robots),
+            "plan_time_s": plan.wall_s,
+            "plan_rounds": plan.rounds,
+            "plan_time_last_round_s": sum(r["plan_time_s"] for r in robots),
             "tree_nodes": sum(r["tree_nodes"] for r in robots),
             "qp_solves": sum(r["qp_solves"] for r in robots),
             "qp_infeasible": sum(r["qp_infeasible"] for r in robots),
@@ -97,7 +104,7 @@ class MobileFamily(Family):
         success = all(r["plan_success"] for r in robots)
         return {
             "success": success,
-            "plan_time_s": sum(r["plan_time_s"] for r in robots),
+            "plan_time_s": plan.wall_s,
             "tree_nodes": sum(r["tree_nodes"] for r in robots),
             "iterations": sum(r["iterations"] for r in robots),
             "qp_solves": sum(r["qp_solves"] for r in robots),

@@ -53,3 +53,29 @@ def test_without_the_cap_the_order_and_plans_are_the_old_ones():
     assert a[1] == b[1] and a[2] == b[2]
     for pa, pb in zip(a[0], b[0], strict=True):
         assert (pa.result.path_x == pb.result.path_x).all()
+
+
+def test_summary_plan_time_counts_every_round(monkeypatch):
+    """``summary.json``'s ``plan_time_s`` is the wall time of the whole prioritised
+    planning, the adaptive order's earlier rounds included (it was the last round's robots
+    alone, which hid the rounds a swarm needs); ``plan_rounds`` says how many."""
+    import time
+
+    from cbfrrt.experiments.families import mobile as family
+    from cbfrrt.experiments.families.base import RunOptions
+
+    real = family.plan_prioritised
+
+    def slow_rounds(scn, seed, on_order=None):
+        time.sleep(0.2)  # an earlier round that found no plan
+        plans, order, _ = real(scn, seed, on_order)
+        return plans, order, 2
+
+    monkeypatch.setattr(family, "plan_prioritised", slow_rounds)
+    scn = scenario.load("four-robots")
+    fam = family.MobileFamily()
+    plans = fam.make_plan(scn, 0, RunOptions(quiet=True))
+    s = fam.summary(plans)
+    assert s["plan_rounds"] == 2
+    assert s["plan_time_s"] >= 0.2 + s["plan_time_last_round_s"] - 1e-3
+    assert fam.plan_figures(plans)["plan_time_s"] == s["plan_time_s"]
