@@ -52,43 +52,51 @@ def link_clearances(scene, data: mujoco.MjData, ids=None) -> np.ndarray:
 class MobileMonitor:
     """Poses, the planar clearance of every chassis to the nearest obstacle and to the
     nearest other robot (:func:`planar_clearances`), and the number of steps with a contact
-    (:class:`cbfrrt.sim.mobile.scene.MobileScene`)."""
+    (:class:`cbfrrt.sim.mobile.scene.MobileScene`).
 
-    def __init__(self, scene):
+    Each period is two compiled calls writing straight into the log's preallocated rows
+    (grown by doubling): the poses (``MobileScene.robot_poses``) and the clearances; no
+    Python work per robot."""
+
+    def __init__(self, scene, rows: int = 256):
         self.scene = scene
         self.screen = scene.contact_screen_m
-        self.clearances = planar_clearances(scene)
-        self.t: list[float] = []
-        self.poses: list = []
-        self.clearance: list = []
-        self.pose = None  # the latest poses [(x, y, yaw)] (Python floats)
+        self._args = _clearance_args(scene)
+        R = scene.n_robots
+        self._t = np.empty(rows)
+        self._poses = np.empty((rows, R, 3))
+        self._clr = np.empty((rows, 2 * R))
+        self._n = 0
+        self.pose = None  # the latest poses (R, 3): a row of the log, not to be written
         self.contact_steps_obstacles = 0
         self.contact_steps_robots = 0
 
     def observe(self, k: int) -> None:
-        scene = self.scene
-        pl = scene.robot_pose_list()
-        self.t.append(scene.data.time)
-        self.poses.append(pl)
+        scene, j, R = self.scene, self._n, self.scene.n_robots
+        if j == len(self._t):
+            self._t, self._poses, self._clr = (np.concatenate([a, np.empty_like(a)])
+                                               for a in (self._t, self._poses, self._clr))
+        self._t[j] = scene.data.time
+        pose = scene.robot_poses(self._poses[j])
         # The scene rests with positions and contacts of the current state (MobileScene.step).
-        to_obst, to_robot = self.clearances()
-        self.clearance.append(to_obst + to_robot)
+        clr = self._clr[j]
+        _ck.planar_clearances(*self._args, clr[:R], clr[R:])
+        self._n = j + 1
         # Contacts need a chassis within the screen distance of something
         # (MobileScene.contact_screen_m); a planar figure never exceeds the 3-D distance
         # (sim.clearance_kernel), so beyond it there is none to count.
-        if min(to_obst + to_robot) <= self.screen:
+        if clr.min() <= self.screen:
             co, cr = scene.count_robot_contacts()
             self.contact_steps_obstacles += co > 0
             self.contact_steps_robots += cr > 0
-        self.pose = pl
+        self.pose = pose
 
     def trajectory(self, n: int) -> dict:
         R = self.scene.n_robots
-        poses = np.array(self.poses[:n], float).reshape(n, R, 3)
-        clr = np.array(self.clearance[:n], float).reshape(n, 2 * R)
-        return {"t": np.array(self.t[:n]), "robot_xy": poses[:, :, :2],
-                "robot_yaw": poses[:, :, 2], "clearance_obstacles": clr[:, :R],
-                "clearance_robots": clr[:, R:]}
+        poses, clr = self._poses[:n], self._clr[:n]
+        return {"t": self._t[:n].copy(), "robot_xy": poses[:, :, :2].copy(),
+                "robot_yaw": poses[:, :, 2].copy(), "clearance_obstacles": clr[:, :R].copy(),
+                "clearance_robots": clr[:, R:].copy()}
 
 
 def _cylinder_ids(m: mujoco.MjModel, ids) -> np.ndarray:
@@ -105,18 +113,22 @@ def planar_clearances(scene):
     ``(to_obstacles, to_robots)``: per robot the smallest planar clearance
     (:func:`cbfrrt.sim.mobile.clearance_kernel.planar_clearances`) to any obstacle and to any other robot,
     as lists of floats (``inf`` where there is nothing to measure against)."""
-    m, d = scene.model, scene.data
-    chassis = _cylinder_ids(m, scene.chassis_geom_ids)
-    obst = _cylinder_ids(m, scene.obstacle_geom_ids)
-    to_obst, to_robot = np.empty(len(chassis)), np.empty(len(chassis))
-    # Live views: the geoms' poses as MuJoCo last computed them, their sizes in the model.
-    args = (d.geom_xpos, d.geom_xmat, m.geom_size, chassis, obst, to_obst, to_robot)
+    args = _clearance_args(scene)
+    to_obst, to_robot = np.empty(scene.n_robots), np.empty(scene.n_robots)
 
     def measure() -> tuple[list[float], list[float]]:
-        _ck.planar_clearances(*args)
+        _ck.planar_clearances(*args, to_obst, to_robot)
         return to_obst.tolist(), to_robot.tolist()
 
     return measure
+
+
+def _clearance_args(scene) -> tuple:
+    """The kernel's inputs but its outputs: live views of the geoms' poses as MuJoCo last
+    computed them, their sizes in the model, the chassis and obstacle geom ids."""
+    m, d = scene.model, scene.data
+    return (d.geom_xpos, d.geom_xmat, m.geom_size, _cylinder_ids(m, scene.chassis_geom_ids),
+            _cylinder_ids(m, scene.obstacle_geom_ids))
 
 
 def planar_clearances_reference(xpos, xmat, size, chassis, obst, cells: int = 256):

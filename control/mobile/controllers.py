@@ -122,70 +122,87 @@ class MobileControl:
                                                      if scn.sim.max_replans else 0.0)
         self.n_steps = int(np.ceil(t_max / self.dt))
         R = self.R = len(plans)
-        self.cmd: list = []
+        self._cmd = np.zeros((self.n_steps + 1, R, 2))  # row k - 1: period k's commands sent
+        self._v, self._w = np.zeros(R), np.zeros(R)  # the per-robot path's commands
         self.filter_active, self.filter_infeasible = [0] * R, [0] * R
         self.reached, self.t_reached = [False] * R, [math.nan] * R
         self.waiting = [i for i in range(R) if self.planned[i]]  # planned, not at the goal
         self.goals = [(float(r.goal[0]), float(r.goal[1]), float(r.goal_radius))
                       for r in scn.robots]
+        self._goal_xy = np.array([g[:2] for g in self.goals], float).reshape(R, 2)
+        # Screens the goal test: only robots within a hair of their goal run math.hypot.
+        self._goal_screen = np.array([g[2] for g in self.goals], float) * (1.0 + 1e-9) + 1e-12
         # Decision order within a step: priority order (matters for "horizon" prediction).
         self.order = sorted(range(R), key=lambda i: (self.plans[i].priority, i))
         self.mpc = (MPCSteps(scn, self.plans, self.ctrls, self.dt, self.n_steps + 1, batched)
                     if scn.sim.tracker == "mpc" else None)
 
-    def command(self, k: int, t: float, pl, velocities, send, send_all=None) -> None:
+    def command(self, k: int, t: float, poses, velocities, send_all) -> None:
         """Control period ``k`` at time ``t``: every robot's filtered command, handed to
-        ``send(i, v, omega)``, which returns what was actually sent (logged), or with the
-        batched CBF-MPC to ``send_all(v, omega)`` (arrays of every robot; returns the
-        ``(R, 2)`` sent); ``velocities``: the measured ``(v, omega)`` (read by the CBF-MPC
-        only)."""
+        ``send_all(v, omega)`` (arrays of every robot), which returns the ``(R, 2)`` actually
+        sent (logged); ``poses``: the measured ``(R, 3)``; ``velocities``: the measured
+        ``(R, 2)`` ``(v, omega)`` (read by the CBF-MPC only). Robots without a plan stay
+        put (zero command)."""
         mpc = self.mpc
         if mpc is not None:
-            mpc.predict(t, pl, velocities)
-            if send_all is not None and mpc.batch is not None:
+            mpc.predict(t, poses, velocities)
+            if mpc.batch is not None:
                 v, w, statuses = mpc.batch_commands(k)
                 for i, status in statuses:
-                    if status is QPStatus.SOLVED:
-                        self.filter_active[i] += 1
-                    elif not status.ok:
-                        self.filter_infeasible[i] += 1
-                self.cmd.append(send_all(v, w))
+                    self._count(i, status)
+                self._log(k, send_all(v, w))
                 mpc.end_step()
                 return
-        row = [(0.0, 0.0)] * self.R
-        self.cmd.append(row)
+        pl = [tuple(p) for p in np.asarray(poses).tolist()]
+        v, w = self._v, self._w
+        v[:], w[:] = 0.0, 0.0
         for i in self.order:
             tracker, filt = self.ctrls[i]
             if tracker is None:  # no plan: stays at its start
-                row[i] = send(i, 0.0, 0.0)
                 continue
             if mpc is not None:
-                v, w, status = mpc.command(k, i, t, pl[i], tracker, filt)
+                v[i], w[i], status = mpc.command(k, i, t, pl[i], tracker, filt)
             else:
-                v, w = tracker.command(t, pl[i])
-                v, w, status = filt.filter(t, pl[i], v, w)
-            if status is QPStatus.SOLVED:
-                self.filter_active[i] += 1
-            elif not status.ok:
-                self.filter_infeasible[i] += 1
-            row[i] = send(i, v, w)
+                vi, wi = tracker.command(t, pl[i])
+                v[i], w[i], status = filt.filter(t, pl[i], vi, wi)
+            self._count(i, status)
+        self._log(k, send_all(v, w))
         if mpc is not None:
             mpc.end_step()
 
-    def after_step(self, k: int, t: float, pl) -> bool:
-        """The goals reached and the replans due after period ``k``; True: every robot
-        with a plan is at its goal."""
-        for i, ((x, y, _), (gx, gy, gr)) in enumerate(zip(pl, self.goals, strict=True)):
+    def _count(self, i: int, status) -> None:
+        if status is QPStatus.SOLVED:
+            self.filter_active[i] += 1
+        elif not status.ok:
+            self.filter_infeasible[i] += 1
+
+    def _log(self, k: int, sent) -> None:
+        if k > len(self._cmd):
+            self._cmd = np.concatenate([self._cmd, np.zeros_like(self._cmd)])
+        self._cmd[k - 1] = sent
+
+    def after_step(self, k: int, t: float, poses) -> bool:
+        """The goals reached and the replans due after period ``k`` (``poses (R, 3)``);
+        True: every robot with a plan is at its goal."""
+        poses = np.asarray(poses)
+        d = poses[:, :2] - self._goal_xy
+        near = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self._goal_screen)
+        for i in near.tolist():  # the exact test, as before the screen
+            x, y = float(poses[i, 0]), float(poses[i, 1])
+            gx, gy, gr = self.goals[i]
             if not self.reached[i] and math.hypot(x - gx, y - gy) <= gr:
                 self.reached[i] = True
                 self.t_reached[i] = t
                 if i in self.waiting:
                     self.waiting.remove(i)
         if self.replanner.enabled:
-            for i in self.replanner.due(pl, self.waiting):
-                newp = self.replanner.replan(i, t, pl, self.plans)
-                if newp is not None:
-                    self._follow(k, i, t, newp)
+            due = self.replanner.due(poses, self.waiting)
+            if due:
+                pl = [tuple(p) for p in poses.tolist()]
+                for i in due:
+                    newp = self.replanner.replan(i, t, pl, self.plans)
+                    if newp is not None:
+                        self._follow(k, i, t, newp)
         return not self.waiting
 
     def _follow(self, k: int, i: int, t: float, newp) -> None:
@@ -207,5 +224,5 @@ class MobileControl:
         """The wheel commands ``(n, R, 2)`` (the last row, after the final step, zero)."""
         cmd = np.zeros((n, self.R, 2))
         if n > 1:
-            cmd[: n - 1] = np.array(self.cmd[: n - 1], float).reshape(n - 1, self.R, 2)
+            cmd[: n - 1] = self._cmd[: n - 1]
         return cmd

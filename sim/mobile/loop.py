@@ -16,6 +16,7 @@ from cbfrrt.control.mobile import mpc_kernel as _mk
 from cbfrrt.control.mobile.filter_kernel import warm_up
 from cbfrrt.sim import loop
 from cbfrrt.sim.mobile import clearance_kernel as _ck
+from cbfrrt.sim.mobile import state_kernel as _sk
 
 # Visual geoms of the robot that the chassis covers from above (assets/diffdrive): the top
 # camera never sees them, and each costs ~90 us a frame with the software rasteriser.
@@ -36,6 +37,7 @@ class MobileLoop:
 
     def __init__(self, scene, monitor, control, n_phys: int):
         self.scene, self.monitor, self.control, self.n_phys = scene, monitor, control, n_phys
+        self._vel = np.empty((scene.n_robots, 2))  # the measured speeds, read each period
 
     @property
     def n_steps(self) -> int:
@@ -48,11 +50,11 @@ class MobileLoop:
         return self.scene.check_unstable(after_step=True)
 
     def command(self, k: int) -> None:
-        """Period ``k``'s commands from the measured poses (and, for the CBF-MPC, speeds)."""
+        """Period ``k``'s commands from the measured poses (and, for the CBF-MPC, speeds),
+        sent to every robot in one call (:meth:`MobileScene.set_unicycle_commands`)."""
         scene = self.scene
-        t = scene.data.time
-        vel = scene.robot_velocity_list() if self.control.mpc is not None else None
-        self.control.command(k, t, self.monitor.pose, vel, scene.set_unicycle_command,
+        vel = scene.robot_velocities(self._vel) if self.control.mpc is not None else None
+        self.control.command(k, scene.data.time, self.monitor.pose, vel,
                              scene.set_unicycle_commands)
 
     def after_step(self, k: int) -> bool:
@@ -69,13 +71,14 @@ class MobileFrames:
         self.xy = np.zeros((n_rows, scene.n_robots, 2))
 
     def __call__(self, k: int) -> None:
-        pl = self.monitor.pose
+        poses = self.monitor.pose
         if k >= len(self.xy):
             self.xy = np.concatenate([self.xy, np.zeros((k + 1 - len(self.xy), *self.xy.shape[1:]))])
-        self.xy[k] = [p[:2] for p in pl]
+        self.xy[k] = poses[:, :2]
         if k == 0:
             return
-        self.video.capture(self.scene.render_data(), self.draw(k, pl, self.xy[: k + 1]))
+        self.video.capture(self.scene.render_data(),
+                           self.draw(k, [tuple(p) for p in poses.tolist()], self.xy[: k + 1]))
 
 
 def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopResult:
@@ -84,6 +87,7 @@ def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopR
     warm_up()
     _mk.warm_up()
     _ck.warm_up()
+    _sk.warm_up()
     ml = MobileLoop(scene, monitor, control, n_phys)
     return loop.run(ml.advance, ml, [monitor], list(observers))
 
@@ -91,17 +95,17 @@ def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopR
 def physics_alone(scene, commands, n_phys: int) -> float:
     """Wall seconds [s] the physics alone takes to replay ``commands`` (``(n, R, 2)``, one
     ``(v, omega)`` per robot and control period, e.g. a closed-loop run's trajectory
-    ``"command"``) on ``scene`` from its reset state: the loop's physics steps, commands
-    and stability check, without controller, monitors or observers.  A closed loop's
+    ``"command"``) on ``scene`` from its reset state: the loop's physics steps, its
+    command writes (the same batched call, :meth:`MobileScene.set_unicycle_commands`) and
+    stability check, without controller, monitors or observers.  A closed loop's
     ``wall_time_s`` over the same periods gives the loop/physics ratio (this / that: 1 is
     a loop that costs nothing beyond its physics)."""
     scene.reset()
-    rows = np.asarray(commands, float).tolist()
-    send = scene.set_unicycle_command
+    rows = np.ascontiguousarray(np.asarray(commands, float).transpose(0, 2, 1))  # (n, 2, R)
+    send = scene.set_unicycle_commands
     t0 = time.perf_counter()
-    for row in rows:
-        for i, (v, w) in enumerate(row):
-            send(i, v, w)
+    for v, w in rows:
+        send(v, w)
         scene.step(n_phys)
         if scene.check_unstable(after_step=True):
             break
@@ -113,10 +117,9 @@ def replay_poses(scene, commands, n_phys: int) -> np.ndarray:
     (``(n, R, 2)``, ``(v, omega)`` per robot and control period), open loop: e.g. the
     light and the wheeled robot model on the same commands."""
     scene.reset()
-    out = [scene.robot_pose_list()]
-    for row in np.asarray(commands, float).tolist():
-        for i, (v, w) in enumerate(row):
-            scene.set_unicycle_command(i, v, w)
+    out = [scene.robot_poses()]
+    for row in np.asarray(commands, float):
+        scene.set_unicycle_commands(row[:, 0], row[:, 1])
         scene.step(n_phys)
-        out.append(scene.robot_pose_list())
+        out.append(scene.robot_poses())
     return np.array(out, float)

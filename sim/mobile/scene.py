@@ -27,6 +27,7 @@ from cbfrrt.control.mobile.lookahead import (
 from cbfrrt.planning.geometry import Circle
 from cbfrrt.sim.assets import ASSETS_DIR
 from cbfrrt.sim.mobile import clearance_kernel as _ck
+from cbfrrt.sim.mobile import state_kernel as _sk
 from cbfrrt.sim.mobile.light import light_mjcf
 
 DIFFDRIVE_XML = ASSETS_DIR / "diffdrive" / "diffdrive.xml"
@@ -501,7 +502,17 @@ class MobileScene:
         self._wheel_geom = [(float(r.wheel_radius), float(r.track), float(r.max_wheel_speed))
                             for r in self.robots]
         self._ctrl = self.data.ctrl
-        self._wheel_arrays = None  # set_unicycle_commands' arrays, made on first use
+        # Every robot's addresses and drive as arrays: the batched reads and writes
+        # (sim.mobile.state_kernel), one compiled call per control period.
+        act3 = np.full((R, 3), -1, np.int64)
+        for i in range(R):
+            act3[i, : 3 if self._light[i] else 2] = (self._light_act[i] if self._light[i]
+                                                     else self._act[i])
+        self.index = _sk.RobotIndex(self._qadr.astype(np.int64), self._vadr.astype(np.int64),
+                                    np.array(self._light, bool).reshape(R), act3)
+        self.wheels = _sk.Wheels(*(np.array(c, float).reshape(R)
+                                   for c in zip(*self._wheel_geom, strict=True))) if R else \
+            _sk.Wheels(np.zeros(0), np.zeros(0), np.zeros(0))
         # Live views into data (valid for its lifetime): the per-step stability check.
         self._warnings = self.data.warning.number
         self._qpos, self._qvel, self._qacc = self.data.qpos, self.data.qvel, self.data.qacc
@@ -583,28 +594,11 @@ class MobileScene:
 
     def set_unicycle_commands(self, v, omega) -> np.ndarray:
         """:meth:`set_unicycle_command` of every robot at once (``v``, ``omega`` of shape
-        ``(R,)``), vectorised with the same arithmetic; returns the ``(R, 2)`` sent."""
-        if self._wheel_arrays is None:
-            r, b, w_max = (np.array(c, float) for c in zip(*self._wheel_geom, strict=True))
-            wheeled = ~np.array(self._light, bool)
-            self._wheel_arrays = (r, b, w_max, wheeled, self._act[wheeled, 0],
-                                  self._act[wheeled, 1])
-        r, b, w_max, wheeled, a_left, a_right = self._wheel_arrays
-        v, omega = np.asarray(v, float), np.asarray(omega, float)
-        half = 0.5 * omega * b
-        left, right = (v - half) / r, (v + half) / r
-        peak = np.maximum(np.abs(left), np.abs(right))
-        k = np.where(peak <= w_max, 1.0, w_max / np.where(peak > 0.0, peak, 1.0))
-        left, right = np.where(peak <= w_max, left, left * k), np.where(peak <= w_max, right,
-                                                                         right * k)
-        ctrl = self._ctrl
-        ctrl[a_left], ctrl[a_right] = left[wheeled], right[wheeled]
-        sent = np.column_stack([r * (left + right) / 2.0, r * (right - left) / b])
-        for i in np.flatnonzero(~wheeled).tolist():  # light robots: world-frame targets
-            yaw = float(self._qpos[self._qadr_list[i] + 2])
-            ax, ay, aw = self._light_act[i]
-            vs, ws = float(sent[i, 0]), float(sent[i, 1])
-            ctrl[ax], ctrl[ay], ctrl[aw] = vs * math.cos(yaw), vs * math.sin(yaw), ws
+        ``(R,)``), one compiled call with the same arithmetic
+        (:func:`cbfrrt.sim.mobile.state_kernel.write_commands`); returns the ``(R, 2)`` sent."""
+        sent = np.empty((self.n_robots, 2))
+        _sk.write_commands(np.ascontiguousarray(v, float), np.ascontiguousarray(omega, float), self._qpos,
+                           self.index, self.wheels, self._ctrl, sent)
         return sent
 
     def step(self, n_steps: int = 1) -> None:
@@ -658,43 +652,33 @@ class MobileScene:
         """Measured ``(v [m/s], omega [rad/s])``: speed along the heading and world yaw rate."""
         return self.robot_velocity_list()[i]
 
-    def robot_velocity_list(self) -> list[tuple[float, float]]:
-        """:meth:`robot_velocity` of every robot, as Python floats.
+    def robot_velocities(self, out: np.ndarray | None = None) -> np.ndarray:
+        """``(R, 2)`` array of :meth:`robot_velocity` (into ``out`` when given), one
+        compiled call (:func:`cbfrrt.sim.mobile.state_kernel.read_velocities`).
 
         The free joint's linear velocity is in the world frame, its angular velocity in the
         body frame; with ``R`` the body rotation (``mju_quat2Mat``'s formula),
         ``v = lin . R e_x`` and ``omega = (R omega_body)_z``.
         """
-        q, qv = self._qpos.tolist(), self._qvel.tolist()
-        out = []
-        for i, (a, b) in enumerate(zip(self._qadr_list, self._vadr_list, strict=True)):
-            if self._light[i]:
-                c, s = math.cos(q[a + 2]), math.sin(q[a + 2])
-                out.append((qv[b] * c + qv[b + 1] * s, qv[b + 2]))
-                continue
-            w, x, y, z = q[a + 3 : a + 7]
-            vx, vy, vz, wx, wy, wz = qv[b : b + 6]
-            r00, r10, r20 = w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)
-            r21, r22 = 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z
-            out.append((vx * r00 + vy * r10 + vz * r20, r20 * wx + r21 * wy + r22 * wz))
+        out = np.empty((self.n_robots, 2)) if out is None else out
+        _sk.read_velocities(self._qpos, self._qvel, self.index, out)
         return out
 
-    def robot_poses(self) -> np.ndarray:
-        """``(R, 3)`` array of :meth:`robot_pose`."""
-        return np.array(self.robot_pose_list()).reshape(-1, 3)
+    def robot_velocity_list(self) -> list[tuple[float, float]]:
+        """:meth:`robot_velocities` as Python floats."""
+        return [tuple(p) for p in self.robot_velocities().tolist()]
+
+    def robot_poses(self, out: np.ndarray | None = None) -> np.ndarray:
+        """``(R, 3)`` array of :meth:`robot_pose` (into ``out`` when given), one compiled
+        call (:func:`cbfrrt.sim.mobile.state_kernel.read_poses`): the free joint's yaw
+        from its quaternion, the light model's hinge angle wrapped as that one."""
+        out = np.empty((self.n_robots, 3)) if out is None else out
+        _sk.read_poses(self._qpos, self.index, out)
+        return out
 
     def robot_pose_list(self) -> list[tuple[float, float, float]]:
-        """:meth:`robot_pose` of every robot, as Python floats (one read of ``qpos``)."""
-        q = self._qpos.tolist()
-        out = []
-        for i, a in enumerate(self._qadr_list):
-            if self._light[i]:  # the hinge's angle, wrapped as the free joint's
-                out.append((q[a], q[a + 1], math.remainder(q[a + 2], 2.0 * math.pi)))
-                continue
-            w, qx, qy, qz = q[a + 3 : a + 7]
-            out.append((q[a], q[a + 1],
-                        math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))))
-        return out
+        """:meth:`robot_poses` as Python floats."""
+        return [tuple(p) for p in self.robot_poses().tolist()]
 
     def obstacle_xy(self) -> np.ndarray:
         """``(M, 2)`` obstacle centres at ``data.time`` [m] (a copy)."""
