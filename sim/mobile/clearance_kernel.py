@@ -55,10 +55,15 @@ _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 @njit(cache=True)
-def _support(ux, uy, nx, ny, nz, r, h):
+def _support(ux, uy, s):
     """Support of a cylinder's footprint about its centre in the horizontal unit ``u``
-    (``sqrt(1 - (u.n)^2) = |u x n|``, which keeps its precision near ``u = n``)."""
-    return r * math.hypot(nz, ux * ny - uy * nx) + h * abs(ux * nx + uy * ny)
+    (``sqrt(1 - (u.n)^2) = |u x n|``, which keeps its precision near ``u = n``); ``s``:
+    :func:`_shape`.  An exactly vertical axis (``n = (0, 0, +-1)``) gives ``r`` itself:
+    the general formula's value there bit for bit (``hypot(1, 0) = 1``, ``h 0 = 0``),
+    without its ``hypot``."""
+    if s[6]:
+        return s[3]
+    return s[3] * math.hypot(s[2], ux * s[1] - uy * s[0]) + s[4] * abs(ux * s[0] + uy * s[1])
 
 
 @njit(cache=True)
@@ -66,16 +71,17 @@ def _gap(phi, dx, dy, ga, gb):
     """Separation of the two footprints along the horizontal direction at angle ``phi``;
     ``ga``, ``gb``: :func:`_shape` of each cylinder."""
     ux, uy = math.cos(phi), math.sin(phi)
-    return (ux * dx + uy * dy - _support(ux, uy, ga[0], ga[1], ga[2], ga[3], ga[4])
-            - _support(ux, uy, gb[0], gb[1], gb[2], gb[3], gb[4]))
+    return ux * dx + uy * dy - _support(ux, uy, ga) - _support(ux, uy, gb)
 
 
 @njit(cache=True)
 def _shape(xmat, size, g):
-    """``(nx, ny, nz, r, h, tilt)``: the axis, radius, half-height and ``|n_xy|`` (the sine
-    of the tilt) of cylinder geom ``g``."""
+    """``(nx, ny, nz, r, h, tilt, vertical)``: the axis, radius, half-height, ``|n_xy|``
+    (the sine of the tilt) of cylinder geom ``g``, and whether the axis is exactly
+    vertical with a finite half-height (:func:`_support`'s shortcut)."""
     nx, ny, nz = xmat[g, 2], xmat[g, 5], xmat[g, 8]
-    return nx, ny, nz, size[g, 0], size[g, 1], math.hypot(nx, ny)
+    vertical = nx == 0.0 and ny == 0.0 and abs(nz) == 1.0 and math.isfinite(size[g, 1])
+    return nx, ny, nz, size[g, 0], size[g, 1], math.hypot(nx, ny), vertical
 
 
 @njit(cache=True)
@@ -172,30 +178,56 @@ def _pair_bound(xpos, xmat, size, a, b):
 
 
 @njit(cache=True)
+def _cheap_bound(xpos, size, a, b):
+    """A lower bound on :func:`pair_clearance` without trigonometry: the centre distance
+    less both largest supports ``hypot(r, h)`` (``sd >= |D| - rho_a(u_D) - rho_b(u_D)``,
+    ``rho <= hypot(r, h)`` by Cauchy-Schwarz, and the figure is ``>= sd``), lowered by
+    :data:`BOUND_SLACK` of the distance for the rounding of either side."""
+    d = math.hypot(xpos[b, 0] - xpos[a, 0], xpos[b, 1] - xpos[a, 1])
+    lo = d - math.hypot(size[a, 0], size[a, 1]) - math.hypot(size[b, 0], size[b, 1])
+    return lo - BOUND_SLACK * (1.0 + d)
+
+
+BOUND_SLACK = 1e-9  # relative rounding margin of _cheap_bound
+CACHED = 8  # robot pairs remembered per robot within one call (more: measured again)
+
+
+@njit(cache=True)
 def planar_clearances(xpos, xmat, size, chassis, obst, to_obst, to_robot):
     """Per robot the smallest :func:`pair_clearance` to any obstacle (``to_obst (R,)``) and
     to any other robot (``to_robot (R,)``); ``inf`` where there is none.  Obstacles are
     measured by increasing lower bound until the bound reaches the smallest figure so
     far; other robots ring by ring of a uniform grid of the chassis centres
     (``cbfrrt.control.mobile.neighbours``) until the ring's distance, less the two
-    footprints' largest supports ``hypot(r, h)``, reaches it.  Exactly the minima over
-    every pair (each robot pair measured in increasing index order, as the reference),
-    at a cost ~linear in the robots for an even density."""
+    footprints' largest supports ``hypot(r, h)``, reaches it, each ring's robots by
+    increasing lower bound likewise.  A pair measured from its first robot is remembered
+    for its second (up to :data:`CACHED` a robot), so most pairs are measured once.
+    Exactly the minima over every pair (each robot pair measured in increasing index
+    order, as the reference, and a minimum does not depend on the order), at a cost
+    ~linear in the robots for an even density."""
     R, M = chassis.shape[0], obst.shape[0]
     bound = np.empty(M)
     for i in range(R):
         a = chassis[i]
         for j in range(M):
-            bound[j] = _pair_bound(xpos, xmat, size, a, obst[j])
+            bound[j] = _cheap_bound(xpos, size, a, obst[j])
         best = math.inf
         for j in np.argsort(bound):
-            if bound[j] >= best:
+            if not bound[j] < best:  # sorted: no later obstacle can be nearer
                 break
-            best = min(best, pair_clearance(xpos, xmat, size, a, obst[j]))
+            if _pair_bound(xpos, xmat, size, a, obst[j]) < best:  # else it cannot be nearer
+                best = min(best, pair_clearance(xpos, xmat, size, a, obst[j]))
         to_obst[i] = best
     to_robot[:] = math.inf
     if R < 2:
         return
+    _robot_clearances(xpos, xmat, size, chassis, to_robot)
+
+
+@njit(cache=True)
+def _robot_clearances(xpos, xmat, size, chassis, to_robot):
+    """:func:`planar_clearances`' robot part (``R >= 2``)."""
+    R = chassis.shape[0]
     xy = np.empty((R, 2))
     rb = np.empty(R)
     for i in range(R):
@@ -203,7 +235,9 @@ def planar_clearances(xpos, xmat, size, chassis, obst, to_obst, to_robot):
         rb[i] = math.hypot(size[chassis[i], 0], size[chassis[i], 1])
     rb_max = rb.max()
     g = grid(xy, 4.0 * rb_max)
-    buf = np.empty(R, np.int64)
+    buf, cand, cb = np.empty(R, np.int64), np.empty(R, np.int64), np.empty(R)
+    seen_k, seen_v = np.empty((R, CACHED), np.int64), np.empty((R, CACHED))
+    n_seen = np.zeros(R, np.int64)
     for i in range(R):
         cx, cy = cell_of(g, xy[i, 0], xy[i, 1])
         best = math.inf
@@ -211,14 +245,31 @@ def planar_clearances(xpos, xmat, size, chassis, obst, to_obst, to_robot):
             inner = 0.0 if ring == 0 else (ring - 1) * g[2]
             if inner - rb[i] - rb_max >= best:
                 break
+            m = 0
             for q in range(ring_points(g, cx, cy, ring, buf)):
                 k = buf[q]
-                if k == i:
-                    continue
-                lo, hi = min(i, k), max(i, k)
-                a, b = chassis[lo], chassis[hi]
-                if _pair_bound(xpos, xmat, size, a, b) < best:  # else it cannot be nearer
-                    best = min(best, pair_clearance(xpos, xmat, size, a, b))
+                if k != i:
+                    cand[m] = k
+                    cb[m] = _cheap_bound(xpos, size, chassis[i], chassis[k])
+                    m += 1
+            for o in np.argsort(cb[:m]):
+                if not cb[o] < best:  # sorted: no later robot of the ring can be nearer
+                    break
+                k = cand[o]
+                c = math.nan
+                for s in range(n_seen[i]):
+                    if seen_k[i, s] == k:
+                        c = seen_v[i, s]
+                        break
+                lo, hi = chassis[min(i, k)], chassis[max(i, k)]
+                if c != c:  # not measured yet
+                    if not _pair_bound(xpos, xmat, size, lo, hi) < best:
+                        continue  # it cannot be nearer
+                    c = pair_clearance(xpos, xmat, size, lo, hi)
+                    if k > i and n_seen[k] < CACHED:
+                        seen_k[k, n_seen[k]], seen_v[k, n_seen[k]] = i, c
+                        n_seen[k] += 1
+                best = min(best, c)
         to_robot[i] = best
 
 
