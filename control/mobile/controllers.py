@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from cbfrrt.control.mobile import bookkeeping as _bk
 from cbfrrt.control.mobile.lookahead_filter import LookaheadSafetyFilter
 from cbfrrt.control.mobile.mpc import CBFMPC
 from cbfrrt.control.mobile.mpc_steps import MPCSteps
@@ -129,9 +130,11 @@ class MobileControl:
         self.waiting = [i for i in range(R) if self.planned[i]]  # planned, not at the goal
         self.goals = [(float(r.goal[0]), float(r.goal[1]), float(r.goal_radius))
                       for r in scn.robots]
+        # The goal test's screen (bookkeeping.near_goals): only robots within a hair of
+        # their goal run the exact test.
         self._goal_xy = np.array([g[:2] for g in self.goals], float).reshape(R, 2)
-        # Screens the goal test: only robots within a hair of their goal run math.hypot.
-        self._goal_screen = np.array([g[2] for g in self.goals], float) * (1.0 + 1e-9) + 1e-12
+        self._goal_r2 = _bk.screen2([g[2] for g in self.goals]).reshape(R)
+        self._near = np.zeros(R, np.bool_)
         # Decision order within a step: priority order (matters for "horizon" prediction).
         self.order = sorted(range(R), key=lambda i: (self.plans[i].priority, i))
         self.mpc = (MPCSteps(scn, self.plans, self.ctrls, self.dt, self.n_steps + 1, batched)
@@ -148,8 +151,12 @@ class MobileControl:
             mpc.predict(t, poses, velocities)
             if mpc.batch is not None:
                 v, w, statuses = mpc.batch_commands(k)
-                for i, status in statuses:
-                    self._count(i, status)
+                active, infeasible, solved = self.filter_active, self.filter_infeasible, QPStatus.SOLVED
+                for i, status in statuses:  # the counts of _count, inlined
+                    if status is solved:
+                        active[i] += 1
+                    elif not status.ok:
+                        infeasible[i] += 1
                 self._log(k, send_all(v, w))
                 mpc.end_step()
                 return
@@ -184,14 +191,15 @@ class MobileControl:
     def after_step(self, k: int, t: float, poses) -> bool:
         """The goals reached and the replans due after period ``k`` (``poses (R, 3)``);
         True: every robot with a plan is at its goal."""
-        poses = np.asarray(poses)
-        d = poses[:, :2] - self._goal_xy
-        near = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self._goal_screen)
-        for i in near.tolist():  # the exact test, as before the screen
+        poses = np.ascontiguousarray(poses, float)
+        near = (np.flatnonzero(self._near).tolist()
+                if _bk.near_goals(poses, self._goal_xy, self._goal_r2, self._near) else ())
+        for i in near:  # the exact test
             x, y = float(poses[i, 0]), float(poses[i, 1])
             gx, gy, gr = self.goals[i]
             if not self.reached[i] and math.hypot(x - gx, y - gy) <= gr:
                 self.reached[i] = True
+                self._goal_r2[i] = -1.0  # screened out from now on
                 self.t_reached[i] = t
                 if i in self.waiting:
                     self.waiting.remove(i)

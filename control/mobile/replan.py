@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from cbfrrt.control.mobile import bookkeeping as _bk
+
 NEAR_M = 1.0  # [m] chassis gap within which another robot can be what holds a robot
 
 
@@ -38,12 +40,11 @@ class Replanner:
         self.window = max(1, round(scn.sim.replan_after_s / dt_ctrl))  # control periods
         self.dist = scn.sim.stall_distance
         self.left = [scn.sim.max_replans] * len(plans)
-        # Positions over the last window, every robot's at once: a ring of ``window`` rows
-        # (the row of period s at s % window) and per robot how many of the latest rows
-        # are its own since its last replan (a robot's window is full at ``window``).
-        self._ring = np.zeros((self.window, len(plans), 2))
-        self._filled = np.zeros(len(plans), np.int64)
-        self._row = -1  # the ring row written last
+        # Positions over the last window, every robot's at once (bookkeeping.StallRing):
+        # a robot's window is full once the ring's latest ``window`` rows are its own.
+        self._ring = _bk.stall_ring(self.window, len(plans))
+        self._maybe = np.zeros(len(plans), np.bool_)
+        self._dist2 = float(_bk.screen2(self.dist))
         self.radii = [p.spec.radius for p in plans]
         # Another robot as a disc for a replan: its radius plus the separation the tracker
         # keeps from it (CBF-MPC: both look-ahead offsets and the robot margin).
@@ -57,14 +58,11 @@ class Replanner:
         self.enabled = scn.sim.max_replans > 0
         self.robots_only = sim.tracker == "mpc"  # CBF-MPC: only robot-robot holds replan
 
-    def _oldest(self):
-        """The ring row of the oldest position of a full window."""
-        return self._ring[(self._row + 1) % self.window]
-
     def _is_stalled(self, i: int, pl) -> bool:
-        if self._filled[i] < self.window:
+        ring = self._ring
+        if ring.filled[i] < self.window:
             return False
-        x0, y0 = self._oldest()[i].tolist()
+        x0, y0 = ring.pos[(int(ring.row[0]) + 1) % self.window, i].tolist()
         return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
 
     def _near(self, i: int, pl, among) -> list[int]:
@@ -85,21 +83,17 @@ class Replanner:
 
     def due(self, pl, waiting) -> list[int]:
         """Robots to plan again now (called once per control period with the poses ``pl``,
-        ``(R, 3)`` or a list of poses). Every robot's position is booked in one array write;
-        only robots whose window is full and that moved within a hair of ``stall_distance``
-        are looked at one by one (the exact test, :meth:`_is_stalled`)."""
-        xy = np.asarray(pl, float)[:, :2]
-        self._row = (self._row + 1) % self.window
-        self._ring[self._row] = xy
-        np.minimum(self._filled + 1, self.window, out=self._filled)
-        if not waiting:
+        ``(R, 3)`` or a list of poses). Every robot's position is booked in one compiled
+        call (:func:`cbfrrt.control.mobile.bookkeeping.book_positions`), which also flags
+        the robots that may be stalled; only those are looked at one by one, with the
+        exact test (:meth:`_is_stalled`)."""
+        poses = np.ascontiguousarray(pl, float)
+        if not _bk.book_positions(poses, self._ring, self._dist2, self._maybe) or not waiting:
             return []
-        d = xy - self._oldest()
-        maybe = (self._filled >= self.window) & (np.hypot(d[:, 0], d[:, 1])
-                                                 < self.dist * (1.0 + 1e-9) + 1e-12)
-        if not maybe[waiting].any():
+        if not self._maybe[waiting].any():
             return []
-        pl = [tuple(p) for p in np.asarray(pl, float).tolist()]
+        maybe = self._maybe.tolist()
+        pl = [tuple(p) for p in poses.tolist()]
         out = []
         for i in waiting:
             if not maybe[i] or self.left[i] <= 0 or not self._is_stalled(i, pl):
@@ -108,7 +102,7 @@ class Replanner:
                 continue  # the MPC predicts the circles: it goes on once they have passed
             if not self._gives_way_to(i, pl, waiting):
                 out.append(i)
-                self._filled[i] = 0  # the new plan gets a whole window to move
+                self._ring.filled[i] = 0  # the new plan gets a whole window to move
         return out
 
     def replan(self, i: int, t: float, pl, plans):

@@ -12,6 +12,7 @@ import time
 import mujoco
 import numpy as np
 
+from cbfrrt.control.mobile import bookkeeping as _bk
 from cbfrrt.control.mobile import mpc_kernel as _mk
 from cbfrrt.control.mobile.filter_kernel import warm_up
 from cbfrrt.sim import loop
@@ -88,6 +89,7 @@ def run_mobile(scene, monitor, control, n_phys: int, observers=()) -> loop.LoopR
     _mk.warm_up()
     _ck.warm_up()
     _sk.warm_up()
+    _bk.warm_up()
     ml = MobileLoop(scene, monitor, control, n_phys)
     return loop.run(ml.advance, ml, [monitor], list(observers))
 
