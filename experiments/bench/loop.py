@@ -48,16 +48,14 @@ def closed_loop(scn, plans, repeats: int):
 
 
 def replay(scn, scene, res) -> float:
-    """Real-time factor of the executed commands replayed through ``scene`` alone."""
-    scene.reset()
-    cmd, sim_t = res["trajectory"]["command"], res["summary"]["sim_time_s"]
+    """Real-time factor of the executed commands replayed through ``scene`` alone, with
+    the closed loop's own command writes and stability check
+    (:func:`cbfrrt.sim.mobile.loop.physics_alone`), so that the two are comparable."""
+    from cbfrrt.sim.mobile.loop import physics_alone
+
     n_phys, _ = control_period(scn.sim)
-    t0 = time.perf_counter()
-    for row in cmd[:-1].tolist():
-        for i, (v, w) in enumerate(row):
-            scene.set_unicycle_command(i, v, w)
-        scene.step(n_phys)
-    return sim_t / (time.perf_counter() - t0)
+    wall = physics_alone(scene, res["trajectory"]["command"][:-1], n_phys)
+    return res["summary"]["sim_time_s"] / wall
 
 
 def frame_rates(scn, scene, plans, trail, repeats: int) -> list[float]:
