@@ -625,15 +625,14 @@ class MobileScene:
             # Centres for the whole batch in one vectorised expression; the loop only
             # copies.  times[k] is data.time before step k (the last: after the batch) bit
             # for bit: MuJoCo adds the time step once per step, as the float sum here.
-            t, dt = d.time, self._dt
-            times = [t]
-            for _ in range(n_steps - 1):
-                t += dt
-                times.append(t)
-            centres = self._c0 + self._vel * np.array(times)[:, None, None]
+            # (np.add.accumulate adds in order, one term at a time: the same floats.)
+            times = np.full(n_steps, self._dt)
+            times[0] = d.time
+            np.add.accumulate(times, out=times)
+            centres = self._c0 + self._vel * times[:, None, None]
             xy, mj_step = self._mocap_xy, mujoco.mj_step
-            for k in range(n_steps - 1):
-                xy[...] = centres[k]
+            for row in centres[:-1]:
+                xy[...] = row
                 mj_step(m, d)
             xy[...] = centres[-1]  # = center_at(data.time) of the new time
         mujoco.mj_step1(m, d)
