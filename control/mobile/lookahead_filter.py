@@ -132,7 +132,10 @@ class LookaheadSafetyFilter:
             return self._command(res, u)
         if code2 != -1:
             res = self.qp.exact_result(code2, w_ref if code2 == QP_SKIP else out)
-        return self._command(res, res.u)
+        # _command of an exact answer (always admissible), inlined: called per robot-step
+        self.last = res
+        u0, u1 = res.u.tolist()
+        return u0, u1 / self.l, res.status
 
     def decide(self, w_ref, A, b, h) -> tuple[float, float, QPStatus]:
         """Filter ``w_ref`` through the rows ``A w >= b`` (barrier values ``h``), then, with

@@ -46,6 +46,8 @@ class Replanner:
         self._maybe = np.zeros(len(plans), np.bool_)
         self._dist2 = float(_bk.screen2(self.dist))
         self.radii = [p.spec.radius for p in plans]
+        self._radii = np.array(self.radii, float)
+        self._xy = np.zeros((len(plans), 2))  # this period's positions (due)
         # Another robot as a disc for a replan: its radius plus the separation the tracker
         # keeps from it (CBF-MPC: both look-ahead offsets and the robot margin).
         sim = scn.sim
@@ -66,10 +68,18 @@ class Replanner:
         return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
 
     def _near(self, i: int, pl, among) -> list[int]:
-        """Robots in ``among`` (other than ``i``) whose chassis is within ``NEAR_M`` of i's."""
+        """Robots in ``among`` (other than ``i``) whose chassis is within ``NEAR_M`` of i's:
+        a numpy screen over every robot (``self._xy``, this period's), then the exact
+        test for the robots it flags, in ``among``'s order."""
         x, y, r = pl[i][0], pl[i][1], self.radii[i]
-        return [j for j in among if j != i
-                and math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M]
+        d = self._xy - self._xy[i]
+        lim = (NEAR_M + r + self._radii) * (1.0 + _bk.SCREEN) + 1e-12
+        flagged = (d * d).sum(axis=1) <= lim * lim
+        flagged[i] = False
+        cand = (np.flatnonzero(flagged).tolist() if isinstance(among, range) and
+                among == range(len(pl)) else [j for j in among if flagged[j]])
+        return [j for j in cand
+                if math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M]
 
     def _gives_way_to(self, i: int, pl, waiting) -> bool:
         """Whether stalled robot ``i`` should keep waiting: a robot near it is moving (it
@@ -88,6 +98,7 @@ class Replanner:
         the robots that may be stalled; only those are looked at one by one, with the
         exact test (:meth:`_is_stalled`)."""
         poses = np.ascontiguousarray(pl, float)
+        self._xy = poses[:, :2]
         if not _bk.book_positions(poses, self._ring, self._dist2, self._maybe) or not waiting:
             return []
         if not self._maybe[waiting].any():
