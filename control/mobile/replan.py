@@ -5,8 +5,11 @@ calls the planner), so this module decides and books, and plans nothing.
 
 from __future__ import annotations
 
-import collections
 import math
+
+import numpy as np
+
+from cbfrrt.control.mobile import bookkeeping as _bk
 
 NEAR_M = 1.0  # [m] chassis gap within which another robot can be what holds a robot
 
@@ -37,8 +40,14 @@ class Replanner:
         self.window = max(1, round(scn.sim.replan_after_s / dt_ctrl))  # control periods
         self.dist = scn.sim.stall_distance
         self.left = [scn.sim.max_replans] * len(plans)
-        self.past = [collections.deque() for _ in plans]  # positions over the last window
+        # Positions over the last window, every robot's at once (bookkeeping.StallRing):
+        # a robot's window is full once the ring's latest ``window`` rows are its own.
+        self._ring = _bk.stall_ring(self.window, len(plans))
+        self._maybe = np.zeros(len(plans), np.bool_)
+        self._dist2 = float(_bk.screen2(self.dist))
         self.radii = [p.spec.radius for p in plans]
+        self._radii = np.array(self.radii, float)
+        self._xy = np.zeros((len(plans), 2))  # this period's positions (due)
         # Another robot as a disc for a replan: its radius plus the separation the tracker
         # keeps from it (CBF-MPC: both look-ahead offsets and the robot margin).
         sim = scn.sim
@@ -52,17 +61,25 @@ class Replanner:
         self.robots_only = sim.tracker == "mpc"  # CBF-MPC: only robot-robot holds replan
 
     def _is_stalled(self, i: int, pl) -> bool:
-        past = self.past[i]
-        if len(past) < self.window:
+        ring = self._ring
+        if ring.filled[i] < self.window:
             return False
-        x0, y0 = past[0]
+        x0, y0 = ring.pos[(int(ring.row[0]) + 1) % self.window, i].tolist()
         return math.hypot(pl[i][0] - x0, pl[i][1] - y0) < self.dist
 
     def _near(self, i: int, pl, among) -> list[int]:
-        """Robots in ``among`` (other than ``i``) whose chassis is within ``NEAR_M`` of i's."""
+        """Robots in ``among`` (other than ``i``) whose chassis is within ``NEAR_M`` of i's:
+        a numpy screen over every robot (``self._xy``, this period's), then the exact
+        test for the robots it flags, in ``among``'s order."""
         x, y, r = pl[i][0], pl[i][1], self.radii[i]
-        return [j for j in among if j != i
-                and math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M]
+        d = self._xy - self._xy[i]
+        lim = (NEAR_M + r + self._radii) * (1.0 + _bk.SCREEN) + 1e-12
+        flagged = (d * d).sum(axis=1) <= lim * lim
+        flagged[i] = False
+        cand = (np.flatnonzero(flagged).tolist() if isinstance(among, range) and
+                among == range(len(pl)) else [j for j in among if flagged[j]])
+        return [j for j in cand
+                if math.hypot(x - pl[j][0], y - pl[j][1]) - r - self.radii[j] <= NEAR_M]
 
     def _gives_way_to(self, i: int, pl, waiting) -> bool:
         """Whether stalled robot ``i`` should keep waiting: a robot near it is moving (it
@@ -75,20 +92,28 @@ class Replanner:
                    for j in self._near(i, pl, waiting))
 
     def due(self, pl, waiting) -> list[int]:
-        """Robots to plan again now (called once per control period with the poses ``pl``)."""
-        for i, past in enumerate(self.past):
-            past.append((pl[i][0], pl[i][1]))
-            if len(past) > self.window:
-                past.popleft()
+        """Robots to plan again now (called once per control period with the poses ``pl``,
+        ``(R, 3)`` or a list of poses). Every robot's position is booked in one compiled
+        call (:func:`cbfrrt.control.mobile.bookkeeping.book_positions`), which also flags
+        the robots that may be stalled; only those are looked at one by one, with the
+        exact test (:meth:`_is_stalled`)."""
+        poses = np.ascontiguousarray(pl, float)
+        self._xy = poses[:, :2]
+        if not _bk.book_positions(poses, self._ring, self._dist2, self._maybe) or not waiting:
+            return []
+        if not self._maybe[waiting].any():
+            return []
+        maybe = self._maybe.tolist()
+        pl = [tuple(p) for p in poses.tolist()]
         out = []
         for i in waiting:
-            if self.left[i] <= 0 or not self._is_stalled(i, pl):
+            if not maybe[i] or self.left[i] <= 0 or not self._is_stalled(i, pl):
                 continue
             if self.robots_only and not self._near(i, pl, range(len(pl))):
                 continue  # the MPC predicts the circles: it goes on once they have passed
             if not self._gives_way_to(i, pl, waiting):
                 out.append(i)
-                self.past[i].clear()  # the new plan gets a whole window to move
+                self._ring.filled[i] = 0  # the new plan gets a whole window to move
         return out
 
     def replan(self, i: int, t: float, pl, plans):
