@@ -49,10 +49,9 @@ class Replanner:
         self._radii = np.array(self.radii, float)
         self._xy = np.zeros((len(plans), 2))  # this period's positions (due)
         # Another robot as a disc for a replan: its radius plus the separation the tracker
-        # keeps from it (CBF-MPC: both look-ahead offsets and the robot margin).
+        # keeps from it (the scenario's SimSpec.robot_separation).
         sim = scn.sim
-        extra = (2 * sim.lookahead + sim.mpc.robot_margin if sim.tracker == "mpc"
-                 else sim.safety_margin)
+        extra = sim.robot_separation()
         self.disc_r = [r + extra for r in self.radii]
         self.rank = [p.priority for p in plans]
         self.events: list[dict] = []
