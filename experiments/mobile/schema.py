@@ -203,7 +203,7 @@ class PlannerSpec(StrictModel):
     # the tree and the outcome are those of the whole budget.  False: spend the budget.
     stop_dead_end: bool = False
     # What two robots' planned paths keep between them beyond their radii: "margin" (the
-    # planner margin above, as before) or "tracker" (the separation the closed loop keeps,
+    # planner margin above) or "tracker" (the separation the closed loop keeps,
     # SimSpec.robot_separation: a planned pass closer than that cannot be followed, and a
     # replan sees the others with that separation alone, not with the margin on top).
     robot_separation: Literal["margin", "tracker"] = "margin"

@@ -57,8 +57,8 @@ def test_without_the_cap_the_order_and_plans_are_the_old_ones():
 
 def test_summary_plan_time_counts_every_round(monkeypatch):
     """``summary.json``'s ``plan_time_s`` is the wall time of the whole prioritised
-    planning, the adaptive order's earlier rounds included (it was the last round's robots
-    alone, which hid the rounds a swarm needs); ``plan_rounds`` says how many."""
+    planning, the adaptive order's earlier rounds included, not the last round's robots
+    alone (which would hide the rounds a swarm needs); ``plan_rounds`` says how many."""
     import time
 
     from cbfrrt.experiments.families import mobile as family
