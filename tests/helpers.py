@@ -115,3 +115,25 @@ def ring_scenario(folder: Path, n: int, radius: float = 4.6, extra: str = "") ->
     path = folder / f"ring-{n}.toml"
     path.write_text("\n".join(lines) + "\n" + tail)
     return path
+
+
+def arm_tree(scn, plan, compiled: bool):
+    """Plan ``plan``'s arm (an :class:`ArmPlan`) again with the compiled edge kernel or
+    its numpy reference (``compiled``), same barrier, filter, options and seed; returns
+    the :class:`PlanResult`."""
+    import dataclasses
+
+    from cbfrrt.experiments.arm.plan import build_barrier, planner_options
+    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
+    from cbfrrt.planning.dynamics import SingleIntegrator
+    from cbfrrt.planning.rrt import SteeringCBFRRT
+
+    dofs = plan.active_dofs
+    n = len(dofs)
+    bar, _ = build_barrier(scn, plan.spheres, plan.q_start)
+    qp = SafetyFilter(-scn.planner.u_max * np.ones(n), scn.planner.u_max * np.ones(n),
+                      closed_form=scn.planner.closed_form)
+    opt = dataclasses.replace(planner_options(scn), compiled=compiled)
+    pl = SteeringCBFRRT(SingleIntegrator(n, scn.planner.speed), bar, qp, opt, goal_dims=n)
+    assert (pl.kernel is not None) == compiled
+    return pl.plan(plan.q_start[dofs], plan.q_goal[dofs], np.random.default_rng(plan.seed))

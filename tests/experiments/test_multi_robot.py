@@ -137,6 +137,17 @@ def test_failed_plan_is_reported_and_the_others_run(tmp_path):
     assert len(paths["robot2"]) == 0
 
 
+def _batched_and_per_robot(scn, plans, tmp_path):
+    """``plans`` executed twice: with the batched CBF-MPC step, then robot by robot."""
+    runs = []
+    for batched in (True, False):
+        out = tmp_path / f"{batched}"
+        out.mkdir()
+        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
+                                   batched=batched))
+    return runs
+
+
 @pytest.mark.parametrize(("name", "seed", "overrides"), [
     ("four-robots-moving", 1, {"sim.mpc.backend": "daqp"}),
     ("four-robots-mpc", 4, {"sim.mpc.backend": "daqp", "sim.mpc.reference_time": "governed"}),
@@ -149,13 +160,7 @@ def test_batched_mpc_step_equals_one_tracker_call_per_robot(name, seed, override
     ProxSuite's last bits vary with heap alignment (docs/design.md, "Reproducibility")."""
     scn = scenario.load(name, overrides)
     plans = plan_all(scn, seed, priority_order(scn, seed))
-    runs = []
-    for batched in (True, False):
-        out = tmp_path / f"{batched}"
-        out.mkdir()
-        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
-                                   batched=batched))
-    a, b = runs
+    a, b = _batched_and_per_robot(scn, plans, tmp_path)
     for key in ("robot_xy", "robot_yaw", "command", "mpc_horizon", "clearance_robots"):
         np.testing.assert_array_equal(a["trajectory"][key], b["trajectory"][key], err_msg=key)
     for ra, rb in zip(a["summary"]["robots_exec"], b["summary"]["robots_exec"], strict=True):
@@ -171,13 +176,7 @@ def test_neighbour_culled_batched_step_equals_all_pairs_on_a_ring(tmp_path):
     can matter, the per-robot path every pair): the same run bit for bit."""
     scn = scenario.load(str(ring_scenario(tmp_path, 6, radius=3.0)), {"sim.mpc.backend": "daqp"})
     plans = plan_all(scn, 0, priority_order(scn, 0))
-    runs = []
-    for batched in (True, False):
-        out = tmp_path / f"{batched}"
-        out.mkdir()
-        runs.append(execute_mobile(scn, plans, OutputDir(out), QUIET, lambda *a: None,
-                                   batched=batched))
-    a, b = runs
+    a, b = _batched_and_per_robot(scn, plans, tmp_path)
     for key in ("robot_xy", "command", "mpc_horizon", "clearance_robots"):
         np.testing.assert_array_equal(a["trajectory"][key], b["trajectory"][key], err_msg=key)
     for ra, rb in zip(a["summary"]["robots_exec"], b["summary"]["robots_exec"], strict=True):

@@ -17,22 +17,18 @@ Properties checked:
 from __future__ import annotations
 
 import copy
-import dataclasses
 import tomllib
 
 import numpy as np
 import pytest
 
-from cbfrrt.experiments.arm.plan import build_barrier, ik_goal, plan_arm, planner_options
+from cbfrrt.experiments.arm.plan import ik_goal, plan_arm, planner_options
 from cbfrrt.experiments.errors import InputError
 from cbfrrt.experiments.scenario import SCENARIO_DIR, load, parse
 from cbfrrt.planning.arm.barriers import INACTIVE_B, CapsuleSphereBarrier, capsule_clearances
-from cbfrrt.planning.cbf.safety_filter import SafetyFilter
-from cbfrrt.planning.dynamics import SingleIntegrator
 from cbfrrt.planning.geometry import Sphere
-from cbfrrt.planning.rrt import SteeringCBFRRT
 from cbfrrt.sim.arm.model import load_arm, robot_kinematics
-from tests.helpers import spheres_near
+from tests.helpers import arm_tree, spheres_near
 
 NO_CLOCK = {"planner.max_time_s": 120.0}  # the iteration budget, not the clock, bounds runs
 
@@ -99,23 +95,11 @@ def test_static_spheres_ignore_the_time():
     np.testing.assert_array_equal(b0, b1)
 
 
-def _tree(scn, plan, compiled):
-    dofs = plan.active_dofs
-    n = len(dofs)
-    bar, _ = build_barrier(scn, plan.spheres, plan.q_start)
-    qp = SafetyFilter(-scn.planner.u_max * np.ones(n), scn.planner.u_max * np.ones(n),
-                      closed_form=scn.planner.closed_form)
-    opt = dataclasses.replace(planner_options(scn), compiled=compiled)
-    pl = SteeringCBFRRT(SingleIntegrator(n, scn.planner.speed), bar, qp, opt, goal_dims=n)
-    assert (pl.kernel is not None) == compiled
-    return pl.plan(plan.q_start[dofs], plan.q_goal[dofs], np.random.default_rng(plan.seed))
-
-
 def test_compiled_and_reference_planner_grow_the_same_tree_among_moving_spheres():
     scn = load("two-link-arm-moving", NO_CLOCK)
     plan = plan_arm(scn, 0)
     assert any(s.moving for s in plan.spheres)
-    fast, ref = _tree(scn, plan, True), _tree(scn, plan, False)
+    fast, ref = arm_tree(scn, plan, True), arm_tree(scn, plan, False)
     assert fast.success and len(fast.tree) == len(ref.tree)
     np.testing.assert_allclose(fast.path_x, ref.path_x, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(fast.path_t, ref.path_t)

@@ -29,6 +29,7 @@ from cbfrrt.planning.arm.ik import IKOptions, UnreachableTargetError, solve_ee_i
 from cbfrrt.planning.geometry import Sphere
 from cbfrrt.sim.arm.model import robot_model
 from cbfrrt.sim.arm.scene import build_arm_scene
+from tests.helpers import arm_tree
 
 ARM_SCENARIOS = ["two-link-arm", "baxter-4dof", "baxter-7dof"]
 # Deterministic: the iteration budget, not the clock, bounds these runs.
@@ -275,27 +276,8 @@ def test_execute_arm_tracks_the_plan(plans):
 def test_compiled_and_reference_planner_grow_the_same_tree(plans):
     """The compiled edges (the default) and the numpy reference grow the same tree; the
     capsule rows differ by round-off only (summation order), far below 1e-9."""
-    import dataclasses
-
-    from cbfrrt.experiments.arm.plan import build_barrier, planner_options
-    from cbfrrt.planning.cbf.safety_filter import SafetyFilter
-    from cbfrrt.planning.dynamics import SingleIntegrator
-    from cbfrrt.planning.rrt import SteeringCBFRRT
-
     plan = plans["baxter-4dof"][0]
-    scn = plan.scenario
-    dofs = plan.active_dofs
-    n = len(dofs)
-    paths = []
-    for compiled in (True, False):
-        bar, _ = build_barrier(scn, plan.spheres, plan.q_start)
-        qp = SafetyFilter(-scn.planner.u_max * np.ones(n), scn.planner.u_max * np.ones(n),
-                          closed_form=scn.planner.closed_form)
-        opt = dataclasses.replace(planner_options(scn), compiled=compiled)
-        pl = SteeringCBFRRT(SingleIntegrator(n, scn.planner.speed), bar, qp, opt, goal_dims=n)
-        assert (pl.kernel is not None) == compiled
-        res = pl.plan(plan.q_start[dofs], plan.q_goal[dofs], np.random.default_rng(plan.seed))
-        paths.append(res.path_x)
+    paths = [arm_tree(plan.scenario, plan, compiled).path_x for compiled in (True, False)]
     assert paths[0].shape == paths[1].shape
     np.testing.assert_allclose(paths[0], paths[1], rtol=0, atol=1e-9)
     np.testing.assert_array_equal(paths[0], plan.result.path_x)
